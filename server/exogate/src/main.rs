@@ -1,1 +1,201 @@
-fn main() {}
+//! `exogate`: serve the gate, or evaluate models offline.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use exogate::batcher::BatchConfig;
+use exogate::eval::{EvalConfig, evaluate, markdown};
+use exogate::grpc::StreamConfig;
+use exogate::registry::LoadOptions;
+use exogate::server::{RunningServer, ServerConfig, shutdown_signal};
+use exogate_gate::gate::GateConfig;
+use exogate_ort::SessionConfig;
+use tracing_subscriber::EnvFilter;
+
+/// exogate: the uncertainty gate for exoskeleton fleets.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Cli {
+    /// Path to libonnxruntime.so.1.31.1 (default: discovered in the project's .venv).
+    #[arg(long, env = "ORT_DYLIB_PATH", global = true)]
+    ort_dylib: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Serve the gate over gRPC, with health, metrics and the model list over HTTP.
+    Serve(ServeArgs),
+    /// Evaluate models offline on a labelled dataset (the paper's Table I).
+    Eval(EvalArgs),
+}
+
+#[derive(Debug, Args)]
+struct ServeArgs {
+    /// Model repository: <repository>/<model-name>/<version>/.
+    #[arg(long, env = "EXOGATE_REPOSITORY", default_value_os_t = default_repository())]
+    repository: PathBuf,
+    /// gRPC listen address (port 0 picks a free port).
+    #[arg(long, env = "EXOGATE_GRPC_ADDR", default_value = "127.0.0.1:50051")]
+    grpc_addr: SocketAddr,
+    /// HTTP listen address for /live, /ready, /metrics, /v1/models (port 0 picks a free port).
+    #[arg(long, env = "EXOGATE_HTTP_ADDR", default_value = "127.0.0.1:8080")]
+    http_addr: SocketAddr,
+    /// Most windows in one inference call.
+    #[arg(long, env = "EXOGATE_MAX_BATCH", default_value_t = 64)]
+    max_batch: usize,
+    /// Longest wait for more windows before an inference call, in microseconds.
+    #[arg(long, env = "EXOGATE_MAX_WAIT_US", default_value_t = 500)]
+    max_wait_us: u64,
+    /// ONNX Runtime intra-op threads per model.
+    #[arg(long, env = "EXOGATE_INTRA_THREADS", default_value_t = 1)]
+    intra_threads: usize,
+    /// Decision deadline in milliseconds (default: one control period, hop / sample rate).
+    #[arg(long, env = "EXOGATE_DEADLINE_MS")]
+    deadline_ms: Option<f64>,
+    /// Seconds the score must stay in distribution before the gate re-engages.
+    #[arg(long, env = "EXOGATE_HOLD_S", default_value_t = GateConfig::default().hold_s)]
+    hold_s: f64,
+    /// Seconds over which the torque scale ramps from 0 to 1 after re-engagement.
+    #[arg(long, env = "EXOGATE_RAMP_S", default_value_t = GateConfig::default().ramp_s)]
+    ramp_s: f64,
+    /// Largest gRPC message in bytes.
+    #[arg(long, env = "EXOGATE_MAX_MESSAGE_BYTES", default_value_t = 4 << 20)]
+    max_message_bytes: usize,
+    /// Most samples in one Frames message.
+    #[arg(long, env = "EXOGATE_MAX_FRAME_SAMPLES", default_value_t = 4096)]
+    max_frame_samples: usize,
+    /// Seconds open streams get to drain on shutdown.
+    #[arg(long, env = "EXOGATE_DRAIN_S", default_value_t = 5.0)]
+    drain_s: f64,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    /// Model repository.
+    #[arg(long, default_value_os_t = default_repository())]
+    repository: PathBuf,
+    /// Labelled dataset directory (index.json + trials).
+    #[arg(long)]
+    data: PathBuf,
+    /// Only these models (repeatable; default: every model, its default version).
+    #[arg(long = "model")]
+    models: Vec<String>,
+    /// Samples between evaluated windows.
+    #[arg(long, default_value_t = 10)]
+    hop: usize,
+    /// Windows per inference call.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// ONNX Runtime intra-op threads.
+    #[arg(long, default_value_t = 2)]
+    intra_threads: usize,
+    /// Write the full report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// The bundled repository: `models/repository` of the source tree this binary was built from.
+fn default_repository() -> PathBuf {
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../models/repository"
+    ))
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let lib = exogate_ort::init_default(cli.ort_dylib.as_deref())?;
+    tracing::info!(path = %lib.display(), "ONNX Runtime loaded");
+    match cli.command {
+        Command::Serve(a) => serve(a),
+        Command::Eval(a) => eval(a),
+    }
+}
+
+fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    let cfg = ServerConfig {
+        repository: a.repository,
+        grpc_addr: a.grpc_addr,
+        http_addr: a.http_addr,
+        load: LoadOptions {
+            session: SessionConfig {
+                intra_threads: a.intra_threads,
+            },
+            batch: BatchConfig {
+                max_batch: a.max_batch,
+                max_wait: Duration::from_micros(a.max_wait_us),
+                ..BatchConfig::default()
+            },
+        },
+        stream: StreamConfig {
+            gate: GateConfig {
+                hold_s: a.hold_s,
+                ramp_s: a.ramp_s,
+            },
+            deadline: a.deadline_ms.map(|ms| Duration::from_secs_f64(ms / 1000.0)),
+            max_frame_samples: a.max_frame_samples,
+            ..StreamConfig::default()
+        },
+        max_message_bytes: a.max_message_bytes,
+        drain: Duration::from_secs_f64(a.drain_s),
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    rt.block_on(async move {
+        let server = RunningServer::start(cfg).await?;
+        println!("grpc listening on {}", server.grpc_addr);
+        println!("http listening on {}", server.http_addr);
+        for info in server.registry.infos() {
+            println!(
+                "model {} v{}{} ({}) ready",
+                info.name,
+                info.version,
+                if info.default { " (default)" } else { "" },
+                info.architecture
+            );
+        }
+        for r in &server.registry.refused {
+            println!("refused {}: {}", r.path.display(), r.reason);
+        }
+        let token = server.shutdown_token();
+        tokio::spawn(async move {
+            shutdown_signal().await;
+            tracing::info!("shutdown signal: draining streams");
+            token.cancel();
+        });
+        server.wait().await
+    })
+}
+
+fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    let cfg = EvalConfig {
+        repository: a.repository,
+        data: a.data,
+        models: a.models,
+        hop: a.hop.max(1),
+        batch: a.batch,
+        session: SessionConfig {
+            intra_threads: a.intra_threads,
+        },
+    };
+    let report = evaluate(&cfg)?;
+    print!("{}", markdown(&report));
+    if let Some(path) = a.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}

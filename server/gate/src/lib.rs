@@ -6,3 +6,15 @@
 pub mod lof;
 pub mod median;
 pub mod metrics;
+
+pub mod bundle;
+pub mod gate;
+pub mod infer;
+pub mod manifest;
+pub mod pipeline;
+pub mod score;
+pub mod window;
+
+pub use bundle::{BundleError, GateModel};
+pub use gate::{GateConfig, GateDecision, Reason};
+pub use pipeline::{ScoreFailure, Step, StreamGate};

@@ -1,0 +1,434 @@
+//! `exogate eval`: every model over a labelled dataset, through the same gate library and ONNX
+//! Runtime path as `serve`, in the layout of the paper's Table I.
+//!
+//! Convention (shared with the training pipeline's Python evaluation, `models/README.md`):
+//! - per trial, windows end at samples `t = W-1, W-1+hop, ...` (default hop 10, the paper's "every
+//!   10th window"); the median filter then holds `round(88 / hop)` scores;
+//! - the first `len - 1` windows of every trial are warm-up and left out;
+//! - a window's label is the `ood` label of its last sample;
+//! - predicted OOD when the filtered score exceeds the threshold (the estimator's verdict, before
+//!   hold and ramp); a window refused for a sensor fault counts as predicted OOD with p = 1;
+//! - metrics per subject, then mean and population std across subjects; per-activity accuracy
+//!   pooled over subjects.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use exo_data::Dataset;
+use exogate_gate::bundle::GateModel;
+use exogate_gate::gate::{GateConfig, GateDecision, Reason};
+use exogate_gate::infer::Backend;
+use exogate_gate::metrics::{BinaryMetrics, MeanStd, binary_metrics, mean_std};
+use exogate_gate::pipeline::{Step, StreamGate};
+use exogate_ort::SessionConfig;
+use serde::Serialize;
+
+use crate::registry::open_backend;
+
+#[derive(Debug, Clone)]
+pub struct EvalConfig {
+    pub repository: PathBuf,
+    pub data: PathBuf,
+    pub models: Vec<String>,
+    pub hop: usize,
+    pub batch: usize,
+    pub session: SessionConfig,
+}
+
+/// One evaluated window.
+#[derive(Debug, Clone, Serialize)]
+pub struct Scored {
+    pub subject: String,
+    pub trial: String,
+    pub seq: u64,
+    pub activity: String,
+    pub label: bool,
+    pub pred: bool,
+    pub p_ood: f64,
+    pub score: Option<f64>,
+    pub filtered_score: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub accuracy: MeanStd,
+    pub precision: MeanStd,
+    pub recall: MeanStd,
+    pub f1: MeanStd,
+    pub j: MeanStd,
+    pub ece: MeanStd,
+    pub brier: MeanStd,
+    pub auroc: MeanStd,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelReport {
+    pub model: String,
+    pub version: u32,
+    pub architecture: String,
+    pub threshold: f64,
+    pub filter_len: usize,
+    pub windows: usize,
+    pub ood_fraction: f64,
+    pub per_subject: BTreeMap<String, BinaryMetrics>,
+    pub summary: Summary,
+    /// Activity -> (accuracy, windows, ood label).
+    pub per_activity: BTreeMap<String, ActivityAccuracy>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ActivityAccuracy {
+    pub accuracy: f64,
+    pub windows: usize,
+    pub ood: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub dataset_id: String,
+    pub data: PathBuf,
+    pub hop: usize,
+    pub models: Vec<ModelReport>,
+}
+
+/// Scores one trial's samples (`[n, channels]` in the model's channel order) through the gate.
+pub fn run_trial(
+    model: &std::sync::Arc<GateModel>,
+    backend: &mut dyn Backend,
+    samples: &[f32],
+    seq: Option<&[u64]>,
+    hop: usize,
+    batch: usize,
+) -> anyhow::Result<Vec<GateDecision>> {
+    let mut gate = StreamGate::new(model.clone(), hop, GateConfig::default());
+    let mut steps = Vec::new();
+    match seq {
+        // Recorded sample counters: one frame per sample, so gaps reach the gate as gaps.
+        Some(seq) => {
+            let c = model.channels();
+            for (row, &s) in samples.chunks_exact(c).zip(seq) {
+                gate.push_frames(s, row, &mut steps);
+            }
+        }
+        None => gate.push_frames(0, samples, &mut steps),
+    }
+    let mut decisions = Vec::with_capacity(steps.len());
+    for chunk in steps.chunks(batch.max(1)) {
+        let inputs: Vec<f32> = chunk
+            .iter()
+            .filter_map(|s| match s {
+                Step::Score { input, .. } => Some(input.as_slice()),
+                Step::Problem { .. } => None,
+            })
+            .flatten()
+            .copied()
+            .collect();
+        let n = inputs.len() / model.window_len();
+        let scores = if n > 0 {
+            let out = backend.run(&inputs, n)?;
+            model.scorer.scores(&out, n)?
+        } else {
+            Vec::new()
+        };
+        let mut scores = scores.into_iter();
+        for step in chunk {
+            decisions.push(match step {
+                Step::Score { seq, .. } => {
+                    gate.resolve_score(*seq, Ok(scores.next().context("missing score")?))
+                }
+                Step::Problem {
+                    seq,
+                    reason,
+                    detail,
+                } => gate.resolve_problem(*seq, *reason, detail.clone()),
+            });
+        }
+    }
+    Ok(decisions)
+}
+
+fn channel_map(model: &GateModel, ds: &Dataset) -> anyhow::Result<Vec<usize>> {
+    model
+        .manifest
+        .channels
+        .iter()
+        .map(|c| {
+            ds.index
+                .channels
+                .iter()
+                .position(|d| d.name == c.name)
+                .with_context(|| {
+                    format!(
+                        "the dataset has no channel {:?} that model {} needs",
+                        c.name, model.manifest.name
+                    )
+                })
+        })
+        .collect()
+}
+
+pub fn evaluate_model(
+    dir: &Path,
+    ds: &Dataset,
+    cfg: &EvalConfig,
+) -> anyhow::Result<(ModelReport, Vec<Scored>)> {
+    let model = std::sync::Arc::new(GateModel::load(dir)?);
+    let m = &model.manifest;
+    if (ds.index.sample_rate_hz - m.sample_rate_hz).abs() > 1e-6 {
+        bail!(
+            "dataset sample rate {} Hz differs from model {}'s {} Hz",
+            ds.index.sample_rate_hz,
+            m.name,
+            m.sample_rate_hz
+        );
+    }
+    let map = channel_map(&model, ds)?;
+    let mut backend = open_backend(&model, cfg.session).map_err(anyhow::Error::msg)?;
+    model.verify_golden(&mut backend)?;
+    let mut rows = Vec::new();
+    let mut filter_len = 0;
+    for i in 0..ds.index.trials.len() {
+        let trial = ds.load_trial(i)?;
+        let labels = trial.labels.as_ref().with_context(|| {
+            format!(
+                "trial {} has no labels: eval needs the ood column",
+                trial.meta.file
+            )
+        })?;
+        let c = trial.channels;
+        let n = trial.data.len() / c;
+        let mut samples = Vec::with_capacity(n * map.len());
+        for row in trial.data.chunks_exact(c) {
+            samples.extend(map.iter().map(|&j| row[j]));
+        }
+        let decisions = run_trial(
+            &model,
+            &mut backend,
+            &samples,
+            trial.seq.as_deref(),
+            cfg.hop,
+            cfg.batch,
+        )?;
+        filter_len = m.median_filter.length_at(cfg.hop);
+        for d in decisions {
+            let (pred, p) = match d.reason {
+                Reason::WarmUp => continue,
+                Reason::SensorFault | Reason::InvalidInput => (true, 1.0),
+                _ => match (d.ood, d.p_ood) {
+                    (Some(o), Some(p)) => (o, p),
+                    _ => bail!("decision without a verdict: {d:?}"),
+                },
+            };
+            // Row of the decision's last sample (the seq column, when present, maps seq to row).
+            let t = match &trial.seq {
+                Some(seq) => seq.partition_point(|&s| s < d.seq),
+                None => d.seq as usize,
+            };
+            if t >= labels.ood.len() {
+                bail!(
+                    "decision at sample {} is past the end of trial {}",
+                    d.seq,
+                    trial.meta.file
+                );
+            }
+            rows.push(Scored {
+                subject: trial.meta.subject.clone(),
+                trial: trial.meta.trial.clone(),
+                seq: d.seq,
+                activity: labels.activity[t].clone(),
+                label: labels.ood[t],
+                pred,
+                p_ood: p,
+                score: d.score,
+                filtered_score: d.filtered_score,
+            });
+        }
+    }
+    if rows.is_empty() {
+        bail!("no window to evaluate (trials shorter than window + filter?)");
+    }
+    let mut by_subject: BTreeMap<String, (Vec<bool>, Vec<f64>, Vec<bool>)> = BTreeMap::new();
+    let mut by_activity: BTreeMap<String, (usize, usize, bool)> = BTreeMap::new();
+    for r in &rows {
+        let e = by_subject.entry(r.subject.clone()).or_default();
+        e.0.push(r.pred);
+        e.1.push(r.p_ood);
+        e.2.push(r.label);
+        let a = by_activity
+            .entry(r.activity.clone())
+            .or_insert((0, 0, r.label));
+        a.0 += usize::from(r.pred == r.label);
+        a.1 += 1;
+    }
+    let per_subject: BTreeMap<String, BinaryMetrics> = by_subject
+        .into_iter()
+        .map(|(s, (pred, p, label))| (s, binary_metrics(&pred, &p, &label)))
+        .collect();
+    let pick =
+        |f: fn(&BinaryMetrics) -> f64| mean_std(&per_subject.values().map(f).collect::<Vec<_>>());
+    let summary = Summary {
+        accuracy: pick(|m| m.accuracy),
+        precision: pick(|m| m.precision),
+        recall: pick(|m| m.recall),
+        f1: pick(|m| m.f1),
+        j: pick(|m| m.j),
+        ece: pick(|m| m.ece),
+        brier: pick(|m| m.brier),
+        auroc: pick(|m| m.auroc),
+    };
+    let per_activity = by_activity
+        .into_iter()
+        .map(|(a, (ok, n, ood))| {
+            (
+                a,
+                ActivityAccuracy {
+                    accuracy: ok as f64 / n as f64,
+                    windows: n,
+                    ood,
+                },
+            )
+        })
+        .collect();
+    let ood = rows.iter().filter(|r| r.label).count();
+    Ok((
+        ModelReport {
+            model: m.name.clone(),
+            version: m.version,
+            architecture: m.architecture.to_string(),
+            threshold: m.threshold,
+            filter_len,
+            windows: rows.len(),
+            ood_fraction: ood as f64 / rows.len() as f64,
+            per_subject,
+            summary,
+            per_activity,
+        },
+        rows,
+    ))
+}
+
+/// The default version directory of each model in the repository (highest version).
+pub fn default_bundles(repo: &Path, only: &[String]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut names: Vec<PathBuf> = std::fs::read_dir(repo)
+        .with_context(|| format!("cannot read {}", repo.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    names.sort();
+    for dir in names {
+        let name = dir
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default()
+            .to_string();
+        if !only.is_empty() && !only.contains(&name) {
+            continue;
+        }
+        let best = std::fs::read_dir(&dir)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter_map(|p| Some((p.file_name()?.to_str()?.parse::<u32>().ok()?, p)))
+            .max();
+        if let Some((_, p)) = best {
+            out.push(p);
+        }
+    }
+    for want in only {
+        if !out.iter().any(|p| {
+            p.parent()
+                .and_then(|d| d.file_name())
+                .and_then(|n| n.to_str())
+                == Some(want)
+        }) {
+            bail!("no model {want:?} in {}", repo.display());
+        }
+    }
+    Ok(out)
+}
+
+pub fn evaluate(cfg: &EvalConfig) -> anyhow::Result<EvalReport> {
+    let ds = Dataset::open(&cfg.data)?;
+    let mut models = Vec::new();
+    for dir in default_bundles(&cfg.repository, &cfg.models)? {
+        tracing::info!(bundle = %dir.display(), "evaluating");
+        let (report, _) = evaluate_model(&dir, &ds, cfg)
+            .with_context(|| format!("evaluating {}", dir.display()))?;
+        models.push(report);
+    }
+    Ok(EvalReport {
+        dataset_id: ds.index.dataset_id.clone(),
+        data: cfg.data.clone(),
+        hop: cfg.hop,
+        models,
+    })
+}
+
+fn pct(m: &MeanStd) -> String {
+    format!("{:.1} ± {:.1}", 100.0 * m.mean, 100.0 * m.std)
+}
+fn frac(m: &MeanStd, digits: usize) -> String {
+    format!("{:.*} ± {:.*}", digits, m.mean, digits, m.std)
+}
+
+/// The report as markdown: Table I layout, then per-activity accuracy.
+pub fn markdown(r: &EvalReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "Dataset `{}`, hop {} samples; mean ± std over {} subjects.\n",
+        r.dataset_id,
+        r.hop,
+        r.models.first().map_or(0, |m| m.per_subject.len())
+    );
+    let _ = writeln!(
+        s,
+        "| method | acc | prec | rec | F1 | J | ECE | Brier | AUROC |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for m in &r.models {
+        let x = &m.summary;
+        let _ = writeln!(
+            s,
+            "| {} v{} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            m.model,
+            m.version,
+            pct(&x.accuracy),
+            pct(&x.precision),
+            pct(&x.recall),
+            pct(&x.f1),
+            pct(&x.j),
+            frac(&x.ece, 2),
+            frac(&x.brier, 2),
+            frac(&x.auroc, 3)
+        );
+    }
+    let _ = writeln!(s, "\nPer-activity accuracy (%), pooled over subjects:\n");
+    let mut header = String::from("| activity | label | windows |");
+    let mut rule = String::from("|---|---|---|");
+    for m in &r.models {
+        let _ = write!(header, " {} |", m.model);
+        rule.push_str("---|");
+    }
+    let _ = writeln!(s, "{header}\n{rule}");
+    let mut activities: BTreeMap<&str, (bool, usize)> = BTreeMap::new();
+    for m in &r.models {
+        for (a, acc) in &m.per_activity {
+            activities.insert(a, (acc.ood, acc.windows));
+        }
+    }
+    for (a, (ood, n)) in activities {
+        let _ = write!(s, "| {a} | {} | {n} |", if ood { "OOD" } else { "ID" });
+        for m in &r.models {
+            match m.per_activity.get(a) {
+                Some(acc) => {
+                    let _ = write!(s, " {:.1} |", 100.0 * acc.accuracy);
+                }
+                None => s.push_str(" - |"),
+            }
+        }
+        s.push('\n');
+    }
+    s
+}

@@ -1,0 +1,14 @@
+//! exogate: the uncertainty gate server for exoskeleton fleets.
+//!
+//! The binary (`src/main.rs`) is a thin shell over this library so integration tests can start
+//! the real server in-process on ephemeral loopback ports.
+
+pub mod batcher;
+pub mod eval;
+pub mod grpc;
+pub mod http;
+pub mod metrics;
+pub mod registry;
+pub mod server;
+
+pub use server::{RunningServer, ServerConfig};

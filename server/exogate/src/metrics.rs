@@ -1,0 +1,145 @@
+//! Every Prometheus metric of the server: names, help texts and bucket sets live here and nowhere
+//! else. Served as text at `/metrics`.
+
+use prometheus::{
+    Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+    TextEncoder,
+};
+
+/// Latency buckets (seconds): fine below 10 ms so a 1 ms p99 and the 5.7 ms control period at
+/// 175 Hz can be read off.
+pub const LATENCY_BUCKETS: &[f64] = &[
+    0.000_05, 0.000_1, 0.000_2, 0.000_3, 0.000_5, 0.000_75, 0.001, 0.001_25, 0.001_5, 0.002,
+    0.002_5, 0.003, 0.004, 0.005, 0.005_7, 0.007, 0.009_5, 0.012, 0.016, 0.025, 0.05, 0.1, 0.25,
+    1.0,
+];
+
+pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0];
+
+#[derive(Debug, Clone)]
+pub struct Metrics {
+    pub registry: Registry,
+    pub decisions: IntCounterVec,
+    pub inference_duration: HistogramVec,
+    pub decision_latency: HistogramVec,
+    pub batch_size: HistogramVec,
+    pub active_streams: IntGauge,
+    pub gate_transitions: IntCounterVec,
+    pub stream_errors: IntCounterVec,
+    pub models_loaded: IntGaugeVec,
+    pub model_refusals: IntCounterVec,
+    pub build_info: IntGaugeVec,
+}
+
+impl Metrics {
+    pub fn new() -> Self {
+        let registry = Registry::new();
+        let decisions = IntCounterVec::new(
+            Opts::new("exogate_decisions_total", "Gate decisions sent, by model, version, role (primary), outcome (assist or disengage) and reason."),
+            &["model", "version", "role", "outcome", "reason"],
+        )
+        .expect("valid metric");
+        let inference_duration = HistogramVec::new(
+            HistogramOpts::new("exogate_inference_duration_seconds", "Duration of one batched inference call (ONNX Runtime plus score head), per model and version.")
+                .buckets(LATENCY_BUCKETS.to_vec()),
+            &["model", "version"],
+        )
+        .expect("valid metric");
+        let decision_latency = HistogramVec::new(
+            HistogramOpts::new(
+                "exogate_decision_latency_seconds",
+                "Window complete (message received) to decision sent.",
+            )
+            .buckets(LATENCY_BUCKETS.to_vec()),
+            &["model", "version"],
+        )
+        .expect("valid metric");
+        let batch_size = HistogramVec::new(
+            HistogramOpts::new("exogate_batch_size", "Windows per inference call.")
+                .buckets(BATCH_BUCKETS.to_vec()),
+            &["model", "version"],
+        )
+        .expect("valid metric");
+        let active_streams =
+            IntGauge::new("exogate_active_streams", "Open gate streams.").expect("valid metric");
+        let gate_transitions = IntCounterVec::new(
+            Opts::new(
+                "exogate_gate_transitions_total",
+                "Changes between assist and disengage, by direction (engage, disengage).",
+            ),
+            &["model", "version", "direction"],
+        )
+        .expect("valid metric");
+        let stream_errors = IntCounterVec::new(
+            Opts::new(
+                "exogate_stream_errors_total",
+                "Gate RPCs that failed, by gRPC status code.",
+            ),
+            &["code"],
+        )
+        .expect("valid metric");
+        let models_loaded = IntGaugeVec::new(
+            Opts::new("exogate_models_loaded", "1 for every loaded model version."),
+            &["model", "version", "architecture"],
+        )
+        .expect("valid metric");
+        let model_refusals = IntCounterVec::new(
+            Opts::new(
+                "exogate_model_refusals_total",
+                "Bundles refused on load (invalid or failing their golden vectors).",
+            ),
+            &["model", "version"],
+        )
+        .expect("valid metric");
+        let build_info = IntGaugeVec::new(
+            Opts::new("exogate_build_info", "Build information (always 1)."),
+            &["version"],
+        )
+        .expect("valid metric");
+        for c in [
+            Box::new(decisions.clone()) as Box<dyn prometheus::core::Collector>,
+            Box::new(inference_duration.clone()),
+            Box::new(decision_latency.clone()),
+            Box::new(batch_size.clone()),
+            Box::new(active_streams.clone()),
+            Box::new(gate_transitions.clone()),
+            Box::new(stream_errors.clone()),
+            Box::new(models_loaded.clone()),
+            Box::new(model_refusals.clone()),
+            Box::new(build_info.clone()),
+        ] {
+            registry.register(c).expect("metric names are unique");
+        }
+        build_info
+            .with_label_values(&[env!("CARGO_PKG_VERSION")])
+            .set(1);
+        Self {
+            registry,
+            decisions,
+            inference_duration,
+            decision_latency,
+            batch_size,
+            active_streams,
+            gate_transitions,
+            stream_errors,
+            models_loaded,
+            model_refusals,
+            build_info,
+        }
+    }
+
+    /// The Prometheus text exposition of every metric.
+    pub fn render(&self) -> String {
+        let mut buf = Vec::new();
+        TextEncoder::new()
+            .encode(&self.registry.gather(), &mut buf)
+            .expect("text encoding cannot fail");
+        String::from_utf8(buf).expect("prometheus text is UTF-8")
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}

@@ -1,0 +1,191 @@
+//! Assembling and running the server: load the repository, bind gRPC and HTTP, serve until the
+//! shutdown token fires, then drain with a bounded grace period.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use exogate_proto::v1 as pb;
+use tokio::net::TcpListener;
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+
+use crate::grpc::{GateService, StreamConfig};
+use crate::http::{HttpState, router};
+use crate::metrics::Metrics;
+use crate::registry::{LoadOptions, Registry};
+
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    pub repository: PathBuf,
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub load: LoadOptions,
+    pub stream: StreamConfig,
+    /// Largest gRPC message accepted (bytes).
+    pub max_message_bytes: usize,
+    /// How long open streams get to finish after shutdown begins.
+    pub drain: Duration,
+}
+
+/// A started server: its bound addresses and the handle to stop it.
+#[derive(Debug)]
+pub struct RunningServer {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub registry: Arc<Registry>,
+    pub metrics: Metrics,
+    shutdown: CancellationToken,
+    tasks: Vec<JoinHandle<anyhow::Result<()>>>,
+    drain: Duration,
+}
+
+impl RunningServer {
+    /// Loads the models and binds both ports; serving runs on spawned tasks.
+    pub async fn start(cfg: ServerConfig) -> anyhow::Result<Self> {
+        let metrics = Metrics::new();
+        let repo = cfg.repository.clone();
+        let load = cfg.load;
+        let m2 = metrics.clone();
+        let registry = tokio::task::spawn_blocking(move || Registry::load(&repo, &load, &m2))
+            .await?
+            .with_context(|| {
+                format!(
+                    "cannot read the model repository {}",
+                    cfg.repository.display()
+                )
+            })?;
+        let registry = Arc::new(registry);
+        if registry.is_empty() {
+            tracing::warn!(repository = %cfg.repository.display(), "no model loaded: not ready");
+        }
+        let shutdown = CancellationToken::new();
+
+        let grpc_listener = TcpListener::bind(cfg.grpc_addr)
+            .await
+            .with_context(|| format!("cannot bind gRPC on {}", cfg.grpc_addr))?;
+        let http_listener = TcpListener::bind(cfg.http_addr)
+            .await
+            .with_context(|| format!("cannot bind HTTP on {}", cfg.http_addr))?;
+        let grpc_addr = grpc_listener.local_addr()?;
+        let http_addr = http_listener.local_addr()?;
+
+        let (health_reporter, health_service) = tonic_health::server::health_reporter();
+        if registry.is_empty() {
+            health_reporter
+                .set_not_serving::<pb::gate_server::GateServer<GateService>>()
+                .await;
+        } else {
+            health_reporter
+                .set_serving::<pb::gate_server::GateServer<GateService>>()
+                .await;
+        }
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .context("cannot build the reflection service")?;
+        let gate = GateService {
+            registry: registry.clone(),
+            metrics: metrics.clone(),
+            config: cfg.stream,
+            shutdown: shutdown.clone(),
+        };
+        let gate = pb::gate_server::GateServer::new(gate)
+            .max_decoding_message_size(cfg.max_message_bytes)
+            .max_encoding_message_size(cfg.max_message_bytes);
+
+        let token = shutdown.clone();
+        let grpc = tokio::spawn(async move {
+            tonic::transport::Server::builder()
+                .add_service(health_service)
+                .add_service(reflection)
+                .add_service(gate)
+                .serve_with_incoming_shutdown(
+                    TcpListenerStream::new(grpc_listener),
+                    token.cancelled_owned(),
+                )
+                .await
+                .context("gRPC server failed")
+        });
+        let token = shutdown.clone();
+        let app = router(HttpState {
+            registry: registry.clone(),
+            metrics: metrics.clone(),
+        });
+        let http = tokio::spawn(async move {
+            axum::serve(http_listener, app)
+                .with_graceful_shutdown(token.cancelled_owned())
+                .await
+                .context("HTTP server failed")
+        });
+        Ok(Self {
+            grpc_addr,
+            http_addr,
+            registry,
+            metrics,
+            shutdown,
+            tasks: vec![grpc, http],
+            drain: cfg.drain,
+        })
+    }
+
+    /// The token that stops the server; cancel it to begin the drain.
+    pub fn shutdown_token(&self) -> CancellationToken {
+        self.shutdown.clone()
+    }
+
+    /// Waits until the shutdown token fires and both servers have stopped, at most the drain
+    /// period after the token fired.
+    pub async fn wait(self) -> anyhow::Result<()> {
+        self.shutdown.cancelled().await;
+        let drain = self.drain;
+        let all = futures::future::join_all(self.tasks);
+        match tokio::time::timeout(drain, all).await {
+            Ok(results) => {
+                for r in results {
+                    r??;
+                }
+                Ok(())
+            }
+            Err(_) => {
+                tracing::warn!(?drain, "drain period over; closing remaining connections");
+                Ok(())
+            }
+        }
+    }
+
+    /// Begins shutdown and waits for the drain.
+    pub async fn stop(self) -> anyhow::Result<()> {
+        self.shutdown.cancel();
+        self.wait().await
+    }
+}
+
+/// Resolves when SIGINT or SIGTERM arrives.
+pub async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::error!(%e, "cannot listen for SIGTERM");
+                    let _ = ctrl_c.await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = ctrl_c => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = ctrl_c.await;
+    }
+}
