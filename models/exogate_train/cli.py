@@ -1,0 +1,197 @@
+"""Command line: `exogate-train fit | evaluate | validate`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import ARCHITECTURES
+from .config import all_keys, resolve
+
+TABLE_ORDER = ["ensemble-gait-phase", "ensemble-synthetic", "ae-lof", "gan"]
+TABLE_NAMES = {"ensemble-gait-phase": "Ensemble, gait phase", "ensemble-synthetic": "Ensemble, synthetic target",
+               "ae-lof": "Autoencoder + LOF", "gan": "GAN"}
+
+
+def _add_hparams(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("hyperparameters (defaults: the paper's appendix; see `exogate-train defaults`)")
+    for k, v in all_keys().items():
+        if k in ("seed", "epochs"):
+            continue
+        g.add_argument("--" + k.replace("_", "-"), dest="hp_" + k, default=None, metavar="LIST" if isinstance(v, list) else type(v).__name__.upper())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="exogate-train", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    f = sub.add_parser("fit", help="train one architecture and write a bundle")
+    f.add_argument("--arch", required=True, choices=ARCHITECTURES)
+    f.add_argument("--data", required=True, help="training dataset directory (index.json)")
+    f.add_argument("--out", required=True, help="bundle directory, e.g. models/repository/gan/1")
+    f.add_argument("--val", help="validation dataset (ID + OOD): calibration, golden windows, val summary")
+    f.add_argument("--epochs", type=int, help="fixed epochs (ensembles: skips the leave-subject-out search)")
+    f.add_argument("--seed", type=int)
+    f.add_argument("--config", help="JSON file of hyperparameters (flat keys, or {arch: {...}})")
+    f.add_argument("--name", help="bundle name (default: the architecture)")
+    f.add_argument("--version", type=int, default=None, help="bundle version (default: the --out directory name if an integer, else 1)")
+    f.add_argument("--checkpoint-dir", help="GAN checkpoints (default: beside the bundle, .<version>.checkpoints)")
+    f.add_argument("--no-progress", action="store_true")
+    f.add_argument("--log-level", default="INFO")
+    _add_hparams(f)
+    e = sub.add_parser("evaluate", help="offline evaluation (Table I) of every bundle of a repository")
+    e.add_argument("--repository", required=True)
+    e.add_argument("--data", required=True, help="test dataset directory")
+    e.add_argument("--hop", type=int, default=10)
+    e.add_argument("--markdown", help="write the tables to this file")
+    e.add_argument("--json", help="write every figure to this JSON file")
+    e.add_argument("--command", default=None, help="the command line to print in the markdown")
+    e.add_argument("--no-progress", action="store_true")
+    v = sub.add_parser("validate", help="check a bundle as the server does (golden scores included)")
+    v.add_argument("bundle", nargs="+")
+    d = sub.add_parser("defaults", help="print the default hyperparameters")
+    d.add_argument("--arch", choices=ARCHITECTURES)
+    args = ap.parse_args(argv)
+
+    if args.cmd == "defaults":
+        from .config import DEFAULTS
+
+        print(json.dumps(DEFAULTS if not args.arch else DEFAULTS[args.arch], indent=1))
+        return 0
+    if args.cmd == "validate":
+        from .bundle import BundleError, validate_bundle
+
+        rc = 0
+        for b in args.bundle:
+            try:
+                validate_bundle(b)
+                print(f"{b}: ok")
+            except BundleError as ex:
+                print(f"{b}: REJECTED: {ex}", file=sys.stderr)
+                rc = 1
+        return rc
+    if args.cmd == "fit":
+        logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                            format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        for noisy in ("torch.onnx", "torch._export", "torch.export", "onnxscript", "onnx_ir"):
+            logging.getLogger(noisy).setLevel(logging.ERROR)
+        from .data import DatasetError
+        from .train import TrainError, fit
+
+        overrides = {k[3:]: v for k, v in vars(args).items() if k.startswith("hp_") and v is not None}
+        if args.epochs is not None:
+            overrides["epochs"] = args.epochs
+        if args.seed is not None:
+            overrides["seed"] = args.seed
+        try:
+            cfg = resolve(args.arch, args.config, overrides)
+        except (ValueError, OSError) as ex:
+            print(f"exogate-train: {ex}", file=sys.stderr)
+            return 2
+        version = args.version
+        if version is None:
+            version = int(Path(args.out).name) if Path(args.out).name.isdigit() else 1
+        try:
+            m = fit(args.arch, args.data, args.out, cfg, val_dir=args.val, name=args.name, version=version,
+                    progress=not args.no_progress, checkpoint_dir=args.checkpoint_dir)
+        except (DatasetError, TrainError) as ex:
+            print(f"exogate-train: {ex}", file=sys.stderr)
+            return 2
+        print(json.dumps({"bundle": args.out, "threshold": m["threshold"], "calibration": m["calibration"],
+                          "duration_s": m["provenance"]["duration_s"]}, indent=1))
+        return 0
+    if args.cmd == "evaluate":
+        return evaluate_cmd(args)
+    return 1
+
+
+def find_bundles(repo: Path) -> list[Path]:
+    out = []
+    for d in sorted(repo.iterdir()):
+        if not d.is_dir() or d.name.startswith("."):
+            continue
+        versions = sorted((v for v in d.iterdir() if v.is_dir() and v.name.isdigit()), key=lambda v: int(v.name))
+        if versions:
+            out.append(versions[-1])
+    return out
+
+
+def evaluate_cmd(args) -> int:
+    from .bundle import Scorer, validate_bundle
+    from .data import load_dataset
+    from .evaluation import evaluate_filtered, filter_trials, score_dataset
+    from .scoring import median_length
+    from .train import scorer_p
+
+    t0 = time.time()
+    ds = load_dataset(args.data, progress=not args.no_progress)
+    results = {}
+    for b in find_bundles(Path(args.repository)):
+        m = validate_bundle(b)
+        sc = Scorer(b, m)
+        n = median_length(m["median_filter"]["length"], m["median_filter"]["at_hop"], args.hop)
+        tr = score_dataset(sc, ds, m["window"], args.hop, progress=not args.no_progress, desc=f"scoring {m['name']}")
+        fl = filter_trials(tr, n)
+        res = evaluate_filtered(fl, m["threshold"], lambda f, m=m: scorer_p(m, f))
+        res.update(bundle=str(b), name=m["name"], version=m["version"], architecture=m["architecture"],
+                   threshold=m["threshold"], calibration=m["calibration"], median_filter=n, hop=args.hop)
+        results[m["name"]] = res
+    out = {"dataset_id": ds.dataset_id, "dataset_sha256": ds.sha256, "hop": args.hop, "results": results,
+           "duration_s": round(time.time() - t0, 1)}
+    md = render_markdown(out, args.command)
+    print(md)
+    if args.markdown:
+        Path(args.markdown).write_text(md)
+    if args.json:
+        from .bundle import json_clean
+
+        Path(args.json).write_text(json.dumps(json_clean(out), indent=1) + "\n")
+    return 0
+
+
+def _fmt(s: dict | None, pct: bool, digits: int) -> str:
+    if not s or s.get("mean") is None:
+        return "n/a"
+    k = 100.0 if pct else 1.0
+    return f"{s['mean'] * k:.{digits}f} ± {s['std'] * k:.{digits}f}"
+
+
+def render_markdown(out: dict, command: str | None) -> str:
+    res = out["results"]
+    names = sorted(res, key=lambda n: (TABLE_ORDER.index(res[n]["architecture"]), n))
+    lines = ["| method | accuracy (%) | precision (%) | recall (%) | F1 (%) | J (%) | ECE | Brier | AUROC |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for n in names:
+        s = res[n]["summary"]
+        label = TABLE_NAMES.get(res[n]["architecture"], n)
+        if n != res[n]["architecture"]:
+            label += f" ({n})"
+        lines.append("| " + " | ".join([label] + [_fmt(s[k], True, 1) for k in ("accuracy", "precision", "recall", "f1", "j")]
+                                       + [_fmt(s[k], False, 3) for k in ("ece", "brier", "auroc")]) + " |")
+    acts = sorted({a for n in names for a in res[n]["per_activity"]})
+    act_lines = ["| activity | label | windows | " + " | ".join(TABLE_NAMES.get(res[n]["architecture"], n) for n in names) + " |",
+                 "|---|---|---|" + "---|" * len(names)]
+    for a in acts:
+        first = next(res[n]["per_activity"][a] for n in names if a in res[n]["per_activity"])
+        lab = "OOD" if first["ood_fraction"] == 1 else ("ID" if first["ood_fraction"] == 0 else f"{first['ood_fraction']:.0%} OOD")
+        cells = [f"{100 * res[n]['per_activity'][a]['accuracy']:.1f}" if a in res[n]["per_activity"] else "n/a" for n in names]
+        act_lines.append(f"| {a} | {lab} | {first['windows']} | " + " | ".join(cells) + " |")
+    any_r = res[names[0]] if names else {}
+    subj = list(any_r.get("per_subject", {}))
+    hdr = [f"Dataset `{out['dataset_id']}` (sha256 `{out['dataset_sha256'][:16]}…`), {len(subj)} test subjects "
+           f"({', '.join(subj)}), {any_r.get('windows', 0)} evaluated windows, "
+           f"{100 * (any_r.get('ood_fraction') or 0):.1f} % OOD; hop {out['hop']}, median filter "
+           f"{any_r.get('median_filter')} scores."]
+    text = "\n".join(hdr) + "\n\n" + "\n".join(lines) + "\n\nPer-activity accuracy (%), pooled over the test subjects:\n\n" + "\n".join(act_lines) + "\n"
+    if command:
+        text += f"\nRegenerate with:\n\n```\n{command}\n```\n"
+    return text
+
+
+if __name__ == "__main__":
+    sys.exit(main())

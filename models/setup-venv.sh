@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Create (if missing) the project's venv at <repo>/.venv and install the training pipeline with its
+# pinned dependencies. Idempotent: a second run only checks that everything is installed.
+# Usage: models/setup-venv.sh            (then: .venv/bin/pytest models/tests)
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+repo="$(cd "$here/.." && pwd)"
+venv="${EXOGATE_VENV:-$repo/.venv}"
+python="${PYTHON:-python3}"
+if [ ! -x "$venv/bin/python" ]; then
+    "$python" -m venv "$venv"
+fi
+pip=("$venv/bin/python" -m pip install --disable-pip-version-check -q)
+# CPU wheels are enough (no GPU on the training machines); the default index is used when the
+# CPU index is unreachable.
+deps=(
+    "torch>=2.4"
+    "onnx>=1.16"
+    "onnxscript>=0.1"
+    "onnxruntime==1.31.1"
+    "numpy>=1.26"
+    "scipy>=1.11"
+    "scikit-learn>=1.4"
+    "torchmetrics>=1.3"
+    "tqdm>=4.66"
+    "pytest>=8"
+    "grpcio"
+    "grpcio-tools"
+)
+if ! "$venv/bin/python" - <<'PY' 2>/dev/null
+import importlib, sys
+import onnxruntime
+assert onnxruntime.__version__ == "1.31.1", onnxruntime.__version__
+for m in ("torch", "onnx", "onnxscript", "numpy", "scipy", "sklearn", "torchmetrics", "tqdm", "pytest", "grpc", "grpc_tools", "exogate_train"):
+    importlib.import_module(m)
+PY
+then
+    "${pip[@]}" "${deps[@]}"
+    "${pip[@]}" -e "$here[dev]"
+fi
+echo "venv ready: $venv"
