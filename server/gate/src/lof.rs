@@ -42,7 +42,7 @@ use std::path::Path;
 use serde::Serialize;
 
 /// Errors building a [`LofReference`].
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LofError {
     #[error("LOF reference: dim and k must be >= 1 (dim {dim}, k {k})")]
     ZeroParameter { dim: usize, k: usize },
@@ -62,6 +62,17 @@ pub enum LofError {
         index: usize,
         value: f64,
         why: &'static str,
+    },
+    #[error(
+        "LOF reference inconsistent with its points: {what}[{index}] is {stored}, a fit with \
+         k = {k} gives {recomputed}"
+    )]
+    Inconsistent {
+        what: &'static str,
+        index: usize,
+        stored: f64,
+        recomputed: f64,
+        k: usize,
     },
     #[error("LOF reference {path}: {message}")]
     File { path: String, message: String },
@@ -172,39 +183,36 @@ impl LofReference {
     /// points give its k-distance and then its lrd. O(m^2 dim).
     pub fn fit(points: Vec<f64>, dim: usize, k: usize) -> Result<Self, LofError> {
         check_points(&points, dim, k)?;
-        let m = points.len() / dim;
-        let mut buf = vec![(0.0, 0u32); k];
-        // Neighbour lists [m x k] and distances, then k_distance = last distance of each row.
-        let mut nbr_idx = vec![0u32; m * k];
-        let mut nbr_dist = vec![0.0; m * k];
-        for i in 0..m {
-            knn(
-                &points,
-                dim,
-                &points[i * dim..(i + 1) * dim],
-                Some(i),
-                &mut buf,
-            );
-            for (j, &(d2, o)) in buf.iter().enumerate() {
-                nbr_idx[i * k + j] = o;
-                nbr_dist[i * k + j] = d2.sqrt();
-            }
-        }
-        let k_distance: Vec<f64> = (0..m).map(|i| nbr_dist[i * k + k - 1]).collect();
-        let lrd: Vec<f64> = (0..m)
-            .map(|i| {
-                let reach: f64 = (0..k)
-                    .map(|j| {
-                        let o = nbr_idx[i * k + j] as usize;
-                        k_distance[o].max(nbr_dist[i * k + j])
-                    })
-                    .sum();
-                1.0 / (reach / k as f64 + 1e-10)
-            })
-            .collect();
+        let (k_distance, lrd) = fit_stats(&points, dim, k);
         Self::new(points, dim, k_distance, lrd, k)
     }
 
+    /// Recomputes k-distance and lrd from the points (as [`fit`](Self::fit)) and checks the stored
+    /// ones against them: `|stored - recomputed| <= rtol * |recomputed|` (1e-9 is ample for a
+    /// file written by scikit-learn). Catches a reference fitted with another k than the manifest
+    /// says, or columns out of order. O(m^2 dim): about 0.1 s at m = 2000, d = 28.
+    pub fn check_consistency(&self, rtol: f64) -> Result<(), LofError> {
+        let (k_distance, lrd) = fit_stats(&self.points, self.dim, self.k);
+        for (what, stored, fresh) in [
+            ("k_distance", &self.k_distance, &k_distance),
+            ("lrd", &self.lrd, &lrd),
+        ] {
+            for (index, (&s, &f)) in stored.iter().zip(fresh).enumerate() {
+                // Written so that a NaN comparison fails (cannot happen after `new`, but be safe).
+                let ok = (s - f).abs() <= rtol * f.abs();
+                if !ok {
+                    return Err(LofError::Inconsistent {
+                        what,
+                        index,
+                        stored: s,
+                        recomputed: f,
+                        k: self.k,
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
     /// LOF of one point `x` (`dim` values): `-score_samples(x)`. NaN when `x` has the wrong
     /// length or a non-finite value (NaN sorts as most-OOD in the median filter, so a broken
     /// latent disengages the gate rather than panicking the server).
@@ -304,6 +312,41 @@ impl LofReference {
     pub fn lrd(&self) -> &[f64] {
         &self.lrd
     }
+}
+
+/// k-distance and lrd of every point of a (checked) reference, as scikit-learn's `fit`.
+fn fit_stats(points: &[f64], dim: usize, k: usize) -> (Vec<f64>, Vec<f64>) {
+    let m = points.len() / dim;
+    let mut buf = vec![(0.0, 0u32); k];
+    // Neighbour lists [m x k] and distances, then k_distance = last distance of each row.
+    let mut nbr_idx = vec![0u32; m * k];
+    let mut nbr_dist = vec![0.0; m * k];
+    for i in 0..m {
+        knn(
+            points,
+            dim,
+            &points[i * dim..(i + 1) * dim],
+            Some(i),
+            &mut buf,
+        );
+        for (j, &(d2, o)) in buf.iter().enumerate() {
+            nbr_idx[i * k + j] = o;
+            nbr_dist[i * k + j] = d2.sqrt();
+        }
+    }
+    let k_distance: Vec<f64> = (0..m).map(|i| nbr_dist[i * k + k - 1]).collect();
+    let lrd: Vec<f64> = (0..m)
+        .map(|i| {
+            let reach: f64 = (0..k)
+                .map(|j| {
+                    let o = nbr_idx[i * k + j] as usize;
+                    k_distance[o].max(nbr_dist[i * k + j])
+                })
+                .sum();
+            1.0 / (reach / k as f64 + 1e-10)
+        })
+        .collect();
+    (k_distance, lrd)
 }
 
 fn check_points(points: &[f64], dim: usize, k: usize) -> Result<(), LofError> {

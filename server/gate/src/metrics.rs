@@ -8,8 +8,11 @@
 //!   `recall_score`, `f1_score` with `pos_label=True, zero_division=0`: a ratio whose denominator
 //!   is 0 is **0** (precision with no predicted positive, recall with no positive label, F1 with
 //!   neither). Accuracy of an empty input is NaN.
-//! - J (Youden): `recall + specificity - 1`, both with the same zero-division rule (specificity =
-//!   recall of the negative class, 0 when there is no negative label).
+//! - J (Youden): `recall + specificity - 1` (specificity = recall of the negative class). J is
+//!   **NaN** when either class is missing from `label` (it says nothing there; [`mean_std`] then
+//!   leaves that subject out), the convention of the training pipeline's `binary_metrics`
+//!   (models/exogate_train/scoring.py). Note that the pipeline also gives NaN for an undefined
+//!   recall, where this module (and sklearn with `zero_division=0`) gives 0.
 //! - AUROC: scikit-learn's `roc_auc_score` (tied scores count one half, as the trapezoidal ROC
 //!   does), computed from average ranks (Mann-Whitney U). NaN when a class is missing (sklearn
 //!   raises there) or a score is NaN (sklearn rejects non-finite scores; infinite ones are ranked
@@ -65,8 +68,12 @@ impl Confusion {
         ratio0(2 * self.tp, 2 * self.tp + self.fp + self.fn_)
     }
 
-    /// Youden's J: `recall + specificity - 1`.
+    /// Youden's J: `recall + specificity - 1`; NaN when nothing is labelled OOD or nothing is
+    /// labelled ID (recall or specificity undefined).
     pub fn j(&self) -> f64 {
+        if self.tp + self.fn_ == 0 || self.tn + self.fp == 0 {
+            return f64::NAN;
+        }
         self.recall() + self.specificity() - 1.0
     }
 }
@@ -86,7 +93,7 @@ pub struct BinaryMetrics {
     pub precision: f64,
     pub recall: f64,
     pub f1: f64,
-    /// Youden's J = recall + specificity - 1.
+    /// Youden's J = recall + specificity - 1 (NaN when a class is missing).
     pub j: f64,
     pub auroc: f64,
     /// 15-bin ECE, torchmetrics convention.
@@ -351,11 +358,17 @@ mod tests {
     fn zero_division() {
         let c = confusion(&[false, false], &[false, false]);
         assert_eq!((c.precision(), c.recall(), c.f1()), (0.0, 0.0, 0.0));
-        assert_eq!(c.j(), 0.0);
+        assert_eq!(c.specificity(), 1.0);
+        assert!(c.j().is_nan());
         assert_eq!(c.accuracy(), 1.0);
+        let c = confusion(&[true, false], &[true, true]);
+        assert_eq!((c.recall(), c.specificity()), (0.5, 0.0));
+        assert!(c.j().is_nan());
+        let c = confusion(&[true, false], &[true, false]);
+        assert_eq!(c.j(), 1.0);
         let c = confusion(&[], &[]);
         assert!(c.accuracy().is_nan());
-        assert_eq!(c.j(), -1.0);
+        assert!(c.j().is_nan());
         let m = binary_metrics(&[], &[], &[]);
         assert_eq!((m.n, m.positives), (0, 0));
         assert!(m.brier.is_nan() && m.ece.is_nan() && m.auroc.is_nan());

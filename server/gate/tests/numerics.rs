@@ -149,7 +149,29 @@ fn lof_from_stored_reference_matches_sklearn() {
         )
         .expect("new");
         check_lof(&lof, &case, &what);
+        lof.check_consistency(1e-9)
+            .unwrap_or_else(|e| panic!("{what}: sklearn's own fit flagged: {e}"));
     }
+}
+
+#[test]
+fn lof_consistency_check_catches_wrong_k_and_columns() {
+    let case = lof_cases()
+        .into_iter()
+        .find(|c| name(c) == "latent_d28_k20_m500")
+        .expect("d28 case");
+    let (p, kd, lrd) = (
+        fs(&case["points"]),
+        fs(&case["k_distance"]),
+        fs(&case["lrd"]),
+    );
+    // The manifest says k = 10 but the file was fitted with k = 20.
+    let wrong_k = LofReference::new(p.clone(), 28, kd.clone(), lrd.clone(), 10).expect("new");
+    let err = wrong_k.check_consistency(1e-9).expect_err("wrong k");
+    assert!(err.to_string().contains("k = 10"), "{err}");
+    // k-distance and lrd columns swapped.
+    let swapped = LofReference::new(p, 28, lrd, kd, 20).expect("new");
+    assert!(swapped.check_consistency(1e-9).is_err());
 }
 
 #[test]
