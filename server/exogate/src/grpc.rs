@@ -372,8 +372,12 @@ impl GateService {
                         }
                         Ok(None) => inbound_open = false,
                         Err(status) => {
-                            tracing::debug!(device = %ctx.device_id, %status, "inbound stream error");
-                            inbound_open = false;
+                            // A transport or decoding failure (e.g. a message over the size
+                            // limit): the stream cannot continue; tell the client why.
+                            tracing::warn!(device = %ctx.device_id, %status, "inbound stream failed");
+                            self.metrics.stream_errors.with_label_values(&[&format!("{:?}", status.code())]).inc();
+                            let _ = tx.send(Err(status)).await;
+                            break;
                         }
                     }
                 }

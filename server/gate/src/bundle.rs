@@ -215,7 +215,8 @@ impl GateModel {
         for (index, (&got, &expected)) in got.iter().zip(&g.scores).enumerate() {
             let tol = atol + rtol * expected.abs();
             let dev = (got - expected).abs();
-            if !(dev <= tol) {
+            // NaN deviations fail too.
+            if dev.is_nan() || dev > tol {
                 return Err(BundleError::Golden {
                     dir: self.dir.clone(),
                     index,

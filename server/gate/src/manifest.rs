@@ -106,9 +106,7 @@ pub struct MedianSpec {
 impl MedianSpec {
     /// Filter length for a stream evaluated every `hop` samples (at least 1).
     pub fn length_at(&self, hop: usize) -> usize {
-        let hop = hop.max(1) as f64;
-        let len = (self.length as f64 * self.at_hop as f64 / hop).round();
-        (len as usize).max(1)
+        crate::median::hop_len(self.length, self.at_hop, hop)
     }
 }
 

@@ -118,7 +118,7 @@ impl MedianFilter {
 }
 
 /// `max(1, round_half_away(length * at_hop / hop))` in exact integer arithmetic.
-fn hop_len(length: usize, at_hop: usize, hop: usize) -> usize {
+pub fn hop_len(length: usize, at_hop: usize, hop: usize) -> usize {
     let num = length as u128 * at_hop as u128;
     let den = hop.max(1) as u128;
     // Round half away from zero (all non-negative): up when the remainder is at least half.

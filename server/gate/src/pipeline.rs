@@ -286,3 +286,195 @@ impl StreamGate {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bundle::Golden;
+    use crate::manifest::Architecture;
+    use crate::manifest::{
+        Calibration, ChannelSpec, GoldenSpec, Manifest, MedianSpec, OnnxSpec, Scaler, ScoreSpec,
+    };
+    use crate::score::Scorer;
+
+    fn model(window: usize, median: usize) -> Arc<GateModel> {
+        let channels: Vec<ChannelSpec> = (0..2)
+            .map(|i| ChannelSpec {
+                name: format!("c{i}"),
+                unit: "u".into(),
+                min: -100.0,
+                max: 100.0,
+            })
+            .collect();
+        let manifest = Manifest {
+            format: "exogate-bundle".into(),
+            format_version: 1,
+            name: "m".into(),
+            version: 1,
+            architecture: Architecture::Gan,
+            sample_rate_hz: 100.0,
+            window,
+            channels,
+            scaler: Scaler {
+                mean: vec![1.0, -2.0],
+                std: vec![2.0, 4.0],
+            },
+            onnx: OnnxSpec {
+                file: "model.onnx".into(),
+                input: "window".into(),
+            },
+            score: ScoreSpec::OneMinusD { output: "d".into() },
+            threshold: 0.5,
+            median_filter: MedianSpec {
+                length: median,
+                at_hop: 1,
+            },
+            calibration: Calibration::Logistic { steepness: 10.0 },
+            golden: GoldenSpec {
+                inputs: String::new(),
+                scores: String::new(),
+                rtol: 0.0,
+                atol: 0.0,
+            },
+            provenance: serde_json::Value::Null,
+            evaluation: serde_json::Value::Null,
+        };
+        Arc::new(GateModel {
+            dir: "/nonexistent".into(),
+            scorer: Scorer::OneMinusD { output: "d".into() },
+            mean: vec![1.0, -2.0],
+            inv_std: vec![0.5, 0.25],
+            golden: Golden {
+                inputs: Vec::new(),
+                n: 0,
+                scores: Vec::new(),
+            },
+            manifest,
+        })
+    }
+
+    fn samples(from: u64, n: u64) -> Vec<f32> {
+        (from..from + n)
+            .flat_map(|t| [(t as f32 * 0.3).sin() * 5.0, (t as f32 * 0.7).cos() * 9.0])
+            .collect()
+    }
+
+    #[test]
+    fn windows_are_standardised_channel_major() {
+        let mut g = StreamGate::new(model(3, 1), 1, GateConfig::default());
+        let mut steps = Vec::new();
+        g.push_frames(0, &[1.0, -2.0, 3.0, 2.0], &mut steps);
+        assert!(steps.is_empty(), "no full window yet");
+        g.push_frames(2, &[5.0, 6.0], &mut steps);
+        // channel 0: (1, 3, 5) -> (0, 1, 2); channel 1: (-2, 2, 6) -> (0, 1, 2)
+        assert_eq!(
+            steps,
+            vec![Step::Score {
+                seq: 2,
+                input: vec![0.0, 1.0, 2.0, 0.0, 1.0, 2.0]
+            }]
+        );
+    }
+
+    #[test]
+    fn warm_up_threshold_calibration_and_hold() {
+        let cfg = GateConfig {
+            hold_s: 0.02,
+            ramp_s: 0.0,
+        };
+        let mut g = StreamGate::new(model(4, 3), 1, cfg);
+        // Scores 0.1 x3 warm up the 3-long filter: two warm-up decisions, then a verdict.
+        let d: Vec<GateDecision> = (0..8u64).map(|s| g.resolve_score(s, Ok(0.1))).collect();
+        assert_eq!(d[0].reason, Reason::WarmUp);
+        assert_eq!(d[1].reason, Reason::WarmUp);
+        assert_eq!(d[2].filtered_score, Some(0.1));
+        let p = 1.0 / (1.0 + (-10.0f64 * (0.1 - 0.5)).exp());
+        assert!((d[2].p_ood.unwrap_or(0.0) - p).abs() < 1e-12);
+        assert_eq!(d[2].ood, Some(false));
+        // Hold 0.02 s = 2 samples at 100 Hz: held from seq 2, engaged at seq 4.
+        assert_eq!(d[3].reason, Reason::Hold);
+        assert!(d[4].assist && d[4].torque_scale == 1.0, "{:?}", d[4]);
+        // One high score does not move the median of 3; two do.
+        assert!(g.resolve_score(8, Ok(0.9)).assist);
+        let d = g.resolve_score(9, Ok(0.9));
+        assert_eq!(
+            (d.assist, d.reason, d.ood),
+            (false, Reason::OutOfDistribution, Some(true))
+        );
+        assert_eq!(d.filtered_score, Some(0.9));
+    }
+
+    #[test]
+    fn problems_reset_the_filter_and_failures_disengage() {
+        let cfg = GateConfig {
+            hold_s: 0.0,
+            ramp_s: 0.0,
+        };
+        let mut g = StreamGate::new(model(4, 2), 1, cfg);
+        g.resolve_score(0, Ok(0.1));
+        assert!(g.resolve_score(1, Ok(0.1)).assist);
+        let d = g.resolve_problem(2, Reason::SensorFault, "frozen".into());
+        assert_eq!(
+            (d.assist, d.torque_scale, d.reason),
+            (false, 0.0, Reason::SensorFault)
+        );
+        assert_eq!(
+            g.resolve_score(3, Ok(0.1)).reason,
+            Reason::WarmUp,
+            "the filter starts over"
+        );
+        assert!(g.resolve_score(4, Ok(0.1)).assist);
+        let d = g.resolve_score(5, Ok(f64::NAN));
+        assert_eq!((d.assist, d.reason), (false, Reason::ModelError));
+        g.resolve_score(6, Ok(0.1));
+        assert!(g.resolve_score(7, Ok(0.1)).assist);
+        let d = g.resolve_score(8, Err(ScoreFailure::Deadline("late".into())));
+        assert_eq!(
+            (d.assist, d.reason, d.detail.as_str()),
+            (false, Reason::Deadline, "late")
+        );
+        assert_eq!(g.draining(9).reason, Reason::Draining);
+    }
+
+    #[test]
+    fn whole_windows_must_advance_by_the_hop() {
+        let mut g = StreamGate::new(model(4, 1), 2, GateConfig::default());
+        let mut steps = Vec::new();
+        g.push_window(3, &samples(0, 4), &mut steps);
+        g.push_window(5, &samples(2, 4), &mut steps);
+        g.push_window(5, &samples(2, 4), &mut steps); // duplicate
+        g.push_window(6, &samples(3, 4), &mut steps); // advanced by 1, hop is 2
+        g.push_window(20, &samples(17, 4), &mut steps); // gap
+        let kinds: Vec<(u64, Option<Reason>)> = steps
+            .iter()
+            .map(|s| match s {
+                Step::Score { seq, .. } => (*seq, None),
+                Step::Problem { seq, reason, .. } => (*seq, Some(*reason)),
+            })
+            .collect();
+        assert_eq!(
+            kinds,
+            vec![
+                (3, None),
+                (5, None),
+                (5, Some(Reason::InvalidInput)),
+                (6, Some(Reason::InvalidInput)),
+                (20, Some(Reason::SensorFault)),
+            ]
+        );
+    }
+
+    #[test]
+    fn frames_and_windows_give_the_same_steps() {
+        let mut a = StreamGate::new(model(4, 1), 2, GateConfig::default());
+        let mut b = StreamGate::new(model(4, 1), 2, GateConfig::default());
+        let data = samples(0, 12);
+        let (mut sa, mut sb) = (Vec::new(), Vec::new());
+        a.push_frames(0, &data, &mut sa);
+        for end in (3..12).step_by(2) {
+            let start = (end - 3) * 2;
+            b.push_window(end as u64, &data[start..start + 8], &mut sb);
+        }
+        assert_eq!(sa, sb);
+    }
+}

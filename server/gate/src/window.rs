@@ -93,7 +93,7 @@ impl WindowBuffer {
     /// Pushes a frame of `samples.len() / channels` samples whose first sample is `seq`.
     pub fn push(&mut self, seq: u64, samples: &[f32], out: &mut Vec<Item>) {
         let c = self.channels();
-        if samples.is_empty() || samples.len() % c != 0 {
+        if samples.is_empty() || !samples.len().is_multiple_of(c) {
             out.push(Item::Problem {
                 seq,
                 problem: Problem::InvalidInput,
@@ -193,7 +193,8 @@ impl WindowBuffer {
         let c = self.channels();
         for (i, row) in samples.chunks_exact(c).enumerate() {
             for (ch, &v) in row.iter().enumerate() {
-                if !(v >= self.lo[ch] && v <= self.hi[ch]) {
+                // NaN fails both comparisons.
+                if v.is_nan() || v < self.lo[ch] || v > self.hi[ch] {
                     return Some((i, ch, v));
                 }
             }

@@ -1,0 +1,182 @@
+//! Shared scaffolding: the real server in-process on 127.0.0.1:0 with real bundles and ONNX
+//! Runtime, a gate client, and a minimal HTTP/1.1 GET.
+
+#![allow(dead_code, clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use exogate::batcher::BatchConfig;
+use exogate::grpc::StreamConfig;
+use exogate::registry::LoadOptions;
+use exogate::server::{RunningServer, ServerConfig};
+use exogate_proto::v1 as pb;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The bundled default repository (`EXOGATE_TEST_REPOSITORY` points the tests at another one).
+pub fn repository() -> PathBuf {
+    std::env::var_os("EXOGATE_TEST_REPOSITORY")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join("models/repository"))
+}
+
+/// The model the stream tests use.
+pub const MODEL: &str = "ensemble-gait-phase";
+
+/// The 16 standard channels.
+pub fn channels() -> Vec<String> {
+    let mut v = Vec::new();
+    for side in ["l", "r"] {
+        for k in [
+            "accel_x",
+            "accel_y",
+            "accel_z",
+            "gyro_x",
+            "gyro_y",
+            "gyro_z",
+            "ankle_angle",
+            "ankle_velocity",
+        ] {
+            v.push(format!("{side}_{k}"));
+        }
+    }
+    v
+}
+
+/// A smooth, valid, never-constant 16-channel sample at time step `t` (175 Hz).
+pub fn synthetic_sample(t: u64) -> Vec<f32> {
+    let x = t as f32 / 175.0;
+    (0..16)
+        .map(|ch| {
+            let amp = match ch % 8 {
+                0..=2 => 0.8,
+                3..=5 => 120.0,
+                6 => 15.0,
+                _ => 90.0,
+            };
+            amp * (std::f32::consts::TAU * 1.8 * x + ch as f32).sin()
+                + if ch % 8 == 1 { 1.0 } else { 0.0 }
+        })
+        .collect()
+}
+
+pub fn synthetic(from: u64, n: u64) -> Vec<f32> {
+    (from..from + n).flat_map(synthetic_sample).collect()
+}
+
+pub fn init_ort() {
+    exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
+}
+
+pub fn config(repo: &Path) -> ServerConfig {
+    ServerConfig {
+        repository: repo.to_path_buf(),
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        load: LoadOptions {
+            batch: BatchConfig::default(),
+            ..LoadOptions::default()
+        },
+        stream: StreamConfig {
+            // Generous: these tests check decisions, not timing, on a loaded 2-core machine.
+            deadline: Some(Duration::from_secs(30)),
+            ..StreamConfig::default()
+        },
+        max_message_bytes: 1 << 20,
+        drain: Duration::from_secs(5),
+    }
+}
+
+pub async fn start(cfg: ServerConfig) -> RunningServer {
+    init_ort();
+    RunningServer::start(cfg).await.expect("server starts")
+}
+
+pub async fn client(
+    server: &RunningServer,
+) -> pb::gate_client::GateClient<tonic::transport::Channel> {
+    pb::gate_client::GateClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .expect("connect")
+}
+
+/// An open gate stream: send requests on `tx`, read decisions from `rx`.
+pub struct GateStream {
+    pub tx: mpsc::Sender<pb::StreamRequest>,
+    pub rx: tonic::Streaming<pb::Decision>,
+}
+
+pub fn open_msg(model: &str, channels: Vec<String>, rate: f64, hop: u32) -> pb::StreamRequest {
+    pb::StreamRequest {
+        msg: Some(pb::stream_request::Msg::Open(pb::Open {
+            device_id: "dev-1".into(),
+            model: model.into(),
+            version: 0,
+            channels,
+            sample_rate_hz: rate,
+            hop,
+        })),
+    }
+}
+
+pub fn frames(seq: u64, samples: Vec<f32>) -> pb::StreamRequest {
+    pb::StreamRequest {
+        msg: Some(pb::stream_request::Msg::Frames(pb::Frames { seq, samples })),
+    }
+}
+
+pub fn window(seq: u64, data: Vec<f32>) -> pb::StreamRequest {
+    pb::StreamRequest {
+        msg: Some(pb::stream_request::Msg::Window(pb::Window { seq, data })),
+    }
+}
+
+/// Opens a stream with `first` as its first message; `Err` is the RPC's status.
+pub async fn open(
+    client: &mut pb::gate_client::GateClient<tonic::transport::Channel>,
+    first: pb::StreamRequest,
+) -> Result<GateStream, tonic::Status> {
+    let (tx, rx) = mpsc::channel(1024);
+    tx.send(first).await.unwrap();
+    let resp = client.stream(ReceiverStream::new(rx)).await?;
+    Ok(GateStream {
+        tx,
+        rx: resp.into_inner(),
+    })
+}
+
+impl GateStream {
+    pub async fn next(&mut self) -> pb::Decision {
+        tokio::time::timeout(Duration::from_secs(60), self.rx.message())
+            .await
+            .expect("a decision within 60 s")
+            .expect("stream healthy")
+            .expect("stream not ended")
+    }
+}
+
+/// GET `path` on `addr`; returns (status code, body).
+pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, String) {
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
+    s.write_all(req.as_bytes()).await.unwrap();
+    let mut buf = Vec::new();
+    s.read_to_end(&mut buf).await.unwrap();
+    let text = String::from_utf8_lossy(&buf).to_string();
+    let code = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_string())
+        .unwrap_or_default();
+    (code, body)
+}
