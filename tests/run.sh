@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The project's test command (`make test`; CI's .ci/run calls it). On a fresh machine it installs
+# the Python venv (PyTorch, onnxruntime==1.31.1, ...; ~3 GB, reused after), then runs every check:
+# formatting, lints, the Rust tests (real ONNX Runtime, real server on 127.0.0.1:0) and the Python
+# tests (real PyTorch, real onnxruntime).
+set -euo pipefail
+repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$repo"
+
+step() { printf '\n==> %s\n' "$*"; }
+
+step "python venv (models/setup-venv.sh)"
+bash models/setup-venv.sh
+
+step "cargo fmt --check"
+cargo fmt --all --check
+
+step "cargo clippy -D warnings"
+cargo clippy --workspace --all-targets --locked -- -D warnings
+
+step "cargo test"
+cargo test --workspace --locked
+
+step "pytest (training pipeline)"
+.venv/bin/python -m pytest -q models/tests
