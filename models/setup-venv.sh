@@ -11,8 +11,6 @@ if [ ! -x "$venv/bin/python" ]; then
     "$python" -m venv "$venv"
 fi
 pip=("$venv/bin/python" -m pip install --disable-pip-version-check -q)
-# CPU wheels are enough (no GPU on the training machines); the default index is used when the
-# CPU index is unreachable.
 deps=(
     "torch>=2.4"
     "onnx>=1.16"

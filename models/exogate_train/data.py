@@ -386,6 +386,27 @@ def make_windows(ds: Dataset, window: int, stride: int, trials: list[int] | None
     )
 
 
+def window_faults(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """bool [n]: windows the gate refuses to score (the server's per-window checks): a non-finite
+    value, a value outside or at a channel's rail (v <= min or v >= max: invalid or saturated), or a
+    frozen channel (all values of the window identical)."""
+    if len(x) == 0:
+        return np.zeros(0, bool)
+    lo32 = np.asarray(lo, dtype=np.float32)[None, :, None]
+    hi32 = np.asarray(hi, dtype=np.float32)[None, :, None]
+    out = np.zeros(len(x), bool)
+    for i in range(0, len(x), 4096):
+        b = x[i:i + 4096]
+        bad = ~np.isfinite(b) | (b <= lo32) | (b >= hi32)
+        frozen = (b == b[:, :, :1]).all(axis=2).any(axis=1)
+        out[i:i + 4096] = bad.any(axis=(1, 2)) | frozen
+    return out
+
+
+def channel_bounds(ds: "Dataset") -> tuple[np.ndarray, np.ndarray]:
+    return np.array([c.min for c in ds.channels]), np.array([c.max for c in ds.channels])
+
+
 def fit_scaler(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-channel mean and population std over all samples of the windows x [n, C, W] (float64).
     A std of 0 is written as 1 (BUNDLE.md)."""

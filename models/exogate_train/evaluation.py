@@ -2,24 +2,26 @@
 (test split); the Rust `exogate eval` follows the same convention (models/README.md):
 
 - per trial, windows end at samples t = W-1, W-1+hop, ... (hop = 10);
-- causal median filter of length round_half_away(length * at_hop / hop) (9 at hop 10), even count =
-  mean of the two middle values; the first len-1 windows of every trial are warm-up, excluded;
+- a window the gate refuses (non-finite or out-of-range value, a channel at its rail, a frozen
+  channel) counts as predicted OOD with p = 1 and empties the median filter;
+- causal median filter over the last round_half_away(length * at_hop / hop) scores (9 at hop 10),
+  even count = mean of the two middle values; until it is full (the first len-1 scored windows of
+  a trial, or after a refused window) the window is warm-up and left out;
 - a window's label is the `ood` label at its last sample, its activity the activity there;
 - predicted OOD when filtered score > threshold (strict); p(OOD) from the calibration;
-- a window holding a non-finite sample scores NaN; a filter holding a NaN gives NaN, which counts as
-  predicted OOD with p = 1 (the gate disengages on a dropped channel);
-- metrics per subject (OOD positive), then mean and std (ddof 0) across subjects; per-activity
-  accuracy pooled over all windows of the split.
+- metrics per subject (OOD positive), then mean and std (ddof 0, NaN entries skipped) across
+  subjects; per-activity accuracy pooled over all windows of the split.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import scoring
-from .data import Dataset, trial_windows, window_ends
+from .data import Dataset, channel_bounds, trial_windows, window_ends, window_faults
 
 METRICS = ("accuracy", "precision", "recall", "f1", "j", "auroc", "ece", "brier")
 
@@ -28,12 +30,14 @@ METRICS = ("accuracy", "precision", "recall", "f1", "j", "auroc", "ece", "brier"
 class TrialScores:
     subject: str
     trial: str
-    scores: np.ndarray  # raw scores at every eval window
+    scores: np.ndarray  # raw scores at every eval window (NaN where refused)
+    fault: np.ndarray  # bool: refused by the gate's window checks
     ood: np.ndarray
     activity: np.ndarray
 
 
 def score_dataset(scorer, ds: Dataset, window: int, hop: int, progress: bool = False, desc: str = "scoring") -> list[TrialScores]:
+    lo, hi = channel_bounds(ds)
     out = []
     it = ds.trials
     if progress:
@@ -43,46 +47,71 @@ def score_dataset(scorer, ds: Dataset, window: int, hop: int, progress: bool = F
     for t in it:
         ends = window_ends(t.samples, window, hop)
         raw = trial_windows(t, window, ends)
-        s = scorer.scores(raw) if len(raw) else np.zeros(0)
-        bad = ~np.isfinite(raw).all(axis=(1, 2)) if len(raw) else np.zeros(0, bool)
-        s = np.where(bad, np.nan, s)
-        out.append(TrialScores(t.subject, t.trial, s, t.ood[ends].astype(np.int8), t.activity[ends]))
+        fault = window_faults(raw, lo, hi)
+        s = np.full(len(raw), np.nan)
+        if (~fault).any():
+            s[~fault] = scorer.scores(raw[~fault])
+        out.append(TrialScores(t.subject, t.trial, s, fault, t.ood[ends].astype(np.int8), t.activity[ends]))
     return out
 
 
 @dataclass
 class Filtered:
     subject: np.ndarray
-    f: np.ndarray
+    f: np.ndarray  # filtered score (NaN for refused windows)
+    fault: np.ndarray
     y: np.ndarray
     activity: np.ndarray
 
 
-def filter_trials(trials: list[TrialScores], median_n: int) -> Filtered:
-    subj, fs, ys, acts = [], [], [], []
-    for t in trials:
-        if len(t.scores) < median_n:
+def filter_trial(scores: np.ndarray, fault: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Filtered score per window and whether the window is kept (not warm-up)."""
+    f = np.full(len(scores), np.nan)
+    keep = np.zeros(len(scores), bool)
+    if not fault.any():
+        if len(scores) >= n:
+            f = scoring.causal_median(scores, n)
+            keep[n - 1:] = True
+        return f, keep
+    buf: deque = deque(maxlen=n)
+    for i, (s, bad) in enumerate(zip(scores, fault)):
+        if bad:
+            buf.clear()
+            keep[i] = True
             continue
-        f = scoring.causal_median(t.scores, median_n)[median_n - 1:]
-        fs.append(f)
-        ys.append(t.ood[median_n - 1:])
-        acts.append(t.activity[median_n - 1:])
-        subj.append(np.full(len(f), t.subject, dtype=object))
+        buf.append(s)
+        if len(buf) == n:
+            f[i] = float(np.median(np.fromiter(buf, float, n)))
+            keep[i] = True
+    return f, keep
+
+
+def filter_trials(trials: list[TrialScores], median_n: int) -> Filtered:
+    subj, fs, faults, ys, acts = [], [], [], [], []
+    for t in trials:
+        f, keep = filter_trial(t.scores, t.fault, median_n)
+        fs.append(f[keep])
+        faults.append(t.fault[keep])
+        ys.append(t.ood[keep])
+        acts.append(t.activity[keep])
+        subj.append(np.full(int(keep.sum()), t.subject, dtype=object))
     if not fs:
-        return Filtered(np.zeros(0, object), np.zeros(0), np.zeros(0, np.int8), np.zeros(0, object))
-    return Filtered(np.concatenate(subj), np.concatenate(fs), np.concatenate(ys), np.concatenate(acts))
+        return Filtered(np.zeros(0, object), np.zeros(0), np.zeros(0, bool), np.zeros(0, np.int8), np.zeros(0, object))
+    return Filtered(np.concatenate(subj), np.concatenate(fs), np.concatenate(faults), np.concatenate(ys),
+                    np.concatenate(acts))
 
 
-def decide(f: np.ndarray, threshold: float, p_fn) -> tuple[np.ndarray, np.ndarray]:
-    nan = np.isnan(f)
-    pred = nan | (np.where(nan, 0.0, f) > threshold)
-    p = np.where(nan, 1.0, p_fn(np.where(nan, 0.0, f)))
+def decide(fl: Filtered, threshold: float, p_fn) -> tuple[np.ndarray, np.ndarray]:
+    bad = fl.fault | np.isnan(fl.f)
+    f = np.where(bad, 0.0, fl.f)
+    pred = bad | (f > threshold)
+    p = np.where(bad, 1.0, p_fn(f))
     return pred, p
 
 
 def evaluate_filtered(fl: Filtered, threshold: float, p_fn) -> dict:
-    pred, p = decide(fl.f, threshold, p_fn)
-    subjects = list(dict.fromkeys(fl.subject.tolist()))
+    pred, p = decide(fl, threshold, p_fn)
+    subjects = sorted(dict.fromkeys(fl.subject.tolist()))
     per_subject = {}
     for s in subjects:
         m = fl.subject == s
@@ -90,7 +119,7 @@ def evaluate_filtered(fl: Filtered, threshold: float, p_fn) -> dict:
     summary = {}
     for k in METRICS:
         vals = np.array([per_subject[s][k] for s in subjects], dtype=np.float64)
-        vals = vals[np.isfinite(vals)]
+        vals = vals[~np.isnan(vals)]
         summary[k] = {"mean": float(vals.mean()) if len(vals) else None,
                       "std": float(vals.std(ddof=0)) if len(vals) else None, "n_subjects": int(len(vals))}
     per_activity = {}
@@ -100,4 +129,5 @@ def evaluate_filtered(fl: Filtered, threshold: float, p_fn) -> dict:
                            "ood_fraction": float(fl.y[m].mean())}
     pooled = scoring.binary_metrics(pred, p, fl.y) if len(fl.y) else {}
     return {"summary": summary, "per_subject": per_subject, "per_activity": per_activity, "pooled": pooled,
-            "windows": int(len(fl.y)), "ood_fraction": float(fl.y.mean()) if len(fl.y) else None}
+            "windows": int(len(fl.y)), "refused_windows": int(fl.fault.sum()),
+            "ood_fraction": float(fl.y.mean()) if len(fl.y) else None}

@@ -51,14 +51,17 @@ class TCNBranch(nn.Module):
         self.receptive_field = self.need[0]
 
     def forward(self, x: torch.Tensor, full: bool = False) -> torch.Tensor:
+        w = x.shape[-1]  # real time steps: 0..w-1; causal padding supplies zeros before 0
         for li, (conv, bn) in enumerate(zip(self.convs, self.norms)):
             pad = (self.kernel - 1) * conv.dilation[0]
             if full:
                 x = F.pad(x, (pad, 0))
             else:
                 n = self.need[li]
-                L = x.shape[-1]
-                x = x[..., L - n:] if L >= n else F.pad(x, (n - L, 0))
+                L = min(x.shape[-1], w)  # positions before time 0 are not real: padding zeros instead
+                x = x[..., x.shape[-1] - min(L, n):]
+                if L < n:
+                    x = F.pad(x, (n - L, 0))
             x = bn(F.relu(conv(x)))
         y = self.head(x[..., -1])
         return torch.tanh(y) if self.tanh else y

@@ -161,13 +161,13 @@ def binary_metrics(pred: np.ndarray, p: np.ndarray, y: np.ndarray) -> dict:
     fp = int((pred & ~y).sum())
     fn = int((~pred & y).sum())
     n = len(y)
+    r0 = lambda a, b: a / b if b else 0.0  # noqa: E731 - 0 for an empty denominator (as the server)
     acc = (tp + tn) / n if n else float("nan")
-    prec = tp / (tp + fp) if tp + fp else 0.0
-    rec = tp / (tp + fn) if tp + fn else float("nan")
-    spec = tn / (tn + fp) if tn + fp else float("nan")
-    f1 = 2 * prec * rec / (prec + rec) if (prec + rec) > 0 else 0.0
+    prec, rec, spec = r0(tp, tp + fp), r0(tp, tp + fn), r0(tn, tn + fp)
+    f1 = r0(2 * tp, 2 * tp + fp + fn)
+    j = rec + spec - 1 if (tp + fn) and (tn + fp) else float("nan")
     return {
-        "accuracy": acc, "precision": prec, "recall": rec, "f1": f1, "j": rec + spec - 1,
+        "accuracy": acc, "precision": prec, "recall": rec, "f1": f1, "j": j,
         "auroc": auroc(p, y.astype(int)), "ece": ece_l1(p, y.astype(int)), "brier": brier(p, y),
         "n": n, "ood_fraction": float(y.mean()) if n else float("nan"),
         "tp": tp, "tn": tn, "fp": fp, "fn": fn,

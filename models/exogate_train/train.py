@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from . import __version__, nets, scoring
 from .bundle import Scorer, validate_bundle, write_manifest
-from .data import Dataset, fit_scaler, load_dataset, make_windows, standardise
+from .data import Dataset, channel_bounds, fit_scaler, load_dataset, make_windows, standardise, window_faults
 from .evaluation import evaluate_filtered, filter_trials, score_dataset
 from .export import export_onnx
 from .targets import gait_phase_target, synthetic_target
@@ -81,7 +81,7 @@ def _ens_epoch(model, opt, x, y, bs, gen):
         loss = F.mse_loss(out, yb[:, None, :].expand_as(out))
         loss.backward()
         opt.step()
-        tot += float(loss) * len(b)
+        tot += loss.item() * len(b)
         n += len(b)
     return tot / max(n, 1)
 
@@ -193,7 +193,7 @@ def train_ae(x, cfg, progress, tlog):
             loss = F.mse_loss(rec, xtr[b])
             loss.backward()
             opt.step()
-            tot += float(loss) * len(b)
+            tot += loss.item() * len(b)
         lt = tot / len(xtr)
         model.eval()
         with torch.no_grad():
@@ -268,8 +268,8 @@ def train_gan(x, cfg, progress, tlog, checkpoint_dir: Path):
                 lg = bce(D(G(z)), torch.ones(n, 1))
                 lg.backward()
                 og.step()
-                lg_sum += float(lg)
-            tl_d += float(ld)
+                lg_sum += lg.item()
+            tl_d += ld.item()
             tl_g += lg_sum / cfg["g_steps"]
             nb += 1
         sg.step()
@@ -315,8 +315,10 @@ def training_windows(arch: str, ds: Dataset, cfg: dict, w: int):
     win = make_windows(ds, w, cfg["stride"])
     if len(win) == 0:
         raise TrainError(f"no training windows: every trial of {ds.path} is shorter than the window ({w} samples)")
-    keep = np.isfinite(win.x).all(axis=(1, 2)) & (win.ood == 0)
-    notes = {"windows_total": int(len(win)), "dropped_non_finite": int((~np.isfinite(win.x).all(axis=(1, 2))).sum()),
+    fault = window_faults(win.x, *channel_bounds(ds))
+    keep = ~fault & (win.ood == 0)
+    notes = {"windows_total": int(len(win)),
+             "dropped_refused": int(fault.sum()),  # non-finite, at/over a rail, frozen channel: never scored
              "dropped_ood_labelled": int((win.ood != 0).sum())}
     if arch == "ensemble-gait-phase":
         ph = np.isfinite(win.l_phase) & np.isfinite(win.r_phase)
@@ -338,7 +340,7 @@ def pick_golden(val: Dataset | None, train_win, w: int, n: int, seed: int) -> tu
     rng = np.random.default_rng(seed + 7)
     if val is not None:
         vw = make_windows(val, w, 10)
-        ok = np.isfinite(vw.x).all(axis=(1, 2))
+        ok = ~window_faults(vw.x, *channel_bounds(val))
         ids = np.nonzero(ok & (vw.ood == 0))[0]
         oods = np.nonzero(ok & (vw.ood == 1))[0]
         n_ood = min(len(oods), n // 2)
@@ -449,7 +451,7 @@ def fit(arch: str, data_dir: str, out_dir: str, cfg: dict, val_dir: str | None =
         fl = filter_trials(vt, median_n)
         if arch != "gan":
             subjects = list(dict.fromkeys(fl.subject.tolist()))
-            ok = np.isfinite(fl.f)
+            ok = np.isfinite(fl.f) & ~fl.fault
             held = {}
             for s in subjects:
                 tr, te = ok & (fl.subject != s), ok & (fl.subject == s)
