@@ -1,0 +1,118 @@
+//! Sensor faults (`exo-sim generate --faults`), injected after synthesis.
+//!
+//! Every fault is recorded in the trial's `faults` list of the index (kind, channel, rows); the
+//! per-sample `ood` label stays the movement's ground truth. A gap removes rows: the `seq`
+//! column then jumps (see the exo-data README, "Gaps").
+
+use exo_data::{ChannelSpec, FaultSpec};
+use rand::Rng;
+
+use crate::{CHANNELS, TrialData};
+
+/// The kinds of injected fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum FaultKind {
+    /// A channel reads exactly 0 (a dropped channel filled with zeros).
+    DropoutZero,
+    /// A channel reads NaN (a dropped channel).
+    DropoutNan,
+    /// A channel repeats its last value (frozen sensor).
+    Frozen,
+    /// Isolated large spikes on a channel.
+    Spikes,
+    /// A channel driven into its rails (clipped at min/max).
+    Saturation,
+    /// Samples missing from the stream (rows removed, `seq` jumps).
+    Gap,
+}
+
+impl FaultKind {
+    pub const ALL: [FaultKind; 6] = [
+        FaultKind::DropoutZero,
+        FaultKind::DropoutNan,
+        FaultKind::Frozen,
+        FaultKind::Spikes,
+        FaultKind::Saturation,
+        FaultKind::Gap,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            FaultKind::DropoutZero => "dropout_zero",
+            FaultKind::DropoutNan => "dropout_nan",
+            FaultKind::Frozen => "frozen",
+            FaultKind::Spikes => "spikes",
+            FaultKind::Saturation => "saturation",
+            FaultKind::Gap => "gap",
+        }
+    }
+}
+
+/// Injects one fault of `kind` into `td` (channels = the 16 ExoBoot channels, for the rails).
+/// The affected rows lie in the middle of the trial, 0.5-3 s long.
+pub fn apply_fault(td: &mut TrialData, kind: FaultKind, channels: &[ChannelSpec], rng: &mut impl Rng) {
+    let n = td.samples();
+    if n < 400 {
+        return;
+    }
+    let len = rng.random_range(88..(525).min(n / 4));
+    let start = rng.random_range(n / 5..(n - len - n / 10).max(n / 5 + 1));
+    let end = start + len;
+    let ch = rng.random_range(0..CHANNELS);
+    let spec = &channels[ch];
+    let idx = |r: usize| r * CHANNELS + ch;
+    match kind {
+        FaultKind::DropoutZero | FaultKind::DropoutNan => {
+            let v = if kind == FaultKind::DropoutZero { 0.0 } else { f32::NAN };
+            for r in start..end {
+                td.data[idx(r)] = v;
+            }
+        }
+        FaultKind::Frozen => {
+            let v = td.data[idx(start)];
+            for r in start..end {
+                td.data[idx(r)] = v;
+            }
+        }
+        FaultKind::Spikes => {
+            // 4-10 single-sample spikes to 60-95 % of the rail (EMI / bus errors).
+            let k = rng.random_range(4..=10);
+            for _ in 0..k {
+                let r = rng.random_range(start..end);
+                let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                let rail = if sign > 0.0 { spec.max } else { spec.min };
+                td.data[idx(r)] = (rail * rng.random_range(0.6..0.95)) as f32;
+            }
+        }
+        FaultKind::Saturation => {
+            // Gain fault: the signal x5 plus an offset, clipped at the rails.
+            let off = if rng.random_bool(0.5) { 0.3 } else { -0.3 } * (spec.max - spec.min);
+            for r in start..end {
+                let v = td.data[idx(r)] as f64 * 5.0 + off;
+                td.data[idx(r)] = v.clamp(spec.min, spec.max) as f32;
+            }
+        }
+        FaultKind::Gap => {
+            td.data.drain(start * CHANNELS..end * CHANNELS);
+            td.labels.activity.drain(start..end);
+            td.labels.ood.drain(start..end);
+            td.labels.l_phase.drain(start..end);
+            td.labels.r_phase.drain(start..end);
+            td.seq.drain(start..end);
+            td.faults.push(FaultSpec {
+                kind: kind.name().to_string(),
+                channel: None,
+                start,
+                end: start,
+                missing: Some(len),
+            });
+            return;
+        }
+    }
+    td.faults.push(FaultSpec {
+        kind: kind.name().to_string(),
+        channel: Some(spec.name.clone()),
+        start,
+        end,
+        missing: None,
+    });
+}
