@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     f.add_argument("--name", help="bundle name (default: the architecture)")
     f.add_argument("--version", type=int, default=None, help="bundle version (default: the --out directory name if an integer, else 1)")
     f.add_argument("--checkpoint-dir", help="GAN checkpoints (default: beside the bundle, .<version>.checkpoints)")
+    f.add_argument("--save-weights", help="also save the trained PyTorch state_dict in this directory")
     f.add_argument("--no-progress", action="store_true")
     f.add_argument("--log-level", default="INFO")
     _add_hparams(f)
@@ -98,7 +99,7 @@ def main(argv=None) -> int:
             version = int(Path(args.out).name) if Path(args.out).name.isdigit() else 1
         try:
             m = fit(args.arch, args.data, args.out, cfg, val_dir=args.val, name=args.name, version=version,
-                    progress=not args.no_progress, checkpoint_dir=args.checkpoint_dir)
+                    progress=not args.no_progress, checkpoint_dir=args.checkpoint_dir, cache_dir=args.save_weights)
         except (DatasetError, TrainError) as ex:
             print(f"exogate-train: {ex}", file=sys.stderr)
             return 2

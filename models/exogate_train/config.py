@@ -25,15 +25,16 @@ COMMON = {
 }
 
 ENSEMBLE = {
+    "stride": 20,  # the paper uses 10; 20 keeps the 2-core retrain under an hour (models/README.md)
     "n_branches": 7,
     "filters": 30,
     "kernel": 20,  # reduced automatically if the receptive field would exceed the window
     "dilations": [1, 2, 4],
     "epochs": 0,  # 0 = from leave-subject-out early stopping; N = skip it and train N epochs
     "loso_folds": 3,  # subjects grouped into this many held-out folds (0 or >= subjects: one per subject)
-    "loso_max_epochs": 30,
+    "loso_max_epochs": 12,  # cap per fold (time budget; the paper runs each fold to early stopping)
     "patience": 10,
-    "max_epochs": 40,  # cap on the final fit's epochs
+    "max_epochs": 15,  # cap on the final fit's epochs
 }
 
 DEFAULTS = {
@@ -64,7 +65,7 @@ DEFAULTS = {
         "beta2": 0.999,
         "lr_decay": 0.99,
         "g_steps": 5,  # generator updates per discriminator update
-        "epochs": 60,  # the paper trains 500; see models/README.md
+        "epochs": 20,  # the paper trains 500; 20 fit the 2-core time budget (models/README.md)
         "checkpoint_every": 5,
         "val_fraction": 0.2,
         "latent_channels": 10,

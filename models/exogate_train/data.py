@@ -403,6 +403,20 @@ def window_faults(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return out
 
 
+def window_invalid(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """bool [n]: windows holding a non-finite value or one outside [min, max] (invalid input).
+    Saturated windows (a value exactly at a rail) are valid data and are kept for training."""
+    if len(x) == 0:
+        return np.zeros(0, bool)
+    lo32 = np.asarray(lo, dtype=np.float32)[None, :, None]
+    hi32 = np.asarray(hi, dtype=np.float32)[None, :, None]
+    out = np.zeros(len(x), bool)
+    for i in range(0, len(x), 4096):
+        b = x[i:i + 4096]
+        out[i:i + 4096] = (~np.isfinite(b) | (b < lo32) | (b > hi32)).any(axis=(1, 2))
+    return out
+
+
 def channel_bounds(ds: "Dataset") -> tuple[np.ndarray, np.ndarray]:
     return np.array([c.min for c in ds.channels]), np.array([c.max for c in ds.channels])
 

@@ -14,6 +14,35 @@ from torch.nn.utils.parametrizations import spectral_norm
 
 
 # ---------------------------------------------------------------------------------------------
+# convolutions with explicit zero padding: the same function as Conv1d(padding=p) /
+# ConvTranspose1d(padding=p), but oneDNN's padded kernels are several times slower on CPU here.
+
+
+class PadConv1d(nn.Conv1d):
+    def __init__(self, cin, cout, kernel, stride=1, padding=0, **kw):
+        super().__init__(cin, cout, kernel, stride=stride, padding=0, **kw)
+        self.pad = padding
+
+    def forward(self, x):
+        if self.pad:
+            x = F.pad(x, (self.pad, self.pad))
+        return F.conv1d(x, self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
+
+
+class CropConvTranspose1d(nn.ConvTranspose1d):
+    def __init__(self, cin, cout, kernel, stride=1, padding=0, output_padding=0, **kw):
+        super().__init__(cin, cout, kernel, stride=stride, padding=0, output_padding=output_padding, **kw)
+        self.crop = padding
+
+    def forward(self, x):
+        y = F.conv_transpose1d(x, self.weight, self.bias, self.stride, 0, self.output_padding, self.groups,
+                               self.dilation)
+        if self.crop:
+            y = y[..., self.crop:y.shape[-1] - self.crop]
+        return y
+
+
+# ---------------------------------------------------------------------------------------------
 # Ensemble of causal dilated TCNs
 
 
@@ -119,7 +148,7 @@ class ConvAE(nn.Module):
         self.enc = nn.ModuleList()
         lengths = [window]
         for i, (k, s) in enumerate(zip(kernels, strides)):
-            self.enc.append(nn.Sequential(nn.Conv1d(chans[i], chans[i + 1], k, stride=s, padding=k // 2),
+            self.enc.append(nn.Sequential(PadConv1d(chans[i], chans[i + 1], k, stride=s, padding=k // 2),
                                           nn.ReLU(), nn.BatchNorm1d(chans[i + 1])))
             lengths.append((lengths[-1] + 2 * (k // 2) - k) // s + 1)
         self.lengths = lengths
@@ -133,7 +162,7 @@ class ConvAE(nn.Module):
             lin, lout = lengths[i + 1], lengths[i]
             op = lout - ((lin - 1) * s - 2 * (k // 2) + k)
             assert 0 <= op < max(s, 1) or (s == 1 and op == 0), (lin, lout, k, s, op)
-            conv = nn.ConvTranspose1d(chans[i + 1], chans[i], k, stride=s, padding=k // 2, output_padding=op)
+            conv = CropConvTranspose1d(chans[i + 1], chans[i], k, stride=s, padding=k // 2, output_padding=op)
             if j < n - 1:
                 self.dec.append(nn.Sequential(conv, nn.ReLU(), nn.BatchNorm1d(chans[i])))
             else:
@@ -167,7 +196,7 @@ class Generator(nn.Module):
         self.latent_channels, self.latent_steps, self.window = latent_channels, latent_steps, window
         chans = [latent_channels, *hidden, channels]
         self.layers = nn.ModuleList(
-            nn.ConvTranspose1d(chans[i], chans[i + 1], kernel, padding=kernel // 2) for i in range(len(chans) - 1)
+            CropConvTranspose1d(chans[i], chans[i + 1], kernel, padding=kernel // 2) for i in range(len(chans) - 1)
         )
         self.slope = slope
 
@@ -192,7 +221,7 @@ class Discriminator(nn.Module):
         layers = []
         c, L = channels, window
         for h in hidden:
-            layers += [spectral_norm(nn.Conv1d(c, h, kernel, stride=stride, padding=kernel // 2)), nn.ReLU(),
+            layers += [spectral_norm(PadConv1d(c, h, kernel, stride=stride, padding=kernel // 2)), nn.ReLU(),
                        nn.Dropout(dropout)]
             c, L = h, (L + 2 * (kernel // 2) - kernel) // stride + 1
         self.features = nn.Sequential(*layers)

@@ -19,7 +19,8 @@ from tqdm import tqdm
 
 from . import __version__, nets, scoring
 from .bundle import Scorer, validate_bundle, write_manifest
-from .data import Dataset, channel_bounds, fit_scaler, load_dataset, make_windows, standardise, window_faults
+from .data import (Dataset, channel_bounds, fit_scaler, load_dataset, make_windows, standardise, window_faults,
+                   window_invalid)
 from .evaluation import evaluate_filtered, filter_trials, score_dataset
 from .export import export_onnx
 from .targets import gait_phase_target, synthetic_target
@@ -315,10 +316,12 @@ def training_windows(arch: str, ds: Dataset, cfg: dict, w: int):
     win = make_windows(ds, w, cfg["stride"])
     if len(win) == 0:
         raise TrainError(f"no training windows: every trial of {ds.path} is shorter than the window ({w} samples)")
-    fault = window_faults(win.x, *channel_bounds(ds))
-    keep = ~fault & (win.ood == 0)
+    lo, hi = channel_bounds(ds)
+    invalid = window_invalid(win.x, lo, hi)
+    keep = ~invalid & (win.ood == 0)
     notes = {"windows_total": int(len(win)),
-             "dropped_refused": int(fault.sum()),  # non-finite, at/over a rail, frozen channel: never scored
+             "dropped_invalid": int(invalid.sum()),  # a non-finite value or one outside [min, max]
+             "kept_with_refused_by_gate": int((keep & window_faults(win.x, lo, hi)).sum()),  # saturated/frozen: kept
              "dropped_ood_labelled": int((win.ood != 0).sum())}
     if arch == "ensemble-gait-phase":
         ph = np.isfinite(win.l_phase) & np.isfinite(win.r_phase)
@@ -353,7 +356,8 @@ def pick_golden(val: Dataset | None, train_win, w: int, n: int, seed: int) -> tu
 
 
 def fit(arch: str, data_dir: str, out_dir: str, cfg: dict, val_dir: str | None = None, name: str | None = None,
-        version: int = 1, progress: bool = True, checkpoint_dir: str | None = None) -> dict:
+        version: int = 1, progress: bool = True, checkpoint_dir: str | None = None,
+        cache_dir: str | None = None) -> dict:
     t0 = time.time()
     torch.set_num_threads(cfg["threads"])
     torch.manual_seed(cfg["seed"])
@@ -389,6 +393,9 @@ def fit(arch: str, data_dir: str, out_dir: str, cfg: dict, val_dir: str | None =
     else:
         raise TrainError(f"unknown architecture {arch!r}")
     train_s = time.time() - t_train
+    if cache_dir:
+        Path(cache_dir).mkdir(parents=True, exist_ok=True)
+        torch.save(model.state_dict(), Path(cache_dir) / f"{name or arch}.pt")
     exporter = export_onnx(export_module, torch.from_numpy(xs[:2]), out / "model.onnx", outputs)
 
     if arch.startswith("ensemble"):
