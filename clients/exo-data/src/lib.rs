@@ -7,7 +7,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Read as _, Write};
+use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -56,7 +56,9 @@ pub enum DataError {
         col: usize,
         column: String,
     },
-    #[error("{file}:1:{col}: column `{found}` out of order: the index's channel order expects `{expected}` here")]
+    #[error(
+        "{file}:1:{col}: column `{found}` out of order: the index's channel order expects `{expected}` here"
+    )]
     ColumnOrder {
         file: PathBuf,
         col: usize,
@@ -526,6 +528,7 @@ pub fn read_trial_csv(
     let nch = channels.len();
     let mut label_pos: [Option<usize>; 4] = [None; 4];
     let mut seq_pos: Option<usize> = None;
+    let mut channel_cols: Vec<(usize, usize)> = Vec::with_capacity(nch);
     for (i, name) in header.iter().enumerate() {
         if header[..i].contains(name) {
             return Err(DataError::DuplicateColumn {
@@ -539,17 +542,7 @@ pub fn read_trial_csv(
         } else if name == SEQ_COLUMN {
             seq_pos = Some(i);
         } else if let Some(ci) = channels.iter().position(|c| &c.name == name) {
-            if ci != i {
-                return Err(DataError::ColumnOrder {
-                    file,
-                    col: i + 1,
-                    found: name.clone(),
-                    expected: channels
-                        .get(i)
-                        .map(|c| c.name.clone())
-                        .unwrap_or_else(|| "a label column".into()),
-                });
-            }
+            channel_cols.push((i, ci));
         } else {
             return Err(DataError::UnknownColumn {
                 file,
@@ -563,6 +556,20 @@ pub fn read_trial_csv(
             return Err(DataError::MissingColumn {
                 file,
                 column: c.name.clone(),
+            });
+        }
+    }
+    // All channels present: they must be the first columns, in the index's order.
+    for (i, ci) in channel_cols {
+        if i != ci {
+            return Err(DataError::ColumnOrder {
+                file,
+                col: i + 1,
+                found: header[i].clone(),
+                expected: channels
+                    .get(i)
+                    .map(|c| c.name.clone())
+                    .unwrap_or_else(|| "a label column".into()),
             });
         }
     }
@@ -658,7 +665,9 @@ pub fn read_trial_csv(
                     continue;
                 }
                 match s.parse::<f32>() {
-                    Ok(v) if v.is_finite() && s.as_bytes()[0] != b'i' && s.as_bytes()[0] != b'I' => {
+                    Ok(v)
+                        if v.is_finite() && s.as_bytes()[0] != b'i' && s.as_bytes()[0] != b'I' =>
+                    {
                         if !(0.0..1.0).contains(&v) {
                             return Err(bad(k, "gait phase must be in [0, 1)"));
                         }
@@ -759,7 +768,10 @@ pub fn write_trial_csv(
         head.push(SEQ_COLUMN);
     }
     writeln!(w, "{}", head.join(","))?;
-    let dec: Vec<usize> = channels.iter().map(|c| decimals_for_unit(&c.unit)).collect();
+    let dec: Vec<usize> = channels
+        .iter()
+        .map(|c| decimals_for_unit(&c.unit))
+        .collect();
     let rows = data.len() / nch.max(1);
     let mut line = String::with_capacity(256);
     for r in 0..rows {
@@ -895,10 +907,19 @@ impl DatasetWriter {
             {
                 return Err(werr(format!("labels do not have {rows} entries")));
             }
-            if let Some(a) = l.activity.iter().find(|a| a.is_empty() || a.contains([',', '\n', '\r'])) {
+            if let Some(a) = l
+                .activity
+                .iter()
+                .find(|a| a.is_empty() || a.contains([',', '\n', '\r']))
+            {
                 return Err(werr(format!("invalid activity label `{a}`")));
             }
-            if l.l_phase.iter().chain(&l.r_phase).flatten().any(|p| !(0.0..1.0).contains(p)) {
+            if l.l_phase
+                .iter()
+                .chain(&l.r_phase)
+                .flatten()
+                .any(|p| !(0.0..1.0).contains(p))
+            {
                 return Err(werr("gait phase outside [0, 1)".into()));
             }
         }
@@ -918,7 +939,9 @@ impl DatasetWriter {
         }
         validate_segments(&meta.segments, rows).map_err(werr)?;
         if self.index.trials.iter().any(|t| t.file == meta.file) {
-            return Err(werr("a trial with this file name was already written".into()));
+            return Err(werr(
+                "a trial with this file name was already written".into(),
+            ));
         }
         let f = File::create(&path).map_err(io_err(&path))?;
         let buf = BufWriter::with_capacity(1 << 16, f);
@@ -980,7 +1003,12 @@ pub fn exoboot_channels() -> Vec<ChannelSpec> {
     let mut out = Vec::with_capacity(16);
     for side in ["l", "r"] {
         for ax in ["x", "y", "z"] {
-            out.push(ChannelSpec::new(format!("{side}_accel_{ax}"), "g", -4.0, 4.0));
+            out.push(ChannelSpec::new(
+                format!("{side}_accel_{ax}"),
+                "g",
+                -4.0,
+                4.0,
+            ));
         }
         for ax in ["x", "y", "z"] {
             out.push(ChannelSpec::new(
@@ -990,7 +1018,12 @@ pub fn exoboot_channels() -> Vec<ChannelSpec> {
                 1000.0,
             ));
         }
-        out.push(ChannelSpec::new(format!("{side}_ankle_angle"), "deg", -90.0, 63.0));
+        out.push(ChannelSpec::new(
+            format!("{side}_ankle_angle"),
+            "deg",
+            -90.0,
+            63.0,
+        ));
         out.push(ChannelSpec::new(
             format!("{side}_ankle_velocity"),
             "deg/s",

@@ -228,9 +228,9 @@ pub struct Motion {
     /// Cycle-phase offsets of the left and right leg.
     pub offsets: [f64; 2],
     pub legs: [LegCurves; 2],
-    /// Phase warp `psi = phi + A sin(2 pi phi) / 2 pi` that moves the template's toe-off to the
-    /// subject's stance fraction.
-    pub warp: f64,
+    /// Phase warp `psi = phi + warp(phi)` that moves the template's toe-off to the subject's
+    /// stance fraction (see `curve::stance_warp`).
+    pub warp: Fourier,
     pub vertical: Vertical,
     /// Body lateral (+ right) and fore-aft displacement (m) over the (left leg's) cycle.
     pub lateral: Fourier,
@@ -254,6 +254,23 @@ pub struct Motion {
 }
 
 impl Motion {
+    /// Applies [`Fourier::lowpass`] at `fc` Hz to every curve of the motion.
+    pub fn smoothed(mut self, fc: f64) -> Motion {
+        let p = self.period;
+        for l in self.legs.iter_mut() {
+            for c in [&mut l.hip, &mut l.knee, &mut l.ankle, &mut l.abd, &mut l.axial] {
+                *c = c.lowpass(p, fc);
+            }
+        }
+        if let Vertical::Curve(c) = &mut self.vertical {
+            *c = c.lowpass(p, fc);
+        }
+        self.lateral = self.lateral.lowpass(p, fc);
+        self.fore = self.fore.lowpass(p, fc);
+        self.pitch = self.pitch.lowpass(p, fc);
+        self
+    }
+
     /// The label of this motion at cycle phase `phi` (left leg).
     pub fn label_at(&self, phi: f64) -> Activity {
         if self.sub_labels.is_empty() {
@@ -305,7 +322,8 @@ fn kp(points: &[(f64, f64)]) -> Fourier {
 /// strike, ~-10 deg at 50-55 %, knee ~17 deg loading-response flexion at ~14 %, ~60 deg peak
 /// swing flexion at ~72 %). Ankle: Winter 1991 / Perry 1992: ~5 deg plantarflexion at foot flat
 /// (~7 %), ~10 deg peak dorsiflexion at ~45 %, peak plantarflexion ~18-20 deg at toe-off (60 %),
-/// back to neutral by mid swing. Toe-off of the template at 60 %.
+/// back to neutral by mid swing; push-off ~250-300 deg/s. Toe-off (peak plantarflexion) of the
+/// template at 61 %.
 pub const WALK: Table = &[
     (0.0, 22.0, 4.0, 0.0),
     (6.0, 21.0, 11.0, -5.0),
@@ -314,18 +332,19 @@ pub const WALK: Table = &[
     (30.0, 5.0, 8.0, 5.0),
     (40.0, -3.0, 5.0, 8.5),
     (46.0, -7.0, 6.0, 9.5),
-    (52.0, -10.0, 12.0, 6.0),
-    (56.0, -10.0, 20.0, -5.0),
-    (60.0, -6.0, 35.0, -19.0),
-    (63.0, -2.0, 45.0, -15.5),
-    (67.0, 3.0, 54.0, -11.0),
-    (72.0, 9.0, 61.0, -8.0),
+    (50.0, -9.5, 10.0, 7.5),
+    (54.0, -10.0, 16.0, 2.0),
+    (57.0, -8.0, 25.0, -7.0),
+    (61.0, -5.0, 38.0, -20.0),
+    (64.0, -1.0, 47.0, -16.0),
+    (67.0, 3.0, 54.0, -12.0),
+    (72.0, 9.0, 61.0, -7.0),
     (78.0, 16.0, 56.0, -3.0),
     (85.0, 23.0, 36.0, 0.0),
     (92.0, 25.0, 14.0, 1.0),
     (97.0, 23.0, 5.0, 0.5),
 ];
-pub const WALK_TOE_OFF: f64 = 0.60;
+pub const WALK_TOE_OFF: f64 = 0.61;
 
 /// Jogging ~2.5-3 m/s: Novacheck, "The biomechanics of running", Gait & Posture 1998 (stance
 /// ~38 % of the cycle at jogging speed; hip ~30 deg at contact, ~-8 deg at toe-off, ~40 deg peak;
@@ -560,12 +579,8 @@ fn stance_weight() -> Fourier {
     ])
 }
 
-fn warp_for(template_to: f64, to: f64) -> f64 {
-    let s = (std::f64::consts::TAU * to).sin();
-    if s.abs() < 1e-6 {
-        return 0.0;
-    }
-    (std::f64::consts::TAU * (template_to - to) / s).clamp(-0.9, 0.9)
+fn warp_for(template_to: f64, to: f64) -> Fourier {
+    crate::curve::stance_warp(template_to, to)
 }
 
 /// Actuation: the exoskeleton's plantarflexion torque at push-off adds plantarflexion around
@@ -595,7 +610,7 @@ fn base(activity: Activity, period: f64) -> Motion {
         period,
         offsets: [0.0, 0.0],
         legs: bilateral(constant_leg(1.0, 3.0, 2.0)),
-        warp: 0.0,
+        warp: Fourier::constant(0.0),
         vertical: Vertical::Curve(Fourier::constant(0.0)),
         lateral: Fourier::constant(0.0),
         fore: Fourier::constant(0.0),
@@ -708,7 +723,7 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
                     l.axial = l.axial.reversed(to_tpl);
                 }
                 m.activity = Activity::BackwardWalk;
-                m.warp = 0.0;
+                m.warp = Fourier::constant(0.0);
                 m.toe_off = Some(to_tpl);
                 m.period = 120.0 / (subj.walk_cadence(v) * 0.85);
                 m.impacts = vec![(0.0, 1.0 * imp)];

@@ -25,51 +25,95 @@ impl Fourier {
         }
     }
 
-    /// From keypoints `(percent of cycle, value)` (sorted, percent in 0..=100): the periodic
-    /// piecewise-linear interpolant, sampled at 400 points, truncated to [`HARMONICS`] harmonics.
+    /// From keypoints `(percent of cycle, value)` (percent in 0..100): the periodic cubic
+    /// Hermite (Catmull-Rom) interpolant, sampled at 400 points, truncated to [`HARMONICS`].
     pub fn from_keypoints(points: &[(f64, f64)]) -> Fourier {
         const N: usize = 400;
         assert!(!points.is_empty(), "no keypoints");
-        let mut pts: Vec<(f64, f64)> = points.iter().map(|&(p, v)| (p / 100.0, v)).collect();
+        let mut pts: Vec<(f64, f64)> = points
+            .iter()
+            .map(|&(p, v)| ((p / 100.0).rem_euclid(1.0), v))
+            .collect();
         pts.sort_by(|x, y| x.0.total_cmp(&y.0));
-        let first = pts[0];
-        let last = pts[pts.len() - 1];
+        pts.dedup_by(|a, b| (a.0 - b.0).abs() < 1e-9);
+        let n = pts.len();
+        if n == 1 {
+            return Fourier::constant(pts[0].1);
+        }
+        // point i with wrap-around: x shifted by whole cycles
+        let at = |i: isize| -> (f64, f64) {
+            let k = i.rem_euclid(n as isize) as usize;
+            let cycles = (i - k as isize) / n as isize;
+            (pts[k].0 + cycles as f64, pts[k].1)
+        };
+        let tangent = |i: isize| -> f64 {
+            let (x0, y0) = at(i - 1);
+            let (x1, y1) = at(i + 1);
+            (y1 - y0) / (x1 - x0)
+        };
         let interp = |x: f64| -> f64 {
-            // wrap-around segment between last and first (+1)
-            if x < first.0 || x >= last.0 {
-                let span = first.0 + 1.0 - last.0;
-                if span <= 0.0 {
-                    return first.1;
-                }
-                let u = if x >= last.0 { x - last.0 } else { x + 1.0 - last.0 };
-                return last.1 + (first.1 - last.1) * u / span;
-            }
-            for w in pts.windows(2) {
-                if x >= w[0].0 && x < w[1].0 {
-                    let span = w[1].0 - w[0].0;
-                    if span <= 0.0 {
-                        return w[1].1;
-                    }
-                    return w[0].1 + (w[1].1 - w[0].1) * (x - w[0].0) / span;
+            // find segment i such that at(i).0 <= x < at(i+1).0
+            let mut i: isize = n as isize - 1;
+            for (k, p) in pts.iter().enumerate() {
+                if p.0 <= x {
+                    i = k as isize;
                 }
             }
-            last.1
+            let (x0, y0) = at(i);
+            let (mut x1, y1) = at(i + 1);
+            let mut xx = x;
+            if x < x0 {
+                xx += 1.0; // x before the first point: on the wrap segment
+            }
+            if x1 <= x0 {
+                x1 += 1.0;
+            }
+            let h = x1 - x0;
+            let u = (xx - x0) / h;
+            let (m0, m1) = (tangent(i) * h, tangent(i + 1) * h);
+            let (u2, u3) = (u * u, u * u * u);
+            (2.0 * u3 - 3.0 * u2 + 1.0) * y0
+                + (u3 - 2.0 * u2 + u) * m0
+                + (-2.0 * u3 + 3.0 * u2) * y1
+                + (u3 - u2) * m1
         };
         let samples: Vec<f64> = (0..N).map(|i| interp(i as f64 / N as f64)).collect();
+        Fourier::from_samples(&samples)
+    }
+
+    /// Low-pass in real frequency for a cycle of `period` s: harmonic k (at k/period Hz) is
+    /// scaled by exp(-(f/fc)^2 / 2). Joint kinematics carry little above ~6 Hz (Winter 2009,
+    /// ch. 2: 6 Hz cut-off for gait kinematics); without it, the corners of keypoint tables
+    /// would put spurious high-frequency content into the (twice differentiated) accelerations.
+    pub fn lowpass(&self, period: f64, fc: f64) -> Fourier {
+        let mut g = self.clone();
+        for k in 0..g.a.len() {
+            let f = (k + 1) as f64 / period.max(1e-6);
+            let w = (-0.5 * (f / fc) * (f / fc)).exp();
+            g.a[k] *= w;
+            g.b[k] *= w;
+        }
+        g
+    }
+
+    /// From `n` equally spaced samples over one cycle (sample i at phase i/n), truncated to
+    /// [`HARMONICS`] harmonics.
+    pub fn from_samples(samples: &[f64]) -> Fourier {
+        let n = samples.len();
         let mut f = Fourier {
-            a0: samples.iter().sum::<f64>() / N as f64,
+            a0: samples.iter().sum::<f64>() / n as f64,
             a: vec![0.0; HARMONICS],
             b: vec![0.0; HARMONICS],
         };
         for k in 1..=HARMONICS {
             let (mut sa, mut sb) = (0.0, 0.0);
             for (i, s) in samples.iter().enumerate() {
-                let x = std::f64::consts::TAU * (k * i) as f64 / N as f64;
+                let x = std::f64::consts::TAU * (k * i) as f64 / n as f64;
                 sa += s * x.cos();
                 sb += s * x.sin();
             }
-            f.a[k - 1] = 2.0 * sa / N as f64;
-            f.b[k - 1] = 2.0 * sb / N as f64;
+            f.a[k - 1] = 2.0 * sa / n as f64;
+            f.b[k - 1] = 2.0 * sb / n as f64;
         }
         f
     }
@@ -128,6 +172,38 @@ impl Fourier {
             .map(|i| self.eval(i as f64 / 1000.0))
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
     }
+}
+
+/// A smooth periodic time warp that moves template phase `template_to` to cycle phase `to`:
+/// returns `d` with `psi = phi + d(phi)`. The template runs at a constant rate `template_to/to`
+/// through stance and `(1-template_to)/(1-to)` through swing, the rate change smoothed over
+/// ~8 % of the cycle, so no part of the cycle is sped up more than the stance/swing ratio asks.
+pub fn stance_warp(template_to: f64, to: f64) -> Fourier {
+    const N: usize = 400;
+    if (template_to - to).abs() < 1e-9 {
+        return Fourier::constant(0.0);
+    }
+    let (s1, s2) = (template_to / to, (1.0 - template_to) / (1.0 - to));
+    let raw: Vec<f64> = (0..N)
+        .map(|i| if (i as f64 + 0.5) / (N as f64) < to { s1 } else { s2 })
+        .collect();
+    let w = (0.04 * N as f64) as isize;
+    let slope: Vec<f64> = (0..N as isize)
+        .map(|i| {
+            let mut acc = 0.0;
+            for j in -w..=w {
+                acc += raw[(i + j).rem_euclid(N as isize) as usize];
+            }
+            acc / (2 * w + 1) as f64
+        })
+        .collect();
+    let mut psi = 0.0;
+    let mut d = Vec::with_capacity(N);
+    for (i, s) in slope.iter().enumerate() {
+        d.push(psi - i as f64 / N as f64);
+        psi += s / N as f64;
+    }
+    Fourier::from_samples(&d)
 }
 
 /// A smooth random perturbation: a sum of sinusoids with random frequencies and phases, an

@@ -30,6 +30,9 @@ use crate::subject::{rng_for, Subject};
 pub const RATE_HZ: f64 = 175.0;
 /// Standard gravity, m/s^2.
 pub const G: f64 = 9.80665;
+/// Kinematic bandwidth of the motions (the Gaussian's sigma, Hz; see `Fourier::lowpass`):
+/// 7.2 Hz puts the -3 dB point at 6 Hz, Winter's cut-off for gait kinematics.
+pub const SMOOTH_HZ: f64 = 7.2;
 /// Number of channels written by the generator.
 pub const CHANNELS: usize = 16;
 
@@ -161,7 +164,7 @@ impl StationRt {
         let m = &self.motion;
         let phi_l = self.phase(t);
         let phi = phi_l + m.offsets[leg];
-        let psi = phi + m.warp * (std::f64::consts::TAU * phi).sin() / std::f64::consts::TAU;
+        let psi = phi + m.warp.eval(phi);
         let c = &m.legs[leg];
         let jn = &self.joint[leg];
         let tl = t - self.start;
@@ -221,6 +224,20 @@ impl StationRt {
             if v >= 1.0 { 0.0 } else { v }
         };
         (Some(fr(p)), Some(fr(p + self.motion.offsets[1])))
+    }
+}
+
+/// Identity up to `knee`, then a tanh approach to `knee + span` (the cuff and the anti-alias
+/// filter round off the largest peaks). Keeps natural movement off the rails (+-4 g,
+/// +-1000 deg/s), which only the `saturation` fault reaches. Real shank IMUs with a +-4 g
+/// range do clip during running impacts: this is a deliberate simplification so that a value
+/// at a rail always means a fault.
+fn soft_limit(x: f64, knee: f64, span: f64) -> f64 {
+    let a = x.abs();
+    if a <= knee {
+        x
+    } else {
+        x.signum() * (knee + span * ((a - knee) / span).tanh())
     }
 }
 
@@ -304,7 +321,7 @@ impl Session {
         let mut start = 0.0;
         for (k, st) in stations.iter().enumerate() {
             let mut srng = rng_for(seed, &["station", &subject.id, &k.to_string()]);
-            let motion = build_motion(st.activity, &st.condition, subject, &mut srng);
+            let motion = build_motion(st.activity, &st.condition, subject, &mut srng).smoothed(SMOOTH_HZ);
             let freq_noise = SmoothNoise::new(&mut srng, 4, 0.05, 0.4, motion.freq_var);
             let joint = [
                 JointNoise::new(&mut srng, motion.joint_noise_deg),
@@ -470,11 +487,11 @@ impl Session {
             let (an, gn) = (self.subject.accel_noise, self.subject.gyro_noise);
             let base = leg * 8;
             for a in 0..3 {
-                let v = fs[a] + lp.accel_bias[a] + an * self.gauss();
+                let v = soft_limit(fs[a], 3.0, 0.85) + lp.accel_bias[a] + an * self.gauss();
                 values[base + a] = ((v * 8192.0).round() / 8192.0).clamp(-4.0, 4.0) as f32;
             }
             for a in 0..3 {
-                let v = gs[a] + lp.gyro_bias[a] + gn * self.gauss();
+                let v = soft_limit(gs[a], 850.0, 120.0) + lp.gyro_bias[a] + gn * self.gauss();
                 values[base + 3 + a] = ((v * 32.75).round() / 32.75).clamp(-1000.0, 1000.0) as f32;
             }
             let q = |x: f64| ((x + lp.angle_offset).clamp(-90.0, 63.0) * 1e4).round() / 1e4;

@@ -106,8 +106,12 @@ pub struct PlannedTrial {
 /// Default seconds per activity.
 pub const DEFAULT_DURATION_S: f64 = 20.0;
 
+/// Rounds to a multiple of `step` (given as 1/step to keep decimals clean: 0.7, not
+/// 0.7000000000000001), never returning -0.0.
 fn round_to(x: f64, step: f64) -> f64 {
-    (x / step).round() * step
+    let per = (1.0 / step).round();
+    let v = (x * per).round() / per;
+    if v == 0.0 { 0.0 } else { v }
 }
 
 /// The plan of a split: subjects and their trials (deterministic in the seed).

@@ -64,7 +64,7 @@ pub struct Subject {
     pub thigh: f64,
     pub shank: f64,
     /// Distance of the boot IMU from the knee along the shank, m (the ExoBoot actuator housing
-    /// sits on the lower half of the shank).
+    /// sits on the shank above the boot, ~15-25 cm above the ankle).
     pub imu_from_knee: f64,
     /// Multiplies the cadence of the population model (individual style, +-4 %).
     pub cadence_factor: f64,
@@ -94,7 +94,7 @@ impl Subject {
         let height = leg_length / 0.53;
         let thigh = 0.245 * height;
         let shank = 0.246 * height;
-        let imu_from_knee = shank * r.random_range(0.55..0.70);
+        let imu_from_knee = shank * r.random_range(0.45..0.60);
         let asym = normal(r, 0.0, 0.03, -0.06, 0.06);
         let mut legs = Vec::with_capacity(2);
         for side in 0..2 {
