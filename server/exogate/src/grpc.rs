@@ -17,6 +17,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::metrics::Metrics;
 use crate::registry::{LoadedModel, Registry, ResolveError};
+use crate::telemetry::Telemetry;
 
 /// Limits and timing of the gate streams.
 #[derive(Debug, Clone, Copy)]
@@ -48,6 +49,7 @@ pub struct GateService {
     pub metrics: Metrics,
     pub config: StreamConfig,
     pub shutdown: CancellationToken,
+    pub telemetry: Telemetry,
 }
 
 /// The wire form of a gate reason.
@@ -167,9 +169,13 @@ impl pb::gate_server::Gate for GateService {
         let svc = self.clone();
         tokio::spawn(async move {
             svc.metrics.active_streams.inc();
+            svc.telemetry
+                .stream_opened(&ctx.device_id, &ctx.model, ctx.version);
             tracing::info!(device = %ctx.device_id, model = %ctx.model, version = ctx.version, hop, "stream opened");
             svc.run_stream(ctx.clone(), loaded, hop, inbound, tx).await;
             svc.metrics.active_streams.dec();
+            svc.telemetry
+                .stream_closed(&ctx.device_id, &ctx.model, ctx.version);
             tracing::info!(device = %ctx.device_id, "stream closed");
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
@@ -301,8 +307,9 @@ impl GateService {
             tokio::select! {
                 biased;
                 () = self.shutdown.cancelled() => {
-                    let d = gate.draining(last_seq);
-                    let _ = tx.send(Ok(ctx.decision(d, Duration::ZERO))).await;
+                    let d = ctx.decision(gate.draining(last_seq), Duration::ZERO);
+                    self.telemetry.decision(&d);
+                    let _ = tx.send(Ok(d)).await;
                     break;
                 }
                 Some((step, score, received)) = pending.next(), if !pending.is_empty() => {
@@ -319,7 +326,9 @@ impl GateService {
                         .inc();
                     let elapsed = received.elapsed();
                     latency.observe(elapsed.as_secs_f64());
-                    if tx.send(Ok(ctx.decision(d, elapsed))).await.is_err() {
+                    let d = ctx.decision(d, elapsed);
+                    self.telemetry.decision(&d);
+                    if tx.send(Ok(d)).await.is_err() {
                         break; // the client is gone
                     }
                 }

@@ -1,4 +1,5 @@
-//! The HTTP port (axum): `/live`, `/ready`, `/metrics`, `/v1/models`.
+//! The HTTP port (axum): `/live`, `/ready`, `/metrics`, `/v1/models`, and the dashboard (`/`,
+//! `/v1/events`, `/assets/...`; see `crate::dashboard`).
 
 use std::sync::Arc;
 
@@ -11,11 +12,14 @@ use serde_json::json;
 
 use crate::metrics::Metrics;
 use crate::registry::Registry;
+use crate::telemetry::Feed;
 
 #[derive(Debug, Clone)]
 pub struct HttpState {
     pub registry: Arc<Registry>,
     pub metrics: Metrics,
+    /// The dashboard's data (`crate::dashboard`).
+    pub feed: Feed,
 }
 
 pub fn router(state: HttpState) -> Router {
@@ -24,6 +28,7 @@ pub fn router(state: HttpState) -> Router {
         .route("/ready", get(ready))
         .route("/metrics", get(metrics))
         .route("/v1/models", get(models))
+        .merge(crate::dashboard::routes())
         .with_state(state)
 }
 

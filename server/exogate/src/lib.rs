@@ -4,11 +4,13 @@
 //! the real server in-process on ephemeral loopback ports.
 
 pub mod batcher;
+pub mod dashboard;
 pub mod eval;
 pub mod grpc;
 pub mod http;
 pub mod metrics;
 pub mod registry;
 pub mod server;
+pub mod telemetry;
 
 pub use server::{RunningServer, ServerConfig};

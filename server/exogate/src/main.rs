@@ -72,6 +72,25 @@ struct ServeArgs {
     /// Seconds open streams get to drain on shutdown.
     #[arg(long, env = "EXOGATE_DRAIN_S", default_value_t = 5.0)]
     drain_s: f64,
+    /// Zenoh configuration file (JSON5). Default: the built-in deploy/zenoh/exogate.json5 (peer,
+    /// no scouting, listening on tcp/127.0.0.1:7447).
+    #[arg(long, env = "EXOGATE_ZENOH_CONFIG")]
+    zenoh_config: Option<PathBuf>,
+    /// Do not open a Zenoh session (the dashboard and metrics still work).
+    #[arg(long, env = "EXOGATE_NO_ZENOH")]
+    no_zenoh: bool,
+    /// Let the Zenoh configuration enable multicast scouting (otherwise always turned off).
+    #[arg(long, env = "EXOGATE_ZENOH_MULTICAST")]
+    zenoh_multicast: bool,
+    /// This server's name in the Zenoh key expressions (exogate/<server-id>/...).
+    #[arg(long, env = "EXOGATE_SERVER_ID", default_value = "exogate")]
+    server_id: String,
+    /// Encoding of the decisions on Zenoh: json or protobuf (exogate.v1.Decision).
+    #[arg(long, env = "EXOGATE_DECISION_ENCODING", default_value = "json")]
+    decision_encoding: exogate::telemetry::DecisionEncoding,
+    /// Capacity of the telemetry queue; past it, telemetry drops (the gate never waits).
+    #[arg(long, env = "EXOGATE_TELEMETRY_QUEUE", default_value_t = 8192)]
+    telemetry_queue: usize,
 }
 
 #[derive(Debug, Args)]
@@ -124,6 +143,7 @@ fn main() -> anyhow::Result<()> {
 }
 
 fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    let telemetry = telemetry_config(&a)?;
     let cfg = ServerConfig {
         repository: a.repository,
         grpc_addr: a.grpc_addr,
@@ -149,6 +169,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         },
         max_message_bytes: a.max_message_bytes,
         drain: Duration::from_secs_f64(a.drain_s),
+        telemetry,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -177,6 +198,27 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
             token.cancel();
         });
         server.wait().await
+    })
+}
+
+fn telemetry_config(a: &ServeArgs) -> anyhow::Result<exogate::telemetry::TelemetryConfig> {
+    use exogate::telemetry::{DEFAULT_ZENOH_CONFIG, TelemetryConfig, zenoh_config};
+    let zenoh = if a.no_zenoh {
+        None
+    } else {
+        let text = match &a.zenoh_config {
+            Some(p) => std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read the Zenoh configuration {}", p.display()))?,
+            None => DEFAULT_ZENOH_CONFIG.to_string(),
+        };
+        Some(zenoh_config(&text, a.zenoh_multicast)?)
+    };
+    Ok(TelemetryConfig {
+        zenoh,
+        server_id: a.server_id.clone(),
+        queue: a.telemetry_queue,
+        encoding: a.decision_encoding,
+        ..TelemetryConfig::default()
     })
 }
 

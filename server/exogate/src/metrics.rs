@@ -2,8 +2,8 @@
 //! else. Served as text at `/metrics`.
 
 use prometheus::{
-    Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
-    TextEncoder,
+    Encoder, GaugeVec, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge,
+    IntGaugeVec, Opts, Registry, TextEncoder,
 };
 
 /// Latency buckets (seconds): fine below 10 ms so a 1 ms p99 and the 5.7 ms control period at
@@ -29,7 +29,12 @@ pub struct Metrics {
     pub models_loaded: IntGaugeVec,
     pub model_refusals: IntCounterVec,
     pub build_info: IntGaugeVec,
+    pub ood_ratio: GaugeVec,
+    pub telemetry_dropped: IntCounter,
 }
+
+/// The window over which `exogate_ood_ratio` is computed.
+pub const OOD_WINDOW: std::time::Duration = std::time::Duration::from_secs(60);
 
 impl Metrics {
     pub fn new() -> Self {
@@ -96,6 +101,19 @@ impl Metrics {
             &["version"],
         )
         .expect("valid metric");
+        let ood_ratio = GaugeVec::new(
+            Opts::new(
+                "exogate_ood_ratio",
+                "Share of the decisions judged against the threshold (reason in_distribution, out_of_distribution or hold) that were out_of_distribution, over the last minute; absent without such decisions.",
+            ),
+            &["model", "version"],
+        )
+        .expect("valid metric");
+        let telemetry_dropped = IntCounter::new(
+            "exogate_telemetry_dropped_total",
+            "Telemetry events (decisions, stream events) dropped because the telemetry queue was full; the gate never waits for telemetry.",
+        )
+        .expect("valid metric");
         for c in [
             Box::new(decisions.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(inference_duration.clone()),
@@ -107,6 +125,8 @@ impl Metrics {
             Box::new(models_loaded.clone()),
             Box::new(model_refusals.clone()),
             Box::new(build_info.clone()),
+            Box::new(ood_ratio.clone()),
+            Box::new(telemetry_dropped.clone()),
         ] {
             registry.register(c).expect("metric names are unique");
         }
@@ -125,6 +145,8 @@ impl Metrics {
             models_loaded,
             model_refusals,
             build_info,
+            ood_ratio,
+            telemetry_dropped,
         }
     }
 

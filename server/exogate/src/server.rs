@@ -17,6 +17,7 @@ use crate::grpc::{GateService, StreamConfig};
 use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
 use crate::registry::{LoadOptions, Registry};
+use crate::telemetry::{ServerFacts, TelemetryConfig};
 
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
@@ -29,6 +30,8 @@ pub struct ServerConfig {
     pub max_message_bytes: usize,
     /// How long open streams get to finish after shutdown begins.
     pub drain: Duration,
+    /// Zenoh telemetry and the dashboard feed.
+    pub telemetry: TelemetryConfig,
 }
 
 /// A started server: its bound addresses and the handle to stop it.
@@ -88,11 +91,20 @@ impl RunningServer {
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1()
             .context("cannot build the reflection service")?;
+        let facts = ServerFacts {
+            grpc_addr,
+            http_addr,
+            models: registry.infos(),
+            refused: registry.refused.clone(),
+        };
+        let telemetry =
+            crate::telemetry::spawn(&cfg.telemetry, &metrics, facts, shutdown.clone()).await?;
         let gate = GateService {
             registry: registry.clone(),
             metrics: metrics.clone(),
             config: cfg.stream,
             shutdown: shutdown.clone(),
+            telemetry: telemetry.telemetry,
         };
         let gate = pb::gate_server::GateServer::new(gate)
             .max_decoding_message_size(cfg.max_message_bytes)
@@ -115,6 +127,7 @@ impl RunningServer {
         let app = router(HttpState {
             registry: registry.clone(),
             metrics: metrics.clone(),
+            feed: telemetry.feed,
         });
         let http = tokio::spawn(async move {
             axum::serve(http_listener, app)
@@ -128,7 +141,7 @@ impl RunningServer {
             registry,
             metrics,
             shutdown,
-            tasks: vec![grpc, http],
+            tasks: vec![grpc, http, telemetry.task],
             drain: cfg.drain,
         })
     }

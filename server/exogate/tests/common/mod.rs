@@ -90,6 +90,7 @@ pub fn config(repo: &Path) -> ServerConfig {
         },
         max_message_bytes: 1 << 20,
         drain: Duration::from_secs(5),
+        telemetry: Default::default(),
     }
 }
 

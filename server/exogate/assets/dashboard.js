@@ -1,0 +1,233 @@
+// exogate live dashboard: draws what /v1/events pushes (Server-Sent Events); no page reloads,
+// no external libraries. Every value goes in through textContent (device ids are untrusted).
+"use strict";
+
+const TRACE_POINTS = 400;
+const state = {
+  server: "",
+  devices: new Map(), // device id -> {info, trace: [], el}
+  models: new Map(), // "model/version" -> stats
+  updates: 0,
+  connected: false,
+};
+window.exogateDashboard = state;
+
+const $ = (sel) => document.querySelector(sel);
+
+function el(tag, cls, text) {
+  const e = document.createElement(tag);
+  if (cls) e.className = cls;
+  if (text !== undefined) e.textContent = text;
+  return e;
+}
+
+function fmt(x, digits) {
+  return x === null || x === undefined || Number.isNaN(x) ? "–" : Number(x).toFixed(digits);
+}
+
+function setConn(cls, text) {
+  const c = $("#conn");
+  c.className = "conn " + cls;
+  c.textContent = text;
+}
+
+// ---- devices ----
+
+function deviceCard(id) {
+  const card = el("div", "device");
+  card.dataset.device = id;
+  const top = el("div", "top");
+  top.append(el("span", "name", id), el("span", "decision", "–"));
+  const row1 = el("div", "row");
+  row1.append(el("span", "model"), el("span", "reason"), el("span", "seq"));
+  const row2 = el("div", "row");
+  row2.append(el("span", "score"), el("span", "filtered"), el("span", "torque"), el("span", "count"));
+  const bar = el("div", "bar");
+  bar.append(el("div"));
+  const canvas = el("canvas");
+  canvas.width = 720;
+  canvas.height = 180;
+  card.append(top, row1, row2, bar, canvas);
+  return card;
+}
+
+function applyDevice(d) {
+  let dev = state.devices.get(d.device);
+  if (!dev) {
+    dev = { info: d, trace: [], el: deviceCard(d.device) };
+    state.devices.set(d.device, dev);
+    $("#devices").append(dev.el);
+  }
+  dev.info = d;
+  if (d.full) {
+    dev.trace = d.trace.slice();
+  } else {
+    const lastSeq = dev.trace.length ? dev.trace[dev.trace.length - 1].seq : -1;
+    for (const p of d.trace) if (p.seq > lastSeq || p.seq < lastSeq - 1e6) dev.trace.push(p);
+  }
+  if (dev.trace.length > TRACE_POINTS) dev.trace.splice(0, dev.trace.length - TRACE_POINTS);
+  renderDevice(dev);
+}
+
+function renderDevice(dev) {
+  const d = dev.info;
+  const card = dev.el;
+  const last = d.last;
+  card.classList.toggle("closed", !d.streaming);
+  card.querySelector(".model").textContent = d.model + " v" + d.version;
+  card.querySelector(".count").textContent = d.decisions + " decisions";
+  const decision = card.querySelector(".decision");
+  if (last) {
+    decision.textContent = last.assist ? "ASSIST" : "DISENGAGED";
+    decision.className = "decision " + (last.assist ? "assist" : "disengage");
+    card.querySelector(".reason").textContent = last.reason;
+    card.querySelector(".seq").textContent = "seq " + last.seq;
+    card.querySelector(".score").textContent = "score " + fmt(last.score, 3);
+    card.querySelector(".filtered").textContent = "filtered " + fmt(last.filtered_score, 3) + " / thr " + fmt(last.threshold, 3);
+    card.querySelector(".torque").textContent = "torque ×" + fmt(last.torque_scale, 2);
+    card.querySelector(".bar > div").style.width = Math.round(100 * Math.max(0, Math.min(1, last.torque_scale))) + "%";
+  }
+  if (!d.streaming) decision.textContent += " (closed)";
+  drawTrace(card.querySelector("canvas"), dev.trace);
+}
+
+function drawTrace(canvas, trace) {
+  const ctx = canvas.getContext("2d");
+  const w = canvas.width;
+  const h = canvas.height;
+  ctx.clearRect(0, 0, w, h);
+  if (!trace.length) return;
+  let lo = Infinity;
+  let hi = -Infinity;
+  for (const p of trace) {
+    for (const v of [p.score, p.filtered, p.threshold]) {
+      if (v !== null && v !== undefined && Number.isFinite(v)) {
+        lo = Math.min(lo, v);
+        hi = Math.max(hi, v);
+      }
+    }
+  }
+  if (!Number.isFinite(lo)) return;
+  if (hi - lo < 1e-9) { hi += 0.5; lo -= 0.5; }
+  const pad = (hi - lo) * 0.08;
+  lo -= pad;
+  hi += pad;
+  const n = trace.length;
+  const x = (i) => (n === 1 ? w / 2 : (i / (n - 1)) * (w - 4) + 2);
+  const y = (v) => h - ((v - lo) / (hi - lo)) * h;
+  // disengaged spans
+  ctx.fillStyle = "rgba(209, 36, 47, 0.18)";
+  trace.forEach((p, i) => { if (!p.assist) ctx.fillRect(x(i) - w / n / 2, 0, w / n + 1, h); });
+  const line = (key, color, width) => {
+    ctx.strokeStyle = color;
+    ctx.lineWidth = width;
+    ctx.beginPath();
+    let pen = false;
+    trace.forEach((p, i) => {
+      const v = p[key];
+      if (v === null || v === undefined || !Number.isFinite(v)) { pen = false; return; }
+      if (pen) ctx.lineTo(x(i), y(v)); else ctx.moveTo(x(i), y(v));
+      pen = true;
+    });
+    ctx.stroke();
+  };
+  line("score", "#7d8896", 1.5);
+  line("filtered", "#58a6ff", 2.5);
+  ctx.setLineDash([8, 6]);
+  line("threshold", "#d29922", 2);
+  ctx.setLineDash([]);
+}
+
+// ---- models ----
+
+function applyStats(list) {
+  for (const s of list) {
+    if (!s || !s.model) continue;
+    state.models.set(s.model + "/" + s.version, s);
+  }
+  renderModels();
+}
+
+function renderModels() {
+  const body = $("#models tbody");
+  $("#no-models").hidden = state.models.size > 0;
+  for (const [key, s] of state.models) {
+    let row = body.querySelector('tr[data-model="' + CSS.escape(key) + '"]');
+    if (!row) {
+      row = el("tr");
+      row.dataset.model = key;
+      for (let i = 0; i < 10; i++) row.append(el("td"));
+      body.append(row);
+    }
+    const lat = s.latency_ms || {};
+    const dec = s.decisions || {};
+    const cells = [
+      s.model + " v" + s.version,
+      s.architecture || "",
+      String(s.active_streams),
+      fmt(s.windows_per_s, 1),
+      s.ood_rate === null ? "–" : (100 * s.ood_rate).toFixed(1) + " %",
+      fmt(lat.p50, 3),
+      fmt(lat.p90, 3),
+      fmt(lat.p99, 3),
+      String(dec.assist ?? 0),
+      String(dec.disengage ?? 0),
+    ];
+    cells.forEach((t, i) => { row.children[i].textContent = t; });
+  }
+}
+
+// ---- events ----
+
+function applyEvent(ev) {
+  const list = $("#events");
+  const when = new Date(ev.time_ms).toLocaleTimeString();
+  const what = [ev.kind, ev.device, ev.model && ev.model + (ev.version ? " v" + ev.version : ""), ev.reason]
+    .filter(Boolean)
+    .join(" · ");
+  list.prepend(el("li", "", when + "  " + what));
+  while (list.children.length > 50) list.lastChild.remove();
+}
+
+function refreshEmpty() {
+  $("#no-devices").hidden = state.devices.size > 0;
+  $("#device-count").textContent = String(state.devices.size);
+}
+
+// ---- the feed ----
+
+function connect() {
+  const source = new EventSource("/v1/events");
+  source.addEventListener("open", () => { state.connected = true; setConn("live", "live"); });
+  source.addEventListener("error", () => {
+    state.connected = false;
+    setConn(source.readyState === EventSource.CLOSED ? "down" : "connecting",
+      source.readyState === EventSource.CLOSED ? "disconnected" : "reconnecting");
+  });
+  source.addEventListener("snapshot", (m) => {
+    const snap = JSON.parse(m.data);
+    state.server = snap.server;
+    $("#server").textContent = snap.server;
+    const seen = new Set();
+    for (const d of snap.devices) { applyDevice(d); seen.add(d.device); }
+    for (const [id, dev] of state.devices) {
+      if (!seen.has(id)) { dev.el.remove(); state.devices.delete(id); }
+    }
+    applyStats(snap.models);
+    refreshEmpty();
+    state.updates++;
+  });
+  source.addEventListener("devices", (m) => {
+    const msg = JSON.parse(m.data);
+    for (const d of msg.devices) applyDevice(d);
+    refreshEmpty();
+    $("#clock").textContent = new Date(msg.time_ms).toLocaleTimeString();
+    state.updates++;
+  });
+  source.addEventListener("stats", (m) => { applyStats(JSON.parse(m.data)); state.updates++; });
+  source.addEventListener("event", (m) => { applyEvent(JSON.parse(m.data)); });
+}
+
+refreshEmpty();
+renderModels();
+connect();

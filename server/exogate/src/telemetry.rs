@@ -1,0 +1,953 @@
+//! Telemetry: every decision the gate sends, per-model statistics once a second and server
+//! events, published on Zenoh and fed to the built-in dashboard (`crate::dashboard`) and to
+//! `exogate_ood_ratio`, without ever slowing the gate down.
+//!
+//! The gate path only calls [`Telemetry::decision`], a `try_send` of a copy of the decision into a
+//! bounded queue; when the queue is full the decision is dropped from telemetry (never from the
+//! stream) and `exogate_telemetry_dropped_total` counts it. One worker task owns the Zenoh
+//! session and drains the queue.
+//!
+//! Zenoh key expressions (`<server_id>` and `<device_id>` with `/ * $ ? #` and whitespace
+//! replaced by `_`):
+//! - `exogate/<server_id>/decision/<device_id>`: one sample per decision (JSON by default, or the
+//!   `exogate.v1.Decision` protobuf);
+//! - `exogate/<server_id>/stats`: once a second, one JSON sample per loaded model;
+//! - `exogate/<server_id>/event`: stream open/close, model load/unload/refusal, server start/stop;
+//! - `exogate/<server_id>/status` (queryable): the server's state as JSON.
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::net::SocketAddr;
+use std::str::FromStr;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use exogate_proto::v1 as pb;
+use serde::Serialize;
+use serde_json::{Value, json};
+use tokio::sync::{broadcast, mpsc};
+use tokio_util::sync::CancellationToken;
+use zenoh::bytes::Encoding;
+
+use crate::metrics::{Metrics, OOD_WINDOW};
+use crate::registry::{ModelInfo, Refusal};
+
+/// The default Zenoh configuration (peer mode, scouting off, listening on 127.0.0.1:7447), used
+/// when no `--zenoh-config` is given. The same text as `deploy/zenoh/exogate.json5`.
+pub const DEFAULT_ZENOH_CONFIG: &str = include_str!("../../../deploy/zenoh/exogate.json5");
+
+/// Points of score trace kept per device for the dashboard.
+pub const TRACE_POINTS: usize = 400;
+/// Most trace points of one device in one dashboard push.
+const PUSH_POINTS: usize = 200;
+/// Window of the latency quantiles and the decision rate in the stats.
+const RATE_WINDOW_S: usize = 10;
+/// Latency samples kept per model per second (for the quantiles).
+const LATENCY_SAMPLES_PER_S: usize = 4096;
+/// How long a device whose streams all closed stays on the dashboard.
+const CLOSED_LINGER: Duration = Duration::from_secs(30);
+
+/// How decisions are encoded on `exogate/<server_id>/decision/<device_id>`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DecisionEncoding {
+    #[default]
+    Json,
+    /// The `exogate.v1.Decision` message, as on the gRPC stream.
+    Protobuf,
+}
+
+impl FromStr for DecisionEncoding {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "json" => Ok(Self::Json),
+            "protobuf" | "proto" => Ok(Self::Protobuf),
+            other => Err(format!(
+                "unknown decision encoding {other:?} (json or protobuf)"
+            )),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct TelemetryConfig {
+    /// The Zenoh session's configuration; `None` publishes nothing on Zenoh (the dashboard and
+    /// `exogate_ood_ratio` still work).
+    pub zenoh: Option<zenoh::Config>,
+    /// This server's name in the key expressions.
+    pub server_id: String,
+    /// Capacity of the telemetry queue (events).
+    pub queue: usize,
+    pub encoding: DecisionEncoding,
+    /// Period of the stats samples and of `exogate_ood_ratio` updates.
+    pub stats_period: Duration,
+    /// Period of the dashboard pushes.
+    pub push_period: Duration,
+}
+
+impl Default for TelemetryConfig {
+    fn default() -> Self {
+        Self {
+            zenoh: None,
+            server_id: "exogate".into(),
+            queue: 8192,
+            encoding: DecisionEncoding::Json,
+            stats_period: Duration::from_secs(1),
+            push_period: Duration::from_millis(250),
+        }
+    }
+}
+
+/// Parses a Zenoh JSON5 configuration and turns multicast scouting off unless `allow_multicast`:
+/// exogate never sends multicast unless told to.
+pub fn zenoh_config(json5: &str, allow_multicast: bool) -> anyhow::Result<zenoh::Config> {
+    let mut cfg = zenoh::Config::from_json5(json5)
+        .map_err(|e| anyhow::anyhow!("invalid Zenoh configuration: {e}"))?;
+    if !allow_multicast {
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    Ok(cfg)
+}
+
+/// Replaces the characters a key-expression chunk cannot hold.
+pub fn key_chunk(s: &str) -> String {
+    let out: String = s
+        .chars()
+        .map(|c| match c {
+            '/' | '*' | '$' | '?' | '#' => '_',
+            c if c.is_whitespace() => '_',
+            c => c,
+        })
+        .collect();
+    if out.is_empty() { "_".into() } else { out }
+}
+
+/// The key expressions of one server.
+#[derive(Debug, Clone)]
+pub struct Keys {
+    pub prefix: String,
+}
+
+impl Keys {
+    pub fn new(server_id: &str) -> Self {
+        Self {
+            prefix: format!("exogate/{}", key_chunk(server_id)),
+        }
+    }
+    pub fn decision(&self, device: &str) -> String {
+        format!("{}/decision/{}", self.prefix, key_chunk(device))
+    }
+    pub fn stats(&self) -> String {
+        format!("{}/stats", self.prefix)
+    }
+    pub fn event(&self) -> String {
+        format!("{}/event", self.prefix)
+    }
+    pub fn status(&self) -> String {
+        format!("{}/status", self.prefix)
+    }
+}
+
+/// The snake-case name of a wire reason (the `reason` label of `exogate_decisions_total`).
+pub fn reason_name(r: i32) -> &'static str {
+    match pb::Reason::try_from(r).unwrap_or(pb::Reason::Unspecified) {
+        pb::Reason::Unspecified => "unspecified",
+        pb::Reason::InDistribution => "in_distribution",
+        pb::Reason::OutOfDistribution => "out_of_distribution",
+        pb::Reason::WarmUp => "warm_up",
+        pb::Reason::SensorFault => "sensor_fault",
+        pb::Reason::InvalidInput => "invalid_input",
+        pb::Reason::Deadline => "deadline",
+        pb::Reason::ModelError => "model_error",
+        pb::Reason::Draining => "draining",
+        pb::Reason::Hold => "hold",
+    }
+}
+
+/// A decision as JSON (the Zenoh payload and the dashboard's `last`).
+pub fn decision_json(d: &pb::Decision) -> Value {
+    json!({
+        "device": d.device_id,
+        "model": d.model,
+        "version": d.version,
+        "seq": d.seq,
+        "score": d.score.filter(|x| x.is_finite()),
+        "filtered_score": d.filtered_score.filter(|x| x.is_finite()),
+        "threshold": d.threshold,
+        "p_ood": d.p_ood.filter(|x| x.is_finite()),
+        "assist": d.assist,
+        "torque_scale": d.torque_scale,
+        "reason": reason_name(d.reason),
+        "latency_us": d.server_latency_us,
+        "detail": d.detail,
+    })
+}
+
+fn unix_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+enum Event {
+    Decision(pb::Decision),
+    StreamOpened {
+        device: String,
+        model: String,
+        version: u32,
+    },
+    StreamClosed {
+        device: String,
+        model: String,
+        version: u32,
+    },
+}
+
+/// The gate side of telemetry: cheap to clone, never blocks.
+#[derive(Debug, Clone)]
+pub struct Telemetry {
+    tx: mpsc::Sender<Event>,
+    dropped: prometheus::IntCounter,
+    streams: Arc<Mutex<BTreeMap<(String, u32), i64>>>,
+}
+
+impl std::fmt::Debug for Event {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Event::Decision(d) => write!(f, "Decision({}, {})", d.device_id, d.seq),
+            Event::StreamOpened { device, .. } => write!(f, "StreamOpened({device})"),
+            Event::StreamClosed { device, .. } => write!(f, "StreamClosed({device})"),
+        }
+    }
+}
+
+impl Telemetry {
+    fn push(&self, ev: Event) {
+        if self.tx.try_send(ev).is_err() {
+            self.dropped.inc();
+        }
+    }
+
+    /// A decision was sent (or is about to be) on a gate stream.
+    pub fn decision(&self, d: &pb::Decision) {
+        self.push(Event::Decision(d.clone()));
+    }
+
+    pub fn stream_opened(&self, device: &str, model: &str, version: u32) {
+        *lock(&self.streams)
+            .entry((model.to_string(), version))
+            .or_default() += 1;
+        self.push(Event::StreamOpened {
+            device: device.into(),
+            model: model.into(),
+            version,
+        });
+    }
+
+    pub fn stream_closed(&self, device: &str, model: &str, version: u32) {
+        if let Some(n) = lock(&self.streams).get_mut(&(model.to_string(), version)) {
+            *n -= 1;
+        }
+        self.push(Event::StreamClosed {
+            device: device.into(),
+            model: model.into(),
+            version,
+        });
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// One point of a device's score trace.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct TracePoint {
+    pub seq: u64,
+    pub score: Option<f64>,
+    pub filtered: Option<f64>,
+    pub threshold: f64,
+    pub assist: bool,
+    pub torque: f64,
+}
+
+#[derive(Debug)]
+struct DeviceState {
+    model: String,
+    version: u32,
+    open: i64,
+    closed_at: Option<Instant>,
+    decisions: u64,
+    last: Option<Value>,
+    trace: VecDeque<TracePoint>,
+    fresh: Vec<TracePoint>,
+    dirty: bool,
+}
+
+impl DeviceState {
+    fn new(model: &str, version: u32) -> Self {
+        Self {
+            model: model.into(),
+            version,
+            open: 0,
+            closed_at: None,
+            decisions: 0,
+            last: None,
+            trace: VecDeque::with_capacity(TRACE_POINTS),
+            fresh: Vec::new(),
+            dirty: true,
+        }
+    }
+
+    fn json(&self, device: &str, points: &[TracePoint], full: bool) -> Value {
+        json!({
+            "device": device,
+            "model": self.model,
+            "version": self.version,
+            "streaming": self.open > 0,
+            "decisions": self.decisions,
+            "last": self.last,
+            "trace": points,
+            "full": full,
+        })
+    }
+}
+
+#[derive(Debug, Default, Clone)]
+struct Bucket {
+    decisions: u64,
+    judged: u64,
+    ood: u64,
+    latencies_us: Vec<u64>,
+}
+
+#[derive(Debug)]
+struct ModelState {
+    architecture: String,
+    /// Completed one-second buckets, newest last (at most `OOD_WINDOW` of them).
+    buckets: VecDeque<Bucket>,
+    current: Bucket,
+    by_reason: BTreeMap<&'static str, u64>,
+    assist: u64,
+    disengage: u64,
+    last_stats: Value,
+}
+
+impl ModelState {
+    fn new(architecture: String) -> Self {
+        Self {
+            architecture,
+            buckets: VecDeque::new(),
+            current: Bucket::default(),
+            by_reason: BTreeMap::new(),
+            assist: 0,
+            disengage: 0,
+            last_stats: Value::Null,
+        }
+    }
+}
+
+/// Quantile `q` of sorted `v` (nearest rank).
+fn quantile(v: &[u64], q: f64) -> Option<u64> {
+    if v.is_empty() {
+        return None;
+    }
+    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    Some(v[rank - 1])
+}
+
+/// What the dashboard and the status queryable read; the worker writes it.
+#[derive(Debug)]
+pub struct Board {
+    devices: BTreeMap<String, DeviceState>,
+    models: BTreeMap<(String, u32), ModelState>,
+    published: u64,
+}
+
+/// The read side for the dashboard: the current board and the stream of pushes.
+#[derive(Debug, Clone)]
+pub struct Feed {
+    pub server_id: String,
+    board: Arc<Mutex<Board>>,
+    updates: broadcast::Sender<Arc<Push>>,
+    pub shutdown: CancellationToken,
+}
+
+/// One dashboard push: an SSE event name and its JSON data.
+#[derive(Debug)]
+pub struct Push {
+    pub event: &'static str,
+    pub data: String,
+}
+
+impl Feed {
+    /// Subscribes to the pushes; call before [`Feed::snapshot`] so nothing falls in between.
+    pub fn subscribe(&self) -> broadcast::Receiver<Arc<Push>> {
+        self.updates.subscribe()
+    }
+
+    /// Everything the page needs to draw itself: devices with their full traces, model stats.
+    pub fn snapshot(&self) -> Push {
+        let b = lock(&self.board);
+        let devices: Vec<Value> = b
+            .devices
+            .iter()
+            .map(|(id, d)| {
+                let pts: Vec<TracePoint> = d.trace.iter().copied().collect();
+                d.json(id, &pts, true)
+            })
+            .collect();
+        let models: Vec<Value> = b.models.values().map(|m| m.last_stats.clone()).collect();
+        Push {
+            event: "snapshot",
+            data: json!({
+                "server": self.server_id,
+                "time_ms": unix_ms(),
+                "devices": devices,
+                "models": models,
+            })
+            .to_string(),
+        }
+    }
+}
+
+/// Static facts for `status` and the events.
+#[derive(Debug, Clone)]
+pub struct ServerFacts {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub models: Vec<ModelInfo>,
+    pub refused: Vec<Refusal>,
+}
+
+/// Everything [`spawn`] returns.
+#[derive(Debug)]
+pub struct Started {
+    pub telemetry: Telemetry,
+    pub feed: Feed,
+    pub task: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+/// Opens the Zenoh session (if configured) and spawns the worker. The worker stops once every
+/// [`Telemetry`] handle is dropped (the gRPC server and its streams are done), after draining the
+/// queue, publishing the unload and stop events and closing the session.
+pub async fn spawn(
+    cfg: &TelemetryConfig,
+    metrics: &Metrics,
+    facts: ServerFacts,
+    shutdown: CancellationToken,
+) -> anyhow::Result<Started> {
+    let keys = Keys::new(&cfg.server_id);
+    let zenoh = match &cfg.zenoh {
+        Some(zc) => {
+            let session = zenoh::open(zc.clone())
+                .await
+                .map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))?;
+            let queryable = session
+                .declare_queryable(keys.status())
+                .await
+                .map_err(|e| anyhow::anyhow!("cannot declare {}: {e}", keys.status()))?;
+            tracing::info!(zid = %session.zid(), prefix = %keys.prefix, "Zenoh session open");
+            Some(Zenoh {
+                session,
+                queryable,
+                publishers: HashMap::new(),
+            })
+        }
+        None => None,
+    };
+    let (tx, rx) = mpsc::channel(cfg.queue.max(1));
+    let streams = Arc::new(Mutex::new(BTreeMap::new()));
+    let mut models = BTreeMap::new();
+    for m in &facts.models {
+        models.insert(
+            (m.name.clone(), m.version),
+            ModelState::new(m.architecture.clone()),
+        );
+    }
+    let board = Arc::new(Mutex::new(Board {
+        devices: BTreeMap::new(),
+        models,
+        published: 0,
+    }));
+    let (updates, _) = broadcast::channel(64);
+    let feed = Feed {
+        server_id: cfg.server_id.clone(),
+        board: board.clone(),
+        updates: updates.clone(),
+        shutdown,
+    };
+    let telemetry = Telemetry {
+        tx,
+        dropped: metrics.telemetry_dropped.clone(),
+        streams: streams.clone(),
+    };
+    let worker = Worker {
+        keys,
+        encoding: cfg.encoding,
+        server_id: cfg.server_id.clone(),
+        metrics: metrics.clone(),
+        facts,
+        started: Instant::now(),
+        started_ms: unix_ms(),
+        board,
+        streams,
+        updates,
+        zenoh,
+        queue: cfg.queue,
+    };
+    let task = tokio::spawn(worker.run(rx, cfg.stats_period, cfg.push_period));
+    Ok(Started {
+        telemetry,
+        feed,
+        task,
+    })
+}
+
+struct Zenoh {
+    session: zenoh::Session,
+    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    publishers: HashMap<String, zenoh::pubsub::Publisher<'static>>,
+}
+
+struct Worker {
+    keys: Keys,
+    encoding: DecisionEncoding,
+    server_id: String,
+    metrics: Metrics,
+    facts: ServerFacts,
+    started: Instant,
+    started_ms: u64,
+    board: Arc<Mutex<Board>>,
+    streams: Arc<Mutex<BTreeMap<(String, u32), i64>>>,
+    updates: broadcast::Sender<Arc<Push>>,
+    zenoh: Option<Zenoh>,
+    queue: usize,
+}
+
+async fn next_query(z: &Option<Zenoh>) -> Option<zenoh::query::Query> {
+    match z {
+        Some(z) => z.queryable.recv_async().await.ok(),
+        None => std::future::pending().await,
+    }
+}
+
+impl Worker {
+    async fn run(
+        mut self,
+        mut rx: mpsc::Receiver<Event>,
+        stats_period: Duration,
+        push_period: Duration,
+    ) -> anyhow::Result<()> {
+        self.event(json!({"kind": "server_start", "grpc_addr": self.facts.grpc_addr.to_string(), "http_addr": self.facts.http_addr.to_string()}))
+            .await;
+        for m in self.facts.models.clone() {
+            self.event(json!({"kind": "model_load", "model": m.name, "version": m.version, "architecture": m.architecture, "default": m.default}))
+                .await;
+        }
+        for r in self.facts.refused.clone() {
+            self.event(json!({"kind": "model_refused", "path": r.path, "reason": r.reason}))
+                .await;
+        }
+        let mut stats_tick = tokio::time::interval(stats_period);
+        stats_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        stats_tick.tick().await;
+        let mut push_tick = tokio::time::interval(push_period);
+        push_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                ev = rx.recv() => match ev {
+                    Some(ev) => self.handle(ev).await,
+                    None => break,
+                },
+                _ = stats_tick.tick() => self.stats().await,
+                _ = push_tick.tick() => self.push(),
+                Some(q) = next_query(&self.zenoh) => self.status(q).await,
+            }
+        }
+        self.push();
+        for m in self.facts.models.clone() {
+            self.event(json!({"kind": "model_unload", "model": m.name, "version": m.version}))
+                .await;
+        }
+        self.event(json!({"kind": "server_stop"})).await;
+        if let Some(z) = self.zenoh.take() {
+            drop(z.publishers);
+            drop(z.queryable);
+            if let Err(e) = z.session.close().await {
+                tracing::warn!(%e, "closing the Zenoh session");
+            }
+        }
+        Ok(())
+    }
+
+    async fn event(&mut self, mut ev: Value) {
+        ev["server"] = self.server_id.clone().into();
+        ev["time_ms"] = unix_ms().into();
+        let key = self.keys.event();
+        if let Some(z) = &self.zenoh {
+            if let Err(e) = z
+                .session
+                .put(key, ev.to_string())
+                .encoding(Encoding::APPLICATION_JSON)
+                .await
+            {
+                tracing::warn!(%e, "publishing an event on Zenoh");
+            }
+        }
+        let _ = self.updates.send(Arc::new(Push {
+            event: "event",
+            data: ev.to_string(),
+        }));
+    }
+
+    async fn handle(&mut self, ev: Event) {
+        match ev {
+            Event::Decision(d) => {
+                self.record(&d);
+                self.publish_decision(&d).await;
+            }
+            Event::StreamOpened {
+                device,
+                model,
+                version,
+            } => {
+                {
+                    let mut b = lock(&self.board);
+                    let dev = b
+                        .devices
+                        .entry(device.clone())
+                        .or_insert_with(|| DeviceState::new(&model, version));
+                    dev.model = model.clone();
+                    dev.version = version;
+                    dev.open += 1;
+                    dev.closed_at = None;
+                    dev.dirty = true;
+                }
+                self.event(json!({"kind": "stream_open", "device": device, "model": model, "version": version}))
+                    .await;
+            }
+            Event::StreamClosed {
+                device,
+                model,
+                version,
+            } => {
+                let last = {
+                    let mut b = lock(&self.board);
+                    match b.devices.get_mut(&device) {
+                        Some(dev) => {
+                            dev.open -= 1;
+                            dev.dirty = true;
+                            if dev.open <= 0 {
+                                dev.closed_at = Some(Instant::now());
+                                true
+                            } else {
+                                false
+                            }
+                        }
+                        None => true,
+                    }
+                };
+                if last {
+                    if let Some(z) = &mut self.zenoh {
+                        z.publishers.remove(&device);
+                    }
+                }
+                self.event(json!({"kind": "stream_close", "device": device, "model": model, "version": version}))
+                    .await;
+            }
+        }
+    }
+
+    /// Folds one decision into the board.
+    fn record(&mut self, d: &pb::Decision) {
+        let reason = reason_name(d.reason);
+        let mut b = lock(&self.board);
+        let m = b
+            .models
+            .entry((d.model.clone(), d.version))
+            .or_insert_with(|| ModelState::new(String::new()));
+        m.current.decisions += 1;
+        if matches!(reason, "in_distribution" | "out_of_distribution" | "hold") {
+            m.current.judged += 1;
+            if reason == "out_of_distribution" {
+                m.current.ood += 1;
+            }
+        }
+        if m.current.latencies_us.len() < LATENCY_SAMPLES_PER_S {
+            m.current.latencies_us.push(d.server_latency_us);
+        }
+        *m.by_reason.entry(reason).or_default() += 1;
+        if d.assist {
+            m.assist += 1;
+        } else {
+            m.disengage += 1;
+        }
+        let dev = b
+            .devices
+            .entry(d.device_id.clone())
+            .or_insert_with(|| DeviceState::new(&d.model, d.version));
+        dev.decisions += 1;
+        dev.dirty = true;
+        dev.last = Some(decision_json(d));
+        let p = TracePoint {
+            seq: d.seq,
+            score: d.score.filter(|x| x.is_finite()),
+            filtered: d.filtered_score.filter(|x| x.is_finite()),
+            threshold: d.threshold,
+            assist: d.assist,
+            torque: d.torque_scale,
+        };
+        if dev.trace.len() == TRACE_POINTS {
+            dev.trace.pop_front();
+        }
+        dev.trace.push_back(p);
+        if dev.fresh.len() == PUSH_POINTS {
+            dev.fresh.remove(0);
+        }
+        dev.fresh.push(p);
+    }
+
+    async fn publish_decision(&mut self, d: &pb::Decision) {
+        let Some(z) = &mut self.zenoh else {
+            return;
+        };
+        let payload: Vec<u8> = match self.encoding {
+            DecisionEncoding::Json => decision_json(d).to_string().into_bytes(),
+            DecisionEncoding::Protobuf => prost::Message::encode_to_vec(d),
+        };
+        if !z.publishers.contains_key(&d.device_id) {
+            let encoding = match self.encoding {
+                DecisionEncoding::Json => Encoding::APPLICATION_JSON,
+                DecisionEncoding::Protobuf => {
+                    Encoding::APPLICATION_PROTOBUF.with_schema("exogate.v1.Decision")
+                }
+            };
+            match z
+                .session
+                .declare_publisher(self.keys.decision(&d.device_id))
+                .encoding(encoding)
+                .await
+            {
+                Ok(p) => {
+                    z.publishers.insert(d.device_id.clone(), p);
+                }
+                Err(e) => {
+                    tracing::warn!(%e, device = %d.device_id, "cannot declare the decision publisher");
+                    return;
+                }
+            }
+        }
+        if let Some(p) = z.publishers.get(&d.device_id) {
+            match p.put(payload).await {
+                Ok(()) => lock(&self.board).published += 1,
+                Err(e) => tracing::warn!(%e, "publishing a decision on Zenoh"),
+            }
+        }
+    }
+
+    /// Once a second: rotate the buckets, update `exogate_ood_ratio`, publish the stats.
+    async fn stats(&mut self) {
+        let now_ms = unix_ms();
+        let streams = lock(&self.streams).clone();
+        let mut out = Vec::new();
+        {
+            let mut b = lock(&self.board);
+            let window = OOD_WINDOW.as_secs() as usize;
+            for ((name, version), m) in b.models.iter_mut() {
+                let done = std::mem::take(&mut m.current);
+                m.buckets.push_back(done);
+                while m.buckets.len() > window {
+                    m.buckets.pop_front();
+                }
+                let (judged, ood) = m
+                    .buckets
+                    .iter()
+                    .fold((0, 0), |(j, o), k| (j + k.judged, o + k.ood));
+                let v = version.to_string();
+                let ratio = (judged > 0).then(|| ood as f64 / judged as f64);
+                match ratio {
+                    Some(r) => self
+                        .metrics
+                        .ood_ratio
+                        .with_label_values(&[name.as_str(), &v])
+                        .set(r),
+                    None => {
+                        let _ = self
+                            .metrics
+                            .ood_ratio
+                            .remove_label_values(&[name.as_str(), &v]);
+                    }
+                }
+                let recent: Vec<&Bucket> = m.buckets.iter().rev().take(RATE_WINDOW_S).collect();
+                let n_recent = recent.len().max(1) as f64;
+                let rate = recent.iter().map(|k| k.decisions).sum::<u64>() as f64 / n_recent;
+                let mut lat: Vec<u64> = recent
+                    .iter()
+                    .flat_map(|k| k.latencies_us.iter().copied())
+                    .collect();
+                lat.sort_unstable();
+                let ms = |q: f64| quantile(&lat, q).map(|us| us as f64 / 1000.0);
+                m.last_stats = json!({
+                    "server": self.server_id,
+                    "time_ms": now_ms,
+                    "model": name,
+                    "version": version,
+                    "architecture": m.architecture,
+                    "windows_per_s": rate,
+                    "ood_rate": ratio,
+                    "ood_window_s": window,
+                    "judged": judged,
+                    "latency_ms": {"p50": ms(0.5), "p90": ms(0.9), "p99": ms(0.99), "max": lat.last().map(|&us| us as f64 / 1000.0)},
+                    "active_streams": streams.get(&(name.clone(), *version)).copied().unwrap_or(0),
+                    "decisions": {"assist": m.assist, "disengage": m.disengage, "by_reason": m.by_reason},
+                });
+                out.push(m.last_stats.clone());
+            }
+            b.devices.retain(|_, d| {
+                d.open > 0 || d.closed_at.is_none_or(|t| t.elapsed() < CLOSED_LINGER)
+            });
+        }
+        for s in &out {
+            if let Some(z) = &self.zenoh {
+                if let Err(e) = z
+                    .session
+                    .put(self.keys.stats(), s.to_string())
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .await
+                {
+                    tracing::warn!(%e, "publishing stats on Zenoh");
+                }
+            }
+        }
+        let _ = self.updates.send(Arc::new(Push {
+            event: "stats",
+            data: Value::Array(out).to_string(),
+        }));
+    }
+
+    /// A few times a second: the devices that changed, with their new trace points.
+    fn push(&mut self) {
+        let devices: Vec<Value> = {
+            let mut b = lock(&self.board);
+            b.devices
+                .iter_mut()
+                .filter(|(_, d)| d.dirty)
+                .map(|(id, d)| {
+                    d.dirty = false;
+                    let pts = std::mem::take(&mut d.fresh);
+                    d.json(id, &pts, false)
+                })
+                .collect()
+        };
+        if devices.is_empty() || self.updates.receiver_count() == 0 {
+            return;
+        }
+        let _ = self.updates.send(Arc::new(Push {
+            event: "devices",
+            data: json!({"time_ms": unix_ms(), "devices": devices}).to_string(),
+        }));
+    }
+
+    async fn status(&mut self, q: zenoh::query::Query) {
+        let body = self.status_json().to_string();
+        if let Err(e) = q
+            .reply(q.key_expr().clone(), body)
+            .encoding(Encoding::APPLICATION_JSON)
+            .await
+        {
+            tracing::warn!(%e, "answering a status query");
+        }
+    }
+
+    fn status_json(&self) -> Value {
+        let b = lock(&self.board);
+        let streams = lock(&self.streams);
+        let devices: Vec<Value> = b
+            .devices
+            .iter()
+            .filter(|(_, d)| d.open > 0)
+            .map(|(id, d)| json!({"device": id, "model": d.model, "version": d.version, "decisions": d.decisions}))
+            .collect();
+        let active: i64 = streams.values().sum();
+        json!({
+            "server": self.server_id,
+            "version": env!("CARGO_PKG_VERSION"),
+            "started_ms": self.started_ms,
+            "uptime_s": self.started.elapsed().as_secs_f64(),
+            "grpc_addr": self.facts.grpc_addr.to_string(),
+            "http_addr": self.facts.http_addr.to_string(),
+            "ready": !self.facts.models.is_empty(),
+            "models": self.facts.models,
+            "refused": self.facts.refused,
+            "active_streams": active,
+            "devices": devices,
+            "stats": b.models.values().map(|m| m.last_stats.clone()).collect::<Vec<_>>(),
+            "telemetry": {
+                "queue": self.queue,
+                "published_decisions": b.published,
+                "dropped": self.metrics.telemetry_dropped.get(),
+                "keys": {
+                    "decision": format!("{}/decision/<device_id>", self.keys.prefix),
+                    "stats": self.keys.stats(),
+                    "event": self.keys.event(),
+                    "status": self.keys.status(),
+                },
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn key_chunks_are_valid() {
+        assert_eq!(key_chunk("dev-1"), "dev-1");
+        assert_eq!(key_chunk("a/b*c$d?e#f g"), "a_b_c_d_e_f_g");
+        assert_eq!(key_chunk(""), "_");
+        let k = Keys::new("lab 3");
+        assert_eq!(
+            k.decision("left/ankle"),
+            "exogate/lab_3/decision/left_ankle"
+        );
+        for s in [k.decision("x"), k.stats(), k.event(), k.status()] {
+            zenoh::key_expr::KeyExpr::try_from(s.clone()).expect("valid key expression");
+        }
+    }
+
+    #[test]
+    fn quantiles_are_nearest_rank() {
+        let v: Vec<u64> = (1..=100).collect();
+        assert_eq!(quantile(&v, 0.5), Some(50));
+        assert_eq!(quantile(&v, 0.99), Some(99));
+        assert_eq!(quantile(&v, 1.0), Some(100));
+        assert_eq!(quantile(&[], 0.5), None);
+    }
+
+    #[test]
+    fn the_default_config_never_multicasts() {
+        let cfg = zenoh_config(DEFAULT_ZENOH_CONFIG, false).expect("valid default");
+        assert_eq!(
+            cfg.get_json("scouting/multicast/enabled").expect("key"),
+            "false"
+        );
+        assert_eq!(
+            cfg.get_json("scouting/gossip/enabled").expect("key"),
+            "false"
+        );
+        assert!(
+            cfg.get_json("listen/endpoints")
+                .expect("key")
+                .contains("tcp/127.0.0.1:7447")
+        );
+        // Even a config asking for multicast gets it turned off unless allowed.
+        let cfg = zenoh_config("{scouting: {multicast: {enabled: true}}}", false).expect("valid");
+        assert_eq!(
+            cfg.get_json("scouting/multicast/enabled").expect("key"),
+            "false"
+        );
+    }
+}
