@@ -8,6 +8,8 @@
 //! - a window's label is the `ood` label of its last sample;
 //! - predicted OOD when the filtered score exceeds the threshold (the estimator's verdict, before
 //!   hold and ramp); a window refused for a sensor fault counts as predicted OOD with p = 1;
+//! - AUROC ranks windows by the filtered score (a fault ranks above every score), not by p(OOD):
+//!   a steep logistic saturates p to exactly 1.0 and would turn the top of the ranking into ties;
 //! - metrics per subject, then mean and population std across subjects; per-activity accuracy
 //!   pooled over subjects.
 
@@ -19,7 +21,7 @@ use exo_data::Dataset;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::gate::{GateConfig, GateDecision, Reason};
 use exogate_gate::infer::Backend;
-use exogate_gate::metrics::{BinaryMetrics, MeanStd, binary_metrics, mean_std};
+use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
 use exogate_gate::pipeline::{Step, StreamGate};
 use exogate_ort::SessionConfig;
 use serde::Serialize;
@@ -248,13 +250,15 @@ pub fn evaluate_model(
     if rows.is_empty() {
         bail!("no window to evaluate (trials shorter than window + filter?)");
     }
-    let mut by_subject: BTreeMap<String, (Vec<bool>, Vec<f64>, Vec<bool>)> = BTreeMap::new();
+    let mut by_subject: BTreeMap<String, (Vec<bool>, Vec<f64>, Vec<bool>, Vec<f64>)> =
+        BTreeMap::new();
     let mut by_activity: BTreeMap<String, (usize, usize, bool)> = BTreeMap::new();
     for r in &rows {
         let e = by_subject.entry(r.subject.clone()).or_default();
         e.0.push(r.pred);
         e.1.push(r.p_ood);
         e.2.push(r.label);
+        e.3.push(r.filtered_score.unwrap_or(f64::INFINITY));
         let a = by_activity
             .entry(r.activity.clone())
             .or_insert((0, 0, r.label));
@@ -263,7 +267,11 @@ pub fn evaluate_model(
     }
     let per_subject: BTreeMap<String, BinaryMetrics> = by_subject
         .into_iter()
-        .map(|(s, (pred, p, label))| (s, binary_metrics(&pred, &p, &label)))
+        .map(|(s, (pred, p, label, rank))| {
+            let mut m = binary_metrics(&pred, &p, &label);
+            m.auroc = auroc(&rank, &label);
+            (s, m)
+        })
         .collect();
     let pick =
         |f: fn(&BinaryMetrics) -> f64| mean_std(&per_subject.values().map(f).collect::<Vec<_>>());

@@ -242,3 +242,36 @@ impl Backend for OrtBackend {
         &self.io
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn discovery_finds_the_venv_library_in_an_ancestor() {
+        let root =
+            std::env::temp_dir().join(format!("exogate-ort-discover-{}", std::process::id()));
+        let capi = root.join(".venv/lib/python3.11/site-packages/onnxruntime/capi");
+        std::fs::create_dir_all(&capi).expect("tempdir");
+        std::fs::write(capi.join(DYLIB_NAME), b"").expect("write");
+        let deep = root.join("a/b/c");
+        std::fs::create_dir_all(&deep).expect("tempdir");
+        let found = discover_dylib(&[deep]).expect("found");
+        assert_eq!(found, capi.join(DYLIB_NAME));
+        std::fs::remove_dir_all(&root).expect("cleanup");
+    }
+
+    #[test]
+    fn discovery_failure_says_how_to_fix_it() {
+        let root = std::env::temp_dir().join(format!("exogate-ort-none-{}", std::process::id()));
+        std::fs::create_dir_all(&root).expect("tempdir");
+        let err = discover_dylib(std::slice::from_ref(&root))
+            .expect_err("nothing there")
+            .to_string();
+        assert!(
+            err.contains("ORT_DYLIB_PATH") && err.contains("models/setup-venv.sh"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&root).expect("cleanup");
+    }
+}
