@@ -131,19 +131,21 @@ def evaluate_cmd(args) -> int:
 
     t0 = time.time()
     ds = load_dataset(args.data, progress=not args.no_progress)
-    results = {}
+    results, estimator_only = {}, {}
     for b in find_bundles(Path(args.repository)):
         m = validate_bundle(b)
         sc = Scorer(b, m)
         n = median_length(m["median_filter"]["length"], m["median_filter"]["at_hop"], args.hop)
-        tr = score_dataset(sc, ds, m["window"], args.hop, progress=not args.no_progress, desc=f"scoring {m['name']}")
-        fl = filter_trials(tr, n)
-        res = evaluate_filtered(fl, m["threshold"], lambda f, m=m: scorer_p(m, f))
-        res.update(bundle=str(b), name=m["name"], version=m["version"], architecture=m["architecture"],
-                   threshold=m["threshold"], calibration=m["calibration"], median_filter=n, hop=args.hop)
-        results[m["name"]] = res
+        for checks, dest in ((True, results), (False, estimator_only)):
+            tr = score_dataset(sc, ds, m["window"], args.hop, progress=not args.no_progress,
+                               desc=f"scoring {m['name']}", gate_checks=checks)
+            fl = filter_trials(tr, n)
+            res = evaluate_filtered(fl, m["threshold"], lambda f, m=m: scorer_p(m, f))
+            res.update(bundle=str(b), name=m["name"], version=m["version"], architecture=m["architecture"],
+                       threshold=m["threshold"], calibration=m["calibration"], median_filter=n, hop=args.hop)
+            dest[m["name"]] = res
     out = {"dataset_id": ds.dataset_id, "dataset_sha256": ds.sha256, "hop": args.hop, "results": results,
-           "duration_s": round(time.time() - t0, 1)}
+           "estimator_only": estimator_only, "duration_s": round(time.time() - t0, 1)}
     md = render_markdown(out, args.command)
     print(md)
     if args.markdown:
@@ -162,8 +164,7 @@ def _fmt(s: dict | None, pct: bool, digits: int) -> str:
     return f"{s['mean'] * k:.{digits}f} ± {s['std'] * k:.{digits}f}"
 
 
-def render_markdown(out: dict, command: str | None) -> str:
-    res = out["results"]
+def _table(res: dict) -> tuple[list[str], list[str]]:
     names = sorted(res, key=lambda n: (TABLE_ORDER.index(res[n]["architecture"]), n))
     lines = ["| method | accuracy (%) | precision (%) | recall (%) | F1 (%) | J (%) | ECE | Brier | AUROC |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -182,13 +183,27 @@ def render_markdown(out: dict, command: str | None) -> str:
         lab = "OOD" if first["ood_fraction"] == 1 else ("ID" if first["ood_fraction"] == 0 else f"{first['ood_fraction']:.0%} OOD")
         cells = [f"{100 * res[n]['per_activity'][a]['accuracy']:.1f}" if a in res[n]["per_activity"] else "n/a" for n in names]
         act_lines.append(f"| {a} | {lab} | {first['windows']} | " + " | ".join(cells) + " |")
+    return lines, act_lines
+
+
+def render_markdown(out: dict, command: str | None) -> str:
+    res = out["results"]
+    names = list(res)
     any_r = res[names[0]] if names else {}
     subj = list(any_r.get("per_subject", {}))
-    hdr = [f"Dataset `{out['dataset_id']}` (sha256 `{out['dataset_sha256'][:16]}…`), {len(subj)} test subjects "
-           f"({', '.join(subj)}), {any_r.get('windows', 0)} evaluated windows, "
-           f"{100 * (any_r.get('ood_fraction') or 0):.1f} % OOD; hop {out['hop']}, median filter "
-           f"{any_r.get('median_filter')} scores."]
-    text = "\n".join(hdr) + "\n\n" + "\n".join(lines) + "\n\nPer-activity accuracy (%), pooled over the test subjects:\n\n" + "\n".join(act_lines) + "\n"
+    hdr = (f"Dataset `{out['dataset_id']}` (sha256 `{out['dataset_sha256'][:16]}…`), {len(subj)} test subjects "
+           f"({', '.join(subj)}), hop {out['hop']}, median filter {any_r.get('median_filter')} scores.")
+    text = hdr + "\n"
+    for key, title in (("results", "Served path (the gate's window checks on: refused windows count as OOD, p = 1)"),
+                       ("estimator_only", "Estimator alone (windows at a rail or with a frozen channel scored too)")):
+        r = out.get(key)
+        if not r:
+            continue
+        first = r[list(r)[0]]
+        lines, act_lines = _table(r)
+        text += (f"\n### {title}\n\n{first['windows']} evaluated windows, {100 * (first['ood_fraction'] or 0):.1f} % OOD, "
+                 f"{first.get('refused_windows', 0)} refused.\n\n" + "\n".join(lines)
+                 + "\n\nPer-activity accuracy (%), pooled over the test subjects:\n\n" + "\n".join(act_lines) + "\n")
     if command:
         text += f"\nRegenerate with:\n\n```\n{command}\n```\n"
     return text

@@ -12,7 +12,7 @@ COMMON = {
     "stride": 10,  # training windows end every `stride` samples ("Step: 10")
     "max_train_windows": 0,  # 0 = all; else a seeded random subsample of the training windows
     "seed": 0,
-    "threads": 2,  # torch intra-op threads
+    "threads": 1,  # torch intra-op threads (1 is 2-4x faster than 2 on a shared 2-core machine: README)
     "batch_size": 1024,
     "lr": 1e-3,
     "eval_hop": 10,  # windows end every eval_hop samples in calibration/evaluation

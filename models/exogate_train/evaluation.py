@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import scoring
-from .data import Dataset, channel_bounds, trial_windows, window_ends, window_faults
+from .data import Dataset, channel_bounds, trial_windows, window_ends, window_faults, window_invalid
 
 METRICS = ("accuracy", "precision", "recall", "f1", "j", "auroc", "ece", "brier")
 
@@ -36,7 +36,10 @@ class TrialScores:
     activity: np.ndarray
 
 
-def score_dataset(scorer, ds: Dataset, window: int, hop: int, progress: bool = False, desc: str = "scoring") -> list[TrialScores]:
+def score_dataset(scorer, ds: Dataset, window: int, hop: int, progress: bool = False, desc: str = "scoring",
+                  gate_checks: bool = True) -> list[TrialScores]:
+    """gate_checks=False: only invalid windows (non-finite / outside [min, max]) are refused, windows
+    at a rail or with a frozen channel are scored (the estimator alone, not the served path)."""
     lo, hi = channel_bounds(ds)
     out = []
     it = ds.trials
@@ -47,7 +50,7 @@ def score_dataset(scorer, ds: Dataset, window: int, hop: int, progress: bool = F
     for t in it:
         ends = window_ends(t.samples, window, hop)
         raw = trial_windows(t, window, ends)
-        fault = window_faults(raw, lo, hi)
+        fault = window_faults(raw, lo, hi) if gate_checks else window_invalid(raw, lo, hi)
         s = np.full(len(raw), np.nan)
         if (~fault).any():
             s[~fault] = scorer.scores(raw[~fault])
