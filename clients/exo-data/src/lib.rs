@@ -889,7 +889,7 @@ impl DatasetWriter {
             file: path.clone(),
             msg,
         };
-        if data.len() % nch != 0 {
+        if data.len().checked_rem(nch) != Some(0) {
             return Err(werr(format!(
                 "{} values is not a multiple of {nch} channels",
                 data.len()

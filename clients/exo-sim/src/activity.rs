@@ -258,7 +258,13 @@ impl Motion {
     pub fn smoothed(mut self, fc: f64) -> Motion {
         let p = self.period;
         for l in self.legs.iter_mut() {
-            for c in [&mut l.hip, &mut l.knee, &mut l.ankle, &mut l.abd, &mut l.axial] {
+            for c in [
+                &mut l.hip,
+                &mut l.knee,
+                &mut l.ankle,
+                &mut l.abd,
+                &mut l.axial,
+            ] {
                 *c = c.lowpass(p, fc);
             }
         }
@@ -638,7 +644,12 @@ fn apply_subject(legs: &mut [LegCurves; 2], subj: &Subject, ankle_rom: bool) {
 
 /// Builds the motion of `activity` for `subj` in `cond`. `rng` draws the trial's own variation
 /// (period within the activity's usual range, variant of a posture, ...).
-pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &mut impl Rng) -> Motion {
+pub fn build_motion(
+    activity: Activity,
+    cond: &Condition,
+    subj: &Subject,
+    rng: &mut impl Rng,
+) -> Motion {
     let v = cond.speed_mps;
     let inc = cond.incline_deg;
     let act = cond.actuated;
@@ -658,11 +669,23 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             // in loading response.
             let hip = hip.scaled(sv, 0.0, 0.9 * inc);
             let knee_inc = if inc >= 0.0 {
-                kp(&[(0.0, 1.0), (12.0, 0.8), (30.0, 0.2), (50.0, 0.0), (95.0, 0.5)])
-                    .scaled(inc, 0.0, 0.0)
+                kp(&[
+                    (0.0, 1.0),
+                    (12.0, 0.8),
+                    (30.0, 0.2),
+                    (50.0, 0.0),
+                    (95.0, 0.5),
+                ])
+                .scaled(inc, 0.0, 0.0)
             } else {
-                kp(&[(0.0, 0.3), (15.0, 1.0), (35.0, 0.6), (55.0, 0.0), (95.0, 0.1)])
-                    .scaled(-inc, 0.0, 0.0)
+                kp(&[
+                    (0.0, 0.3),
+                    (15.0, 1.0),
+                    (35.0, 0.6),
+                    (55.0, 0.0),
+                    (95.0, 0.1),
+                ])
+                .scaled(-inc, 0.0, 0.0)
             };
             let knee = knee.scaled(sv, 0.0, 0.0).blend(1.0, &knee_inc, 1.0);
             let ankle = ankle.scaled(sa, 0.0, 0.0);
@@ -671,7 +694,13 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
                 knee,
                 ankle,
                 abd: kp(&[(0.0, 1.0), (15.0, 2.0), (50.0, 0.0), (70.0, -1.0)]),
-                axial: kp(&[(0.0, 3.0), (15.0, -2.0), (50.0, 5.0), (70.0, 8.0), (90.0, 4.0)]),
+                axial: kp(&[
+                    (0.0, 3.0),
+                    (15.0, -2.0),
+                    (50.0, 5.0),
+                    (70.0, 8.0),
+                    (90.0, 4.0),
+                ]),
             });
             apply_subject(&mut legs, subj, true);
             for l in legs.iter_mut() {
@@ -692,12 +721,7 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             // Pelvis/COM: vertical excursion ~4 cm peak to peak, lowest at each heel strike
             // (double support), Winter 1991 / Saunders 1953; lateral sway ~+-2 cm per stride.
             let a = 0.010 + 0.008 * v;
-            m.vertical = Vertical::Curve(kp(&[
-                (0.0, -a),
-                (25.0, a),
-                (50.0, -a),
-                (75.0, a),
-            ]));
+            m.vertical = Vertical::Curve(kp(&[(0.0, -a), (25.0, a), (50.0, -a), (75.0, a)]));
             m.lateral = kp(&[(10.0, -0.02), (60.0, 0.02)]);
             m.fore = kp(&[(0.0, 0.01), (25.0, -0.01), (50.0, 0.01), (75.0, -0.01)]);
             // Heel-strike transient ~1-2 g at 1.2 m/s for a boot strapped to the lower shank,
@@ -738,13 +762,26 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             let sv = (0.85 + 0.15 * v / 2.4).clamp(0.85, 1.1);
             let hip = hip.scaled(sv, 0.0, 0.8 * inc);
             let knee = knee.scaled(sv, 0.0, if inc < 0.0 { -0.5 * inc } else { 0.3 * inc });
-            let sw = kp(&[(0.0, 0.8), (8.0, 1.0), (30.0, 1.0), (40.0, 0.3), (50.0, 0.0), (92.0, 0.0)]);
+            let sw = kp(&[
+                (0.0, 0.8),
+                (8.0, 1.0),
+                (30.0, 1.0),
+                (40.0, 0.3),
+                (50.0, 0.0),
+                (92.0, 0.0),
+            ]);
             let mut legs = bilateral(LegCurves {
                 hip,
                 knee,
                 ankle,
                 abd: kp(&[(0.0, 1.0), (15.0, 3.0), (40.0, 0.0), (70.0, -2.0)]),
-                axial: kp(&[(0.0, 3.0), (15.0, -4.0), (40.0, 6.0), (70.0, 9.0), (90.0, 4.0)]),
+                axial: kp(&[
+                    (0.0, 3.0),
+                    (15.0, -4.0),
+                    (40.0, 6.0),
+                    (70.0, 9.0),
+                    (90.0, 4.0),
+                ]),
             });
             apply_subject(&mut legs, subj, true);
             for l in legs.iter_mut() {
@@ -799,7 +836,14 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             ]);
             m.legs = [lift.clone(), lift];
             m.offsets = [0.0, 0.5];
-            m.lateral = kp(&[(0.0, 0.0), (5.0, 0.05), (45.0, 0.05), (50.0, 0.0), (55.0, -0.05), (95.0, -0.05)]);
+            m.lateral = kp(&[
+                (0.0, 0.0),
+                (5.0, 0.05),
+                (45.0, 0.05),
+                (50.0, 0.0),
+                (55.0, -0.05),
+                (95.0, -0.05),
+            ]);
             m.joint_noise_deg = 2.0;
             m.sway_m = 0.008;
             m
@@ -808,7 +852,11 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             let mut m = base(activity, rng.random_range(8.0..12.0));
             let k = rng.random_range(75.0..100.0);
             let h = rng.random_range(82.0..92.0);
-            m.legs = bilateral(constant_leg(h, k, (k - h).clamp(-5.0, 15.0) + rng.random_range(-3.0..3.0)));
+            m.legs = bilateral(constant_leg(
+                h,
+                k,
+                (k - h).clamp(-5.0, 15.0) + rng.random_range(-3.0..3.0),
+            ));
             m.joint_noise_deg = 2.0;
             m.sway_m = 0.002;
             m
@@ -826,7 +874,15 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
                 (85.0, -0.40),
                 (90.0, -0.45),
             ]));
-            m.fore = kp(&[(0.0, 0.0), (30.0, 0.0), (36.0, 0.10), (45.0, 0.15), (75.0, 0.15), (85.0, 0.08), (90.0, 0.0)]);
+            m.fore = kp(&[
+                (0.0, 0.0),
+                (30.0, 0.0),
+                (36.0, 0.10),
+                (45.0, 0.15),
+                (75.0, 0.15),
+                (85.0, 0.08),
+                (90.0, 0.0),
+            ]);
             m.joint_noise_deg = 1.5;
             m.sub_labels = vec![
                 (0.30, Activity::Sitting),
@@ -859,7 +915,14 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             m.legs = bilateral(leg(SQUAT));
             apply_subject(&mut m.legs, subj, false);
             let d = subj.thigh * 0.8;
-            m.vertical = Vertical::Curve(kp(&[(0.0, 0.0), (15.0, -0.35 * d), (35.0, -d), (50.0, -d), (70.0, -0.35 * d), (85.0, 0.0)]));
+            m.vertical = Vertical::Curve(kp(&[
+                (0.0, 0.0),
+                (15.0, -0.35 * d),
+                (35.0, -d),
+                (50.0, -d),
+                (70.0, -0.35 * d),
+                (85.0, 0.0),
+            ]));
             m.fore = kp(&[(0.0, 0.0), (35.0, -0.12), (50.0, -0.12), (85.0, 0.0)]);
             m.joint_noise_deg = 2.0;
             m.freq_var = 0.05;
@@ -871,7 +934,18 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             apply_subject(&mut m.legs, subj, false);
             m.offsets = [0.0, 0.5];
             let d = 0.35;
-            m.vertical = Vertical::Curve(kp(&[(0.0, 0.0), (10.0, -0.3 * d), (20.0, -d), (28.0, -d), (40.0, 0.0), (50.0, 0.0), (60.0, -0.3 * d), (70.0, -d), (78.0, -d), (90.0, 0.0)]));
+            m.vertical = Vertical::Curve(kp(&[
+                (0.0, 0.0),
+                (10.0, -0.3 * d),
+                (20.0, -d),
+                (28.0, -d),
+                (40.0, 0.0),
+                (50.0, 0.0),
+                (60.0, -0.3 * d),
+                (70.0, -d),
+                (78.0, -d),
+                (90.0, 0.0),
+            ]));
             m.impacts = vec![(0.08, 0.8 * imp)];
             m.joint_noise_deg = 2.0;
             m.freq_var = 0.05;
@@ -881,7 +955,8 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             let mut m = base(activity, rng.random_range(2.0..3.0));
             m.legs = bilateral(leg(TOE_RAISE));
             apply_subject(&mut m.legs, subj, true);
-            m.vertical = Vertical::Curve(kp(&[(0.0, 0.0), (30.0, 0.07), (55.0, 0.07), (80.0, 0.0)]));
+            m.vertical =
+                Vertical::Curve(kp(&[(0.0, 0.0), (30.0, 0.07), (55.0, 0.07), (80.0, 0.0)]));
             m.joint_noise_deg = 1.0;
             m.freq_var = 0.04;
             m
@@ -901,7 +976,14 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
         Activity::JumpingJack => {
             let mut m = base(activity, rng.random_range(1.0..1.3));
             let mut l = leg(JACK);
-            l.abd = kp(&[(0.0, 14.0), (30.0, 14.0), (45.0, 10.0), (50.0, 2.0), (80.0, 2.0), (95.0, 10.0)]);
+            l.abd = kp(&[
+                (0.0, 14.0),
+                (30.0, 14.0),
+                (45.0, 10.0),
+                (50.0, 2.0),
+                (80.0, 2.0),
+                (95.0, 10.0),
+            ]);
             m.legs = bilateral(l);
             apply_subject(&mut m.legs, subj, true);
             m.vertical = Vertical::Hop(vec![(0.30, 0.48), (0.80, 0.98)]);
@@ -932,7 +1014,12 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             m.legs = bilateral(l);
             apply_subject(&mut m.legs, subj, true);
             m.offsets = [0.0, 0.35];
-            m.vertical = Vertical::Curve(kp(&[(0.0, -0.02), (25.0, 0.02), (50.0, -0.02), (75.0, 0.02)]));
+            m.vertical = Vertical::Curve(kp(&[
+                (0.0, -0.02),
+                (25.0, 0.02),
+                (50.0, -0.02),
+                (75.0, 0.02),
+            ]));
             m.lateral = kp(&[(0.0, -0.05), (50.0, 0.05)]);
             m.impacts = vec![(0.45, 1.2 * imp)];
             m.toe_off = Some(0.2);
@@ -968,11 +1055,15 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
         | Activity::LowStairAscent
         | Activity::LowStairDescent => {
             let up = matches!(activity, Activity::StairAscent | Activity::LowStairAscent);
-            let low = matches!(activity, Activity::LowStairAscent | Activity::LowStairDescent);
+            let low = matches!(
+                activity,
+                Activity::LowStairAscent | Activity::LowStairDescent
+            );
             let mut l = leg(if up { STAIR_UP } else { STAIR_DOWN });
             l.axial = kp(&[(0.0, 2.0), (30.0, -3.0), (70.0, 6.0)]);
             // Stair cadence ~90-100 steps/min (Riener 2002; Protopapadaki 2007).
-            let mut cadence = if up { 92.0 } else { 100.0 } * subj.cadence_factor * rng.random_range(0.93..1.07);
+            let mut cadence =
+                if up { 92.0 } else { 100.0 } * subj.cadence_factor * rng.random_range(0.93..1.07);
             let mut to = if up { 0.62 } else { 0.60 };
             if low {
                 // Low-incline steps (~8-10 cm risers, deep treads): between ramp walking and
@@ -1006,9 +1097,17 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             }
             m.offsets = [0.0, 0.5 + subj.right_phase_offset];
             m.toe_off = Some(to);
-            m.vertical = Vertical::Curve(kp(&[(0.0, -0.015), (25.0, 0.015), (50.0, -0.015), (75.0, 0.015)]));
+            m.vertical = Vertical::Curve(kp(&[
+                (0.0, -0.015),
+                (25.0, 0.015),
+                (50.0, -0.015),
+                (75.0, 0.015),
+            ]));
             m.lateral = kp(&[(10.0, -0.025), (60.0, 0.025)]);
-            m.impacts = vec![(0.0, if up { 0.8 } else { 1.6 } * imp * if low { 1.1 } else { 1.0 })];
+            m.impacts = vec![(
+                0.0,
+                if up { 0.8 } else { 1.6 } * imp * if low { 1.1 } else { 1.0 },
+            )];
             m.freq_var = 0.03;
             m.joint_noise_deg = 1.5;
             m
@@ -1051,7 +1150,14 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             let (a, b) = (leg(PICKUP_L), leg(PICKUP_R));
             m.legs = if rng.random_bool(0.5) { [a, b] } else { [b, a] };
             apply_subject(&mut m.legs, subj, false);
-            m.vertical = Vertical::Curve(kp(&[(0.0, 0.0), (15.0, -0.15), (28.0, -0.4), (40.0, -0.4), (55.0, -0.1), (65.0, 0.0)]));
+            m.vertical = Vertical::Curve(kp(&[
+                (0.0, 0.0),
+                (15.0, -0.15),
+                (28.0, -0.4),
+                (40.0, -0.4),
+                (55.0, -0.1),
+                (65.0, 0.0),
+            ]));
             m.impacts = vec![(0.80, 0.5 * imp)];
             m.joint_noise_deg = 2.5;
             m.freq_var = 0.06;
@@ -1069,8 +1175,20 @@ pub fn build_motion(activity: Activity, cond: &Condition, subj: &Subject, rng: &
             let mut m = base(activity, rng.random_range(3.0..4.0));
             m.legs = [leg(CURB_L), leg(CURB_R)];
             apply_subject(&mut m.legs, subj, false);
-            m.vertical = Vertical::Curve(kp(&[(0.0, 0.0), (12.0, 0.02), (28.0, 0.15), (48.0, 0.15), (58.0, 0.05), (66.0, 0.0)]));
-            m.impacts_leg = vec![(0.16, 0.8 * imp, 0), (0.24, 0.8 * imp, 1), (0.56, 1.8 * imp, 0), (0.68, 1.4 * imp, 1)];
+            m.vertical = Vertical::Curve(kp(&[
+                (0.0, 0.0),
+                (12.0, 0.02),
+                (28.0, 0.15),
+                (48.0, 0.15),
+                (58.0, 0.05),
+                (66.0, 0.0),
+            ]));
+            m.impacts_leg = vec![
+                (0.16, 0.8 * imp, 0),
+                (0.24, 0.8 * imp, 1),
+                (0.56, 1.8 * imp, 0),
+                (0.68, 1.4 * imp, 1),
+            ];
             m.joint_noise_deg = 2.0;
             m.freq_var = 0.05;
             m

@@ -138,8 +138,18 @@ impl Fourier {
     pub fn blend(&self, w_self: f64, other: &Fourier, w_other: f64) -> Fourier {
         Fourier {
             a0: w_self * self.a0 + w_other * other.a0,
-            a: self.a.iter().zip(&other.a).map(|(x, y)| w_self * x + w_other * y).collect(),
-            b: self.b.iter().zip(&other.b).map(|(x, y)| w_self * x + w_other * y).collect(),
+            a: self
+                .a
+                .iter()
+                .zip(&other.a)
+                .map(|(x, y)| w_self * x + w_other * y)
+                .collect(),
+            b: self
+                .b
+                .iter()
+                .zip(&other.b)
+                .map(|(x, y)| w_self * x + w_other * y)
+                .collect(),
         }
     }
 
@@ -170,7 +180,9 @@ impl Fourier {
     pub fn range(&self) -> (f64, f64) {
         (0..1000)
             .map(|i| self.eval(i as f64 / 1000.0))
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+                (lo.min(v), hi.max(v))
+            })
     }
 }
 
@@ -185,7 +197,13 @@ pub fn stance_warp(template_to: f64, to: f64) -> Fourier {
     }
     let (s1, s2) = (template_to / to, (1.0 - template_to) / (1.0 - to));
     let raw: Vec<f64> = (0..N)
-        .map(|i| if (i as f64 + 0.5) / (N as f64) < to { s1 } else { s2 })
+        .map(|i| {
+            if (i as f64 + 0.5) / (N as f64) < to {
+                s1
+            } else {
+                s2
+            }
+        })
         .collect();
     let w = (0.04 * N as f64) as isize;
     let slope: Vec<f64> = (0..N as isize)
@@ -216,7 +234,11 @@ pub struct SmoothNoise {
 impl SmoothNoise {
     /// `n` components with frequencies uniform in `[f_lo, f_hi]` Hz; RMS about `rms`.
     pub fn new(rng: &mut impl Rng, n: usize, f_lo: f64, f_hi: f64, rms: f64) -> SmoothNoise {
-        let amp = if n == 0 { 0.0 } else { rms * (2.0 / n as f64).sqrt() };
+        let amp = if n == 0 {
+            0.0
+        } else {
+            rms * (2.0 / n as f64).sqrt()
+        };
         let comps = (0..n)
             .map(|_| {
                 let f = rng.random_range(f_lo..=f_hi);

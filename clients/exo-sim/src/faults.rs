@@ -49,7 +49,12 @@ impl FaultKind {
 
 /// Injects one fault of `kind` into `td` (channels = the 16 ExoBoot channels, for the rails).
 /// The affected rows lie in the middle of the trial, 0.5-3 s long.
-pub fn apply_fault(td: &mut TrialData, kind: FaultKind, channels: &[ChannelSpec], rng: &mut impl Rng) {
+pub fn apply_fault(
+    td: &mut TrialData,
+    kind: FaultKind,
+    channels: &[ChannelSpec],
+    rng: &mut impl Rng,
+) {
     let n = td.samples();
     if n < 400 {
         return;
@@ -62,7 +67,11 @@ pub fn apply_fault(td: &mut TrialData, kind: FaultKind, channels: &[ChannelSpec]
     let idx = |r: usize| r * CHANNELS + ch;
     match kind {
         FaultKind::DropoutZero | FaultKind::DropoutNan => {
-            let v = if kind == FaultKind::DropoutZero { 0.0 } else { f32::NAN };
+            let v = if kind == FaultKind::DropoutZero {
+                0.0
+            } else {
+                f32::NAN
+            };
             for r in start..end {
                 td.data[idx(r)] = v;
             }
@@ -84,10 +93,10 @@ pub fn apply_fault(td: &mut TrialData, kind: FaultKind, channels: &[ChannelSpec]
             }
         }
         FaultKind::Saturation => {
-            // Gain fault: the signal x5 plus an offset, clipped at the rails.
-            let off = if rng.random_bool(0.5) { 0.3 } else { -0.3 } * (spec.max - spec.min);
+            // Gain/offset fault: the signal x20 plus 3/4 of the range, clipped at the rails.
+            let off = if rng.random_bool(0.5) { 0.75 } else { -0.75 } * (spec.max - spec.min);
             for r in start..end {
-                let v = td.data[idx(r)] as f64 * 5.0 + off;
+                let v = td.data[idx(r)] as f64 * 20.0 + off;
                 td.data[idx(r)] = v.clamp(spec.min, spec.max) as f32;
             }
         }

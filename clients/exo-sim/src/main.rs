@@ -9,7 +9,11 @@ use clap::{Parser, Subcommand};
 use exo_sim::{GenerateConfig, Split, generate_split};
 
 #[derive(Parser, Debug)]
-#[command(name = "exo-sim", version, about = "Synthetic ankle-exoskeleton sensor data")]
+#[command(
+    name = "exo-sim",
+    version,
+    about = "Synthetic ankle-exoskeleton sensor data"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -73,7 +77,8 @@ fn main() -> Result<()> {
                 gzip,
             };
             let t0 = Instant::now();
-            let r = generate_split(&cfg).with_context(|| format!("generating {}", out.display()))?;
+            let r =
+                generate_split(&cfg).with_context(|| format!("generating {}", out.display()))?;
             let secs = t0.elapsed().as_secs_f64();
             println!(
                 "{}: split {} seed {}: {} subjects, {} trials, {} samples ({:.1} % OOD) in {:.2} s",

@@ -22,9 +22,9 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::activity::{build_motion, Activity, Condition, JointNoise, Motion, Vertical};
-use crate::curve::{smoothstep, SmoothNoise};
-use crate::subject::{rng_for, Subject};
+use crate::activity::{Activity, Condition, JointNoise, Motion, Vertical, build_motion};
+use crate::curve::{SmoothNoise, smoothstep};
+use crate::subject::{Subject, rng_for};
 
 /// Sample rate of the ExoBoot stream (METHOD.md).
 pub const RATE_HZ: f64 = 175.0;
@@ -244,7 +244,11 @@ fn soft_limit(x: f64, knee: f64, span: f64) -> f64 {
 /// Smooth lower bound: ~x well above `lo`, -> `lo` below it (softplus with width `w`).
 fn soft_floor(x: f64, lo: f64, w: f64) -> f64 {
     let z = (x - lo) / w;
-    if z > 30.0 { x } else { lo + w * z.exp().ln_1p() }
+    if z > 30.0 {
+        x
+    } else {
+        lo + w * z.exp().ln_1p()
+    }
 }
 
 /// Height of the body during hopping at cycle phase `x` in [0, 1): ballistic flights, half-sine
@@ -321,7 +325,13 @@ impl Session {
         let mut start = 0.0;
         for (k, st) in stations.iter().enumerate() {
             let mut srng = rng_for(seed, &["station", &subject.id, &k.to_string()]);
-            let motion = build_motion(st.activity, &st.condition, subject, &mut srng).smoothed(SMOOTH_HZ);
+            let mut motion = build_motion(st.activity, &st.condition, subject, &mut srng);
+            // A composite task (the chair loop) shows all its parts even in a short station.
+            if !motion.sub_labels.is_empty() && st.duration_s > 0.0 && st.duration_s < motion.period
+            {
+                motion.period = st.duration_s.max(4.0);
+            }
+            let motion = motion.smoothed(SMOOTH_HZ);
             let freq_noise = SmoothNoise::new(&mut srng, 4, 0.05, 0.4, motion.freq_var);
             let joint = [
                 JointNoise::new(&mut srng, motion.joint_noise_deg),
@@ -419,7 +429,10 @@ impl Session {
     fn kinematics(&self, s: &LegState) -> (V3, M3) {
         let frontal = rot_x(-s.abd * DEG);
         let r_thigh = mat_mul(&frontal, &rot_z(s.alpha_t * DEG));
-        let r_shank = mat_mul(&mat_mul(&frontal, &rot_z(s.alpha_s * DEG)), &rot_y(s.axial * DEG));
+        let r_shank = mat_mul(
+            &mat_mul(&frontal, &rot_z(s.alpha_s * DEG)),
+            &rot_y(s.axial * DEG),
+        );
         let knee = mat_vec(&r_thigh, &[0.0, -self.subject.thigh, 0.0]);
         let imu = mat_vec(&r_shank, &[0.0, -self.subject.imu_from_knee, 0.0]);
         (
@@ -473,7 +486,10 @@ impl Session {
             ];
             // Foot-contact transient: mostly along the shank (+y, upwards deceleration of the
             // leg), some backwards (-x); the shank rings in rotation too.
-            let imp: f64 = ws.iter().map(|&(k, wt)| wt * self.stations[k].impact(t, leg)).sum();
+            let imp: f64 = ws
+                .iter()
+                .map(|&(k, wt)| wt * self.stations[k].impact(t, leg))
+                .sum();
             if imp != 0.0 {
                 f_body[0] += -0.45 * imp;
                 f_body[1] += imp;
@@ -551,7 +567,10 @@ impl Session {
 
     /// Toe-off (cycle phase) of the station active at time `t`, if it is a gait.
     pub fn toe_off_at(&self, t: f64) -> Option<f64> {
-        self.stations.iter().find(|s| t < s.end).and_then(|s| s.motion.toe_off)
+        self.stations
+            .iter()
+            .find(|s| t < s.end)
+            .and_then(|s| s.motion.toe_off)
     }
 }
 

@@ -7,11 +7,11 @@ use exo_data::{DataError, DatasetWriter, TrialMeta, exoboot_channels};
 use rand::Rng;
 use serde_json::{Value, json};
 
+use crate::TrialData;
 use crate::activity::{Activity, Condition, Setting};
 use crate::faults::{FaultKind, apply_fault};
 use crate::session::{RATE_HZ, Session, Station};
 use crate::subject::{Subject, rng_for};
-use crate::TrialData;
 
 /// Which split to generate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -124,8 +124,12 @@ pub fn plan_split(cfg: &GenerateConfig) -> Vec<PlannedTrial> {
         let mut rng = rng_for(cfg.seed, &["plan", cfg.split.name(), &sid]);
         let r = &mut rng;
         let mut trials: Vec<(Activity, Condition)> = Vec::new();
-        let speed = |r: &mut rand_chacha::ChaCha8Rng, lo: f64, hi: f64| round_to(r.random_range(lo..=hi), 0.05);
-        let incl = |r: &mut rand_chacha::ChaCha8Rng, lo: f64, hi: f64| round_to(r.random_range(lo..=hi), 0.5);
+        let speed = |r: &mut rand_chacha::ChaCha8Rng, lo: f64, hi: f64| {
+            round_to(r.random_range(lo..=hi), 0.05)
+        };
+        let incl = |r: &mut rand_chacha::ChaCha8Rng, lo: f64, hi: f64| {
+            round_to(r.random_range(lo..=hi), 0.5)
+        };
         match cfg.split {
             Split::Train => {
                 // Treadmill, ID only: walking 0.6-1.8 m/s, jogging 1.8-3.0 m/s, inclines
@@ -154,9 +158,18 @@ pub fn plan_split(cfg: &GenerateConfig) -> Vec<PlannedTrial> {
                 let tm = Setting::Treadmill;
                 let lab = Setting::Lab;
                 let act = r.random_bool(0.5);
-                trials.push((Activity::Walk, Condition::new(og, act, speed(r, 1.0, 1.5), 0.0)));
-                trials.push((Activity::Walk, Condition::new(tm, !act, speed(r, 0.7, 1.7), 0.0)));
-                trials.push((Activity::Jog, Condition::new(tm, act, speed(r, 1.9, 2.9), 0.0)));
+                trials.push((
+                    Activity::Walk,
+                    Condition::new(og, act, speed(r, 1.0, 1.5), 0.0),
+                ));
+                trials.push((
+                    Activity::Walk,
+                    Condition::new(tm, !act, speed(r, 0.7, 1.7), 0.0),
+                ));
+                trials.push((
+                    Activity::Jog,
+                    Condition::new(tm, act, speed(r, 1.9, 2.9), 0.0),
+                ));
                 let mut ood: Vec<Activity> = vec![
                     Activity::Standing,
                     Activity::WeightShift,
@@ -177,9 +190,18 @@ pub fn plan_split(cfg: &GenerateConfig) -> Vec<PlannedTrial> {
                 if cfg.split == Split::Test {
                     // New tasks: incline/decline walking (ID), lying down, new sitting tasks,
                     // standing poses, and the rest of the paper's list.
-                    trials.push((Activity::Walk, Condition::new(og, act, speed(r, 0.9, 1.4), incl(r, 4.0, 10.0))));
-                    trials.push((Activity::Walk, Condition::new(og, !act, speed(r, 0.9, 1.4), incl(r, -10.0, -4.0))));
-                    trials.push((Activity::Jog, Condition::new(og, !act, speed(r, 1.9, 2.6), 0.0)));
+                    trials.push((
+                        Activity::Walk,
+                        Condition::new(og, act, speed(r, 0.9, 1.4), incl(r, 4.0, 10.0)),
+                    ));
+                    trials.push((
+                        Activity::Walk,
+                        Condition::new(og, !act, speed(r, 0.9, 1.4), incl(r, -10.0, -4.0)),
+                    ));
+                    trials.push((
+                        Activity::Jog,
+                        Condition::new(og, !act, speed(r, 1.9, 2.6), 0.0),
+                    ));
                     ood.extend([
                         Activity::Sitting,
                         Activity::SeatedLegSwing,
@@ -328,7 +350,8 @@ pub fn generate_split(cfg: &GenerateConfig) -> Result<GenerateReport, DataError>
             .entry(p.subject.clone())
             .or_insert_with(|| Subject::from_seed(&p.subject, cfg.seed))
             .clone();
-        let tseed = crate::subject::derive_seed(cfg.seed, &[cfg.split.name(), &p.subject, &p.trial]);
+        let tseed =
+            crate::subject::derive_seed(cfg.seed, &[cfg.split.name(), &p.subject, &p.trial]);
         let session = Session::new(&subj, &p.stations, p.transition_s, tseed);
         let schedule = session.schedule();
         let mut td = TrialData::from_session(session);

@@ -113,7 +113,11 @@ impl Subject {
                 accel_bias,
                 gyro_bias,
                 angle_offset: normal(r, 0.0, 1.5, -4.0, 4.0),
-                amp: if side == 0 { 1.0 - asym / 2.0 } else { 1.0 + asym / 2.0 },
+                amp: if side == 0 {
+                    1.0 - asym / 2.0
+                } else {
+                    1.0 + asym / 2.0
+                },
             });
         }
         let legs: [LegParams; 2] = [legs[0].clone(), legs[1].clone()];
@@ -141,12 +145,18 @@ impl Subject {
     /// Grieve & Gear 1966 and Dean 1965: both grow with speed, cadence roughly with its square
     /// root; Kirtley 1985), and shorter legs step faster (~ leg^-0.5, pendulum scaling).
     pub fn walk_cadence(&self, v: f64) -> f64 {
-        110.0 * (v.max(0.2) / 1.2).powf(0.45) * (0.90 / self.leg_length).sqrt() * self.cadence_factor
+        110.0
+            * (v.max(0.2) / 1.2).powf(0.45)
+            * (0.90 / self.leg_length).sqrt()
+            * self.cadence_factor
     }
 
     /// Jogging cadence (steps/min): ~155 at 1.8 m/s to ~168 at 3.0 m/s (recreational runners
     /// raise speed mostly with stride length; Cavanagh & Kram 1989, Heiderscheit 2011 ~160-170).
     pub fn jog_cadence(&self, v: f64) -> f64 {
-        155.0 * (v.max(1.0) / 1.8).powf(0.16) * (0.90 / self.leg_length).powf(0.3) * self.cadence_factor
+        155.0
+            * (v.max(1.0) / 1.8).powf(0.16)
+            * (0.90 / self.leg_length).powf(0.3)
+            * self.cadence_factor
     }
 }

@@ -24,7 +24,11 @@ struct GaitStats {
 }
 
 fn col(data: &[f32], c: usize) -> Vec<f64> {
-    data.iter().skip(c).step_by(CHANNELS).map(|&v| v as f64).collect()
+    data.iter()
+        .skip(c)
+        .step_by(CHANNELS)
+        .map(|&v| v as f64)
+        .collect()
 }
 
 fn gait_stats(subject: &Subject, actuated: bool) -> GaitStats {
@@ -38,7 +42,12 @@ fn gait_stats(subject: &Subject, actuated: bool) -> GaitStats {
     );
     let ang = col(&td.data, L_ANG);
     let gz = col(&td.data, L_GZ);
-    let ph: Vec<f32> = td.labels.l_phase.iter().map(|p| p.expect("walking has phase")).collect();
+    let ph: Vec<f32> = td
+        .labels
+        .l_phase
+        .iter()
+        .map(|p| p.expect("walking has phase"))
+        .collect();
     // heel strikes: phase wraps
     let hs: Vec<usize> = (1..ph.len()).filter(|&i| ph[i] < ph[i - 1] - 0.5).collect();
     let strides = (hs.len() - 1) as f64;
@@ -48,17 +57,27 @@ fn gait_stats(subject: &Subject, actuated: bool) -> GaitStats {
     let mut peaks = Vec::new();
     let mut last = 0usize;
     for i in 1..gz.len() - 1 {
-        if gz[i] > 150.0 && gz[i] >= gz[i - 1] && gz[i] > gz[i + 1] && (peaks.is_empty() || i - last > 70) {
+        if gz[i] > 150.0
+            && gz[i] >= gz[i - 1]
+            && gz[i] > gz[i + 1]
+            && (peaks.is_empty() || i - last > 70)
+        {
             peaks.push(i);
             last = i;
         }
     }
-    let cadence_signal = 2.0 * (peaks.len() - 1) as f64 / ((peaks[peaks.len() - 1] - peaks[0]) as f64 / RATE_HZ) * 60.0;
+    let cadence_signal = 2.0 * (peaks.len() - 1) as f64
+        / ((peaks[peaks.len() - 1] - peaks[0]) as f64 / RATE_HZ)
+        * 60.0;
     let (mut st, mut rom, mut pf, mut sw) = (0.0, 0.0, 0.0, 0.0);
     for w in hs.windows(2) {
         let (a, b) = (w[0], w[1]);
         let cyc = &ang[a..b];
-        let (imin, &mn) = cyc.iter().enumerate().min_by(|x, y| x.1.total_cmp(y.1)).unwrap_or((0, &0.0));
+        let (imin, &mn) = cyc
+            .iter()
+            .enumerate()
+            .min_by(|x, y| x.1.total_cmp(y.1))
+            .unwrap_or((0, &0.0));
         let mx = cyc.iter().cloned().fold(f64::MIN, f64::max);
         st += imin as f64 / (b - a) as f64;
         rom += mx - mn;
@@ -104,7 +123,10 @@ fn actuation_adds_plantarflexion_at_push_off() {
     let subj = Subject::from_seed("s01", 42);
     let u = gait_stats(&subj, false);
     let a = gait_stats(&subj, true);
-    println!("PF@TO unactuated {:.1}, actuated {:.1}", u.pf_at_to, a.pf_at_to);
+    println!(
+        "PF@TO unactuated {:.1}, actuated {:.1}",
+        u.pf_at_to, a.pf_at_to
+    );
     assert!(a.pf_at_to > u.pf_at_to + 3.0);
     assert!(a.pf_at_to < u.pf_at_to + 8.0);
 }
@@ -113,7 +135,13 @@ fn actuation_adds_plantarflexion_at_push_off() {
 fn accel_norm_is_one_g_standing_still() {
     for i in 1..=3 {
         let subj = Subject::from_seed(&format!("v{i:02}"), 42);
-        let td = synthesize_trial(&subj, Activity::Standing, Condition::still(Setting::Lab, false), 10.0, 3);
+        let td = synthesize_trial(
+            &subj,
+            Activity::Standing,
+            Condition::still(Setting::Lab, false),
+            10.0,
+            3,
+        );
         for leg in 0..2 {
             let b = leg * 8;
             let n = td.samples();
@@ -134,13 +162,23 @@ fn accel_norm_is_one_g_standing_still() {
 fn ankle_velocity_is_the_finite_difference_of_the_angle() {
     let subj = Subject::from_seed("s03", 42);
     for act in [Activity::Walk, Activity::Jog, Activity::JumpInPlace] {
-        let td = synthesize_trial(&subj, act, Condition::new(Setting::Treadmill, true, 1.5, 0.0), 5.0, 1);
+        let td = synthesize_trial(
+            &subj,
+            act,
+            Condition::new(Setting::Treadmill, true, 1.5, 0.0),
+            5.0,
+            1,
+        );
         for leg in 0..2 {
             let ang = col(&td.data, leg * 8 + L_ANG);
             let vel = col(&td.data, leg * 8 + L_VEL);
             for i in 1..ang.len() {
                 let fd = (ang[i] - ang[i - 1]) * RATE_HZ;
-                assert!((fd - vel[i]).abs() < 0.02, "{act:?} leg {leg} sample {i}: {fd} vs {}", vel[i]);
+                assert!(
+                    (fd - vel[i]).abs() < 0.02,
+                    "{act:?} leg {leg} sample {i}: {fd} vs {}",
+                    vel[i]
+                );
             }
         }
     }
