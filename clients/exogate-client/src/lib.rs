@@ -1,0 +1,51 @@
+//! Client for the exogate gate server: one exoskeleton's gate stream, made safe for a control
+//! loop.
+//!
+//! [`GateClient::spawn`] starts a background task that connects, opens the stream (`Open` with the
+//! device id, model, version, channels, rate and hop), sends the samples the control loop pushes,
+//! and publishes every decision. The control loop never waits on the network:
+//!
+//! ```no_run
+//! # async fn demo(channels: Vec<String>) -> Result<(), exogate_client::ClientError> {
+//! use exogate_client::{ClientConfig, GateClient};
+//! let mut cfg = ClientConfig::new("http://127.0.0.1:50051", "exo-7", "ensemble-gait-phase", channels, 175.0);
+//! cfg.hop = 35;
+//! let client = GateClient::spawn(cfg)?;
+//! let mut seq = 0u64;
+//! # let sample = vec![0.0f32; 16];
+//! loop {
+//!     // every 1/175 s, in the control loop:
+//!     let _ = client.push_samples(seq, &sample); // never blocks; a full queue drops and disengages
+//!     seq += 1;
+//!     let gate = client.current(); // lock-free
+//!     let torque_scale = if gate.assist { gate.torque_scale } else { 0.0 };
+//!     # let _ = torque_scale; break;
+//! }
+//! # Ok(()) }
+//! ```
+//!
+//! Safety: [`GateClient::current`] assists only while the latest server decision assists and it is
+//! fresh. It disengages by itself, with a local [`Reason`], when
+//! - the decision for the window after the last decided one has not arrived `deadline` after that
+//!   window's last sample was pushed (default deadline: one control period, `hop / rate`), or the
+//!   last decision is older than one period plus the deadline ([`Reason::Watchdog`]);
+//! - samples were dropped because the push queue was full ([`Reason::QueueFull`]);
+//! - the stream is lost ([`Reason::Disconnected`]); the client then reconnects with exponential
+//!   backoff and reopens the stream. Sequence numbers continue, so the server reports the gap as a
+//!   sensor fault and warms up again before it assists;
+//! - the server refuses the stream permanently (NOT_FOUND, FAILED_PRECONDITION, INVALID_ARGUMENT,
+//!   ...: [`Reason::Refused`] and [`ClientError::Refused`]); that is not retried.
+//!
+//! The watchdog is evaluated inside `current()` from the samples' push times, so it holds even if
+//! the client's task is starved.
+
+mod client;
+mod config;
+mod error;
+mod state;
+mod worker;
+
+pub use client::{Connection, Decisions, GateClient};
+pub use config::{Backoff, ClientConfig};
+pub use error::{ClientError, PushError, is_permanent};
+pub use state::{Decision, GateState, Reason, Stats};

@@ -1,0 +1,615 @@
+//! The state the control loop reads every tick, shared lock-free between the worker task (which
+//! publishes decisions) and the control loop (which pushes samples and reads the state).
+//!
+//! The last published decision sits in a seqlock made of atomics: one writer (the worker), readers
+//! that never wait for it. The watchdog is evaluated by the reader itself from the push times of
+//! the samples, so it holds even when the worker task is late or starved: a decision for the window
+//! after the last answered one is due `deadline` after that window's last sample was pushed.
+
+use std::sync::atomic::{AtomicU64, Ordering, fence};
+use std::time::{Duration, Instant};
+
+use exogate_proto::v1 as pb;
+
+/// Why the gate is (dis)engaged: the server's reasons, and the client's own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum Reason {
+    /// Server: the filtered score is in distribution (assist).
+    InDistribution,
+    /// Server: out of distribution.
+    OutOfDistribution,
+    /// Server: the median filter is not full yet.
+    WarmUp,
+    /// Server: frozen channel, saturation or a gap in the sequence numbers.
+    SensorFault,
+    /// Server: a malformed frame.
+    InvalidInput,
+    /// Server: the decision missed the server's deadline.
+    Deadline,
+    /// Server: inference failed.
+    ModelError,
+    /// Server: shutting down; the stream ends.
+    Draining,
+    /// Server: in distribution again, not yet for the hold time.
+    Hold,
+    /// Server: a reason this client does not know.
+    Unspecified,
+    /// Local: no stream yet, or the stream has not answered its first window yet.
+    Connecting,
+    /// Local: the stream was lost; reconnecting.
+    Disconnected,
+    /// Local: the decision for the latest window is overdue (or the last one is stale).
+    Watchdog,
+    /// Local: samples were dropped because the push queue was full.
+    QueueFull,
+    /// Local: the server refused the stream permanently (see [`crate::ClientError::Refused`]).
+    Refused,
+    /// Local: the client is closed or gave up.
+    Closed,
+}
+
+const ALL_REASONS: [Reason; 16] = [
+    Reason::InDistribution,
+    Reason::OutOfDistribution,
+    Reason::WarmUp,
+    Reason::SensorFault,
+    Reason::InvalidInput,
+    Reason::Deadline,
+    Reason::ModelError,
+    Reason::Draining,
+    Reason::Hold,
+    Reason::Unspecified,
+    Reason::Connecting,
+    Reason::Disconnected,
+    Reason::Watchdog,
+    Reason::QueueFull,
+    Reason::Refused,
+    Reason::Closed,
+];
+
+impl Reason {
+    /// The server's reason of a wire decision.
+    pub fn from_pb(r: i32) -> Self {
+        match pb::Reason::try_from(r) {
+            Ok(pb::Reason::InDistribution) => Self::InDistribution,
+            Ok(pb::Reason::OutOfDistribution) => Self::OutOfDistribution,
+            Ok(pb::Reason::WarmUp) => Self::WarmUp,
+            Ok(pb::Reason::SensorFault) => Self::SensorFault,
+            Ok(pb::Reason::InvalidInput) => Self::InvalidInput,
+            Ok(pb::Reason::Deadline) => Self::Deadline,
+            Ok(pb::Reason::ModelError) => Self::ModelError,
+            Ok(pb::Reason::Draining) => Self::Draining,
+            Ok(pb::Reason::Hold) => Self::Hold,
+            Ok(pb::Reason::Unspecified) | Err(_) => Self::Unspecified,
+        }
+    }
+
+    /// Whether the client made this decision itself (no server decision behind it).
+    pub fn is_local(self) -> bool {
+        matches!(
+            self,
+            Self::Connecting
+                | Self::Disconnected
+                | Self::Watchdog
+                | Self::QueueFull
+                | Self::Refused
+                | Self::Closed
+        )
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::InDistribution => "in_distribution",
+            Self::OutOfDistribution => "out_of_distribution",
+            Self::WarmUp => "warm_up",
+            Self::SensorFault => "sensor_fault",
+            Self::InvalidInput => "invalid_input",
+            Self::Deadline => "deadline",
+            Self::ModelError => "model_error",
+            Self::Draining => "draining",
+            Self::Hold => "hold",
+            Self::Unspecified => "unspecified",
+            Self::Connecting => "connecting",
+            Self::Disconnected => "disconnected",
+            Self::Watchdog => "watchdog",
+            Self::QueueFull => "queue_full",
+            Self::Refused => "refused",
+            Self::Closed => "closed",
+        }
+    }
+
+    /// Server decisions after which the next window is expected `hop` samples later (the window
+    /// buffer kept its samples). After a fault the server refills a whole window first.
+    fn expects_next_window(self) -> bool {
+        matches!(
+            self,
+            Self::InDistribution
+                | Self::OutOfDistribution
+                | Self::WarmUp
+                | Self::Deadline
+                | Self::ModelError
+                | Self::Hold
+                | Self::Unspecified
+        )
+    }
+
+    fn index(self) -> u64 {
+        ALL_REASONS.iter().position(|r| *r == self).unwrap_or(0) as u64
+    }
+
+    fn from_index(i: u64) -> Self {
+        ALL_REASONS
+            .get(i as usize)
+            .copied()
+            .unwrap_or(Self::Watchdog)
+    }
+}
+
+impl std::fmt::Display for Reason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// What the control loop should do now. Safe means disengaged: `assist` is true only while the
+/// latest server decision said so and it is neither overdue nor stale.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateState {
+    pub assist: bool,
+    /// Torque scale in `[0, 1]`; 0 whenever `assist` is false.
+    pub torque_scale: f64,
+    pub reason: Reason,
+    /// The sample this state refers to: the last sample of the decided window, of the overdue
+    /// window (watchdog) or of the dropped samples (queue full); for connection states the last
+    /// decided sample.
+    pub seq: u64,
+    /// Time since this state began (the decision arrived, the watchdog tripped, ...).
+    pub age: Duration,
+}
+
+/// One decision, as handed to [`crate::Decisions`] subscribers: the server's, or a local one
+/// (watchdog, disconnection, refusal) with `reason.is_local()`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub seq: u64,
+    pub assist: bool,
+    pub torque_scale: f64,
+    pub reason: Reason,
+    /// The server's detail, or the client's explanation for a local decision.
+    pub detail: String,
+    pub score: Option<f64>,
+    pub filtered_score: Option<f64>,
+    pub p_ood: Option<f64>,
+    pub threshold: f64,
+    /// The model and version that decided (empty / 0 for local decisions).
+    pub model: String,
+    pub version: u32,
+    /// The server's window-complete-to-decision-sent latency (zero for local decisions).
+    pub server_latency: Duration,
+    /// When the client received (or made) the decision.
+    pub received_at: Instant,
+    /// Number of the stream it came on (1 = the first stream opened, +1 per reconnection).
+    pub stream: u64,
+}
+
+impl Decision {
+    pub(crate) fn from_pb(d: pb::Decision, received_at: Instant, stream: u64) -> Self {
+        Self {
+            seq: d.seq,
+            assist: d.assist,
+            torque_scale: if d.assist { d.torque_scale } else { 0.0 },
+            reason: Reason::from_pb(d.reason),
+            detail: d.detail,
+            score: d.score,
+            filtered_score: d.filtered_score,
+            p_ood: d.p_ood,
+            threshold: d.threshold,
+            model: d.model,
+            version: d.version,
+            server_latency: Duration::from_micros(d.server_latency_us),
+            received_at,
+            stream,
+        }
+    }
+
+    pub(crate) fn local(
+        seq: u64,
+        reason: Reason,
+        detail: String,
+        received_at: Instant,
+        stream: u64,
+    ) -> Self {
+        Self {
+            seq,
+            assist: false,
+            torque_scale: 0.0,
+            reason,
+            detail,
+            score: None,
+            filtered_score: None,
+            p_ood: None,
+            threshold: f64::NAN,
+            model: String::new(),
+            version: 0,
+            server_latency: Duration::ZERO,
+            received_at,
+            stream,
+        }
+    }
+}
+
+/// Counters of one client, cumulative since it started.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Stats {
+    /// Samples accepted by `push_samples`.
+    pub pushed_samples: u64,
+    /// Samples refused by `push_samples` because the queue was full.
+    pub dropped_samples: u64,
+    /// Samples discarded because no stream was open (connecting or backing off).
+    pub discarded_samples: u64,
+    /// Samples dropped because the outbound stream was full (the network is behind).
+    pub dropped_outbound_samples: u64,
+    /// Samples handed to the stream.
+    pub sent_samples: u64,
+    /// Decisions received from the server.
+    pub decisions: u64,
+    /// Connection attempts (connect + open), successful or not.
+    pub connect_attempts: u64,
+    /// Streams opened.
+    pub streams_opened: u64,
+    /// Times the watchdog tripped (counted by the worker, one per overdue window).
+    pub watchdog_trips: u64,
+}
+
+#[derive(Debug, Default)]
+pub(crate) struct Counters {
+    pub pushed_samples: AtomicU64,
+    pub dropped_samples: AtomicU64,
+    pub discarded_samples: AtomicU64,
+    pub dropped_outbound_samples: AtomicU64,
+    pub sent_samples: AtomicU64,
+    pub decisions: AtomicU64,
+    pub connect_attempts: AtomicU64,
+    pub streams_opened: AtomicU64,
+    pub watchdog_trips: AtomicU64,
+}
+
+impl Counters {
+    pub fn add(c: &AtomicU64, n: u64) {
+        c.fetch_add(n, Ordering::Relaxed);
+    }
+
+    pub fn snapshot(&self) -> Stats {
+        let g = |c: &AtomicU64| c.load(Ordering::Relaxed);
+        Stats {
+            pushed_samples: g(&self.pushed_samples),
+            dropped_samples: g(&self.dropped_samples),
+            discarded_samples: g(&self.discarded_samples),
+            dropped_outbound_samples: g(&self.dropped_outbound_samples),
+            sent_samples: g(&self.sent_samples),
+            decisions: g(&self.decisions),
+            connect_attempts: g(&self.connect_attempts),
+            streams_opened: g(&self.streams_opened),
+            watchdog_trips: g(&self.watchdog_trips),
+        }
+    }
+}
+
+/// The decision the worker last published.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Published {
+    pub assist: bool,
+    pub torque_scale: f64,
+    pub reason: Reason,
+    pub seq: u64,
+    /// Nanoseconds since the client's epoch at which it was published.
+    pub at_ns: u64,
+}
+
+/// Push times of recent samples: enough for 23 s at 175 Hz.
+const RING: usize = 4096;
+
+#[derive(Debug)]
+pub(crate) struct Shared {
+    epoch: Instant,
+    hop: u64,
+    deadline_ns: u64,
+    /// A decision older than this (one period + the deadline) is stale.
+    stale_ns: u64,
+    // Seqlock over the published decision (single writer: the worker).
+    version: AtomicU64,
+    word: AtomicU64,
+    torque: AtomicU64,
+    seq: AtomicU64,
+    at: AtomicU64,
+    // Push side (written by the control loop).
+    /// One past the highest sample pushed; 0 = none yet.
+    pushed_end: AtomicU64,
+    /// One past the highest sample dropped; 0 = none.
+    dropped_end: AtomicU64,
+    dropped_at: AtomicU64,
+    ring_seq: Box<[AtomicU64]>,
+    ring_at: Box<[AtomicU64]>,
+    pub counters: Counters,
+}
+
+impl Shared {
+    pub fn new(hop: u32, period: Duration, deadline: Duration) -> Self {
+        let atomics = || (0..RING).map(|_| AtomicU64::new(0)).collect::<Box<[_]>>();
+        let s = Self {
+            epoch: Instant::now(),
+            hop: u64::from(hop.max(1)),
+            deadline_ns: deadline.as_nanos() as u64,
+            stale_ns: (period + deadline).as_nanos() as u64,
+            version: AtomicU64::new(0),
+            word: AtomicU64::new(0),
+            torque: AtomicU64::new(0),
+            seq: AtomicU64::new(0),
+            at: AtomicU64::new(0),
+            pushed_end: AtomicU64::new(0),
+            dropped_end: AtomicU64::new(0),
+            dropped_at: AtomicU64::new(0),
+            ring_seq: atomics(),
+            ring_at: atomics(),
+            counters: Counters::default(),
+        };
+        s.publish(Published {
+            assist: false,
+            torque_scale: 0.0,
+            reason: Reason::Connecting,
+            seq: 0,
+            at_ns: 0,
+        });
+        s
+    }
+
+    pub fn now_ns(&self) -> u64 {
+        self.epoch.elapsed().as_nanos() as u64
+    }
+
+    pub fn instant(&self, ns: u64) -> Instant {
+        self.epoch + Duration::from_nanos(ns)
+    }
+
+    /// Publishes a new decision. Only the worker calls this.
+    pub fn publish(&self, p: Published) {
+        let v = self.version.load(Ordering::Relaxed);
+        self.version.store(v.wrapping_add(1), Ordering::Relaxed);
+        fence(Ordering::Release);
+        let word = u64::from(p.assist) | (p.reason.index() << 1);
+        self.word.store(word, Ordering::Relaxed);
+        self.torque
+            .store(p.torque_scale.to_bits(), Ordering::Relaxed);
+        self.seq.store(p.seq, Ordering::Relaxed);
+        self.at.store(p.at_ns, Ordering::Relaxed);
+        self.version.store(v.wrapping_add(2), Ordering::Release);
+    }
+
+    /// The last published decision; `None` only if the writer was preempted mid-write for the
+    /// whole retry budget.
+    pub fn published(&self) -> Option<Published> {
+        for _ in 0..1000 {
+            let v1 = self.version.load(Ordering::Acquire);
+            if v1 & 1 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let word = self.word.load(Ordering::Relaxed);
+            let torque = self.torque.load(Ordering::Relaxed);
+            let seq = self.seq.load(Ordering::Relaxed);
+            let at_ns = self.at.load(Ordering::Relaxed);
+            fence(Ordering::Acquire);
+            if self.version.load(Ordering::Relaxed) == v1 {
+                return Some(Published {
+                    assist: word & 1 == 1,
+                    torque_scale: f64::from_bits(torque),
+                    reason: Reason::from_index(word >> 1),
+                    seq,
+                    at_ns,
+                });
+            }
+        }
+        None
+    }
+
+    /// Records that samples `seq..seq + n` were pushed at `now_ns`.
+    pub fn record_push(&self, seq: u64, n: u64, now_ns: u64) {
+        for s in seq..seq.saturating_add(n) {
+            let i = (s % RING as u64) as usize;
+            self.ring_at[i].store(now_ns, Ordering::Relaxed);
+            self.ring_seq[i].store(s.wrapping_add(1), Ordering::Release);
+        }
+        self.pushed_end
+            .fetch_max(seq.saturating_add(n), Ordering::AcqRel);
+    }
+
+    /// Records that samples `seq..seq + n` were dropped at `now_ns`.
+    pub fn record_drop(&self, seq: u64, n: u64, now_ns: u64) {
+        self.dropped_at.store(now_ns, Ordering::Relaxed);
+        self.dropped_end
+            .fetch_max(seq.saturating_add(n), Ordering::AcqRel);
+    }
+
+    /// When sample `seq` was pushed, if it is still in the ring.
+    fn pushed_at(&self, seq: u64) -> Option<u64> {
+        let i = (seq % RING as u64) as usize;
+        (self.ring_seq[i].load(Ordering::Acquire) == seq.wrapping_add(1))
+            .then(|| self.ring_at[i].load(Ordering::Relaxed))
+    }
+
+    /// The state at `now_ns`: the published decision, overridden by the local checks.
+    pub fn state_at(&self, now_ns: u64) -> GateState {
+        let age = |from: u64| Duration::from_nanos(now_ns.saturating_sub(from));
+        let Some(p) = self.published() else {
+            return GateState {
+                assist: false,
+                torque_scale: 0.0,
+                reason: Reason::Watchdog,
+                seq: 0,
+                age: Duration::ZERO,
+            };
+        };
+        let disengaged = |reason, seq, since| GateState {
+            assist: false,
+            torque_scale: 0.0,
+            reason,
+            seq,
+            age: age(since),
+        };
+        if p.reason.is_local() {
+            return disengaged(p.reason, p.seq, p.at_ns);
+        }
+        // Samples dropped after the decided window: the server will see a gap.
+        let dropped_end = self.dropped_end.load(Ordering::Acquire);
+        if dropped_end > p.seq.saturating_add(1) {
+            return disengaged(
+                Reason::QueueFull,
+                dropped_end - 1,
+                self.dropped_at.load(Ordering::Relaxed),
+            );
+        }
+        if p.reason.expects_next_window() {
+            let next = p.seq.saturating_add(self.hop);
+            // The next window is complete: its decision is due `deadline` after its last sample.
+            if self.pushed_end.load(Ordering::Acquire) > next {
+                let due = self
+                    .pushed_at(next)
+                    .map_or(0, |t| t.saturating_add(self.deadline_ns));
+                if now_ns > due {
+                    return disengaged(Reason::Watchdog, next, due);
+                }
+            }
+            // No newer window pushed, but the decision has outlived a period and a deadline.
+            let stale = p.at_ns.saturating_add(self.stale_ns);
+            if now_ns > stale {
+                return disengaged(Reason::Watchdog, next, stale);
+            }
+        }
+        GateState {
+            assist: p.assist,
+            torque_scale: if p.assist { p.torque_scale } else { 0.0 },
+            reason: p.reason,
+            seq: p.seq,
+            age: age(p.at_ns),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    fn shared() -> Shared {
+        // hop 10, period 57 ms, deadline 20 ms
+        Shared::new(10, Duration::from_millis(57), Duration::from_millis(20))
+    }
+
+    fn assist(s: &Shared, seq: u64, at_ns: u64) {
+        s.publish(Published {
+            assist: true,
+            torque_scale: 0.7,
+            reason: Reason::InDistribution,
+            seq,
+            at_ns,
+        });
+    }
+
+    #[test]
+    fn starts_disengaged_connecting() {
+        let s = shared();
+        let st = s.state_at(0);
+        assert!(!st.assist);
+        assert_eq!(st.reason, Reason::Connecting);
+    }
+
+    #[test]
+    fn reasons_round_trip_through_the_seqlock_word() {
+        for r in ALL_REASONS {
+            assert_eq!(Reason::from_index(r.index()), r);
+        }
+        for r in 0..=9 {
+            let reason = Reason::from_pb(r);
+            assert!(!reason.is_local());
+        }
+    }
+
+    #[test]
+    fn assists_until_the_next_window_is_overdue() {
+        let s = shared();
+        s.record_push(0, 100, 0);
+        assist(&s, 99, 5 * MS);
+        let st = s.state_at(6 * MS);
+        assert!(st.assist);
+        assert_eq!(st.torque_scale, 0.7);
+        // Window 109 completes at 50 ms: due at 70 ms.
+        s.record_push(100, 10, 50 * MS);
+        assert!(s.state_at(69 * MS).assist);
+        let st = s.state_at(71 * MS);
+        assert!(!st.assist);
+        assert_eq!(st.torque_scale, 0.0);
+        assert_eq!(st.reason, Reason::Watchdog);
+        assert_eq!(st.seq, 109);
+        assert_eq!(st.age, Duration::from_millis(1));
+        // Its decision arrives: assisting again.
+        assist(&s, 109, 72 * MS);
+        assert!(s.state_at(73 * MS).assist);
+    }
+
+    #[test]
+    fn a_stale_decision_disengages_even_without_new_samples() {
+        let s = shared();
+        s.record_push(0, 100, 0);
+        assist(&s, 99, 0);
+        assert!(s.state_at(76 * MS).assist);
+        let st = s.state_at(78 * MS);
+        assert_eq!(st.reason, Reason::Watchdog);
+    }
+
+    #[test]
+    fn dropped_samples_disengage_until_answered_past_them() {
+        let s = shared();
+        s.record_push(0, 100, 0);
+        assist(&s, 99, 0);
+        s.record_drop(100, 1, MS);
+        let st = s.state_at(2 * MS);
+        assert_eq!(
+            (st.assist, st.reason, st.seq),
+            (false, Reason::QueueFull, 100)
+        );
+        assist(&s, 120, 3 * MS);
+        assert!(s.state_at(4 * MS).assist);
+    }
+
+    #[test]
+    fn faults_and_local_states_are_not_second_guessed() {
+        let s = shared();
+        s.publish(Published {
+            assist: false,
+            torque_scale: 0.0,
+            reason: Reason::SensorFault,
+            seq: 50,
+            at_ns: 0,
+        });
+        s.record_push(0, 1000, 0);
+        assert_eq!(s.state_at(10_000 * MS).reason, Reason::SensorFault);
+        s.publish(Published {
+            assist: false,
+            torque_scale: 0.0,
+            reason: Reason::Disconnected,
+            seq: 50,
+            at_ns: 0,
+        });
+        assert_eq!(s.state_at(10_000 * MS).reason, Reason::Disconnected);
+    }
+
+    #[test]
+    fn a_window_pushed_out_of_the_ring_counts_as_overdue() {
+        let s = shared();
+        assist(&s, 9, 0);
+        s.record_push(20, RING as u64, 0);
+        assert_eq!(s.state_at(MS).reason, Reason::Watchdog);
+    }
+}

@@ -1,0 +1,402 @@
+//! The worker task: connect, open, stream samples out and decisions in; on any loss publish a
+//! local disengage, back off and reconnect; stop for good on a permanent refusal.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use exogate_proto::v1 as pb;
+use exogate_proto::v1::gate_client::GateClient as PbClient;
+use tokio::sync::{broadcast, mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::{Channel, Endpoint};
+
+use crate::client::Connection;
+use crate::config::ClientConfig;
+use crate::error::{ClientError, is_permanent};
+use crate::state::{Counters, Decision, Published, Reason, Shared};
+
+/// Samples queued by `push_samples`.
+#[derive(Debug)]
+pub(crate) struct Batch {
+    pub seq: u64,
+    pub samples: Vec<f32>,
+}
+
+/// How an open stream ended.
+enum End {
+    /// Close requested or every handle dropped.
+    Closed,
+    /// The stream or the connection was lost; reconnect.
+    Lost(String),
+}
+
+/// Why opening failed.
+enum OpenError {
+    Permanent(tonic::Status),
+    Transient(String),
+}
+
+/// Outbound messages buffered towards the transport.
+const OUTBOUND: usize = 64;
+
+#[derive(Debug)]
+pub(crate) struct Worker {
+    cfg: ClientConfig,
+    shared: Arc<Shared>,
+    queue: mpsc::Receiver<Batch>,
+    events: broadcast::Sender<Decision>,
+    conn: watch::Sender<Connection>,
+    close: CancellationToken,
+    /// Streams opened so far.
+    streams: u64,
+    /// Seq of the last decision (server or local).
+    last_seq: u64,
+    rng: u64,
+}
+
+impl Worker {
+    pub fn new(
+        cfg: ClientConfig,
+        shared: Arc<Shared>,
+        queue: mpsc::Receiver<Batch>,
+        events: broadcast::Sender<Decision>,
+        conn: watch::Sender<Connection>,
+        close: CancellationToken,
+    ) -> Self {
+        // Jitter seed: distinct per device and start time (only used when jitter is on).
+        let mut rng = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        for b in cfg.device_id.bytes() {
+            rng = rng.rotate_left(5) ^ u64::from(b);
+        }
+        Self {
+            cfg,
+            shared,
+            queue,
+            events,
+            conn,
+            close,
+            streams: 0,
+            last_seq: 0,
+            rng,
+        }
+    }
+
+    pub async fn run(mut self) {
+        let mut failures = 0u32;
+        let error = loop {
+            if self.close.is_cancelled() {
+                break ClientError::Closed;
+            }
+            self.conn.send_replace(Connection::Connecting { failures });
+            Counters::add(&self.shared.counters.connect_attempts, 1);
+            let open = open(self.cfg.clone());
+            let opened = match self.discard_until(open).await {
+                None => break ClientError::Closed,
+                Some(r) => r,
+            };
+            let why = match opened {
+                Ok((tx, inbound)) => {
+                    failures = 0;
+                    self.streams += 1;
+                    Counters::add(&self.shared.counters.streams_opened, 1);
+                    self.conn.send_replace(Connection::Open {
+                        stream: self.streams,
+                    });
+                    tracing::info!(device = %self.cfg.device_id, stream = self.streams, "gate stream open");
+                    self.local(
+                        Reason::Connecting,
+                        format!(
+                            "stream {} open; waiting for its first decision",
+                            self.streams
+                        ),
+                    );
+                    match self.stream(tx, inbound).await {
+                        End::Closed => break ClientError::Closed,
+                        End::Lost(why) => why,
+                    }
+                }
+                Err(OpenError::Permanent(status)) => {
+                    let e = ClientError::Refused {
+                        code: status.code(),
+                        message: status.message().to_string(),
+                        model: self.cfg.model.clone(),
+                        version: self.cfg.version,
+                    };
+                    tracing::error!(device = %self.cfg.device_id, error = %e, "gate stream refused; not retrying");
+                    self.local(Reason::Refused, e.to_string());
+                    self.conn.send_replace(Connection::Failed(e.clone()));
+                    return;
+                }
+                Err(OpenError::Transient(why)) => {
+                    failures += 1;
+                    why
+                }
+            };
+            if let Some(max) = self.cfg.backoff.max_retries
+                && failures > max
+            {
+                break ClientError::GaveUp {
+                    attempts: failures,
+                    last: why,
+                };
+            }
+            let delay = self
+                .cfg
+                .backoff
+                .delay(failures.saturating_sub(1), &mut self.rng);
+            tracing::warn!(device = %self.cfg.device_id, %why, ?delay, failures, "gate stream down; reconnecting");
+            self.local(
+                Reason::Disconnected,
+                format!("{why}; reconnecting in {delay:?}"),
+            );
+            if self
+                .discard_until(tokio::time::sleep(delay))
+                .await
+                .is_none()
+            {
+                break ClientError::Closed;
+            }
+        };
+        self.local(Reason::Closed, error.to_string());
+        self.conn.send_replace(Connection::Failed(error));
+    }
+
+    /// Publishes and broadcasts a local (disengaging) decision.
+    fn local(&mut self, reason: Reason, detail: String) {
+        let now = self.shared.now_ns();
+        self.shared.publish(Published {
+            assist: false,
+            torque_scale: 0.0,
+            reason,
+            seq: self.last_seq,
+            at_ns: now,
+        });
+        let _ = self.events.send(Decision::local(
+            self.last_seq,
+            reason,
+            detail,
+            self.shared.instant(now),
+            self.streams,
+        ));
+    }
+
+    /// Runs `fut` while discarding pushed samples (no stream to send them on). `None`: the
+    /// client was closed meanwhile.
+    async fn discard_until<F: Future>(&mut self, fut: F) -> Option<F::Output> {
+        tokio::pin!(fut);
+        loop {
+            tokio::select! {
+                biased;
+                () = self.close.cancelled() => return None,
+                out = &mut fut => return Some(out),
+                b = self.queue.recv() => match b {
+                    Some(b) => Counters::add(
+                        &self.shared.counters.discarded_samples,
+                        (b.samples.len() / self.cfg.channels.len()) as u64,
+                    ),
+                    None => return None,
+                },
+            }
+        }
+    }
+
+    async fn stream(
+        &mut self,
+        tx: mpsc::Sender<pb::StreamRequest>,
+        mut inbound: tonic::Streaming<pb::Decision>,
+    ) -> End {
+        let c = self.cfg.channels.len();
+        let max_values = self.cfg.max_frame_samples * c;
+        let check =
+            (self.cfg.deadline() / 4).clamp(Duration::from_millis(1), Duration::from_millis(20));
+        let mut tick = tokio::time::interval(check);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        // Silence: samples sent, but no decision since `quiet_since`.
+        let mut quiet_since = Instant::now();
+        let mut sent_since_decision = false;
+        let mut tripped_for: Option<u64> = None;
+        loop {
+            tokio::select! {
+                biased;
+                () = self.close.cancelled() => return End::Closed,
+                msg = inbound.message() => match msg {
+                    Ok(Some(d)) => {
+                        let now = self.shared.now_ns();
+                        let d = Decision::from_pb(d, self.shared.instant(now), self.streams);
+                        self.last_seq = d.seq;
+                        self.shared.publish(Published {
+                            assist: d.assist,
+                            torque_scale: d.torque_scale,
+                            reason: d.reason,
+                            seq: d.seq,
+                            at_ns: now,
+                        });
+                        Counters::add(&self.shared.counters.decisions, 1);
+                        quiet_since = Instant::now();
+                        sent_since_decision = false;
+                        let _ = self.events.send(d);
+                    }
+                    Ok(None) => return End::Lost("the server ended the stream".into()),
+                    Err(status) => {
+                        return End::Lost(format!(
+                            "stream failed ({:?}): {}",
+                            status.code(),
+                            status.message()
+                        ));
+                    }
+                },
+                b = self.queue.recv() => {
+                    let Some(mut cur) = b else { return End::Closed };
+                    // Coalesce what has queued up (consecutive samples) into few messages.
+                    loop {
+                        if cur.samples.len() >= max_values {
+                            break;
+                        }
+                        match self.queue.try_recv() {
+                            Ok(next) if next.seq == cur.seq + (cur.samples.len() / c) as u64 => {
+                                cur.samples.extend_from_slice(&next.samples);
+                            }
+                            Ok(next) => {
+                                if let Err(e) = self.send(&tx, std::mem::replace(&mut cur, next)) {
+                                    return e;
+                                }
+                            }
+                            Err(_) => break,
+                        }
+                    }
+                    if let Err(e) = self.send(&tx, cur) {
+                        return e;
+                    }
+                    if !sent_since_decision {
+                        sent_since_decision = true;
+                        quiet_since = quiet_since.max(Instant::now() - check);
+                    }
+                }
+                _ = tick.tick() => {
+                    let st = self.shared.state_at(self.shared.now_ns());
+                    if st.reason == Reason::Watchdog && tripped_for != Some(st.seq) {
+                        tripped_for = Some(st.seq);
+                        Counters::add(&self.shared.counters.watchdog_trips, 1);
+                        tracing::warn!(device = %self.cfg.device_id, seq = st.seq, "watchdog: decision overdue, disengaged");
+                        let _ = self.events.send(Decision::local(
+                            st.seq,
+                            Reason::Watchdog,
+                            format!(
+                                "no decision for the window ending at sample {} within {:?}",
+                                st.seq,
+                                self.cfg.deadline()
+                            ),
+                            Instant::now(),
+                            self.streams,
+                        ));
+                    }
+                    if sent_since_decision && quiet_since.elapsed() > self.cfg.silence_timeout {
+                        return End::Lost(format!(
+                            "no decision for {:?} while sending samples",
+                            self.cfg.silence_timeout
+                        ));
+                    }
+                }
+            }
+        }
+    }
+
+    /// Hands samples to the transport without waiting; a full transport drops them.
+    fn send(&mut self, tx: &mpsc::Sender<pb::StreamRequest>, b: Batch) -> Result<(), End> {
+        let n = (b.samples.len() / self.cfg.channels.len()) as u64;
+        let seq = b.seq;
+        let req = pb::StreamRequest {
+            msg: Some(pb::stream_request::Msg::Frames(pb::Frames {
+                seq,
+                samples: b.samples,
+            })),
+        };
+        match tx.try_send(req) {
+            Ok(()) => {
+                Counters::add(&self.shared.counters.sent_samples, n);
+                Ok(())
+            }
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                self.shared.record_drop(seq, n, self.shared.now_ns());
+                Counters::add(&self.shared.counters.dropped_outbound_samples, n);
+                Ok(())
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => {
+                Err(End::Lost("the outbound stream closed".into()))
+            }
+        }
+    }
+}
+
+/// Connects and opens the gate stream: `Ok` once the server has accepted the `Open`.
+async fn open(
+    cfg: ClientConfig,
+) -> Result<
+    (
+        mpsc::Sender<pb::StreamRequest>,
+        tonic::Streaming<pb::Decision>,
+    ),
+    OpenError,
+> {
+    let endpoint = Endpoint::from_shared(cfg.endpoint.clone())
+        .map_err(|e| OpenError::Transient(format!("endpoint {}: {e}", cfg.endpoint)))?
+        .connect_timeout(cfg.connect_timeout)
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(Duration::from_secs(1))
+        .keep_alive_timeout(Duration::from_secs(2))
+        .keep_alive_while_idle(true);
+    let channel: Channel = tokio::time::timeout(cfg.connect_timeout, endpoint.connect())
+        .await
+        .map_err(|_| {
+            OpenError::Transient(format!("connect timed out after {:?}", cfg.connect_timeout))
+        })?
+        .map_err(|e| {
+            OpenError::Transient(format!(
+                "cannot connect to {}: {}",
+                cfg.endpoint,
+                error_chain(&e)
+            ))
+        })?;
+    let mut client = PbClient::new(channel);
+    let (tx, rx) = mpsc::channel(OUTBOUND);
+    let open = pb::StreamRequest {
+        msg: Some(pb::stream_request::Msg::Open(pb::Open {
+            device_id: cfg.device_id.clone(),
+            model: cfg.model.clone(),
+            version: cfg.version,
+            channels: cfg.channels.clone(),
+            sample_rate_hz: cfg.sample_rate_hz,
+            hop: cfg.hop(),
+        })),
+    };
+    tx.try_send(open)
+        .map_err(|_| OpenError::Transient("cannot queue the open message".into()))?;
+    match tokio::time::timeout(cfg.connect_timeout, client.stream(ReceiverStream::new(rx))).await {
+        Err(_) => Err(OpenError::Transient(format!(
+            "the server did not accept the stream within {:?}",
+            cfg.connect_timeout
+        ))),
+        Ok(Err(status)) if is_permanent(status.code()) => Err(OpenError::Permanent(status)),
+        Ok(Err(status)) => Err(OpenError::Transient(format!(
+            "open failed ({:?}): {}",
+            status.code(),
+            status.message()
+        ))),
+        Ok(Ok(resp)) => Ok((tx, resp.into_inner())),
+    }
+}
+
+/// An error with its sources, e.g. "transport error: connection refused".
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cur = c.source();
+    }
+    s
+}

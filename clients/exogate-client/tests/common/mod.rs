@@ -1,0 +1,177 @@
+//! Scaffolding: the real server in-process on 127.0.0.1 with the bundled models and ONNX
+//! Runtime, synthetic samples, and a thread that pushes them at the device rate like a control
+//! loop would.
+
+#![allow(dead_code, clippy::unwrap_used)]
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use exogate::grpc::StreamConfig;
+use exogate::registry::LoadOptions;
+use exogate::server::{RunningServer, ServerConfig};
+use exogate_client::{Backoff, ClientConfig, Decision, Decisions, GateClient};
+
+/// The bundled default repository (`EXOGATE_TEST_REPOSITORY` points the tests at another one).
+pub fn repository() -> PathBuf {
+    std::env::var_os("EXOGATE_TEST_REPOSITORY")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/repository"))
+}
+
+pub const MODEL: &str = "ensemble-gait-phase";
+pub const RATE: f64 = 175.0;
+
+/// Bound for anything a test waits on.
+pub const LONG: Duration = Duration::from_secs(60);
+
+/// The 16 standard channels.
+pub fn channels() -> Vec<String> {
+    let mut v = Vec::new();
+    for side in ["l", "r"] {
+        for k in [
+            "accel_x",
+            "accel_y",
+            "accel_z",
+            "gyro_x",
+            "gyro_y",
+            "gyro_z",
+            "ankle_angle",
+            "ankle_velocity",
+        ] {
+            v.push(format!("{side}_{k}"));
+        }
+    }
+    v
+}
+
+/// A smooth, valid, never-constant 16-channel sample at step `t` (175 Hz).
+pub fn synthetic_sample(t: u64) -> Vec<f32> {
+    let x = t as f32 / 175.0;
+    (0..16)
+        .map(|ch| {
+            let amp = match ch % 8 {
+                0..=2 => 0.8,
+                3..=5 => 120.0,
+                6 => 15.0,
+                _ => 90.0,
+            };
+            amp * (std::f32::consts::TAU * 1.8 * x + ch as f32).sin()
+                + if ch % 8 == 1 { 1.0 } else { 0.0 }
+        })
+        .collect()
+}
+
+/// The real server on `addr` (port 0 = any free port).
+pub async fn start_server(addr: SocketAddr) -> RunningServer {
+    exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
+    let cfg = ServerConfig {
+        repository: repository(),
+        grpc_addr: addr,
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        load: LoadOptions::default(),
+        stream: StreamConfig {
+            // Generous: a loaded 2-core machine; the client's own deadline is what is tested.
+            deadline: Some(Duration::from_secs(30)),
+            ..StreamConfig::default()
+        },
+        max_message_bytes: 1 << 20,
+        drain: Duration::from_secs(5),
+        telemetry: Default::default(),
+    };
+    RunningServer::start(cfg).await.expect("server starts")
+}
+
+pub fn any_port() -> SocketAddr {
+    "127.0.0.1:0".parse().unwrap()
+}
+
+/// A client configuration for `addr` with timings that suit a loaded test machine.
+pub fn client_config(addr: SocketAddr, hop: u32) -> ClientConfig {
+    let mut cfg = ClientConfig::new(
+        format!("http://{addr}"),
+        "exo-test",
+        MODEL,
+        channels(),
+        RATE,
+    );
+    cfg.hop = hop;
+    cfg.deadline = Some(Duration::from_secs(2));
+    cfg.silence_timeout = Duration::from_secs(20);
+    cfg.connect_timeout = Duration::from_secs(5);
+    cfg.backoff = Backoff::deterministic(Duration::from_millis(50), Duration::from_millis(400));
+    cfg
+}
+
+/// Pushes synthetic samples at `rate` from a plain thread until stopped (at most `max`).
+pub struct Pusher {
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<u64>>,
+}
+
+impl Pusher {
+    pub fn start(client: GateClient, rate: f64, max: Duration) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let handle = std::thread::spawn(move || {
+            let start = Instant::now();
+            let mut seq = 0u64;
+            while !flag.load(Ordering::Relaxed) && start.elapsed() < max {
+                let due = start + Duration::from_secs_f64(seq as f64 / rate);
+                if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(wait);
+                }
+                let _ = client.push_samples(seq, &synthetic_sample(seq));
+                seq += 1;
+            }
+            seq
+        });
+        Self {
+            stop,
+            handle: Some(handle),
+        }
+    }
+
+    /// Stops pushing; returns the number of samples pushed.
+    pub fn stop(mut self) -> u64 {
+        self.stop.store(true, Ordering::Relaxed);
+        self.handle.take().unwrap().join().unwrap()
+    }
+}
+
+impl Drop for Pusher {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// The next decision matching `pred`, within `limit`.
+pub async fn next_matching(
+    rx: &mut Decisions,
+    limit: Duration,
+    what: &str,
+    mut pred: impl FnMut(&Decision) -> bool,
+) -> Decision {
+    tokio::time::timeout(limit, async {
+        loop {
+            let d = rx.recv().await.expect("client running");
+            if pred(&d) {
+                return d;
+            }
+        }
+    })
+    .await
+    .unwrap_or_else(|_| panic!("no decision ({what}) within {limit:?}"))
+}
+
+/// Polls `cond` every millisecond until it holds, within `limit`.
+pub async fn eventually(limit: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < limit, "not within {limit:?}: {what}");
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+}
