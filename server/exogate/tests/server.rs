@@ -376,6 +376,19 @@ async fn a_malformed_bundle_is_refused_with_a_message() {
     let v3 = repo.path().join(MODEL).join("3");
     std::fs::create_dir_all(&v3).unwrap();
     std::fs::write(v3.join("manifest.json"), "{ not json").unwrap();
+    // Manifest and ONNX disagree: the manifest claims 6 branches, the network has 7.
+    let src = repo.path().join(MODEL).join("1");
+    let v4 = repo.path().join(MODEL).join("4");
+    std::fs::create_dir_all(&v4).unwrap();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), v4.join(e.file_name())).unwrap();
+    }
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(v4.join("manifest.json")).unwrap()).unwrap();
+    m["version"] = 4.into();
+    m["score"]["branches"] = 6.into();
+    std::fs::write(v4.join("manifest.json"), serde_json::to_string(&m).unwrap()).unwrap();
     let server = start(config(repo.path())).await;
     let reasons: Vec<&str> = server
         .registry
@@ -383,6 +396,12 @@ async fn a_malformed_bundle_is_refused_with_a_message() {
         .iter()
         .map(|r| r.reason.as_str())
         .collect();
+    assert!(
+        reasons
+            .iter()
+            .any(|r| r.contains("output \"branches\"") && r.contains("6, 2]")),
+        "{reasons:?}"
+    );
     assert!(
         reasons.iter().any(|r| r.contains("model.onnx is missing")),
         "{reasons:?}"
