@@ -24,12 +24,13 @@ deps=(
     "pytest>=8"
     "grpcio"
     "grpcio-tools"
+    "eclipse-zenoh>=1.0,<2"
 )
 if ! "$venv/bin/python" - <<'PY' 2>/dev/null
 import importlib, sys
 import onnxruntime
 assert onnxruntime.__version__ == "1.31.1", onnxruntime.__version__
-for m in ("torch", "onnx", "onnxscript", "numpy", "scipy", "sklearn", "torchmetrics", "tqdm", "pytest", "grpc", "grpc_tools", "exogate_train"):
+for m in ("torch", "onnx", "onnxscript", "numpy", "scipy", "sklearn", "torchmetrics", "tqdm", "pytest", "grpc", "grpc_tools", "exogate_train", "zenoh"):
     importlib.import_module(m)
 PY
 then

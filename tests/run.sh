@@ -9,6 +9,12 @@ cd "$repo"
 
 step() { printf '\n==> %s\n' "$*"; }
 
+step "system tools for the observability tests (prometheus, promtool, chromium)"
+command -v prometheus >/dev/null && command -v promtool >/dev/null \
+    || (apt-get update && apt-get install -y --no-install-recommends prometheus)
+command -v chromium >/dev/null \
+    || (apt-get update && apt-get install -y --no-install-recommends chromium)
+
 step "python venv (models/setup-venv.sh)"
 bash models/setup-venv.sh
 

@@ -214,6 +214,8 @@ function connect() {
       if (!seen.has(id)) { dev.el.remove(); state.devices.delete(id); }
     }
     applyStats(snap.models);
+    $("#events").replaceChildren();
+    for (const ev of snap.events || []) applyEvent(ev);
     refreshEmpty();
     state.updates++;
   });

@@ -43,6 +43,8 @@ const PUSH_POINTS: usize = 200;
 const RATE_WINDOW_S: usize = 10;
 /// Latency samples kept per model per second (for the quantiles).
 const LATENCY_SAMPLES_PER_S: usize = 4096;
+/// Events kept for the dashboard's snapshot.
+const RECENT_EVENTS: usize = 50;
 /// How long a device whose streams all closed stays on the dashboard.
 const CLOSED_LINGER: Duration = Duration::from_secs(30);
 
@@ -362,6 +364,8 @@ fn quantile(v: &[u64], q: f64) -> Option<u64> {
 pub struct Board {
     devices: BTreeMap<String, DeviceState>,
     models: BTreeMap<(String, u32), ModelState>,
+    /// The latest events, oldest first (for the dashboard's snapshot).
+    events: VecDeque<Value>,
     published: u64,
 }
 
@@ -406,6 +410,7 @@ impl Feed {
                 "time_ms": unix_ms(),
                 "devices": devices,
                 "models": models,
+                "events": b.events,
             })
             .to_string(),
         }
@@ -469,6 +474,7 @@ pub async fn spawn(
     let board = Arc::new(Mutex::new(Board {
         devices: BTreeMap::new(),
         models,
+        events: VecDeque::new(),
         published: 0,
     }));
     let (updates, _) = broadcast::channel(64);
@@ -595,6 +601,13 @@ impl Worker {
             {
                 tracing::warn!(%e, "publishing an event on Zenoh");
             }
+        }
+        {
+            let mut b = lock(&self.board);
+            if b.events.len() == RECENT_EVENTS {
+                b.events.pop_front();
+            }
+            b.events.push_back(ev.clone());
         }
         let _ = self.updates.send(Arc::new(Push {
             event: "event",
