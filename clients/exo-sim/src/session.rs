@@ -251,8 +251,8 @@ fn soft_floor(x: f64, lo: f64, w: f64) -> f64 {
     }
 }
 
-/// Height of the body during hopping at cycle phase `x` in [0, 1): ballistic flights, half-sine
-/// contacts whose end velocities match the flights' takeoff and landing speeds.
+/// Height of the body during hopping at cycle phase `x` in [0, 1): ballistic flights, ground
+/// contacts whose end velocities match the flights' landing and takeoff speeds.
 fn hop_height(flights: &[(f64, f64)], x: f64, period: f64) -> f64 {
     let n = flights.len();
     if n == 0 {
@@ -283,7 +283,12 @@ fn hop_height(flights: &[(f64, f64)], x: f64, period: f64) -> f64 {
     if tc <= 0.0 {
         return 0.0;
     }
-    -(vin + vout) / 2.0 * tc / std::f64::consts::PI * (std::f64::consts::PI * tau / tc).sin()
+    // Half-sine dip (ground force ~ half-sine) plus a full-sine correction so that the velocity
+    // matches both the landing (-vin) and the next takeoff (+vout): C1 everywhere.
+    let u = tau / tc;
+    let pi = std::f64::consts::PI;
+    let d = (vout - vin) / 2.0;
+    -(vin + vout) / 2.0 * tc / pi * (pi * u).sin() + d * tc / (2.0 * pi) * (2.0 * pi * u).sin()
 }
 
 /// Shape of a foot-contact transient at `tau` s after contact: an alpha-function pulse peaking
