@@ -20,7 +20,7 @@ for arch in $archs; do
     t0=$(date +%s)
     echo "== $arch: $(date -u +%H:%M:%S)"
     nice -n "${NICE:-10}" "$exo" fit --arch "$arch" --data "$data/train" --val "$data/val" \
-        --out "models/repository/$arch/1" --seed 0 --threads 2 \
+        --out "models/repository/$arch/1" --seed 0 --threads "${THREADS:-1}" \
         --checkpoint-dir "models/.cache/checkpoints/$arch" --save-weights models/.cache/weights \
         2>&1 | tee "models/.cache/logs/$arch.log"
     echo "== $arch: $(( $(date +%s) - t0 )) s"
@@ -28,5 +28,5 @@ done
 echo "== all trained in $(( $(date +%s) - start )) s"
 "$exo" validate models/repository/*/1
 "$exo" evaluate --repository models/repository --data "$data/test" --no-progress \
-    --json models/repository/evaluation.json --markdown models/.cache/evaluation-table.md \
-    --command "models/train-defaults.sh   # or only the evaluation: .venv/bin/exogate-train evaluate --repository models/repository --data data/test"
+    --json models/repository/evaluation.json --markdown models/repository/EVALUATION.md \
+    --command ".venv/bin/exogate-train evaluate --repository models/repository --data data/test --json models/repository/evaluation.json --markdown models/repository/EVALUATION.md   # models/train-defaults.sh retrains the four bundles first"

@@ -186,6 +186,32 @@ def _table(res: dict) -> tuple[list[str], list[str]]:
     return lines, act_lines
 
 
+PREAMBLE = """# Offline evaluation of the default bundles
+
+**These are figures on synthetic data**: the bundles are trained on `exo-sim`'s generated train split
+and evaluated on its generated test split (3 new simulated subjects, new tasks), not on human
+recordings. They say that the pipeline and the server work end to end, and how the four estimators
+compare on this simulator; they say nothing about real exoskeleton data. The paper's Table I (real
+data) is at the end for reference.
+
+Layout of the paper's Table I: metrics per test subject (OOD positive), mean ± std (ddof 0) across
+subjects. Convention (models/README.md, identical in `exogate eval`): windows every 10 samples,
+causal median filter of 9 scores, warm-up windows left out, label at the window's last sample,
+OOD when the filtered score > threshold, p(OOD) from the bundle's calibration.
+"""
+
+PAPER = """
+### The paper's Table I (offline test, real data), for reference
+
+| method | accuracy (%) | precision (%) | recall (%) | F1 (%) | J (%) | ECE | Brier | AUROC |
+|---|---|---|---|---|---|---|---|---|
+| Ensemble, gait phase | 96.1 | 93.0 | 96.2 | 90.3 | 92.3 | 0.03 | 0.03 | 0.993 |
+| Ensemble, synthetic target | 76.9 | 45.7 | 99.4 | 62.5 | 70.9 | 0.22 | 0.13 | 0.988 |
+| Autoencoder + LOF | 69.8 | 40.0 | 94.7 | 55.7 | 58.5 | 0.26 | 0.18 | 0.909 |
+| GAN | 89.4 | 74.9 | 68.7 | 71.5 | 63.0 | 0.06 | 0.09 | 0.929 |
+"""
+
+
 def render_markdown(out: dict, command: str | None) -> str:
     res = out["results"]
     names = list(res)
@@ -193,11 +219,14 @@ def render_markdown(out: dict, command: str | None) -> str:
     subj = list(any_r.get("per_subject", {}))
     hdr = (f"Dataset `{out['dataset_id']}` (sha256 `{out['dataset_sha256'][:16]}…`), {len(subj)} test subjects "
            f"({', '.join(subj)}), hop {out['hop']}, median filter {any_r.get('median_filter')} scores.")
-    text = hdr + "\n"
+    text = PREAMBLE + "\n" + hdr + "\n"
     for key, title in (("results", "Served path (the gate's window checks on: refused windows count as OOD, p = 1)"),
                        ("estimator_only", "Estimator alone (windows at a rail or with a frozen channel scored too)")):
         r = out.get(key)
         if not r:
+            continue
+        if key == "estimator_only" and all(v.get("refused_windows", 0) == 0 for v in out["results"].values()):
+            text += "\nNo window of this split is refused by the gate's checks (no saturation, frozen channel or invalid value), so the estimators alone score the same.\n"
             continue
         first = r[list(r)[0]]
         lines, act_lines = _table(r)
@@ -206,7 +235,7 @@ def render_markdown(out: dict, command: str | None) -> str:
                  + "\n\nPer-activity accuracy (%), pooled over the test subjects:\n\n" + "\n".join(act_lines) + "\n")
     if command:
         text += f"\nRegenerate with:\n\n```\n{command}\n```\n"
-    return text
+    return text + PAPER
 
 
 if __name__ == "__main__":

@@ -9,6 +9,8 @@
   a trial, or after a refused window) the window is warm-up and left out;
 - a window's label is the `ood` label at its last sample, its activity the activity there;
 - predicted OOD when filtered score > threshold (strict); p(OOD) from the calibration;
+- AUROC ranks by the filtered score (a refused window above every score) rather than p, which a
+  steep logistic saturates to exactly 1.0 (ties); otherwise the ranking is the same;
 - metrics per subject (OOD positive), then mean and std (ddof 0, NaN entries skipped) across
   subjects; per-activity accuracy pooled over all windows of the split.
 """
@@ -112,13 +114,19 @@ def decide(fl: Filtered, threshold: float, p_fn) -> tuple[np.ndarray, np.ndarray
     return pred, p
 
 
+def ranking(fl: Filtered) -> np.ndarray:
+    """What AUROC ranks by: the filtered score, a refused window above every score."""
+    return np.where(fl.fault | np.isnan(fl.f), np.inf, fl.f)
+
+
 def evaluate_filtered(fl: Filtered, threshold: float, p_fn) -> dict:
     pred, p = decide(fl, threshold, p_fn)
+    rank = ranking(fl)
     subjects = sorted(dict.fromkeys(fl.subject.tolist()))
     per_subject = {}
     for s in subjects:
         m = fl.subject == s
-        per_subject[s] = scoring.binary_metrics(pred[m], p[m], fl.y[m])
+        per_subject[s] = scoring.binary_metrics(pred[m], p[m], fl.y[m], rank[m])
     summary = {}
     for k in METRICS:
         vals = np.array([per_subject[s][k] for s in subjects], dtype=np.float64)
@@ -130,7 +138,7 @@ def evaluate_filtered(fl: Filtered, threshold: float, p_fn) -> dict:
         m = fl.activity == a
         per_activity[a] = {"accuracy": float((pred[m] == fl.y[m].astype(bool)).mean()), "windows": int(m.sum()),
                            "ood_fraction": float(fl.y[m].mean())}
-    pooled = scoring.binary_metrics(pred, p, fl.y) if len(fl.y) else {}
+    pooled = scoring.binary_metrics(pred, p, fl.y, rank) if len(fl.y) else {}
     return {"summary": summary, "per_subject": per_subject, "per_activity": per_activity, "pooled": pooled,
             "windows": int(len(fl.y)), "refused_windows": int(fl.fault.sum()),
             "ood_fraction": float(fl.y.mean()) if len(fl.y) else None}

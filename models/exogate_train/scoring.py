@@ -145,15 +145,23 @@ def ece_l1(p: np.ndarray, y: np.ndarray, bins: int = 15) -> float:
 
 
 def auroc(p: np.ndarray, y: np.ndarray) -> float:
-    from sklearn.metrics import roc_auc_score
+    """Mann-Whitney AUROC with average ranks for ties (= sklearn's roc_auc_score; +inf allowed);
+    NaN when a class is missing or a value is NaN."""
+    from scipy.stats import rankdata
 
-    y = np.asarray(y)
-    if y.min() == y.max():
+    y = np.asarray(y).astype(bool)
+    p = np.asarray(p, dtype=np.float64)
+    npos, nneg = int(y.sum()), int((~y).sum())
+    if npos == 0 or nneg == 0 or np.isnan(p).any():
         return float("nan")
-    return float(roc_auc_score(y, p))
+    r = rankdata(p, method="average")
+    return float((r[y].sum() - npos * (npos + 1) / 2.0) / (npos * nneg))
 
 
-def binary_metrics(pred: np.ndarray, p: np.ndarray, y: np.ndarray) -> dict:
+def binary_metrics(pred: np.ndarray, p: np.ndarray, y: np.ndarray, rank: np.ndarray | None = None) -> dict:
+    """OOD positive. AUROC ranks by `rank` when given (the evaluation passes the filtered score, a
+    refused window ranking above every score): p is a monotone function of it, but a steep
+    logistic saturates p to exactly 1.0 in float64 and would turn the top of the ranking into ties."""
     y = np.asarray(y).astype(bool)
     pred = np.asarray(pred).astype(bool)
     tp = int((pred & y).sum())
@@ -168,7 +176,7 @@ def binary_metrics(pred: np.ndarray, p: np.ndarray, y: np.ndarray) -> dict:
     j = rec + spec - 1 if (tp + fn) and (tn + fp) else float("nan")
     return {
         "accuracy": acc, "precision": prec, "recall": rec, "f1": f1, "j": j,
-        "auroc": auroc(p, y.astype(int)), "ece": ece_l1(p, y.astype(int)), "brier": brier(p, y),
+        "auroc": auroc(p if rank is None else rank, y.astype(int)), "ece": ece_l1(p, y.astype(int)), "brier": brier(p, y),
         "n": n, "ood_fraction": float(y.mean()) if n else float("nan"),
         "tp": tp, "tn": tn, "fp": fp, "fn": fn,
     }

@@ -34,6 +34,19 @@ def test_decide_strict_threshold_and_fault_p1():
     assert pred.tolist() == [False, True, True] and p.tolist() == [0.25, 0.25, 1.0]
 
 
+def test_auroc_ranks_by_filtered_score_not_saturated_p():
+    # a steep logistic makes p exactly 1.0 for an ID window and the OOD windows: AUROC on p would tie them
+    trials = [TrialScores("s1", "t1", np.array([0.0, 0.5, 2.0, 3.0, 4.0]), np.zeros(5, bool), np.array([0, 0, 0, 1, 1]),
+                          np.array(["w", "w", "w", "j", "j"], object))]
+    fl = filter_trials(trials, 1)
+    r = evaluate_filtered(fl, 1.0, lambda f: 1.0 / (1.0 + np.exp(-1e4 * (f - 1.0))))
+    assert r["per_subject"]["s1"]["auroc"] == 1.0
+    fault = np.array([False, False, False, False, True])
+    trials[0].fault = fault
+    r = evaluate_filtered(filter_trials(trials, 1), 10.0, lambda f: f * 0)
+    assert r["per_subject"]["s1"]["auroc"] == 1.0 - 0.0  # the refused OOD window ranks above all
+
+
 def test_per_subject_mean_std():
     trials = [TrialScores("s1", "t1", np.array([0, 0, 0, 5, 5, 5.0]), np.zeros(6, bool), np.array([0, 0, 0, 1, 1, 1]),
                           np.array(["w", "w", "w", "j", "j", "j"], object)),
