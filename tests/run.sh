@@ -29,3 +29,7 @@ cargo test --workspace --locked
 
 step "pytest (training pipeline)"
 .venv/bin/python -m pytest -q models/tests
+
+step "python client (clients/python: stubs generated from proto/ by its build)"
+.venv/bin/python -m pip install --disable-pip-version-check -q --no-build-isolation -e clients/python
+.venv/bin/python -m pytest -q clients/python/tests

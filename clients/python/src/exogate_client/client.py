@@ -1,0 +1,703 @@
+"""One device's gate stream, safe for a control loop.
+
+A background thread connects, opens the stream and sends the pushed samples; the control loop
+only calls :meth:`GateClient.push_samples` (never waits) and :meth:`GateClient.current` (never
+blocks: no lock, a few attribute reads). Safe means disengaged: ``current()`` assists only while
+the latest server decision assists and it is fresh.
+
+The watchdog is evaluated inside ``current()`` from the samples' push times: the decision for the
+window after the last decided one is due ``deadline`` after that window's last sample was pushed
+(default: one control period, ``hop / sample_rate_hz``), and a decision older than one period plus
+the deadline is stale. So it holds even when the client's threads are starved.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import queue
+import random
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Iterator, List, Optional, Sequence
+
+import grpc
+
+from ._pb.exogate.v1 import gate_pb2 as pb
+from ._pb.exogate.v1 import gate_pb2_grpc as pb_grpc
+
+log = logging.getLogger("exogate_client")
+
+#: The 16 channels of the bundled models, in order.
+CHANNELS = [
+    f"{side}_{k}"
+    for side in ("l", "r")
+    for k in (
+        "accel_x",
+        "accel_y",
+        "accel_z",
+        "gyro_x",
+        "gyro_y",
+        "gyro_z",
+        "ankle_angle",
+        "ankle_velocity",
+    )
+]
+
+# Push times of recent samples: 23 s at 175 Hz.
+_RING = 4096
+
+
+class Reason(str, enum.Enum):
+    """Why the gate is (dis)engaged: the server's reasons and the client's own (local)."""
+
+    IN_DISTRIBUTION = "in_distribution"
+    OUT_OF_DISTRIBUTION = "out_of_distribution"
+    WARM_UP = "warm_up"
+    SENSOR_FAULT = "sensor_fault"
+    INVALID_INPUT = "invalid_input"
+    DEADLINE = "deadline"
+    MODEL_ERROR = "model_error"
+    DRAINING = "draining"
+    HOLD = "hold"
+    UNSPECIFIED = "unspecified"
+    # Local: no stream yet, or no decision on the new stream yet.
+    CONNECTING = "connecting"
+    # Local: the stream was lost; reconnecting.
+    DISCONNECTED = "disconnected"
+    # Local: the decision for the latest window is overdue (or the last one is stale).
+    WATCHDOG = "watchdog"
+    # Local: samples were dropped because the push queue was full.
+    QUEUE_FULL = "queue_full"
+    # Local: the server refused the stream for good.
+    REFUSED = "refused"
+    # Local: the client is closed or gave up.
+    CLOSED = "closed"
+
+    @property
+    def is_local(self) -> bool:
+        return self in _LOCAL
+
+
+_LOCAL = frozenset(
+    {
+        Reason.CONNECTING,
+        Reason.DISCONNECTED,
+        Reason.WATCHDOG,
+        Reason.QUEUE_FULL,
+        Reason.REFUSED,
+        Reason.CLOSED,
+    }
+)
+
+_FROM_PB = {
+    pb.REASON_IN_DISTRIBUTION: Reason.IN_DISTRIBUTION,
+    pb.REASON_OUT_OF_DISTRIBUTION: Reason.OUT_OF_DISTRIBUTION,
+    pb.REASON_WARM_UP: Reason.WARM_UP,
+    pb.REASON_SENSOR_FAULT: Reason.SENSOR_FAULT,
+    pb.REASON_INVALID_INPUT: Reason.INVALID_INPUT,
+    pb.REASON_DEADLINE: Reason.DEADLINE,
+    pb.REASON_MODEL_ERROR: Reason.MODEL_ERROR,
+    pb.REASON_DRAINING: Reason.DRAINING,
+    pb.REASON_HOLD: Reason.HOLD,
+}
+
+# After these the next window comes `hop` samples later; after a fault the server refills a window.
+_EXPECTS_NEXT_WINDOW = frozenset(
+    {
+        Reason.IN_DISTRIBUTION,
+        Reason.OUT_OF_DISTRIBUTION,
+        Reason.WARM_UP,
+        Reason.DEADLINE,
+        Reason.MODEL_ERROR,
+        Reason.HOLD,
+        Reason.UNSPECIFIED,
+    }
+)
+
+#: Status codes that refuse a stream for good: retrying the same ``Open`` cannot succeed.
+PERMANENT_CODES = frozenset(
+    {
+        grpc.StatusCode.NOT_FOUND,
+        grpc.StatusCode.FAILED_PRECONDITION,
+        grpc.StatusCode.INVALID_ARGUMENT,
+        grpc.StatusCode.UNIMPLEMENTED,
+        grpc.StatusCode.UNAUTHENTICATED,
+        grpc.StatusCode.PERMISSION_DENIED,
+    }
+)
+
+
+class ClientError(Exception):
+    """Base of the client's errors."""
+
+
+class StreamRefused(ClientError):
+    """The server refused the stream permanently (unknown model or version, wrong channels or
+    rate, bad open). Not retried."""
+
+    def __init__(self, code: grpc.StatusCode, details: str, model: str, version: int):
+        self.code = code
+        self.details = details
+        self.model = model
+        self.version = version
+        super().__init__(
+            f"the server refused the gate stream for model {model!r} v{version} "
+            f"({code.name}): {details}"
+        )
+
+
+class GaveUp(ClientError):
+    """``Backoff.max_retries`` consecutive connection attempts failed."""
+
+
+class ClientClosed(ClientError):
+    """The client is closed."""
+
+
+@dataclass(frozen=True)
+class GateState:
+    """What the control loop should do now."""
+
+    assist: bool
+    #: In [0, 1]; 0 whenever ``assist`` is false.
+    torque_scale: float
+    reason: Reason
+    #: The sample this state refers to (decided window, overdue window, dropped samples).
+    seq: int
+    #: Seconds since this state began.
+    age: float
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One decision: the server's, or a local one (``reason.is_local``)."""
+
+    seq: int
+    assist: bool
+    torque_scale: float
+    reason: Reason
+    detail: str
+    score: Optional[float]
+    filtered_score: Optional[float]
+    p_ood: Optional[float]
+    threshold: float
+    model: str
+    version: int
+    #: The server's window-complete-to-decision-sent latency (0 for local decisions).
+    server_latency_s: float
+    #: ``time.monotonic()`` when received (or made).
+    received_at: float
+    #: Number of the stream it came on (1 = the first).
+    stream: int
+
+
+@dataclass(frozen=True)
+class Backoff:
+    """Exponential reconnection delays, capped at ``max``; with jitter a uniform draw in
+    ``[d/2, d]``, without it deterministic."""
+
+    initial: float = 0.05
+    max: float = 2.0
+    multiplier: float = 2.0
+    jitter: bool = True
+    #: Consecutive failed attempts after which the client gives up; None = never.
+    max_retries: Optional[int] = None
+
+    def delay(self, attempt: int, rng: Optional[random.Random] = None) -> float:
+        d = min(self.initial * self.multiplier ** min(attempt, 64), self.max)
+        if self.jitter:
+            d *= 0.5 + 0.5 * (rng or random).random()
+        return d
+
+
+@dataclass
+class Stats:
+    pushed_samples: int = 0
+    dropped_samples: int = 0
+    discarded_samples: int = 0
+    sent_samples: int = 0
+    decisions: int = 0
+    connect_attempts: int = 0
+    streams_opened: int = 0
+    watchdog_trips: int = 0
+    lagged_decisions: int = 0
+
+
+@dataclass(frozen=True)
+class _Published:
+    assist: bool
+    torque_scale: float
+    reason: Reason
+    seq: int
+    at: float
+
+
+class _Permanent(Exception):
+    def __init__(self, code, details):
+        self.code = code
+        self.details = details
+
+
+class _Transient(Exception):
+    pass
+
+
+@dataclass
+class _Conn:
+    """One open stream's shared flags."""
+
+    stop: threading.Event = field(default_factory=threading.Event)
+    ended: threading.Event = field(default_factory=threading.Event)
+    end: str = ""
+    quiet_since: float = 0.0
+    sent_since_decision: bool = False
+
+
+_CLOSED = object()
+
+
+class GateClient:
+    """One exoskeleton's connection to the gate server.
+
+    ``target`` is ``host:port`` (e.g. ``127.0.0.1:50051``). Call :meth:`start` (or use it as a
+    context manager), then :meth:`push_samples` every tick and read :meth:`current`.
+    """
+
+    def __init__(
+        self,
+        target: str,
+        device_id: str,
+        model: str,
+        channels: Sequence[str],
+        sample_rate_hz: float,
+        *,
+        version: int = 0,
+        hop: int = 1,
+        deadline: Optional[float] = None,
+        silence_timeout: float = 5.0,
+        queue_capacity: int = 1024,
+        max_frame_samples: int = 256,
+        connect_timeout: float = 3.0,
+        backoff: Optional[Backoff] = None,
+        decision_buffer: int = 1024,
+    ):
+        if not device_id.strip():
+            raise ValueError("device_id is empty")
+        if not model.strip():
+            raise ValueError("model is empty")
+        if not channels:
+            raise ValueError("no channels")
+        if not sample_rate_hz > 0:
+            raise ValueError(f"sample rate {sample_rate_hz} Hz is not positive")
+        if queue_capacity < 1 or max_frame_samples < 1 or decision_buffer < 1:
+            raise ValueError("queue_capacity, max_frame_samples and decision_buffer must be >= 1")
+        self.target = target
+        self.device_id = device_id
+        self.model = model
+        self.version = int(version)
+        self.channels = list(channels)
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.hop = max(1, int(hop))
+        self.period = self.hop / self.sample_rate_hz
+        self.deadline = self.period if deadline is None else float(deadline)
+        if not self.deadline > 0:
+            raise ValueError(f"deadline {deadline} is not positive")
+        self.silence_timeout = float(silence_timeout)
+        self.max_frame_samples = int(max_frame_samples)
+        self.connect_timeout = float(connect_timeout)
+        self.backoff = backoff or Backoff()
+        self._stale = self.period + self.deadline
+        self._c = len(self.channels)
+        self._stats = Stats()
+        self._published = _Published(False, 0.0, Reason.CONNECTING, 0, time.monotonic())
+        self._ring: List[Optional[tuple]] = [None] * _RING
+        self._pushed_end = 0
+        self._dropped_end = 0
+        self._dropped_at = 0.0
+        self._queue: "queue.Queue[tuple]" = queue.Queue(maxsize=queue_capacity)
+        self._events: "queue.Queue" = queue.Queue(maxsize=decision_buffer)
+        self._closing = threading.Event()
+        self._ready = threading.Event()
+        self._stopped = False
+        self._error: Optional[ClientError] = None
+        self._streams = 0
+        self._last_seq = 0
+        self._rng = random.Random()
+        self._thread = threading.Thread(
+            target=self._run, name=f"exogate-client-{device_id}", daemon=True
+        )
+
+    # -- the control loop's side ---------------------------------------------------------------
+
+    def start(self) -> "GateClient":
+        """Starts the background thread (connecting happens there)."""
+        if not self._thread.is_alive() and not self._stopped:
+            self._thread.start()
+        return self
+
+    def __enter__(self) -> "GateClient":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def push_samples(self, seq: int, samples) -> bool:
+        """Queues consecutive samples whose first is ``seq`` (the device's sample counter):
+        a flat sequence of ``n * channels`` floats or ``n`` rows of ``channels``. Never waits.
+        Returns False when the queue was full: the samples were dropped (counted) and
+        ``current()`` disengages (``QUEUE_FULL``) until the server has decided past them."""
+        if self._stopped:
+            raise ClientClosed(str(self._error or "the client is closed"))
+        vals = _flatten(samples)
+        n, rest = divmod(len(vals), self._c)
+        if n == 0 or rest:
+            raise ValueError(f"{len(vals)} values is not a positive multiple of {self._c} channels")
+        now = time.monotonic()
+        ring = self._ring
+        for s in range(seq, seq + n):
+            ring[s % _RING] = (s, now)
+        if seq + n > self._pushed_end:
+            self._pushed_end = seq + n
+        try:
+            self._queue.put_nowait((seq, vals))
+        except queue.Full:
+            self._dropped_at = now
+            if seq + n > self._dropped_end:
+                self._dropped_end = seq + n
+            self._stats.dropped_samples += n
+            return False
+        self._stats.pushed_samples += n
+        return True
+
+    def current(self) -> GateState:
+        """What to do now. Never blocks."""
+        p = self._published
+        now = time.monotonic()
+        if p.reason.is_local:
+            return GateState(False, 0.0, p.reason, p.seq, now - p.at)
+        dropped_end = self._dropped_end
+        if dropped_end > p.seq + 1:
+            return GateState(False, 0.0, Reason.QUEUE_FULL, dropped_end - 1, now - self._dropped_at)
+        if p.reason in _EXPECTS_NEXT_WINDOW:
+            nxt = p.seq + self.hop
+            if self._pushed_end > nxt:
+                entry = self._ring[nxt % _RING]
+                due = entry[1] + self.deadline if entry is not None and entry[0] == nxt else 0.0
+                if now > due:
+                    return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - due)
+            stale = p.at + self._stale
+            if now > stale:
+                return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - stale)
+        return GateState(
+            p.assist, p.torque_scale if p.assist else 0.0, p.reason, p.seq, now - p.at
+        )
+
+    # -- everyone else's side ------------------------------------------------------------------
+
+    def next_decision(self, timeout: Optional[float] = None) -> Optional[Decision]:
+        """The next decision (server or local), or None on timeout or once the client stopped.
+        Decisions are kept up to ``decision_buffer``; past that the oldest are lost."""
+        try:
+            d = self._events.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        if d is _CLOSED:
+            self._events.put(_CLOSED)  # keep telling later readers
+            return None
+        return d
+
+    def decisions(self, timeout: Optional[float] = None) -> Iterator[Decision]:
+        """Every decision until the client stops (or none came within ``timeout`` seconds)."""
+        while True:
+            d = self.next_decision(timeout)
+            if d is None:
+                return
+            yield d
+
+    def wait_ready(self, timeout: Optional[float] = None) -> None:
+        """Waits until a stream is open. Raises :class:`StreamRefused` (permanent refusal),
+        :class:`GaveUp`, :class:`ClientClosed`, or ``TimeoutError``."""
+        if not self._ready.wait(timeout):
+            raise TimeoutError(f"no stream open within {timeout} s")
+        if self._error is not None:
+            raise self._error
+
+    @property
+    def error(self) -> Optional[ClientError]:
+        """Why the client stopped, once it has."""
+        return self._error
+
+    @property
+    def connected(self) -> bool:
+        return self._ready.is_set() and self._error is None and not self._stopped
+
+    def stats(self) -> Stats:
+        s = self._stats
+        return Stats(**vars(s))
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stops the stream and the thread; ``current()`` then reports ``CLOSED``."""
+        self._closing.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        if not self._stopped:
+            self._finish(ClientClosed("the client is closed"))
+
+    # -- the background thread -----------------------------------------------------------------
+
+    def _publish(self, assist, torque_scale, reason, seq):
+        self._published = _Published(assist, torque_scale, reason, seq, time.monotonic())
+
+    def _emit(self, d: Decision) -> None:
+        while True:
+            try:
+                self._events.put_nowait(d)
+                return
+            except queue.Full:
+                try:
+                    self._events.get_nowait()
+                    self._stats.lagged_decisions += 1
+                except queue.Empty:
+                    pass
+
+    def _local(self, reason: Reason, detail: str, seq: Optional[int] = None) -> None:
+        seq = self._last_seq if seq is None else seq
+        if reason is not Reason.WATCHDOG:
+            self._publish(False, 0.0, reason, seq)
+        self._emit(
+            Decision(seq, False, 0.0, reason, detail, None, None, None, float("nan"), "", 0, 0.0,
+                     time.monotonic(), self._streams)
+        )
+
+    def _finish(self, error: ClientError) -> None:
+        self._error = error
+        self._stopped = True
+        self._local(Reason.REFUSED if isinstance(error, StreamRefused) else Reason.CLOSED, str(error))
+        self._ready.set()
+        self._emit(_CLOSED)
+
+    def _run(self) -> None:
+        failures = 0
+        error: ClientError = ClientClosed("the client is closed")
+        try:
+            while not self._closing.is_set():
+                self._discard()
+                self._stats.connect_attempts += 1
+                try:
+                    call, channel, conn = self._open()
+                except _Permanent as e:
+                    error = StreamRefused(e.code, e.details, self.model, self.version)
+                    log.error("%s: %s; not retrying", self.device_id, error)
+                    break
+                except _Transient as e:
+                    failures += 1
+                    why = str(e)
+                else:
+                    failures = 0
+                    self._streams += 1
+                    self._stats.streams_opened += 1
+                    log.info("%s: gate stream %d open", self.device_id, self._streams)
+                    self._local(Reason.CONNECTING, f"stream {self._streams} open; waiting for its first decision")
+                    self._ready.set()
+                    try:
+                        why = self._stream(call, conn)
+                    finally:
+                        conn.stop.set()
+                        call.cancel()
+                        channel.close()
+                    if why is None:
+                        break
+                limit = self.backoff.max_retries
+                if limit is not None and failures > limit:
+                    error = GaveUp(f"gave up after {failures} failed connection attempts; last error: {why}")
+                    break
+                delay = self.backoff.delay(max(failures - 1, 0), self._rng)
+                log.warning("%s: gate stream down (%s); reconnecting in %.3f s", self.device_id, why, delay)
+                self._local(Reason.DISCONNECTED, f"{why}; reconnecting in {delay:.3f} s")
+                end = time.monotonic() + delay
+                while not self._closing.wait(min(0.01, max(0.0, end - time.monotonic()))):
+                    self._discard()
+                    if time.monotonic() >= end:
+                        break
+        except Exception as e:  # a bug must still leave the gate disengaged
+            log.exception("%s: client thread failed", self.device_id)
+            error = ClientClosed(f"client thread failed: {e!r}")
+        self._finish(error)
+
+    def _discard(self) -> None:
+        """Drops what was pushed while no stream was open."""
+        while True:
+            try:
+                _, vals = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            self._stats.discarded_samples += len(vals) // self._c
+
+    def _open(self):
+        channel = grpc.insecure_channel(
+            self.target,
+            options=[
+                ("grpc.keepalive_time_ms", 10_000),
+                ("grpc.keepalive_timeout_ms", 5_000),
+            ],
+        )
+        try:
+            self._wait_connected(channel)
+            conn = _Conn(quiet_since=time.monotonic())
+            call = pb_grpc.GateStub(channel).Stream(self._requests(conn))
+            # Headers (accepted) or the status (refused) arrive in one round trip.
+            waiter = threading.Thread(target=call.initial_metadata, daemon=True)
+            waiter.start()
+            waiter.join(self.connect_timeout)
+            if waiter.is_alive():
+                call.cancel()
+                raise _Transient(f"the server did not accept the stream within {self.connect_timeout} s")
+            if call.done():
+                code = call.code()
+                if code in PERMANENT_CODES:
+                    raise _Permanent(code, call.details() or "")
+                raise _Transient(f"open failed ({code.name}): {call.details()}")
+            return call, channel, conn
+        except BaseException:
+            channel.close()
+            raise
+
+    def _wait_connected(self, channel) -> None:
+        """READY within the connect timeout; a failed connection fails the attempt at once (our
+        backoff, not gRPC's, spaces the retries)."""
+        states: "queue.Queue" = queue.Queue()
+        channel.subscribe(states.put, try_to_connect=True)
+        try:
+            end = time.monotonic() + self.connect_timeout
+            while True:
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise _Transient(f"cannot connect to {self.target} within {self.connect_timeout} s")
+                try:
+                    s = states.get(timeout=min(left, 0.05))
+                except queue.Empty:
+                    if self._closing.is_set():
+                        raise _Transient("closing")
+                    continue
+                if s is grpc.ChannelConnectivity.READY:
+                    return
+                if s in (grpc.ChannelConnectivity.TRANSIENT_FAILURE, grpc.ChannelConnectivity.SHUTDOWN):
+                    raise _Transient(f"cannot connect to {self.target} ({s.name.lower()})")
+        finally:
+            channel.unsubscribe(states.put)
+
+    def _requests(self, conn: _Conn):
+        yield pb.StreamRequest(
+            open=pb.Open(
+                device_id=self.device_id,
+                model=self.model,
+                version=self.version,
+                channels=self.channels,
+                sample_rate_hz=self.sample_rate_hz,
+                hop=self.hop,
+            )
+        )
+        c = self._c
+        max_values = self.max_frame_samples * c
+        q = self._queue
+        while not conn.stop.is_set():
+            try:
+                seq, vals = q.get(timeout=0.02)
+            except queue.Empty:
+                continue
+            # Coalesce what has queued up (consecutive samples) into few messages.
+            while len(vals) < max_values:
+                try:
+                    nseq, nvals = q.get_nowait()
+                except queue.Empty:
+                    break
+                if nseq == seq + len(vals) // c:
+                    vals = vals + nvals
+                else:
+                    yield self._frames(conn, seq, vals)
+                    seq, vals = nseq, nvals
+            yield self._frames(conn, seq, vals)
+
+    def _frames(self, conn: _Conn, seq: int, vals: list):
+        self._stats.sent_samples += len(vals) // self._c
+        if not conn.sent_since_decision:
+            conn.sent_since_decision = True
+            conn.quiet_since = max(conn.quiet_since, time.monotonic() - 0.02)
+        return pb.StreamRequest(frames=pb.Frames(seq=seq, samples=vals))
+
+    def _stream(self, call, conn: _Conn) -> Optional[str]:
+        """Runs an open stream; returns why it was lost, or None when closing."""
+        stream = self._streams
+
+        def read():
+            try:
+                for d in call:
+                    self._on_decision(d, stream, conn)
+                conn.end = "the server ended the stream"
+            except grpc.RpcError as e:
+                conn.end = f"stream failed ({e.code().name}): {e.details()}"
+            except Exception as e:  # noqa: BLE001 - reported as a lost stream
+                conn.end = f"stream failed: {e!r}"
+            finally:
+                conn.ended.set()
+
+        reader = threading.Thread(target=read, name=f"exogate-reader-{self.device_id}", daemon=True)
+        reader.start()
+        tick = min(max(self.deadline / 4, 0.001), 0.02)
+        tripped_for = None
+        while True:
+            if conn.ended.wait(tick):
+                return conn.end
+            if self._closing.is_set():
+                return None
+            st = self.current()
+            if st.reason is Reason.WATCHDOG and tripped_for != st.seq:
+                tripped_for = st.seq
+                self._stats.watchdog_trips += 1
+                log.warning("%s: watchdog: decision overdue, disengaged", self.device_id)
+                self._local(
+                    Reason.WATCHDOG,
+                    f"no decision for the window ending at sample {st.seq} within {self.deadline} s",
+                    seq=st.seq,
+                )
+            if conn.sent_since_decision and time.monotonic() - conn.quiet_since > self.silence_timeout:
+                return f"no decision for {self.silence_timeout} s while sending samples"
+
+    def _on_decision(self, d, stream: int, conn: _Conn) -> None:
+        now = time.monotonic()
+        reason = _FROM_PB.get(d.reason, Reason.UNSPECIFIED)
+        torque = d.torque_scale if d.assist else 0.0
+        self._last_seq = d.seq
+        self._published = _Published(d.assist, torque, reason, d.seq, now)
+        self._stats.decisions += 1
+        conn.quiet_since = now
+        conn.sent_since_decision = False
+        self._emit(
+            Decision(
+                seq=d.seq,
+                assist=d.assist,
+                torque_scale=torque,
+                reason=reason,
+                detail=d.detail,
+                score=d.score if d.HasField("score") else None,
+                filtered_score=d.filtered_score if d.HasField("filtered_score") else None,
+                p_ood=d.p_ood if d.HasField("p_ood") else None,
+                threshold=d.threshold,
+                model=d.model,
+                version=d.version,
+                server_latency_s=d.server_latency_us / 1e6,
+                received_at=now,
+                stream=stream,
+            )
+        )
+
+
+def _flatten(samples) -> list:
+    if hasattr(samples, "tolist"):  # numpy
+        samples = samples.tolist()
+    samples = list(samples)
+    if samples and isinstance(samples[0], (list, tuple)):
+        return [float(v) for row in samples for v in row]
+    return [float(v) for v in samples]
