@@ -4,8 +4,11 @@
 //!
 //! The gate path only calls [`Telemetry::decision`], a `try_send` of a copy of the decision into a
 //! bounded queue; when the queue is full the decision is dropped from telemetry (never from the
-//! stream) and `exogate_telemetry_dropped_total` counts it. One worker task owns the Zenoh
-//! session and drains the queue.
+//! stream) and `exogate_telemetry_dropped_total` counts it. A worker task drains the queue,
+//! keeps the statistics and the dashboard's board, answers the status queryable, and hands what
+//! goes on Zenoh to a publishing task through a second bounded queue (drops counted the same
+//! way). The publishing task puts with `CongestionControl::Block`, so Zenoh never drops silently:
+//! every decision is either published or counted in `exogate_telemetry_dropped_total`.
 //!
 //! Zenoh key expressions (`<server_id>` and `<device_id>` with `/ * $ ? #` and whitespace
 //! replaced by `_`):
@@ -18,6 +21,7 @@
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::net::SocketAddr;
 use std::str::FromStr;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -366,7 +370,6 @@ pub struct Board {
     models: BTreeMap<(String, u32), ModelState>,
     /// The latest events, oldest first (for the dashboard's snapshot).
     events: VecDeque<Value>,
-    published: u64,
 }
 
 /// The read side for the dashboard: the current board and the stream of pushes.
@@ -444,6 +447,7 @@ pub async fn spawn(
     shutdown: CancellationToken,
 ) -> anyhow::Result<Started> {
     let keys = Keys::new(&cfg.server_id);
+    let published = Arc::new(AtomicU64::new(0));
     let zenoh = match &cfg.zenoh {
         Some(zc) => {
             let session = zenoh::open(zc.clone())
@@ -454,10 +458,18 @@ pub async fn spawn(
                 .await
                 .map_err(|e| anyhow::anyhow!("cannot declare {}: {e}", keys.status()))?;
             tracing::info!(zid = %session.zid(), prefix = %keys.prefix, "Zenoh session open");
-            Some(Zenoh {
+            let (tx, rx) = mpsc::channel(cfg.queue.max(1));
+            let task = tokio::spawn(zenoh_out(
                 session,
+                rx,
+                keys.clone(),
+                cfg.encoding,
+                published.clone(),
+            ));
+            Some(Zenoh {
                 queryable,
-                publishers: HashMap::new(),
+                tx,
+                task,
             })
         }
         None => None,
@@ -475,7 +487,6 @@ pub async fn spawn(
         devices: BTreeMap::new(),
         models,
         events: VecDeque::new(),
-        published: 0,
     }));
     let (updates, _) = broadcast::channel(64);
     let feed = Feed {
@@ -501,6 +512,7 @@ pub async fn spawn(
         streams,
         updates,
         zenoh,
+        published,
         queue: cfg.queue,
     };
     let task = tokio::spawn(worker.run(rx, cfg.stats_period, cfg.push_period));
@@ -511,10 +523,93 @@ pub async fn spawn(
     })
 }
 
+/// The worker's side of Zenoh: the status queryable, and the queue to the publishing task.
 struct Zenoh {
-    session: zenoh::Session,
     queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
-    publishers: HashMap<String, zenoh::pubsub::Publisher<'static>>,
+    tx: mpsc::Sender<Out>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+/// What the publishing task puts on Zenoh.
+enum Out {
+    Decision {
+        device: String,
+        payload: Vec<u8>,
+    },
+    Json {
+        key: String,
+        body: String,
+    },
+    /// The device's streams are all closed: undeclare its publisher.
+    Forget(String),
+}
+
+/// The publishing task: owns the session and one publisher per streaming device. Puts use
+/// `CongestionControl::Block`, so Zenoh itself never drops silently: when the network is slow
+/// this task slows, its queue fills and the worker counts the drops. Ends (closing the session)
+/// when the worker drops its sender.
+async fn zenoh_out(
+    session: zenoh::Session,
+    mut rx: mpsc::Receiver<Out>,
+    keys: Keys,
+    encoding: DecisionEncoding,
+    published: Arc<AtomicU64>,
+) {
+    let block = zenoh::qos::CongestionControl::Block;
+    let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
+    while let Some(out) = rx.recv().await {
+        match out {
+            Out::Decision { device, payload } => {
+                if !publishers.contains_key(&device) {
+                    let enc = match encoding {
+                        DecisionEncoding::Json => Encoding::APPLICATION_JSON,
+                        DecisionEncoding::Protobuf => {
+                            Encoding::APPLICATION_PROTOBUF.with_schema("exogate.v1.Decision")
+                        }
+                    };
+                    match session
+                        .declare_publisher(keys.decision(&device))
+                        .encoding(enc)
+                        .congestion_control(block)
+                        .await
+                    {
+                        Ok(p) => {
+                            publishers.insert(device.clone(), p);
+                        }
+                        Err(e) => {
+                            tracing::warn!(%e, %device, "cannot declare the decision publisher");
+                            continue;
+                        }
+                    }
+                }
+                if let Some(p) = publishers.get(&device) {
+                    match p.put(payload).await {
+                        Ok(()) => {
+                            published.fetch_add(1, Ordering::Relaxed);
+                        }
+                        Err(e) => tracing::warn!(%e, "publishing a decision on Zenoh"),
+                    }
+                }
+            }
+            Out::Json { key, body } => {
+                if let Err(e) = session
+                    .put(&key, body)
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .congestion_control(block)
+                    .await
+                {
+                    tracing::warn!(%e, %key, "publishing on Zenoh");
+                }
+            }
+            Out::Forget(device) => {
+                publishers.remove(&device);
+            }
+        }
+    }
+    drop(publishers);
+    if let Err(e) = session.close().await {
+        tracing::warn!(%e, "closing the Zenoh session");
+    }
 }
 
 struct Worker {
@@ -529,6 +624,7 @@ struct Worker {
     streams: Arc<Mutex<BTreeMap<(String, u32), i64>>>,
     updates: broadcast::Sender<Arc<Push>>,
     zenoh: Option<Zenoh>,
+    published: Arc<AtomicU64>,
     queue: usize,
 }
 
@@ -579,29 +675,28 @@ impl Worker {
         }
         self.event(json!({"kind": "server_stop"})).await;
         if let Some(z) = self.zenoh.take() {
-            drop(z.publishers);
             drop(z.queryable);
-            if let Err(e) = z.session.close().await {
-                tracing::warn!(%e, "closing the Zenoh session");
-            }
+            drop(z.tx);
+            z.task.await?;
         }
         Ok(())
+    }
+
+    /// Hands `out` to the publishing task, or counts it dropped when its queue is full.
+    fn send_out(&self, out: Out) {
+        let full = self.zenoh.as_ref().is_some_and(|z| z.tx.try_send(out).is_err());
+        if full {
+            self.metrics.telemetry_dropped.inc();
+        }
     }
 
     async fn event(&mut self, mut ev: Value) {
         ev["server"] = self.server_id.clone().into();
         ev["time_ms"] = unix_ms().into();
-        let key = self.keys.event();
-        if let Some(z) = &self.zenoh {
-            if let Err(e) = z
-                .session
-                .put(key, ev.to_string())
-                .encoding(Encoding::APPLICATION_JSON)
-                .await
-            {
-                tracing::warn!(%e, "publishing an event on Zenoh");
-            }
-        }
+        self.send_out(Out::Json {
+            key: self.keys.event(),
+            body: ev.to_string(),
+        });
         {
             let mut b = lock(&self.board);
             if b.events.len() == RECENT_EVENTS {
@@ -619,7 +714,7 @@ impl Worker {
         match ev {
             Event::Decision(d) => {
                 self.record(&d);
-                self.publish_decision(&d).await;
+                self.publish_decision(&d);
             }
             Event::StreamOpened {
                 device,
@@ -663,9 +758,7 @@ impl Worker {
                     }
                 };
                 if last {
-                    if let Some(z) = &mut self.zenoh {
-                        z.publishers.remove(&device);
-                    }
+                    self.send_out(Out::Forget(device.clone()));
                 }
                 self.event(json!({"kind": "stream_close", "device": device, "model": model, "version": version}))
                     .await;
@@ -722,42 +815,18 @@ impl Worker {
         dev.fresh.push(p);
     }
 
-    async fn publish_decision(&mut self, d: &pb::Decision) {
-        let Some(z) = &mut self.zenoh else {
+    fn publish_decision(&mut self, d: &pb::Decision) {
+        if self.zenoh.is_none() {
             return;
-        };
+        }
         let payload: Vec<u8> = match self.encoding {
             DecisionEncoding::Json => decision_json(d).to_string().into_bytes(),
             DecisionEncoding::Protobuf => prost::Message::encode_to_vec(d),
         };
-        if !z.publishers.contains_key(&d.device_id) {
-            let encoding = match self.encoding {
-                DecisionEncoding::Json => Encoding::APPLICATION_JSON,
-                DecisionEncoding::Protobuf => {
-                    Encoding::APPLICATION_PROTOBUF.with_schema("exogate.v1.Decision")
-                }
-            };
-            match z
-                .session
-                .declare_publisher(self.keys.decision(&d.device_id))
-                .encoding(encoding)
-                .await
-            {
-                Ok(p) => {
-                    z.publishers.insert(d.device_id.clone(), p);
-                }
-                Err(e) => {
-                    tracing::warn!(%e, device = %d.device_id, "cannot declare the decision publisher");
-                    return;
-                }
-            }
-        }
-        if let Some(p) = z.publishers.get(&d.device_id) {
-            match p.put(payload).await {
-                Ok(()) => lock(&self.board).published += 1,
-                Err(e) => tracing::warn!(%e, "publishing a decision on Zenoh"),
-            }
-        }
+        self.send_out(Out::Decision {
+            device: d.device_id.clone(),
+            payload,
+        });
     }
 
     /// Once a second: rotate the buckets, update `exogate_ood_ratio`, publish the stats.
@@ -823,16 +892,10 @@ impl Worker {
             });
         }
         for s in &out {
-            if let Some(z) = &self.zenoh {
-                if let Err(e) = z
-                    .session
-                    .put(self.keys.stats(), s.to_string())
-                    .encoding(Encoding::APPLICATION_JSON)
-                    .await
-                {
-                    tracing::warn!(%e, "publishing stats on Zenoh");
-                }
-            }
+            self.send_out(Out::Json {
+                key: self.keys.stats(),
+                body: s.to_string(),
+            });
         }
         let _ = self.updates.send(Arc::new(Push {
             event: "stats",
@@ -899,7 +962,7 @@ impl Worker {
             "stats": b.models.values().map(|m| m.last_stats.clone()).collect::<Vec<_>>(),
             "telemetry": {
                 "queue": self.queue,
-                "published_decisions": b.published,
+                "published_decisions": self.published.load(Ordering::Relaxed),
                 "dropped": self.metrics.telemetry_dropped.get(),
                 "keys": {
                     "decision": format!("{}/decision/<device_id>", self.keys.prefix),

@@ -641,11 +641,12 @@ async fn prometheus_scrapes_the_server_and_answers_the_ood_rate() {
     let mut last = None;
     let t0 = Instant::now();
     let got = loop {
-        if let Some(r) = prom_query(prom, "exogate_ood_ratio").await {
-            if let Some(s) = r.first() {
-                assert_eq!(s["metric"]["model"], MODEL);
-                last = s["value"][1].as_str().and_then(|v| v.parse::<f64>().ok());
-            }
+        let r = prom_query(prom, "exogate_ood_ratio")
+            .await
+            .unwrap_or_default();
+        if let Some(s) = r.first() {
+            assert_eq!(s["metric"]["model"], MODEL);
+            last = s["value"][1].as_str().and_then(|v| v.parse::<f64>().ok());
         }
         match last {
             Some(v) if (v - want).abs() < 1e-9 => break v,
@@ -737,10 +738,11 @@ impl Cdp {
                 buf.extend_from_slice(&chunk[..n]);
                 while let Some(i) = buf.iter().position(|&b| b == 0) {
                     let msg: Vec<u8> = buf.drain(..=i).collect();
-                    if let Ok(v) = serde_json::from_slice(&msg[..msg.len() - 1]) {
-                        if tx.send(v).is_err() {
-                            return;
-                        }
+                    let Ok(v) = serde_json::from_slice(&msg[..msg.len() - 1]) else {
+                        continue;
+                    };
+                    if tx.send(v).is_err() {
+                        return;
                     }
                 }
             }
