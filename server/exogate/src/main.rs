@@ -215,6 +215,7 @@ fn telemetry_config(a: &ServeArgs) -> anyhow::Result<exogate::telemetry::Telemet
     };
     Ok(TelemetryConfig {
         zenoh,
+        zenoh_required: a.zenoh_config.is_some(),
         server_id: a.server_id.clone(),
         queue: a.telemetry_queue,
         encoding: a.decision_encoding,

@@ -79,6 +79,9 @@ pub struct TelemetryConfig {
     /// The Zenoh session's configuration; `None` publishes nothing on Zenoh (the dashboard and
     /// `exogate_ood_ratio` still work).
     pub zenoh: Option<zenoh::Config>,
+    /// Whether the server must not start when the session cannot open (an explicit
+    /// `--zenoh-config`); otherwise it serves without Zenoh and logs an error.
+    pub zenoh_required: bool,
     /// This server's name in the key expressions.
     pub server_id: String,
     /// Capacity of the telemetry queue (events).
@@ -94,6 +97,7 @@ impl Default for TelemetryConfig {
     fn default() -> Self {
         Self {
             zenoh: None,
+            zenoh_required: true,
             server_id: "exogate".into(),
             queue: 8192,
             encoding: DecisionEncoding::Json,
@@ -448,11 +452,21 @@ pub async fn spawn(
 ) -> anyhow::Result<Started> {
     let keys = Keys::new(&cfg.server_id);
     let published = Arc::new(AtomicU64::new(0));
-    let zenoh = match &cfg.zenoh {
-        Some(zc) => {
-            let session = zenoh::open(zc.clone())
-                .await
-                .map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))?;
+    let opened = match &cfg.zenoh {
+        Some(zc) => match zenoh::open(zc.clone()).await {
+            Ok(s) => Some(s),
+            Err(e) if cfg.zenoh_required => {
+                anyhow::bail!("cannot open the Zenoh session: {e} (see --zenoh-config, --no-zenoh)")
+            }
+            Err(e) => {
+                tracing::error!(%e, "cannot open the Zenoh session with the default configuration (is another exogate on 127.0.0.1:7447?): serving without Zenoh telemetry");
+                None
+            }
+        },
+        None => None,
+    };
+    let zenoh = match opened {
+        Some(session) => {
             let queryable = session
                 .declare_queryable(keys.status())
                 .await
@@ -684,7 +698,10 @@ impl Worker {
 
     /// Hands `out` to the publishing task, or counts it dropped when its queue is full.
     fn send_out(&self, out: Out) {
-        let full = self.zenoh.as_ref().is_some_and(|z| z.tx.try_send(out).is_err());
+        let full = self
+            .zenoh
+            .as_ref()
+            .is_some_and(|z| z.tx.try_send(out).is_err());
         if full {
             self.metrics.telemetry_dropped.inc();
         }
