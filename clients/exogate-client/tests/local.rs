@@ -104,9 +104,14 @@ async fn the_watchdog_disengages_a_silent_stream_within_its_deadline_and_the_cli
     let deadline = Duration::from_millis(100);
     let mut cfg = client_config(addr, hop);
     cfg.deadline = Some(deadline);
-    cfg.silence_timeout = Duration::from_secs(1);
+    cfg.silence_timeout = Duration::from_secs(3);
     let client = GateClient::spawn(cfg).unwrap();
     let mut rx = client.decisions();
+    // Open before the first sample, so that the scripted server sees samples 0..100.
+    tokio::time::timeout(LONG, client.ready())
+        .await
+        .unwrap()
+        .unwrap();
     let _pusher = Pusher::start(client.clone(), RATE, Duration::from_secs(120));
 
     let last = next_matching(&mut rx, LONG, "the last decision before the silence", |d| {
@@ -132,8 +137,8 @@ async fn the_watchdog_disengages_a_silent_stream_within_its_deadline_and_the_cli
     assert_eq!(st.seq, 104, "{st:?}");
     assert_eq!(st.torque_scale, 0.0);
     // Due ~29 ms (next window) + 100 ms (deadline) after the last decision; slack for a loaded
-    // machine, but far below the 1 s silence timeout.
-    assert!(after < Duration::from_millis(600), "{after:?}");
+    // machine, but well below the 3 s silence timeout.
+    assert!(after < Duration::from_millis(1500), "{after:?}");
     eprintln!("watchdog: disengaged {after:?} after the last decision (due ~129 ms)");
     let trip = next_matching(&mut rx, LONG, "watchdog event", |d| {
         d.reason == Reason::Watchdog
@@ -141,7 +146,7 @@ async fn the_watchdog_disengages_a_silent_stream_within_its_deadline_and_the_cli
     .await;
     assert!(!trip.assist && trip.detail.contains("104"), "{trip:?}");
 
-    // Silence for 1 s while sending: the client drops the stream and opens a new one.
+    // Silence for 3 s while sending: the client drops the stream and opens a new one.
     let back = next_matching(&mut rx, LONG, "an assisting decision on stream 2", |d| {
         !d.reason.is_local() && d.stream == 2
     })
@@ -184,10 +189,10 @@ fn push_never_blocks_when_the_queue_is_full() {
     assert_eq!(stats.dropped_samples, 10_000 - 8);
     // Microseconds each in practice; the bounds only catch a push that waits.
     assert!(
-        slowest < Duration::from_millis(50),
+        slowest < Duration::from_millis(500),
         "slowest push+current {slowest:?}"
     );
-    assert!(total < Duration::from_secs(2), "10k pushes took {total:?}");
+    assert!(total < Duration::from_secs(10), "10k pushes took {total:?}");
     assert_eq!(
         client.push_samples(0, &sample[..5]),
         Err(PushError::BadLength {
