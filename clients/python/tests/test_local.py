@@ -28,6 +28,7 @@ class Scripted(pb_grpc.GateServicer):
     def Stream(self, request_iterator, context):
         first = next(request_iterator)
         open_ = first.open
+        context.send_initial_metadata(())  # accepted (as the real server does on a valid open)
         with self.lock:
             self.streams += 1
             stream = self.streams
