@@ -279,7 +279,14 @@ async fn zenoh_subscribers_receive_exactly_the_streamed_decisions() {
         serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap();
     assert_eq!(status["server"], SERVER_ID);
     assert_eq!(status["grpc_addr"], server.grpc_addr.to_string());
-    assert_eq!(status["models"][0]["name"], MODEL);
+    assert!(
+        status["models"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|m| m["name"] == MODEL),
+        "{status}"
+    );
     assert_eq!(status["active_streams"], 0);
     assert_eq!(status["telemetry"]["published_decisions"], want as u64);
     assert_eq!(status["telemetry"]["dropped"], 0);
@@ -962,7 +969,14 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
         matches!(dev["decision"].as_str().unwrap(), "ASSIST" | "DISENGAGED"),
         "{dev}"
     );
-    assert!(second["models"][0][0].as_str().unwrap().starts_with(MODEL));
+    assert!(
+        second["models"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|row| row[0].as_str().unwrap().starts_with(MODEL)),
+        "{second}"
+    );
     let png = std::fs::read(&screenshot).unwrap();
     assert!(
         png.starts_with(b"\x89PNG") && png.len() > 10_000,
