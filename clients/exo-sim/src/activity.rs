@@ -749,7 +749,7 @@ pub fn build_motion(
                 m.activity = Activity::BackwardWalk;
                 m.warp = Fourier::constant(0.0);
                 m.toe_off = Some(to_tpl);
-                m.period = 120.0 / (subj.walk_cadence(v) * 0.85);
+                m.period = 120.0 / (subj.walk_cadence(v) * 0.9);
                 m.impacts = vec![(0.0, 1.0 * imp)];
                 m.joint_noise_deg = 2.0;
                 m.freq_var = 0.04;
@@ -993,12 +993,34 @@ pub fn build_motion(
             m
         }
         Activity::Skipping => {
-            let mut m = base(activity, rng.random_range(0.95..1.2));
-            m.legs = bilateral(leg(SKIP));
+            // Close to jogging on purpose (as in the paper): the step-hop template blended
+            // 50/50 with the jogging template, a smooth bounce with one dip per contact.
+            // Skip stride frequency ~1.2-1.4 Hz (Minetti 1998), close to jogging's.
+            let mut m = base(activity, rng.random_range(0.72..0.85));
+            let skip = leg(SKIP);
+            let jog = leg(JOG);
+            let w = 0.5;
+            m.legs = bilateral(LegCurves {
+                hip: skip.hip.blend(w, &jog.hip, 1.0 - w),
+                knee: skip.knee.blend(w, &jog.knee, 1.0 - w),
+                ankle: skip.ankle.blend(w, &jog.ankle, 1.0 - w),
+                abd: kp(&[(0.0, 1.0), (15.0, 3.0), (40.0, 0.0), (70.0, -2.0)]),
+                axial: kp(&[(0.0, 3.0), (15.0, -4.0), (40.0, 6.0), (70.0, 9.0), (90.0, 4.0)]),
+            });
             apply_subject(&mut m.legs, subj, true);
             m.offsets = [0.0, 0.5 + subj.right_phase_offset];
-            m.vertical = Vertical::Hop(vec![(0.14, 0.22), (0.36, 0.50), (0.64, 0.72), (0.86, 1.0)]);
-            m.impacts = vec![(0.0, 2.5 * imp), (0.22, 1.8 * imp)];
+            let a = 0.008;
+            m.vertical = Vertical::Curve(kp(&[
+                (8.0, -a),
+                (18.0, a),
+                (30.0, -a),
+                (44.0, a),
+                (58.0, -a),
+                (68.0, a),
+                (80.0, -a),
+                (94.0, a),
+            ]));
+            m.impacts = vec![(0.0, 1.8 * imp), (0.22, 1.2 * imp)];
             m.toe_off = Some(0.38);
             m.joint_noise_deg = 2.0;
             m.freq_var = 0.03;
@@ -1068,14 +1090,14 @@ pub fn build_motion(
             if low {
                 // Low-incline steps (~8-10 cm risers, deep treads): between ramp walking and
                 // stairs on purpose (the paper's low stairs were confused with ramps). Blend
-                // 40 % stair template with 60 % walking on an ~8 deg ramp.
+                // 35 % (descent 30 %) stair template with walking on an ~8 deg ramp.
                 let ramp = build_motion(
                     Activity::Walk,
                     &Condition::new(cond.setting, act, 1.0, if up { 8.0 } else { -8.0 }),
                     subj,
                     rng,
                 );
-                let w = 0.4;
+                let w = if up { 0.35 } else { 0.3 };
                 let r = &ramp.legs[0];
                 l = LegCurves {
                     hip: l.hip.blend(w, &r.hip, 1.0 - w),

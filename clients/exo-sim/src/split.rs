@@ -218,7 +218,7 @@ pub fn plan_split(cfg: &GenerateConfig) -> Vec<PlannedTrial> {
                 for a in ood {
                     let act = r.random_bool(0.5);
                     let v = match a {
-                        Activity::BackwardWalk => speed(r, 0.5, 0.9),
+                        Activity::BackwardWalk => speed(r, 0.6, 1.0),
                         Activity::Skipping => speed(r, 1.8, 2.6),
                         Activity::StairAscent
                         | Activity::StairDescent
