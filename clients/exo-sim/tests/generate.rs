@@ -36,7 +36,7 @@ fn same_seed_gives_identical_bytes_and_another_seed_differs() {
     for (split, gzip, faults) in [(Split::Train, false, false), (Split::Test, true, true)] {
         let mk = |name: &str, seed: u64| {
             let p = tmp.path().join(format!("{}-{name}", split.name()));
-            let mut c = cfg(&p, seed, split, 1, 3.0);
+            let mut c = cfg(&p, seed, split, 1, 2.0);
             c.gzip = gzip;
             c.faults = faults;
             generate_split(&c).expect("generate");
