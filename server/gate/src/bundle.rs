@@ -7,6 +7,7 @@ use crate::infer::{Backend, IoSpec};
 use crate::lof::LofReference;
 use crate::manifest::{Manifest, ScoreSpec};
 use crate::score::Scorer;
+use crate::tcn::TcnModel;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BundleError {
@@ -37,6 +38,35 @@ pub struct Golden {
     pub scores: Vec<f64>,
 }
 
+/// Whether a model can be evaluated sample by sample (see [`crate::tcn`]).
+#[derive(Debug, Clone)]
+pub enum Incremental {
+    /// Verified against the golden vectors: largest relative deviation.
+    Ready {
+        model: Arc<TcnModel>,
+        max_deviation: f64,
+    },
+    /// The bundle has incremental weights but they failed to load or to match: full-window mode.
+    Refused(String),
+    /// The bundle has none (not an ensemble, or exported without them): full-window mode.
+    Unavailable,
+}
+
+impl Incremental {
+    pub fn mode(&self) -> &'static str {
+        match self {
+            Self::Ready { .. } => "incremental",
+            Self::Refused(_) | Self::Unavailable => "full-window",
+        }
+    }
+    pub fn model(&self) -> Option<&Arc<TcnModel>> {
+        match self {
+            Self::Ready { model, .. } => Some(model),
+            _ => None,
+        }
+    }
+}
+
 /// Everything the gate needs to score with one model version, shared by all its streams.
 #[derive(Debug)]
 pub struct GateModel {
@@ -47,6 +77,7 @@ pub struct GateModel {
     pub mean: Vec<f32>,
     pub inv_std: Vec<f32>,
     pub golden: Golden,
+    pub incremental: Incremental,
 }
 
 impl GateModel {
@@ -109,14 +140,28 @@ impl GateModel {
             .iter()
             .map(|&s| (1.0 / s) as f32)
             .collect();
-        Ok(Self {
+        let mut model = Self {
             dir: dir.to_path_buf(),
             manifest,
             scorer,
             mean,
             inv_std,
             golden,
-        })
+            incremental: Incremental::Unavailable,
+        };
+        if let Some(spec) = model.manifest.incremental.clone() {
+            model.incremental = match TcnModel::load(dir, &spec) {
+                Err(e) => Incremental::Refused(e.to_string()),
+                Ok(tcn) => match tcn.verify(&model) {
+                    Ok(max_deviation) => Incremental::Ready {
+                        model: Arc::new(tcn),
+                        max_deviation,
+                    },
+                    Err(e) => Incremental::Refused(e),
+                },
+            };
+        }
+        Ok(model)
     }
 
     /// Checks the network's declared inputs and outputs against the manifest.

@@ -13,6 +13,7 @@ pub mod infer;
 pub mod manifest;
 pub mod pipeline;
 pub mod score;
+pub mod tcn;
 pub mod window;
 
 pub use bundle::{BundleError, GateModel};

@@ -157,6 +157,9 @@ pub struct Manifest {
     pub median_filter: MedianSpec,
     pub calibration: Calibration,
     pub golden: GoldenSpec,
+    /// Weights for incremental (sample-by-sample) evaluation of an ensemble; optional.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub incremental: Option<crate::tcn::TcnSpec>,
     #[serde(default)]
     pub provenance: serde_json::Value,
     #[serde(default)]

@@ -338,6 +338,7 @@ mod tests {
             },
             provenance: serde_json::Value::Null,
             evaluation: serde_json::Value::Null,
+            incremental: None,
         };
         Arc::new(GateModel {
             dir: "/nonexistent".into(),
@@ -349,6 +350,7 @@ mod tests {
                 n: 0,
                 scores: Vec::new(),
             },
+            incremental: crate::bundle::Incremental::Unavailable,
             manifest,
         })
     }

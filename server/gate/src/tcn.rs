@@ -1,0 +1,450 @@
+//! Incremental (sample-by-sample) evaluation of the ensembles' causal dilated TCNs.
+//!
+//! Why native and not an ONNX "step model": a step model would take each stream's whole layer
+//! state as an input and return it as an output, i.e. copy ~100 KB per stream per sample in and
+//! out of ONNX Runtime (7 branches x (16x19 + 30x38 + 30x76) floats). Here the state stays in
+//! place, in per-layer ring buffers, and one new sample costs one output column per layer
+//! (~0.32 M multiply-adds for the paper's 7 x 3 x 30 x 20 ensemble, against ~56 M for a full
+//! window). Steps of many streams are batched into one matrix product per layer (and branch).
+//!
+//! Exactness: a branch's prediction at a window's last sample depends on the last
+//! `1 + (K-1) sum(d)` samples only (134 for K=20, d=1,2,4), fewer than the window (175), so it needs
+//! no padding and the incremental output equals the full-window output up to float summation order.
+//! [`TcnModel::verify`] checks that against the golden scores on load; a bundle that fails runs in
+//! full-window mode and says why.
+//!
+//! Weights come from the bundle's `tcn_weights.npy` (layout in `models/BUNDLE.md` and
+//! `models/exogate_train/incremental.py`): per layer `y = scale * relu(conv(x) + bias) + shift`
+//! (Conv1d -> ReLU -> BatchNorm1d in eval mode), then a linear head on the last time step, tanh
+//! for the gait-phase ensemble.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+/// The manifest's `incremental` entry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TcnSpec {
+    pub kind: String,
+    pub weights: String,
+    pub branches: usize,
+    pub heads: usize,
+    pub channels: usize,
+    pub filters: usize,
+    pub kernel: usize,
+    pub dilations: Vec<usize>,
+    pub order: String,
+    pub tanh: bool,
+}
+
+impl TcnSpec {
+    /// Samples one output at the last sample depends on.
+    pub fn receptive_field(&self) -> usize {
+        1 + (self.kernel - 1) * self.dilations.iter().sum::<usize>()
+    }
+
+    fn expected_len(&self) -> usize {
+        let (f, k, h) = (self.filters, self.kernel, self.heads);
+        let mut cin = self.channels;
+        let mut per = 0;
+        for _ in &self.dilations {
+            per += f * cin * k + 3 * f;
+            cin = f;
+        }
+        self.branches * (per + h * f + h)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Layer {
+    cin: usize,
+    dilation: usize,
+    /// Ring length of this layer's input: (K-1) d + 1.
+    span: usize,
+    /// Layer 0: [B*F, C*K] (the input is shared by the branches); later layers: B blocks of
+    /// [F, F*K].
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    scale: Vec<f32>,
+    shift: Vec<f32>,
+}
+
+/// The weights of one ensemble, ready for batched steps.
+#[derive(Debug, Clone)]
+pub struct TcnModel {
+    pub spec: TcnSpec,
+    layers: Vec<Layer>,
+    /// [B, H, F]
+    head_w: Vec<f32>,
+    /// [B, H]
+    head_b: Vec<f32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TcnError {
+    #[error("incremental spec: {0}")]
+    Spec(String),
+    #[error("{path}: {message}")]
+    Weights { path: String, message: String },
+}
+
+/// Per-stream state: the input ring of every layer and the stream's sample counter.
+#[derive(Debug, Clone)]
+pub struct TcnState {
+    t: u64,
+    /// rings[l]: [span_l, width_l] with width_0 = C and width_l = B*F for l >= 1.
+    rings: Vec<Vec<f32>>,
+}
+
+impl TcnState {
+    /// State size in bytes (for the memory budget).
+    pub fn bytes(&self) -> usize {
+        self.rings.iter().map(|r| r.len() * 4).sum::<usize>() + std::mem::size_of::<Self>()
+    }
+
+    /// Forgets the history (after a gap): the next outputs are valid once a receptive field of new
+    /// samples has been pushed.
+    pub fn reset(&mut self) {
+        self.t = 0;
+        for r in &mut self.rings {
+            r.fill(0.0);
+        }
+    }
+
+    pub fn samples_seen(&self) -> u64 {
+        self.t
+    }
+}
+
+/// Scratch buffers for batched steps (reused across calls; no allocation in steady state).
+#[derive(Debug, Default)]
+pub struct TcnScratch {
+    cols: Vec<f32>,
+    out: Vec<f32>,
+    last: Vec<f32>,
+}
+
+impl TcnModel {
+    pub fn load(dir: &Path, spec: &TcnSpec) -> Result<Self, TcnError> {
+        let path = dir.join(&spec.weights);
+        let err = |message: String| TcnError::Weights {
+            path: path.display().to_string(),
+            message,
+        };
+        let arr: ndarray::Array1<f32> =
+            ndarray_npy::read_npy(&path).map_err(|e| err(e.to_string()))?;
+        Self::from_flat(
+            spec.clone(),
+            arr.as_slice().ok_or_else(|| err("not contiguous".into()))?,
+        )
+        .map_err(|e| err(e.to_string()))
+    }
+
+    pub fn from_flat(spec: TcnSpec, w: &[f32]) -> Result<Self, TcnError> {
+        if spec.kind != "tcn" || spec.order != "conv_relu_bn" {
+            return Err(TcnError::Spec(format!(
+                "kind {:?} / order {:?} not supported (tcn / conv_relu_bn)",
+                spec.kind, spec.order
+            )));
+        }
+        if spec.branches == 0
+            || spec.heads == 0
+            || spec.channels == 0
+            || spec.filters == 0
+            || spec.kernel == 0
+            || spec.dilations.is_empty()
+            || spec.dilations.contains(&0)
+        {
+            return Err(TcnError::Spec(format!("degenerate shape {spec:?}")));
+        }
+        if w.len() != spec.expected_len() {
+            return Err(TcnError::Spec(format!(
+                "{} weights, the spec implies {}",
+                w.len(),
+                spec.expected_len()
+            )));
+        }
+        let (b, f, k, h, c) = (
+            spec.branches,
+            spec.filters,
+            spec.kernel,
+            spec.heads,
+            spec.channels,
+        );
+        let n_layers = spec.dilations.len();
+        let mut layers: Vec<Layer> = spec
+            .dilations
+            .iter()
+            .enumerate()
+            .map(|(l, &d)| {
+                let cin = if l == 0 { c } else { f };
+                Layer {
+                    cin,
+                    dilation: d,
+                    span: (k - 1) * d + 1,
+                    weight: Vec::with_capacity(b * f * cin * k),
+                    bias: Vec::with_capacity(b * f),
+                    scale: Vec::with_capacity(b * f),
+                    shift: Vec::with_capacity(b * f),
+                }
+            })
+            .collect();
+        let mut head_w = Vec::with_capacity(b * h * f);
+        let mut head_b = Vec::with_capacity(b * h);
+        let mut pos = 0;
+        let mut take = |n: usize| {
+            let s = &w[pos..pos + n];
+            pos += n;
+            s
+        };
+        for _ in 0..b {
+            for layer in layers.iter_mut().take(n_layers) {
+                let cin = layer.cin;
+                layer.weight.extend_from_slice(take(f * cin * k));
+                layer.bias.extend_from_slice(take(f));
+                layer.scale.extend_from_slice(take(f));
+                layer.shift.extend_from_slice(take(f));
+            }
+            head_w.extend_from_slice(take(h * f));
+            head_b.extend_from_slice(take(h));
+        }
+        if w.iter().any(|v| !v.is_finite()) {
+            return Err(TcnError::Spec("non-finite weight".into()));
+        }
+        Ok(Self {
+            spec,
+            layers,
+            head_w,
+            head_b,
+        })
+    }
+
+    pub fn new_state(&self) -> TcnState {
+        let (b, f) = (self.spec.branches, self.spec.filters);
+        let rings = self
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(l, layer)| {
+                let width = if l == 0 { self.spec.channels } else { b * f };
+                vec![0.0; layer.span * width]
+            })
+            .collect();
+        TcnState { t: 0, rings }
+    }
+
+    /// One step for each of `states`: `inputs` holds one standardised sample (C values) per
+    /// state; `out` receives [n, B, H] branch outputs (the `branches` tensor of the ONNX model).
+    pub fn step(
+        &self,
+        states: &mut [&mut TcnState],
+        inputs: &[f32],
+        out: &mut Vec<f32>,
+        scratch: &mut TcnScratch,
+    ) {
+        let n = states.len();
+        let (b, f, k, h, c) = (
+            self.spec.branches,
+            self.spec.filters,
+            self.spec.kernel,
+            self.spec.heads,
+            self.spec.channels,
+        );
+        debug_assert_eq!(inputs.len(), n * c);
+        // Write the new sample into every stream's layer-0 ring.
+        for (s, st) in states.iter_mut().enumerate() {
+            let span = self.layers[0].span;
+            let slot = (st.t % span as u64) as usize;
+            st.rings[0][slot * c..(slot + 1) * c].copy_from_slice(&inputs[s * c..(s + 1) * c]);
+        }
+        let n_layers = self.layers.len();
+        for (l, layer) in self.layers.iter().enumerate() {
+            let width = if l == 0 { c } else { b * f };
+            // Groups: layer 0 is one group of B*F outputs over C inputs; later layers are B groups
+            // of F outputs over the group's own F inputs.
+            let (groups, gout) = if l == 0 { (1, b * f) } else { (b, f) };
+            let kk = layer.cin * k;
+            scratch.out.resize(b * f * n, 0.0);
+            for g in 0..groups {
+                // im2col: [n, cin*K], row s = stream s's taps.
+                scratch.cols.resize(n * kk, 0.0);
+                for (s, st) in states.iter().enumerate() {
+                    let ring = &st.rings[l];
+                    let row = &mut scratch.cols[s * kk..(s + 1) * kk];
+                    let span = layer.span as u64;
+                    for j in 0..k {
+                        let back = ((k - 1 - j) * layer.dilation) as u64;
+                        let slot = ((st.t + span - back) % span) as usize;
+                        let base = slot * width + g * layer.cin;
+                        for ci in 0..layer.cin {
+                            row[ci * k + j] = ring[base + ci];
+                        }
+                    }
+                }
+                let w = &layer.weight[g * gout * kk..(g + 1) * gout * kk];
+                // out[g*gout + o, s] (row-major [B*F, n]) = sum_q w[o, q] * cols[s, q]
+                let c_off = g * gout * n;
+                gemm(
+                    gout,
+                    kk,
+                    n,
+                    w,
+                    &scratch.cols,
+                    &mut scratch.out[c_off..c_off + gout * n],
+                );
+            }
+            // Bias, ReLU, BN affine; write into the next ring (or keep for the head).
+            let is_last = l + 1 == n_layers;
+            if is_last {
+                scratch.last.resize(n * b * f, 0.0);
+            }
+            for (s, st) in states.iter_mut().enumerate() {
+                let next_slot = if is_last {
+                    0
+                } else {
+                    (st.t % self.layers[l + 1].span as u64) as usize
+                };
+                for o in 0..b * f {
+                    let v = scratch.out[o * n + s] + layer.bias[o];
+                    let y = layer.scale[o] * v.max(0.0) + layer.shift[o];
+                    if is_last {
+                        scratch.last[s * b * f + o] = y;
+                    } else {
+                        st.rings[l + 1][next_slot * b * f + o] = y;
+                    }
+                }
+            }
+        }
+        out.clear();
+        out.reserve(n * b * h);
+        for s in 0..n {
+            let y = &scratch.last[s * b * f..(s + 1) * b * f];
+            for br in 0..b {
+                for hh in 0..h {
+                    let w = &self.head_w[(br * h + hh) * f..(br * h + hh + 1) * f];
+                    let mut acc = self.head_b[br * h + hh];
+                    for (wi, yi) in w.iter().zip(&y[br * f..(br + 1) * f]) {
+                        acc += wi * yi;
+                    }
+                    out.push(if self.spec.tanh { acc.tanh() } else { acc });
+                }
+            }
+        }
+        for st in states.iter_mut() {
+            st.t += 1;
+        }
+    }
+
+    /// Pushes `samples` (standardised, row-major `n x C`) into one state; returns the branch
+    /// outputs `[B, H]` at the last sample.
+    pub fn advance(
+        &self,
+        state: &mut TcnState,
+        samples: &[f32],
+        scratch: &mut TcnScratch,
+    ) -> Vec<f32> {
+        let c = self.spec.channels;
+        let mut out = Vec::new();
+        for row in samples.chunks_exact(c) {
+            self.step(&mut [&mut *state], row, &mut out, scratch);
+        }
+        out
+    }
+}
+
+/// `c[m, n] = a[m, kk] * b[n, kk]^T` (a row-major, b row-major with rows = columns of the
+/// product), through matrixmultiply's sgemm.
+fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    assert!(a.len() >= m * kk && b.len() >= n * kk && c.len() >= m * n);
+    // The strides below address exactly a[m, kk] (row stride kk), b as [kk, n] with row stride 1
+    // and column stride kk, c[m, n] (row stride n); the assert above bounds every access.
+    matrix_gemm(m, kk, n, a, b, c);
+}
+
+#[allow(unsafe_code)]
+fn matrix_gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    // SAFETY: the caller asserted the slice lengths cover every element the strides address:
+    // a: i*kk + q < m*kk; b: q + j*kk < n*kk; c: i*n + j < m*n.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            kk,
+            n,
+            1.0,
+            a.as_ptr(),
+            kk as isize,
+            1,
+            b.as_ptr(),
+            1,
+            kk as isize,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+/// Tolerance of the incremental-vs-full-window check: relative 1e-4 with an absolute floor of 1e-7
+/// (scores near zero).
+pub fn within_tolerance(got: f64, want: f64) -> bool {
+    (got - want).abs() <= 1e-4 * want.abs().max(1e-3)
+}
+
+impl TcnModel {
+    /// Streams each golden window (raw, channel-major `[C, W]`) sample by sample through a fresh
+    /// state and compares the ensemble-variance score at its last sample with the golden
+    /// (full-window ONNX) score. Returns the largest relative deviation, or why it is refused.
+    pub fn verify(&self, model: &crate::bundle::GateModel) -> Result<f64, String> {
+        let m = &model.manifest;
+        let c = m.channels.len();
+        let w = m.window;
+        if self.spec.channels != c {
+            return Err(format!(
+                "incremental weights take {} channels, the model {c}",
+                self.spec.channels
+            ));
+        }
+        match &m.score {
+            crate::manifest::ScoreSpec::EnsembleVariance {
+                branches, heads, ..
+            } => {
+                if *branches != self.spec.branches || *heads != self.spec.heads {
+                    return Err(format!(
+                        "incremental weights have {} x {} outputs, the score head {branches} x {heads}",
+                        self.spec.branches, self.spec.heads
+                    ));
+                }
+            }
+            _ => return Err("incremental mode needs the ensemble_variance head".into()),
+        }
+        if self.spec.receptive_field() > w {
+            return Err(format!(
+                "receptive field {} exceeds the window {w}: streaming would not equal the padded window",
+                self.spec.receptive_field()
+            ));
+        }
+        let g = &model.golden;
+        let mut scratch = TcnScratch::default();
+        let mut worst: f64 = 0.0;
+        for (i, win) in g.inputs.chunks_exact(c * w).enumerate() {
+            let mut state = self.new_state();
+            let mut samples = vec![0.0f32; c * w];
+            for t in 0..w {
+                for ch in 0..c {
+                    samples[t * c + ch] = (win[ch * w + t] - model.mean[ch]) * model.inv_std[ch];
+                }
+            }
+            let out = self.advance(&mut state, &samples, &mut scratch);
+            let got = crate::score::ensemble_variance(&out, self.spec.branches, self.spec.heads);
+            let want = g.scores[i];
+            if !within_tolerance(got, want) {
+                return Err(format!(
+                    "golden window {i}: incremental score {got:.6e}, full-window {want:.6e} (beyond 1e-4 relative)"
+                ));
+            }
+            worst = worst.max((got - want).abs() / want.abs().max(1e-3));
+        }
+        Ok(worst)
+    }
+}
