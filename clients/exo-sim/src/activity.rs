@@ -1005,7 +1005,13 @@ pub fn build_motion(
                 knee: skip.knee.blend(w, &jog.knee, 1.0 - w),
                 ankle: skip.ankle.blend(w, &jog.ankle, 1.0 - w),
                 abd: kp(&[(0.0, 1.0), (15.0, 3.0), (40.0, 0.0), (70.0, -2.0)]),
-                axial: kp(&[(0.0, 3.0), (15.0, -4.0), (40.0, 6.0), (70.0, 9.0), (90.0, 4.0)]),
+                axial: kp(&[
+                    (0.0, 3.0),
+                    (15.0, -4.0),
+                    (40.0, 6.0),
+                    (70.0, 9.0),
+                    (90.0, 4.0),
+                ]),
             });
             apply_subject(&mut m.legs, subj, true);
             m.offsets = [0.0, 0.5 + subj.right_phase_offset];

@@ -125,3 +125,76 @@ pub fn apply_fault(
         missing: None,
     });
 }
+
+/// A fault scheduled on a stream, in sample indices (`seq`) of the source session.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StreamFault {
+    pub kind: FaultKind,
+    /// Channel index (ignored for `Gap`).
+    pub channel: usize,
+    /// First affected sample (seq), inclusive.
+    pub start: u64,
+    /// End (exclusive).
+    pub end: u64,
+}
+
+/// Streaming fault injection for the fleet simulator and the gate's tests: wraps any iterator of
+/// [`crate::Sample`]s (e.g. a [`crate::Session`]) and applies scheduled faults sample by sample.
+/// A `Gap` drops the samples, so the consumer sees a jump in `seq`. `Spikes` puts a spike on
+/// every 25th sample of its range; `Saturation` clips the channel x20 + 3/4 of the range at the
+/// rails, like [`apply_fault`]. Rails come from `channels` (the index's channel list).
+#[derive(Debug, Clone)]
+pub struct FaultyStream<I> {
+    inner: I,
+    faults: Vec<StreamFault>,
+    rails: Vec<(f64, f64)>,
+    frozen: Vec<Option<f32>>,
+}
+
+impl<I: Iterator<Item = crate::Sample>> FaultyStream<I> {
+    pub fn new(inner: I, faults: Vec<StreamFault>, channels: &[ChannelSpec]) -> Self {
+        let n = faults.len();
+        FaultyStream {
+            inner,
+            faults,
+            rails: channels.iter().map(|c| (c.min, c.max)).collect(),
+            frozen: vec![None; n],
+        }
+    }
+}
+
+impl<I: Iterator<Item = crate::Sample>> Iterator for FaultyStream<I> {
+    type Item = crate::Sample;
+    fn next(&mut self) -> Option<crate::Sample> {
+        'outer: loop {
+            let mut s = self.inner.next()?;
+            for (k, f) in self.faults.iter().enumerate() {
+                if s.seq < f.start || s.seq >= f.end {
+                    continue;
+                }
+                let c = f.channel.min(CHANNELS - 1);
+                let (lo, hi) = self.rails.get(c).copied().unwrap_or((f64::MIN, f64::MAX));
+                match f.kind {
+                    FaultKind::Gap => continue 'outer,
+                    FaultKind::DropoutZero => s.values[c] = 0.0,
+                    FaultKind::DropoutNan => s.values[c] = f32::NAN,
+                    FaultKind::Frozen => {
+                        let v = *self.frozen[k].get_or_insert(s.values[c]);
+                        s.values[c] = v;
+                    }
+                    FaultKind::Spikes => {
+                        if (s.seq - f.start) % 25 == 12 {
+                            let rail = if (s.seq / 25) % 2 == 0 { hi } else { lo };
+                            s.values[c] = (0.8 * rail) as f32;
+                        }
+                    }
+                    FaultKind::Saturation => {
+                        let off = 0.75 * (hi - lo);
+                        s.values[c] = (s.values[c] as f64 * 20.0 + off).clamp(lo, hi) as f32;
+                    }
+                }
+            }
+            return Some(s);
+        }
+    }
+}

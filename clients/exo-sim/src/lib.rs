@@ -18,7 +18,7 @@ pub mod split;
 pub mod subject;
 
 pub use activity::{Activity, Condition, Motion, Setting, build_motion};
-pub use faults::{FaultKind, apply_fault};
+pub use faults::{FaultKind, FaultyStream, StreamFault, apply_fault};
 pub use session::{CHANNELS, RATE_HZ, Sample, Session, Station};
 pub use split::{GenerateConfig, GenerateReport, Split, generate_split, plan_split};
 pub use subject::{Subject, derive_seed};
@@ -78,4 +78,12 @@ pub fn synthesize_trial(
         duration_s,
     };
     TrialData::from_session(Session::new(subject, &[st], 0.0, seed))
+}
+
+/// The outdoor course (`split::course_stations`) for `subject` as a streaming session, with the
+/// generator's 1.5 s transitions. `scale` multiplies every station's duration (1 = ~4 min).
+pub fn course_session(subject: &Subject, seed: u64, scale: f64) -> Session {
+    let mut rng = subject::rng_for(seed, &["plan", "course", &subject.id]);
+    let stations = split::course_stations(&mut rng, scale);
+    Session::new(subject, &stations, 1.5, seed)
 }

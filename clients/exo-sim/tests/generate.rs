@@ -313,3 +313,52 @@ fn without_faults_data_is_finite_and_inside_the_rails() {
         }
     }
 }
+
+#[test]
+fn streaming_course_and_stream_faults() {
+    use exo_sim::{FaultyStream, StreamFault, Subject, course_session};
+    let subj = Subject::from_seed("c01", 42);
+    let session = course_session(&subj, 42, 0.25);
+    let n = session.len();
+    assert!(n > 8000, "{n}");
+    let faults = vec![
+        StreamFault {
+            kind: FaultKind::Gap,
+            channel: 0,
+            start: 1000,
+            end: 1100,
+        },
+        StreamFault {
+            kind: FaultKind::DropoutNan,
+            channel: 3,
+            start: 2000,
+            end: 2100,
+        },
+        StreamFault {
+            kind: FaultKind::Frozen,
+            channel: 6,
+            start: 3000,
+            end: 3100,
+        },
+        StreamFault {
+            kind: FaultKind::Saturation,
+            channel: 9,
+            start: 4000,
+            end: 4100,
+        },
+    ];
+    let out: Vec<_> = FaultyStream::new(session, faults, &exo_data::exoboot_channels()).collect();
+    assert_eq!(out.len() as u64, n - 100);
+    let jumps: Vec<u64> = out
+        .windows(2)
+        .filter(|w| w[1].seq != w[0].seq + 1)
+        .map(|w| w[0].seq)
+        .collect();
+    assert_eq!(jumps, vec![999]);
+    let at = |seq: u64| out.iter().find(|s| s.seq == seq).expect("sample");
+    assert!(at(2050).values[3].is_nan());
+    assert_eq!(at(3000).values[6], at(3099).values[6]);
+    assert!(at(4050).values[9].abs() == 4.0);
+    let acts: BTreeSet<&str> = out.iter().map(|s| s.activity.name()).collect();
+    assert!(acts.contains("walk") && acts.contains("jog") && acts.contains("transition"));
+}
