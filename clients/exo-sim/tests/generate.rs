@@ -299,6 +299,19 @@ fn without_faults_data_is_finite_and_inside_the_rails() {
         for i in 0..ds.len() {
             let t = ds.load_trial(i).expect("load");
             assert!(t.seq.is_none() && t.meta.faults.is_empty());
+            // ankle velocity in the files is the finite difference of the written angles x 175
+            for (ang, vel) in [(6usize, 7usize), (14, 15)] {
+                for r in 1..t.samples() {
+                    let fd =
+                        (t.row(r)[ang] as f64 - t.row(r - 1)[ang] as f64) * ds.index.sample_rate_hz;
+                    let v = t.row(r)[vel] as f64;
+                    assert!(
+                        (fd - v).abs() < 2e-3,
+                        "{} row {r}: {v} vs {fd}",
+                        t.meta.file
+                    );
+                }
+            }
             for r in 0..t.samples() {
                 for (c, s) in ds.index.channels.iter().enumerate() {
                     let v = t.row(r)[c] as f64;
