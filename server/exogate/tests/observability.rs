@@ -1001,3 +1001,82 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
     );
     drop(cdp);
 }
+
+/// `exogate_ood_ratio` covers a sliding window of 60 stats periods (a minute at the default 1 s):
+/// with a 10 ms period, decisions leave it after 0.6 s and the series goes away.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_ood_ratio_slides() {
+    let metrics = exogate::metrics::Metrics::new();
+    let facts = exogate::telemetry::ServerFacts {
+        grpc_addr: "127.0.0.1:1".parse().unwrap(),
+        http_addr: "127.0.0.1:2".parse().unwrap(),
+        models: vec![],
+        refused: vec![],
+    };
+    let cfg = TelemetryConfig {
+        stats_period: Duration::from_millis(10),
+        ..TelemetryConfig::default()
+    };
+    let started = exogate::telemetry::spawn(
+        &cfg,
+        &metrics,
+        facts,
+        tokio_util::sync::CancellationToken::new(),
+    )
+    .await
+    .unwrap();
+    let decision = |seq: u64, reason: pb::Reason| pb::Decision {
+        seq,
+        device_id: "exo-slide".into(),
+        model: "m".into(),
+        version: 3,
+        threshold: 0.5,
+        reason: reason as i32,
+        ..pb::Decision::default()
+    };
+    // 1 OOD, 3 in distribution, 1 hold (judged), 2 warm-up (not judged): 1/5.
+    for (i, r) in [
+        pb::Reason::WarmUp,
+        pb::Reason::WarmUp,
+        pb::Reason::InDistribution,
+        pb::Reason::OutOfDistribution,
+        pb::Reason::InDistribution,
+        pb::Reason::Hold,
+        pb::Reason::InDistribution,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        started.telemetry.decision(&decision(i as u64, r));
+    }
+    // Read through the exposition: asking the GaugeVec for a label set would create it.
+    let gauge = || {
+        metrics.render().lines().find_map(|l| {
+            l.strip_prefix("exogate_ood_ratio{model=\"m\",version=\"3\"} ")
+                .and_then(|v| v.parse::<f64>().ok())
+        })
+    };
+    let t0 = Instant::now();
+    while gauge().is_none() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "the gauge never appeared"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!((gauge().unwrap() - 0.2).abs() < 1e-12, "{:?}", gauge());
+    while gauge().is_some() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the window never slid past the decisions"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(
+        t0.elapsed() >= Duration::from_millis(550),
+        "{:?}",
+        t0.elapsed()
+    );
+    drop(started.telemetry);
+    started.task.await.unwrap().unwrap();
+}
