@@ -136,6 +136,25 @@ impl Activity {
         !matches!(self, Activity::Walk | Activity::Jog)
     }
 
+    /// Frequency band (Hz) of the slow random joint perturbations: for gaits 0.1-1.5 Hz
+    /// (stride-to-stride differences), for still postures 0.03-0.3 Hz (postural drift: quiet
+    /// standing sway is mostly below 0.5 Hz, Winter 1995), for exercises 0.05-0.6 Hz.
+    pub fn noise_band(self) -> (f64, f64) {
+        match self {
+            a if a.is_cyclic() => (0.1, 1.5),
+            Activity::Standing
+            | Activity::Sitting
+            | Activity::LyingDown
+            | Activity::Hanging
+            | Activity::SingleLegStance
+            | Activity::WeightShift
+            | Activity::PedalBin
+            | Activity::Chair
+            | Activity::SeatedFootTapping => (0.03, 0.3),
+            _ => (0.05, 0.6),
+        }
+    }
+
     /// Whether per-sample gait phase is labelled (cyclic locomotion with foot contacts).
     pub fn is_cyclic(self) -> bool {
         matches!(
@@ -820,7 +839,7 @@ pub fn build_motion(
             let h = rng.random_range(-2.0..3.0);
             let k = rng.random_range(0.0..6.0);
             m.legs = bilateral(constant_leg(h, k, k - h + rng.random_range(-1.0..2.0)));
-            m.joint_noise_deg = 0.8;
+            m.joint_noise_deg = 0.6;
             m.sway_m = 0.005;
             m
         }
@@ -1236,9 +1255,9 @@ pub struct JointNoise {
 }
 
 impl JointNoise {
-    pub fn new(rng: &mut impl Rng, rms: f64) -> JointNoise {
-        // 0.1-1.5 Hz: slow postural drift and stride-to-stride differences, not tremor.
-        let mut f = |r: f64| SmoothNoise::new(rng, 5, 0.1, 1.5, r);
+    /// `band`: frequency range in Hz (see [`Activity::noise_band`]).
+    pub fn new(rng: &mut impl Rng, rms: f64, band: (f64, f64)) -> JointNoise {
+        let mut f = |r: f64| SmoothNoise::new(rng, 5, band.0, band.1, r);
         JointNoise {
             hip: f(rms),
             knee: f(rms * 1.2),

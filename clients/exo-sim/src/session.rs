@@ -339,8 +339,8 @@ impl Session {
             let motion = motion.smoothed(SMOOTH_HZ);
             let freq_noise = SmoothNoise::new(&mut srng, 4, 0.05, 0.4, motion.freq_var);
             let joint = [
-                JointNoise::new(&mut srng, motion.joint_noise_deg),
-                JointNoise::new(&mut srng, motion.joint_noise_deg),
+                JointNoise::new(&mut srng, motion.joint_noise_deg, st.activity.noise_band()),
+                JointNoise::new(&mut srng, motion.joint_noise_deg, st.activity.noise_band()),
             ];
             let sway = [
                 SmoothNoise::new(&mut srng, 4, 0.1, 0.8, motion.sway_m),
