@@ -42,7 +42,8 @@ struct ServeArgs {
     /// gRPC listen address (port 0 picks a free port).
     #[arg(long, env = "EXOGATE_GRPC_ADDR", default_value = "127.0.0.1:50051")]
     grpc_addr: SocketAddr,
-    /// HTTP listen address for /live, /ready, /metrics, /v1/models (port 0 picks a free port).
+    /// HTTP listen address for /live, /ready, /metrics, /v1/models and the dashboard (/,
+    /// /v1/events) (port 0 picks a free port).
     #[arg(long, env = "EXOGATE_HTTP_ADDR", default_value = "127.0.0.1:8080")]
     http_addr: SocketAddr,
     /// Most windows in one inference call.
@@ -63,6 +64,9 @@ struct ServeArgs {
     /// Seconds over which the torque scale ramps from 0 to 1 after re-engagement.
     #[arg(long, env = "EXOGATE_RAMP_S", default_value_t = GateConfig::default().ramp_s)]
     ramp_s: f64,
+    /// Score every window through ONNX Runtime, even for models that can run incrementally.
+    #[arg(long, env = "EXOGATE_FULL_WINDOW")]
+    full_window: bool,
     /// Largest gRPC message in bytes.
     #[arg(long, env = "EXOGATE_MAX_MESSAGE_BYTES", default_value_t = 4 << 20)]
     max_message_bytes: usize,
@@ -165,6 +169,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
             },
             deadline: a.deadline_ms.map(|ms| Duration::from_secs_f64(ms / 1000.0)),
             max_frame_samples: a.max_frame_samples,
+            incremental: !a.full_window,
             ..StreamConfig::default()
         },
         max_message_bytes: a.max_message_bytes,
@@ -181,11 +186,12 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         println!("http listening on {}", server.http_addr);
         for info in server.registry.infos() {
             println!(
-                "model {} v{}{} ({}) ready",
+                "model {} v{}{} ({}, {}) ready",
                 info.name,
                 info.version,
                 if info.default { " (default)" } else { "" },
-                info.architecture
+                info.architecture,
+                info.mode
             );
         }
         for r in &server.registry.refused {

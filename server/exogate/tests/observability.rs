@@ -1080,3 +1080,76 @@ async fn the_ood_ratio_slides() {
     drop(started.telemetry);
     started.task.await.unwrap().unwrap();
 }
+
+/// The binary wires `--zenoh-config` and `--server-id`: its status queryable answers under the
+/// given id on the port of the given file.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_binary_serves_zenoh_from_its_config_file_and_server_id() {
+    let port = free_port();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("zenoh.json5");
+    let text = std::fs::read_to_string(deploy("zenoh/exogate.json5"))
+        .unwrap()
+        .replace("tcp/127.0.0.1:7447", &format!("tcp/127.0.0.1:{port}"));
+    std::fs::write(&file, text).unwrap();
+    let mut child = Guard(
+        Command::new(env!("CARGO_BIN_EXE_exogate"))
+            .args([
+                "serve",
+                "--grpc-addr",
+                "127.0.0.1:0",
+                "--http-addr",
+                "127.0.0.1:0",
+            ])
+            .arg("--repository")
+            .arg(repository())
+            .arg("--zenoh-config")
+            .arg(&file)
+            .args(["--server-id", "bin-test"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let stdout = child.0.stdout.take().unwrap();
+    let grpc = tokio::task::spawn_blocking(move || {
+        let mut lines = BufReader::new(stdout).lines();
+        let grpc = loop {
+            let l = lines
+                .next()
+                .expect("the server prints its addresses")
+                .unwrap();
+            if let Some(a) = l.strip_prefix("grpc listening on ") {
+                break a.to_string();
+            }
+        };
+        // Keep draining stdout so the child never blocks on a full pipe.
+        std::thread::spawn(move || for _ in lines {});
+        grpc
+    })
+    .await
+    .unwrap();
+    let session = zenoh::open(client_zenoh(port)).await.unwrap();
+    let status = until(
+        "the binary's status queryable",
+        Duration::from_secs(30),
+        async || {
+            let replies = session.get("exogate/bin-test/status").await.ok()?;
+            let r = tokio::time::timeout(Duration::from_secs(2), replies.recv_async())
+                .await
+                .ok()?
+                .ok()?;
+            let v: Value = serde_json::from_slice(&r.result().ok()?.payload().to_bytes()).ok()?;
+            Some(v)
+        },
+    )
+    .await;
+    assert_eq!(status["server"], "bin-test");
+    assert_eq!(status["grpc_addr"], grpc);
+    assert_eq!(
+        status["telemetry"]["keys"]["stats"],
+        "exogate/bin-test/stats"
+    );
+    session.close().await.unwrap();
+    drop(child);
+}
