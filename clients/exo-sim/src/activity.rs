@@ -360,7 +360,7 @@ pub const WALK: Table = &[
     (50.0, -9.5, 10.0, 7.5),
     (54.0, -10.0, 16.0, 2.0),
     (57.0, -8.0, 25.0, -7.0),
-    (61.0, -5.0, 38.0, -20.0),
+    (61.0, -5.0, 38.0, -19.0),
     (64.0, -1.0, 47.0, -16.0),
     (67.0, 3.0, 54.0, -12.0),
     (72.0, 9.0, 61.0, -7.0),
@@ -661,6 +661,46 @@ fn apply_subject(legs: &mut [LegCurves; 2], subj: &Subject, ankle_rom: bool) {
     }
 }
 
+/// A subject's gait "style": smooth shape deviations from the normative curves (harmonics 1-4),
+/// shared by both legs plus a smaller per-leg part. Inter-subject SDs of normative gait curves are
+/// ~3-5 deg (Winter 1991, Kadaba 1989); this adds ~1-2.5 deg RMS on top of the amplitude and
+/// timing differences drawn elsewhere. Returns (hip, knee, ankle) per leg.
+pub fn subject_style(subj: &Subject) -> [[Fourier; 3]; 2] {
+    use rand_distr::{Distribution, Normal};
+    let mut rng = crate::subject::rng_for(subj.seed, &["style", &subj.id]);
+    let sds = [1.5, 2.5, 0.8];
+    let mut draw = |sd: f64| -> Vec<(f64, f64)> {
+        (1..=4)
+            .map(|k| {
+                let d = Normal::new(0.0, sd / k as f64).unwrap_or_else(|_| unreachable!());
+                (d.sample(&mut rng), d.sample(&mut rng))
+            })
+            .collect()
+    };
+    let shared: Vec<Vec<(f64, f64)>> = sds.iter().map(|&sd| draw(sd)).collect();
+    let mut out: [[Fourier; 3]; 2] =
+        std::array::from_fn(|_| std::array::from_fn(|_| Fourier::constant(0.0)));
+    for leg in out.iter_mut() {
+        for (j, f) in leg.iter_mut().enumerate() {
+            let own = draw(sds[j] * 0.3);
+            for k in 0..4 {
+                f.a[k] = shared[j][k].0 + own[k].0;
+                f.b[k] = shared[j][k].1 + own[k].1;
+            }
+        }
+    }
+    out
+}
+
+fn apply_style(legs: &mut [LegCurves; 2], subj: &Subject) {
+    let st = subject_style(subj);
+    for (l, s) in legs.iter_mut().zip(st.iter()) {
+        l.hip = l.hip.blend(1.0, &s[0], 1.0);
+        l.knee = l.knee.blend(1.0, &s[1], 1.0);
+        l.ankle = l.ankle.blend(1.0, &s[2], 1.0);
+    }
+}
+
 /// Builds the motion of `activity` for `subj` in `cond`. `rng` draws the trial's own variation
 /// (period within the activity's usual range, variant of a posture, ...).
 pub fn build_motion(
@@ -722,10 +762,11 @@ pub fn build_motion(
                 ]),
             });
             apply_subject(&mut legs, subj, true);
+            apply_style(&mut legs, subj);
             for l in legs.iter_mut() {
                 l.ankle = l.ankle.blend(1.0, &sw, 0.9 * inc);
                 if act {
-                    l.ankle = l.ankle.blend(1.0, &actuation_bump(WALK_TOE_OFF, 5.0), 1.0);
+                    l.ankle = l.ankle.blend(1.0, &actuation_bump(WALK_TOE_OFF, 4.5), 1.0);
                 }
             }
             // Stance ~61 % at 1.2 m/s (Perry 1992: 60-62 %), ~64 % at 0.6, ~58-59 % at 1.8 m/s (Andriacchi et al.
@@ -803,6 +844,7 @@ pub fn build_motion(
                 ]),
             });
             apply_subject(&mut legs, subj, true);
+            apply_style(&mut legs, subj);
             for l in legs.iter_mut() {
                 l.ankle = l.ankle.blend(1.0, &sw, 0.8 * inc);
                 if act {
@@ -1137,6 +1179,9 @@ pub fn build_motion(
             let mut m = base(activity, 120.0 / cadence);
             m.legs = bilateral(l);
             apply_subject(&mut m.legs, subj, !low);
+            if !low {
+                apply_style(&mut m.legs, subj); // the ramp part of low stairs has it already
+            }
             if act {
                 for l in m.legs.iter_mut() {
                     l.ankle = l.ankle.blend(1.0, &actuation_bump(to, 4.0), 1.0);

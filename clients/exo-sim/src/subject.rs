@@ -129,7 +129,7 @@ impl Subject {
             shank,
             imu_from_knee,
             cadence_factor: normal(r, 1.0, 0.025, 0.94, 1.06),
-            rom_scale: normal(r, 1.0, 0.06, 0.88, 1.10),
+            rom_scale: normal(r, 1.0, 0.05, 0.88, 1.08),
             joint_scale: normal(r, 1.0, 0.05, 0.90, 1.10),
             stance_shift: normal(r, 0.0, 0.008, -0.02, 0.02),
             right_phase_offset: normal(r, 0.0, 0.008, -0.02, 0.02),
