@@ -520,6 +520,7 @@ pub fn read_trial_csv(
         return Err(DataError::Empty { file });
     }
     let header: Vec<String> = line
+        .trim_start_matches('\u{feff}') // a UTF-8 byte-order mark from spreadsheet exports
         .trim_end_matches(['\n', '\r'])
         .split(',')
         .map(|s| s.trim().to_string())

@@ -596,3 +596,15 @@ fn negative_zero_and_phase_formatting() {
         .unwrap_or_default();
     assert_eq!(row, "0.00000,0.0000,12.3456,walk,0,0.9999,0.0000");
 }
+
+#[test]
+fn crlf_and_byte_order_mark_are_accepted() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let ds = write_small(tmp.path(), 5, false);
+    let want = ds.load_trial(0).expect("load");
+    let text = format!("\u{feff}{}", csv_of(&ds).replace('\n', "\r\n"));
+    std::fs::write(trial_file(&ds), text).expect("w");
+    let got = ds.load_trial(0).expect("crlf + bom");
+    assert_eq!(got.data, want.data);
+    assert_eq!(got.labels, want.labels);
+}
