@@ -575,6 +575,17 @@ fn promtool_accepts_the_shipped_config_and_rules() {
     }
 }
 
+fn url_encode(s: &str) -> String {
+    s.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
+                (b as char).to_string()
+            }
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
+}
+
 async fn prom_query(addr: SocketAddr, q: &str) -> Option<Vec<Value>> {
     // Prometheus may not listen yet: a refused connection is "not yet".
     tokio::net::TcpStream::connect(addr).await.ok()?;
@@ -674,6 +685,33 @@ async fn prometheus_scrapes_the_server_and_answers_the_ood_rate() {
     .await;
     // rate() extrapolates and misses what came before a series' first scrape: roughly equal.
     assert!((rule - want).abs() < 0.2, "rule {rule}, want {want}");
+    // Every query of the Grafana dashboard is valid PromQL that Prometheus evaluates.
+    let g: Value = serde_json::from_str(
+        &std::fs::read_to_string(deploy("grafana/dashboards/exogate.json")).unwrap(),
+    )
+    .unwrap();
+    let mut with_data = 0;
+    for p in g["panels"].as_array().unwrap() {
+        for t in p["targets"].as_array().unwrap() {
+            let expr = t["expr"]
+                .as_str()
+                .unwrap()
+                .replace("$instance", ".*")
+                .replace("$model", ".*");
+            let (code, body) =
+                http_get(prom, &format!("/api/v1/query?query={}", url_encode(&expr))).await;
+            assert_eq!(code, 200, "{} — {expr}: {body}", p["title"]);
+            let v: Value = serde_json::from_str(&body).unwrap();
+            assert_eq!(v["status"], "success", "{expr}: {body}");
+            if !v["data"]["result"].as_array().unwrap().is_empty() {
+                with_data += 1;
+            }
+        }
+    }
+    assert!(
+        with_data >= 8,
+        "only {with_data} Grafana queries returned data"
+    );
     // And the alert rules are loaded.
     let (_, rules) = http_get(prom, "/api/v1/rules").await;
     for a in [
