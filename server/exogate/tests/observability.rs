@@ -414,8 +414,9 @@ async fn a_full_telemetry_queue_drops_and_counts_but_the_gate_goes_on() {
         (v > 0).then_some(v)
     })
     .await;
-    // Decisions plus the open and close events went through the queue.
-    assert!(dropped <= n + 2, "{dropped} > {n} + 2");
+    // Into the queues went the decisions, the stream open/close events, and (into the Zenoh one)
+    // the start and model events and a stats sample a second.
+    assert!(dropped <= n + 20, "{dropped} > {n} + 20");
     eprintln!(
         "queue of 2: {dropped} of {} telemetry events dropped",
         n + 2
