@@ -2,6 +2,7 @@
 //! local disengage, back off and reconnect; stop for good on a permanent refusal.
 
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use exogate_proto::v1 as pb;
@@ -99,7 +100,7 @@ impl Worker {
             };
             let why = match opened {
                 Ok((tx, inbound)) => {
-                    failures = 0;
+                    let decided = self.shared.counters.decisions.load(Ordering::Relaxed);
                     self.streams += 1;
                     Counters::add(&self.shared.counters.streams_opened, 1);
                     self.conn.send_replace(Connection::Open {
@@ -115,7 +116,17 @@ impl Worker {
                     );
                     match self.stream(tx, inbound).await {
                         End::Closed => break ClientError::Closed,
-                        End::Lost(why) => why,
+                        // A stream that decided something resets the backoff; one lost before
+                        // its first decision counts as a failed attempt (no tight reconnect loop
+                        // against a server that accepts and drops).
+                        End::Lost(why) => {
+                            if self.shared.counters.decisions.load(Ordering::Relaxed) > decided {
+                                failures = 0;
+                            } else {
+                                failures += 1;
+                            }
+                            why
+                        }
                     }
                 }
                 Err(OpenError::Permanent(status)) => {

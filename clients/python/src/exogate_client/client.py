@@ -495,7 +495,7 @@ class GateClient:
                     failures += 1
                     why = str(e)
                 else:
-                    failures = 0
+                    decided = self._stats.decisions
                     self._streams += 1
                     self._stats.streams_opened += 1
                     log.info("%s: gate stream %d open", self.device_id, self._streams)
@@ -509,6 +509,9 @@ class GateClient:
                         channel.close()
                     if why is None:
                         break
+                    # A stream that decided something resets the backoff; one lost before its
+                    # first decision counts as a failed attempt.
+                    failures = 0 if self._stats.decisions > decided else failures + 1
                 limit = self.backoff.max_retries
                 if limit is not None and failures > limit:
                     error = GaveUp(f"gave up after {failures} failed connection attempts; last error: {why}")
