@@ -31,5 +31,8 @@ step "pytest (training pipeline)"
 .venv/bin/python -m pytest -q models/tests
 
 step "python client (clients/python: stubs generated from proto/ by its build)"
+# Built with the venv's own setuptools + grpcio-tools (so the stubs match its grpcio; works offline).
+.venv/bin/python -c 'import setuptools, grpc_tools' 2>/dev/null ||
+    .venv/bin/python -m pip install --disable-pip-version-check -q "setuptools>=77" grpcio-tools
 .venv/bin/python -m pip install --disable-pip-version-check -q --no-build-isolation -e clients/python
 .venv/bin/python -m pytest -q clients/python/tests
