@@ -316,6 +316,8 @@ pub struct Session {
     rng: ChaCha8Rng,
     prev_angle: [Option<f64>; 2],
     mount: [M3; 2],
+    /// Slow bias drift per leg: accel x,y,z (g) then gyro x,y,z (deg/s).
+    drift: [[SmoothNoise; 6]; 2],
 }
 
 /// Numerical-derivative step for accelerations and rates: a quarter sample.
@@ -325,7 +327,7 @@ impl Session {
     /// Builds a session. `transition_s` is the length of the blend between stations (centered
     /// on each boundary); `seed` drives every random draw of the session.
     pub fn new(subject: &Subject, stations: &[Station], transition_s: f64, seed: u64) -> Session {
-        let mut rng = rng_for(seed, &["session", &subject.id]);
+        let rng = rng_for(seed, &["session", &subject.id]);
         let mut rts: Vec<StationRt> = Vec::with_capacity(stations.len());
         let mut start = 0.0;
         for (k, st) in stations.iter().enumerate() {
@@ -374,7 +376,15 @@ impl Session {
             let r = subject.legs[l].mount_rot;
             mat_mul(&mat_mul(&rot_x(r[0]), &rot_y(r[1])), &rot_z(r[2]))
         });
-        let _ = rng.random::<u64>();
+        // Slow sensor bias drift (warm-up/temperature): ~4 mg and ~0.3 deg/s RMS over minutes
+        // (typical MEMS IMU bias instability).
+        let mut drng = rng_for(seed, &["drift", &subject.id]);
+        let drift = [0, 1].map(|_| {
+            std::array::from_fn(|a| {
+                let rms = if a < 3 { 0.004 } else { 0.3 };
+                SmoothNoise::new(&mut drng, 3, 0.002, 0.02, rms)
+            })
+        });
         Session {
             subject: subject.clone(),
             stations: rts,
@@ -384,6 +394,7 @@ impl Session {
             rng,
             prev_angle: [None, None],
             mount,
+            drift,
         }
     }
 
@@ -508,11 +519,17 @@ impl Session {
             let (an, gn) = (self.subject.accel_noise, self.subject.gyro_noise);
             let base = leg * 8;
             for a in 0..3 {
-                let v = soft_limit(fs[a], 3.0, 0.85) + lp.accel_bias[a] + an * self.gauss();
+                let v = soft_limit(fs[a], 3.0, 0.85)
+                    + lp.accel_bias[a]
+                    + self.drift[leg][a].eval(t)
+                    + an * self.gauss();
                 values[base + a] = ((v * 8192.0).round() / 8192.0).clamp(-4.0, 4.0) as f32;
             }
             for a in 0..3 {
-                let v = soft_limit(gs[a], 850.0, 120.0) + lp.gyro_bias[a] + gn * self.gauss();
+                let v = soft_limit(gs[a], 850.0, 120.0)
+                    + lp.gyro_bias[a]
+                    + self.drift[leg][3 + a].eval(t)
+                    + gn * self.gauss();
                 values[base + 3 + a] = ((v * 32.75).round() / 32.75).clamp(-1000.0, 1000.0) as f32;
             }
             let q = |x: f64| ((x + lp.angle_offset).clamp(-90.0, 63.0) * 1e4).round() / 1e4;
