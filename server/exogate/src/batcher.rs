@@ -1,19 +1,30 @@
-//! Cross-stream batching in front of one model version's [`Backend`].
+//! Cross-stream batching in front of one model version.
 //!
-//! The backend lives on its own OS thread, fed by a bounded channel. The thread takes the first
-//! waiting window, then gathers more until `max_batch` windows or `max_wait` have passed, but never
+//! The model lives on its own OS thread, fed by a bounded channel. The thread takes the first
+//! waiting job, then gathers more until `max_batch` jobs or `max_wait` have passed, but never
 //! waits past the earliest deadline in the batch minus the recent inference time: batching never
-//! holds a window past its deadline. Windows already past their deadline are answered with
-//! [`ScoreFailure::Deadline`] without running. Submitting never blocks: a full queue is answered at
-//! once (the stream disengages with reason deadline) instead of stalling the gate.
+//! holds a window past its deadline. Submitting never blocks: a full queue is answered at once (the
+//! stream disengages with reason deadline) instead of stalling the gate.
+//!
+//! Two kinds of job:
+//! - a whole standardised window, scored by the [`Backend`] (ONNX Runtime): windows of all
+//!   streams in the batch go into one call; a window already past its deadline is answered with
+//!   [`ScoreFailure::Deadline`] without running;
+//! - an incremental advance (ensembles with verified TCN weights): a stream's new samples are
+//!   pushed through its [`TcnState`]; the streams in the batch step together, one matrix product
+//!   per layer and sample round. An advance past its deadline is still computed (the stream's
+//!   state must not lose samples) but answered with a deadline failure.
 
-use std::sync::Arc;
+use std::collections::VecDeque;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use exogate_gate::bundle::GateModel;
 use exogate_gate::infer::Backend;
 use exogate_gate::pipeline::ScoreFailure;
+use exogate_gate::score::ensemble_variance;
+use exogate_gate::tcn::{TcnModel, TcnScratch, TcnState};
 use tokio::sync::oneshot;
 
 use crate::metrics::Metrics;
@@ -37,17 +48,49 @@ impl Default for BatchConfig {
 
 pub type ScoreReply = Result<f64, ScoreFailure>;
 
-struct Request {
-    input: Vec<f32>,
-    deadline: Instant,
-    reply: oneshot::Sender<ScoreReply>,
+/// One stream's incremental model state, shared between its stream task (which owns it) and the
+/// inference thread (which steps it). The lock is uncontended: one stream's jobs run in order on
+/// one thread.
+pub type SharedState = Arc<Mutex<TcnState>>;
+
+enum Job {
+    Window {
+        input: Vec<f32>,
+        deadline: Instant,
+        reply: oneshot::Sender<ScoreReply>,
+    },
+    Advance {
+        state: SharedState,
+        reset: bool,
+        samples: Vec<f32>,
+        deadline: Instant,
+        reply: oneshot::Sender<ScoreReply>,
+    },
+}
+
+impl Job {
+    fn deadline(&self) -> Instant {
+        match self {
+            Self::Window { deadline, .. } | Self::Advance { deadline, .. } => *deadline,
+        }
+    }
 }
 
 /// Handle to a model version's inference thread. Cloning is cheap; the thread ends when every
 /// handle is dropped.
 #[derive(Debug, Clone)]
 pub struct Batcher {
-    tx: SyncSender<Request>,
+    tx: SyncSender<Job>,
+    tcn: Option<Arc<TcnModel>>,
+}
+
+impl std::fmt::Debug for Job {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Window { .. } => f.write_str("Job::Window"),
+            Self::Advance { .. } => f.write_str("Job::Advance"),
+        }
+    }
 }
 
 impl Batcher {
@@ -59,43 +102,101 @@ impl Batcher {
     ) -> std::io::Result<Self> {
         let (tx, rx) = sync_channel(cfg.queue.max(1));
         let name = format!("infer-{}-v{}", model.manifest.name, model.manifest.version);
+        let tcn = model.incremental.model().cloned();
+        let thread_tcn = tcn.clone();
         std::thread::Builder::new()
             .name(name)
-            .spawn(move || run(model, backend, cfg, metrics, rx))?;
-        Ok(Self { tx })
+            .spawn(move || run(model, backend, thread_tcn, cfg, metrics, rx))?;
+        Ok(Self { tx, tcn })
     }
 
-    /// Queues a standardised window; the receiver yields its raw score.
-    pub fn submit(&self, input: Vec<f32>, deadline: Instant) -> oneshot::Receiver<ScoreReply> {
-        let (reply, rx) = oneshot::channel();
-        let req = Request {
-            input,
-            deadline,
-            reply,
-        };
-        match self.tx.try_send(req) {
+    /// A fresh incremental state for a new stream, when the model runs incrementally.
+    pub fn new_state(&self) -> Option<SharedState> {
+        self.tcn
+            .as_ref()
+            .map(|t| Arc::new(Mutex::new(t.new_state())))
+    }
+
+    /// Bytes of one stream's incremental state (0 in full-window mode).
+    pub fn state_bytes(&self) -> usize {
+        self.tcn.as_ref().map_or(0, |t| t.new_state().bytes())
+    }
+
+    fn send(&self, job: Job, reply_of: impl FnOnce(Job) -> oneshot::Sender<ScoreReply>) {
+        match self.tx.try_send(job) {
             Ok(()) => {}
-            Err(TrySendError::Full(req)) => {
-                let _ = req.reply.send(Err(ScoreFailure::Deadline(
+            Err(TrySendError::Full(job)) => {
+                let _ = reply_of(job).send(Err(ScoreFailure::Deadline(
                     "inference queue is full (server overloaded)".into(),
                 )));
             }
-            Err(TrySendError::Disconnected(req)) => {
-                let _ = req.reply.send(Err(ScoreFailure::Model(
+            Err(TrySendError::Disconnected(job)) => {
+                let _ = reply_of(job).send(Err(ScoreFailure::Model(
                     "the model's inference thread has stopped".into(),
                 )));
             }
         }
+    }
+
+    /// Queues a standardised window (`[channels, window]`); the receiver yields its raw score.
+    pub fn submit(&self, input: Vec<f32>, deadline: Instant) -> oneshot::Receiver<ScoreReply> {
+        let (reply, rx) = oneshot::channel();
+        self.send(
+            Job::Window {
+                input,
+                deadline,
+                reply,
+            },
+            reply_of,
+        );
         rx
     }
+
+    /// Queues an incremental advance of `state` by `samples` (standardised, `n x channels`); the
+    /// receiver yields the raw score at the last sample. A state that lost samples (a queue-full
+    /// refusal) must be advanced with `reset` next time; the stream's gate does that by resetting
+    /// its filter and feeding a whole window after any failure.
+    pub fn submit_advance(
+        &self,
+        state: SharedState,
+        reset: bool,
+        samples: Vec<f32>,
+        deadline: Instant,
+    ) -> oneshot::Receiver<ScoreReply> {
+        let (reply, rx) = oneshot::channel();
+        self.send(
+            Job::Advance {
+                state,
+                reset,
+                samples,
+                deadline,
+                reply,
+            },
+            reply_of,
+        );
+        rx
+    }
+}
+
+fn reply_of(job: Job) -> oneshot::Sender<ScoreReply> {
+    match job {
+        Job::Window { reply, .. } | Job::Advance { reply, .. } => reply,
+    }
+}
+
+struct Lane {
+    state: SharedState,
+    jobs: VecDeque<(bool, Vec<f32>, bool, oneshot::Sender<ScoreReply>)>,
+    pos: usize,
 }
 
 fn run(
     model: Arc<GateModel>,
     mut backend: Box<dyn Backend>,
+    tcn: Option<Arc<TcnModel>>,
     cfg: BatchConfig,
     metrics: Metrics,
-    rx: Receiver<Request>,
+    rx: Receiver<Job>,
 ) {
     let labels = [
         model.manifest.name.clone(),
@@ -105,13 +206,16 @@ fn run(
     let sizes = metrics.batch_size.with_label_values(&labels);
     let per_window = model.window_len();
     let max_batch = cfg.max_batch.max(1);
-    let mut batch: Vec<Request> = Vec::with_capacity(max_batch);
+    let mut batch: Vec<Job> = Vec::with_capacity(max_batch);
     let mut input: Vec<f32> = Vec::with_capacity(max_batch * per_window);
-    // Recent cost of one inference call, to leave room before the earliest deadline.
+    let mut scratch = TcnScratch::default();
+    let mut step_in: Vec<f32> = Vec::new();
+    let mut step_out: Vec<f32> = Vec::new();
+    // Recent cost of one batch, to leave room before the earliest deadline.
     let mut recent = Duration::from_micros(200);
     while let Ok(first) = rx.recv() {
         let opened = Instant::now();
-        let mut earliest = first.deadline;
+        let mut earliest = first.deadline();
         batch.push(first);
         while batch.len() < max_batch {
             let until = (opened + cfg.max_wait).min(earliest.checked_sub(recent).unwrap_or(opened));
@@ -125,48 +229,170 @@ fn run(
                 })
             };
             match next {
-                Ok(r) => {
-                    earliest = earliest.min(r.deadline);
-                    batch.push(r);
+                Ok(j) => {
+                    earliest = earliest.min(j.deadline());
+                    batch.push(j);
                 }
                 Err(_) => break,
             }
         }
         let now = Instant::now();
+        let started = Instant::now();
         input.clear();
-        let mut live = Vec::with_capacity(batch.len());
-        for r in batch.drain(..) {
-            if r.deadline <= now {
-                let _ = r.reply.send(Err(ScoreFailure::Deadline(
-                    "window expired in the inference queue".into(),
-                )));
-            } else {
-                input.extend_from_slice(&r.input);
-                live.push(r.reply);
+        let mut windows = Vec::new();
+        let mut lanes: Vec<Lane> = Vec::new();
+        for job in batch.drain(..) {
+            match job {
+                Job::Window {
+                    input: w,
+                    deadline,
+                    reply,
+                } => {
+                    if deadline <= now {
+                        let _ = reply.send(Err(ScoreFailure::Deadline(
+                            "window expired in the inference queue".into(),
+                        )));
+                    } else {
+                        input.extend_from_slice(&w);
+                        windows.push(reply);
+                    }
+                }
+                Job::Advance {
+                    state,
+                    reset,
+                    samples,
+                    deadline,
+                    reply,
+                } => {
+                    let expired = deadline <= now;
+                    match lanes.iter_mut().find(|l| Arc::ptr_eq(&l.state, &state)) {
+                        Some(lane) => lane.jobs.push_back((reset, samples, expired, reply)),
+                        None => lanes.push(Lane {
+                            state,
+                            jobs: VecDeque::from([(reset, samples, expired, reply)]),
+                            pos: 0,
+                        }),
+                    }
+                }
             }
         }
-        if live.is_empty() {
-            continue;
+        let mut items = 0;
+        if !windows.is_empty() {
+            let n = windows.len();
+            items += n;
+            let result = backend
+                .run(&input, n)
+                .and_then(|outputs| model.scorer.scores(&outputs, n));
+            match result {
+                Ok(scores) => {
+                    for (reply, s) in windows.into_iter().zip(scores) {
+                        let _ = reply.send(Ok(s));
+                    }
+                }
+                Err(e) => {
+                    let msg = e.to_string();
+                    for reply in windows {
+                        let _ = reply.send(Err(ScoreFailure::Model(msg.clone())));
+                    }
+                }
+            }
         }
-        let n = live.len();
-        let started = Instant::now();
-        let result = backend
-            .run(&input, n)
-            .and_then(|outputs| model.scorer.scores(&outputs, n));
+        if !lanes.is_empty() {
+            items += lanes.len();
+            match &tcn {
+                Some(tcn) => {
+                    advance_lanes(tcn, &mut lanes, &mut scratch, &mut step_in, &mut step_out)
+                }
+                None => {
+                    for lane in lanes {
+                        for (_, _, _, reply) in lane.jobs {
+                            let _ = reply.send(Err(ScoreFailure::Model(
+                                "this model has no incremental mode".into(),
+                            )));
+                        }
+                    }
+                }
+            }
+        }
         let took = started.elapsed();
         recent = (recent * 3 + took) / 4;
         duration.observe(took.as_secs_f64());
-        sizes.observe(n as f64);
-        match result {
-            Ok(scores) => {
-                for (reply, s) in live.into_iter().zip(scores) {
-                    let _ = reply.send(Ok(s));
-                }
+        sizes.observe(items as f64);
+    }
+}
+
+/// Steps every lane's pending samples in rounds: each round advances every lane with samples
+/// left by one sample, in one batched [`TcnModel::step`]; a job whose last sample is done is
+/// answered with the score of that sample.
+fn advance_lanes(
+    tcn: &TcnModel,
+    lanes: &mut [Lane],
+    scratch: &mut TcnScratch,
+    step_in: &mut Vec<f32>,
+    step_out: &mut Vec<f32>,
+) {
+    let c = tcn.spec.channels;
+    let per = tcn.spec.branches * tcn.spec.heads;
+    // Empty or ragged jobs cannot advance: answer them now.
+    for lane in lanes.iter_mut() {
+        let jobs = std::mem::take(&mut lane.jobs);
+        for job in jobs {
+            if job.1.is_empty() || !job.1.len().is_multiple_of(c) {
+                let _ = job.3.send(Err(ScoreFailure::Model(format!(
+                    "incremental advance of {} values is not a whole number of {c}-channel samples",
+                    job.1.len()
+                ))));
+            } else {
+                lane.jobs.push_back(job);
             }
-            Err(e) => {
-                let msg = e.to_string();
-                for reply in live {
-                    let _ = reply.send(Err(ScoreFailure::Model(msg.clone())));
+        }
+    }
+    loop {
+        let active: Vec<usize> = (0..lanes.len())
+            .filter(|&i| !lanes[i].jobs.is_empty())
+            .collect();
+        if active.is_empty() {
+            break;
+        }
+        step_in.clear();
+        let mut guards = Vec::with_capacity(active.len());
+        for &i in &active {
+            let lane = &lanes[i];
+            let mut g = match lane.state.lock() {
+                Ok(g) => g,
+                Err(poisoned) => poisoned.into_inner(),
+            };
+            let (reset, samples, _, _) = &lane.jobs[0];
+            if lane.pos == 0 && *reset {
+                g.reset();
+            }
+            step_in.extend_from_slice(&samples[lane.pos * c..(lane.pos + 1) * c]);
+            guards.push(g);
+        }
+        {
+            let mut refs: Vec<&mut TcnState> = guards.iter_mut().map(|g| &mut **g).collect();
+            tcn.step(&mut refs, step_in, step_out, scratch);
+        }
+        drop(guards);
+        for (k, &i) in active.iter().enumerate() {
+            let lane = &mut lanes[i];
+            lane.pos += 1;
+            let rows = lane.jobs[0].1.len() / c;
+            if lane.pos == rows {
+                lane.pos = 0;
+                if let Some((_, _, expired, reply)) = lane.jobs.pop_front() {
+                    let score = ensemble_variance(
+                        &step_out[k * per..(k + 1) * per],
+                        tcn.spec.branches,
+                        tcn.spec.heads,
+                    );
+                    let _ = reply.send(if expired {
+                        Err(ScoreFailure::Deadline(
+                            "advance expired in the inference queue".into(),
+                        ))
+                    } else {
+                        Ok(score)
+                    });
                 }
             }
         }

@@ -121,7 +121,7 @@ pub fn run_trial(
             .iter()
             .filter_map(|s| match s {
                 Step::Score { input, .. } => Some(input.as_slice()),
-                Step::Problem { .. } => None,
+                Step::Advance { .. } | Step::Problem { .. } => None,
             })
             .flatten()
             .copied()
@@ -144,6 +144,13 @@ pub fn run_trial(
                     reason,
                     detail,
                 } => gate.resolve_problem(*seq, *reason, detail.clone()),
+                // A full-window gate never asks for incremental steps.
+                Step::Advance { seq, .. } => gate.resolve_score(
+                    *seq,
+                    Err(exogate_gate::ScoreFailure::Model(
+                        "eval scores whole windows".into(),
+                    )),
+                ),
             });
         }
     }

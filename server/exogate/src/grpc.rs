@@ -30,6 +30,9 @@ pub struct StreamConfig {
     pub max_in_flight: usize,
     /// Most samples in one `Frames` message.
     pub max_frame_samples: usize,
+    /// Score frames incrementally (sample by sample) for models with verified incremental
+    /// weights; otherwise, and for whole-window messages, every window runs through ONNX Runtime.
+    pub incremental: bool,
 }
 
 impl Default for StreamConfig {
@@ -39,6 +42,7 @@ impl Default for StreamConfig {
             deadline: None,
             max_in_flight: 256,
             max_frame_samples: 4096,
+            incremental: true,
         }
     }
 }
@@ -220,7 +224,7 @@ impl pb::gate_server::Gate for GateService {
                 Step::Score { input, .. } => {
                     Some(loaded.batcher.submit(std::mem::take(input), deadline))
                 }
-                Step::Problem { .. } => None,
+                Step::Advance { .. } | Step::Problem { .. } => None,
             })
             .collect();
         let mut resp = pb::ScoreResponse {
@@ -295,7 +299,16 @@ impl GateService {
             .config
             .deadline
             .unwrap_or_else(|| Duration::from_secs_f64(hop as f64 / m.sample_rate_hz));
-        let mut gate = StreamGate::new(loaded.model.clone(), hop, self.config.gate);
+        let mut gate = if self.config.incremental {
+            StreamGate::with_incremental(loaded.model.clone(), hop, self.config.gate)
+        } else {
+            StreamGate::new(loaded.model.clone(), hop, self.config.gate)
+        };
+        let tcn_state = if gate.is_incremental() {
+            loaded.batcher.new_state()
+        } else {
+            None
+        };
         let mut pending: FuturesOrdered<Pending> = FuturesOrdered::new();
         let mut steps = Vec::new();
         let mut last_seq = 0u64;
@@ -374,6 +387,20 @@ impl GateService {
                                             (Step::Score { seq, input: Vec::new() }, Some(r), received)
                                         }))
                                     }
+                                    Step::Advance { seq, reset, samples } => match &tcn_state {
+                                        Some(state) => {
+                                            let rx = loaded.batcher.submit_advance(state.clone(), reset, samples, received + deadline);
+                                            Box::pin(rx.map(move |r| {
+                                                let r = r.unwrap_or_else(|_| Err(ScoreFailure::Model("inference thread stopped".into())));
+                                                (Step::Advance { seq, reset, samples: Vec::new() }, Some(r), received)
+                                            }))
+                                        }
+                                        None => Box::pin(futures::future::ready((
+                                            Step::Advance { seq, reset, samples: Vec::new() },
+                                            Some(Err(ScoreFailure::Model("no incremental state for this stream".into()))),
+                                            received,
+                                        ))),
+                                    },
                                     problem => Box::pin(futures::future::ready((problem, None, received))),
                                 };
                                 pending.push_back(fut);

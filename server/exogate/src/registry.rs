@@ -67,6 +67,13 @@ pub struct ModelInfo {
     pub threshold: f64,
     pub median_filter: usize,
     pub golden_max_deviation: f64,
+    /// `incremental` or `full-window` (how frame streams are scored).
+    pub mode: String,
+    /// Why incremental mode was refused, when the bundle has incremental weights that failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub incremental_refused: Option<String>,
+    /// Bytes of one stream's incremental state.
+    pub stream_state_bytes: usize,
     pub path: PathBuf,
 }
 
@@ -104,8 +111,14 @@ impl Registry {
                     Ok(loaded) => {
                         tracing::info!(
                             model = %name, version, architecture = %loaded.model.manifest.architecture,
-                            golden_max_deviation = loaded.golden_max_deviation, "model loaded"
+                            golden_max_deviation = loaded.golden_max_deviation,
+                            mode = loaded.model.incremental.mode(), "model loaded"
                         );
+                        if let exogate_gate::bundle::Incremental::Refused(why) =
+                            &loaded.model.incremental
+                        {
+                            tracing::warn!(model = %name, version, %why, "incremental mode refused; scoring full windows");
+                        }
                         metrics
                             .models_loaded
                             .with_label_values(&[
@@ -164,6 +177,12 @@ impl Registry {
                     threshold: m.threshold,
                     median_filter: m.median_filter.length,
                     golden_max_deviation: l.golden_max_deviation,
+                    mode: l.model.incremental.mode().to_string(),
+                    incremental_refused: match &l.model.incremental {
+                        exogate_gate::bundle::Incremental::Refused(why) => Some(why.clone()),
+                        _ => None,
+                    },
+                    stream_state_bytes: l.batcher.state_bytes(),
                     path: l.model.dir.clone(),
                 });
             }

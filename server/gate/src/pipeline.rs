@@ -22,6 +22,14 @@ use crate::window::{Item, Problem, WindowBuffer};
 pub enum Step {
     /// Score this window (standardised, channel-major `[channels, window]`) ending at `seq`.
     Score { seq: u64, input: Vec<f32> },
+    /// Incremental mode: advance the stream's model state by `samples` (standardised, row-major
+    /// `n x channels`, the last one at `seq`), after restarting it when `reset`, and score the
+    /// last sample.
+    Advance {
+        seq: u64,
+        reset: bool,
+        samples: Vec<f32>,
+    },
     /// No window to score: a problem at `seq`.
     Problem {
         seq: u64,
@@ -33,7 +41,7 @@ pub enum Step {
 impl Step {
     pub fn seq(&self) -> u64 {
         match self {
-            Self::Score { seq, .. } | Self::Problem { seq, .. } => *seq,
+            Self::Score { seq, .. } | Self::Advance { seq, .. } | Self::Problem { seq, .. } => *seq,
         }
     }
 }
@@ -57,6 +65,14 @@ pub struct StreamGate {
     state: GateState,
     last_window_seq: Option<u64>,
     scratch: Vec<Item>,
+    /// Incremental mode: standardised samples (row-major `n x C`) accepted since the last
+    /// `Advance` step, and whether the model state must restart before them.
+    incremental: bool,
+    feed: Vec<f32>,
+    feed_reset: bool,
+    /// Incremental mode: after a failed step the model state may have missed samples; scores
+    /// before this sample are not trusted (it heals once a window of samples went through).
+    untrusted_until: u64,
 }
 
 impl StreamGate {
@@ -75,6 +91,43 @@ impl StreamGate {
             state: GateState::default(),
             last_window_seq: None,
             scratch: Vec::new(),
+            incremental: false,
+            feed: Vec::new(),
+            feed_reset: true,
+            untrusted_until: 0,
+        }
+    }
+
+    /// Like [`new`](Self::new), but frames are scored incrementally ([`Step::Advance`]) when the
+    /// model has verified incremental weights. Whole windows are always scored as windows.
+    pub fn with_incremental(model: Arc<GateModel>, hop: usize, cfg: GateConfig) -> Self {
+        let ready = model.incremental.model().is_some();
+        let mut g = Self::new(model, hop, cfg);
+        g.incremental = ready;
+        g
+    }
+
+    /// Whether frames are scored incrementally.
+    pub fn is_incremental(&self) -> bool {
+        self.incremental
+    }
+
+    /// Appends standardised rows to the incremental feed, keeping at most one window of samples
+    /// (the model state depends only on the last receptive field, which fits in a window; older
+    /// samples are dropped and the state restarts from the kept ones, which gives the same output).
+    fn feed_rows(&mut self, rows: &[f32]) {
+        let c = self.model.channels();
+        for row in rows.chunks_exact(c) {
+            for (ch, &v) in row.iter().enumerate() {
+                self.feed
+                    .push((v - self.model.mean[ch]) * self.model.inv_std[ch]);
+            }
+        }
+        let cap = self.model.window() * c;
+        if self.feed.len() > cap {
+            let excess = self.feed.len() - cap;
+            self.feed.drain(..excess);
+            self.feed_reset = true;
         }
     }
 
@@ -92,9 +145,37 @@ impl StreamGate {
     pub fn push_frames(&mut self, seq: u64, samples: &[f32], out: &mut Vec<Step>) {
         let mut items = std::mem::take(&mut self.scratch);
         items.clear();
-        self.buffer.push(seq, samples, &mut items);
+        let pushed = self.buffer.push(seq, samples, &mut items);
+        if !self.incremental {
+            for item in items.drain(..) {
+                out.push(self.to_step(item));
+            }
+            self.scratch = items;
+            return;
+        }
+        if pushed.restarted {
+            self.feed.clear();
+            self.feed_reset = true;
+        }
+        let c = self.model.channels();
+        let mut fed = 0;
         for item in items.drain(..) {
-            out.push(self.to_step(item));
+            match item {
+                Item::Window { seq: end, .. } if pushed.accepted => {
+                    let upto = (end - seq + 1) as usize;
+                    self.feed_rows(&samples[fed * c..upto * c]);
+                    fed = upto;
+                    out.push(Step::Advance {
+                        seq: end,
+                        reset: std::mem::replace(&mut self.feed_reset, false),
+                        samples: std::mem::take(&mut self.feed),
+                    });
+                }
+                other => out.push(self.to_step(other)),
+            }
+        }
+        if pushed.accepted {
+            self.feed_rows(&samples[fed * c..]);
         }
         self.scratch = items;
     }
@@ -209,7 +290,19 @@ impl StreamGate {
 
     /// Resolves a `Step::Score` with its raw score, or why it has none (call in stream order).
     pub fn resolve_score(&mut self, seq: u64, score: Result<f64, ScoreFailure>) -> GateDecision {
+        if score.is_err() && self.incremental {
+            self.untrusted_until = seq + self.model.window() as u64;
+            self.filter.reset();
+        }
         let score = match score {
+            Ok(s) if self.incremental && seq < self.untrusted_until => {
+                return self.disengaged(
+                    seq,
+                    Some(s),
+                    Reason::WarmUp,
+                    "incremental state resynchronising after a failed step".into(),
+                );
+            }
             Ok(s) if s.is_finite() => s,
             Ok(s) => {
                 self.filter.reset();
@@ -264,7 +357,7 @@ impl StreamGate {
         score: Option<Result<f64, ScoreFailure>>,
     ) -> GateDecision {
         match step {
-            Step::Score { seq, .. } => self.resolve_score(
+            Step::Score { seq, .. } | Step::Advance { seq, .. } => self.resolve_score(
                 seq,
                 score.unwrap_or_else(|| Err(ScoreFailure::Model("window was not scored".into()))),
             ),

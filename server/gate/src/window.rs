@@ -36,6 +36,16 @@ pub enum Item {
     },
 }
 
+/// What [`WindowBuffer::push`] did with a frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Pushed {
+    /// The frame's samples entered the buffer.
+    pub accepted: bool,
+    /// The buffer restarted (a gap before the frame, or invalid values in it): the signal's
+    /// history before this point is gone.
+    pub restarted: bool,
+}
+
 #[derive(Debug, Clone)]
 pub struct WindowBuffer {
     names: Vec<String>,
@@ -91,8 +101,9 @@ impl WindowBuffer {
     }
 
     /// Pushes a frame of `samples.len() / channels` samples whose first sample is `seq`.
-    pub fn push(&mut self, seq: u64, samples: &[f32], out: &mut Vec<Item>) {
+    pub fn push(&mut self, seq: u64, samples: &[f32], out: &mut Vec<Item>) -> Pushed {
         let c = self.channels();
+        let mut pushed = Pushed::default();
         if samples.is_empty() || !samples.len().is_multiple_of(c) {
             out.push(Item::Problem {
                 seq,
@@ -102,7 +113,7 @@ impl WindowBuffer {
                     samples.len()
                 ),
             });
-            return;
+            return pushed;
         }
         let n = (samples.len() / c) as u64;
         if let Some(expected) = self.next_seq {
@@ -115,7 +126,7 @@ impl WindowBuffer {
                          (reordered or duplicated frame, dropped)"
                     ),
                 });
-                return;
+                return pushed;
             }
             if seq > expected {
                 out.push(Item::Problem {
@@ -127,11 +138,13 @@ impl WindowBuffer {
                     ),
                 });
                 self.restart();
+                pushed.restarted = true;
             }
         }
         self.next_seq = Some(seq.saturating_add(n));
         if let Some((i, ch, v)) = self.first_invalid(samples) {
             self.restart();
+            pushed.restarted = true;
             let name = &self.names[ch];
             let detail = if v.is_finite() {
                 format!(
@@ -148,8 +161,9 @@ impl WindowBuffer {
                 problem: Problem::InvalidInput,
                 detail,
             });
-            return;
+            return pushed;
         }
+        pushed.accepted = true;
         for (i, row) in samples.chunks_exact(c).enumerate() {
             self.write_row(row);
             if self.filled == self.window && self.since_emit >= self.hop {
@@ -157,6 +171,7 @@ impl WindowBuffer {
                 out.push(self.emit(seq + i as u64));
             }
         }
+        pushed
     }
 
     /// Checks a whole window (`[window, channels]`, sample-major) ending at `seq`, as the frames
