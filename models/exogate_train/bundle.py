@@ -213,6 +213,11 @@ def validate_bundle(bundle_dir: str | Path, check_golden: bool = True) -> dict:
     files = [m["onnx"]["file"], m["golden"]["inputs"], m["golden"]["scores"]]
     if m["score"]["head"] == "lof":
         files.append(m["score"]["reference"])
+    inc = m.get("incremental")
+    if inc is not None:
+        if not isinstance(inc, dict) or not isinstance(inc.get("weights"), str):
+            _fail(bundle_dir, "manifest 'incremental' must be an object naming its 'weights' file")
+        files.append(inc["weights"])
     for f in files:
         if not (bundle_dir / f).is_file():
             _fail(bundle_dir, f"file {f!r} named in the manifest is missing")
@@ -257,6 +262,17 @@ def validate_bundle(bundle_dir: str | Path, check_golden: bool = True) -> dict:
                               f"[m, {sc['latent_dim'] + 2}]")
         if ref.shape[0] < sc["k"] + 1:
             _fail(bundle_dir, f"LOF reference has {ref.shape[0]} rows, fewer than k + 1 = {sc['k'] + 1}")
+    if inc is not None:
+        from .incremental import expected_len
+
+        wts = np.load(bundle_dir / inc["weights"])
+        try:
+            n_exp = expected_len(inc)
+        except (KeyError, TypeError) as e:
+            _fail(bundle_dir, f"manifest 'incremental' is incomplete: {e}")
+        if wts.dtype != np.float32 or wts.ndim != 1 or wts.size != n_exp:
+            _fail(bundle_dir, f"incremental weights {inc['weights']} are {wts.dtype} {list(wts.shape)}, the spec "
+                              f"implies float32 [{n_exp}]")
     gi = np.load(bundle_dir / m["golden"]["inputs"])
     gs = np.load(bundle_dir / m["golden"]["scores"])
     if gi.dtype != np.float32 or gi.ndim != 3 or list(gi.shape[1:]) != [c, w]:

@@ -55,6 +55,16 @@ def main(argv=None) -> int:
     e.add_argument("--no-progress", action="store_true")
     v = sub.add_parser("validate", help="check a bundle as the server does (golden scores included)")
     v.add_argument("bundle", nargs="+")
+    r = sub.add_parser("recalibrate", help="re-fit a bundle's calibration, val summary and golden windows on a "
+                                           "(new) val split; network, scaler and threshold unchanged")
+    r.add_argument("bundle", nargs="+")
+    r.add_argument("--val", required=True)
+    r.add_argument("--hop", type=int, default=10)
+    r.add_argument("--no-progress", action="store_true")
+    i = sub.add_parser("add-incremental", help="add the server's incremental TCN weights to an ensemble bundle "
+                                               "from its saved state dict (fit --save-weights)")
+    i.add_argument("bundle")
+    i.add_argument("--weights", required=True)
     d = sub.add_parser("defaults", help="print the default hyperparameters")
     d.add_argument("--arch", choices=ARCHITECTURES)
     args = ap.parse_args(argv)
@@ -76,6 +86,21 @@ def main(argv=None) -> int:
                 print(f"{b}: REJECTED: {ex}", file=sys.stderr)
                 rc = 1
         return rc
+    if args.cmd == "recalibrate":
+        from .calibrate import recalibrate
+
+        for b in args.bundle:
+            m = recalibrate(b, args.val, eval_hop=args.hop, progress=not args.no_progress)
+            print(json.dumps({"bundle": b, "calibration": m["calibration"]}))
+        return 0
+    if args.cmd == "add-incremental":
+        from .bundle import validate_bundle
+        from .incremental import add_to_bundle
+
+        spec = add_to_bundle(args.bundle, args.weights)
+        validate_bundle(args.bundle)
+        print(json.dumps({"bundle": args.bundle, "incremental": spec}))
+        return 0
     if args.cmd == "fit":
         logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
                             format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -123,7 +148,7 @@ def find_bundles(repo: Path) -> list[Path]:
 
 
 def evaluate_cmd(args) -> int:
-    from .bundle import Scorer, validate_bundle
+    from .bundle import BundleError, Scorer, validate_bundle
     from .data import load_dataset
     from .evaluation import evaluate_filtered, filter_trials, score_dataset
     from .scoring import median_length
@@ -132,8 +157,14 @@ def evaluate_cmd(args) -> int:
     t0 = time.time()
     ds = load_dataset(args.data, progress=not args.no_progress)
     results, estimator_only = {}, {}
+    refused = {}
     for b in find_bundles(Path(args.repository)):
-        m = validate_bundle(b)
+        try:
+            m = validate_bundle(b)
+        except BundleError as ex:
+            print(f"exogate-train evaluate: skipping {b}: {ex}", file=sys.stderr)
+            refused[str(b)] = str(ex)
+            continue
         sc = Scorer(b, m)
         n = median_length(m["median_filter"]["length"], m["median_filter"]["at_hop"], args.hop)
         for checks, dest in ((True, results), (False, estimator_only)):
@@ -145,7 +176,10 @@ def evaluate_cmd(args) -> int:
                        threshold=m["threshold"], calibration=m["calibration"], median_filter=n, hop=args.hop)
             dest[m["name"]] = res
     out = {"dataset_id": ds.dataset_id, "dataset_sha256": ds.sha256, "hop": args.hop, "results": results,
-           "estimator_only": estimator_only, "duration_s": round(time.time() - t0, 1)}
+           "estimator_only": estimator_only, "refused": refused, "duration_s": round(time.time() - t0, 1)}
+    if not results:
+        print("exogate-train evaluate: no valid bundle to evaluate", file=sys.stderr)
+        return 1
     md = render_markdown(out, args.command)
     print(md)
     if args.markdown:
@@ -154,7 +188,7 @@ def evaluate_cmd(args) -> int:
         from .bundle import json_clean
 
         Path(args.json).write_text(json.dumps(json_clean(out), indent=1) + "\n")
-    return 0
+    return 1 if refused else 0
 
 
 def _fmt(s: dict | None, pct: bool, digits: int) -> str:

@@ -22,7 +22,9 @@ from .bundle import Scorer, validate_bundle, write_manifest
 from .data import (Dataset, channel_bounds, fit_scaler, load_dataset, make_windows, standardise, window_faults,
                    window_invalid)
 from .evaluation import evaluate_filtered, filter_trials, score_dataset
+from .calibrate import calibrate_on_val, heuristic_calibration, pick_golden, write_golden
 from .export import export_onnx
+from .incremental import write_tcn_weights
 from .targets import gait_phase_target, synthetic_target
 
 log = logging.getLogger("exogate_train")
@@ -338,23 +340,6 @@ def training_windows(arch: str, ds: Dataset, cfg: dict, w: int):
     return win, notes
 
 
-def pick_golden(val: Dataset | None, train_win, w: int, n: int, seed: int) -> tuple[np.ndarray, dict]:
-    """n raw windows: half ID and half OOD from the val split (finite windows), seeded."""
-    rng = np.random.default_rng(seed + 7)
-    if val is not None:
-        vw = make_windows(val, w, 10)
-        ok = ~window_faults(vw.x, *channel_bounds(val))
-        ids = np.nonzero(ok & (vw.ood == 0))[0]
-        oods = np.nonzero(ok & (vw.ood == 1))[0]
-        n_ood = min(len(oods), n // 2)
-        n_id = min(len(ids), n - n_ood)
-        sel = np.concatenate([rng.choice(ids, n_id, replace=False), rng.choice(oods, n_ood, replace=False)])
-        if len(sel) >= n:
-            return vw.x[sel], {"source": str(val.path), "id": int(n_id), "ood": int(n_ood)}
-    sel = rng.choice(len(train_win), min(n, len(train_win)), replace=False)
-    return train_win.x[sel], {"source": "training windows", "id": int(len(sel)), "ood": 0}
-
-
 def fit(arch: str, data_dir: str, out_dir: str, cfg: dict, val_dir: str | None = None, name: str | None = None,
         version: int = 1, progress: bool = True, checkpoint_dir: str | None = None,
         cache_dir: str | None = None) -> dict:
@@ -363,7 +348,8 @@ def fit(arch: str, data_dir: str, out_dir: str, cfg: dict, val_dir: str | None =
     torch.manual_seed(cfg["seed"])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("manifest.json", "model.onnx", "lof_reference.npy", "golden_inputs.npy", "golden_scores.npy"):
+    for stale in ("manifest.json", "model.onnx", "lof_reference.npy", "golden_inputs.npy", "golden_scores.npy",
+                  "tcn_weights.npy"):
         (out / stale).unlink(missing_ok=True)
     ds = load_dataset(data_dir, progress=progress)
     val = load_dataset(val_dir, progress=progress) if val_dir else None
@@ -449,55 +435,18 @@ def fit(arch: str, data_dir: str, out_dir: str, cfg: dict, val_dir: str | None =
                             "p50": float(np.percentile(train_scores, 50)), "p99.5": threshold,
                             "max": float(np.max(train_scores))}
 
-    # calibration and the val summary
-    median_n = scoring.median_length(cfg["median_length"], cfg["median_at_hop"], cfg["eval_hop"])
-    calib_info: dict = {"eval_hop": cfg["eval_hop"], "median_filter_at_eval_hop": median_n}
-    evaluation: dict = {}
+    # calibration and the val summary (on the served path), golden windows
     if val is not None:
-        vt = score_dataset(scorer, val, w, cfg["eval_hop"], progress, desc="scoring val")
-        fl = filter_trials(vt, median_n)
-        if arch != "gan":
-            subjects = list(dict.fromkeys(fl.subject.tolist()))
-            ok = np.isfinite(fl.f) & ~fl.fault
-            held = {}
-            for s in subjects:
-                tr, te = ok & (fl.subject != s), ok & (fl.subject == s)
-                if tr.sum() == 0 or te.sum() == 0 or len(subjects) < 2:
-                    continue
-                s_fit = scoring.fit_steepness(fl.f[tr], fl.y[tr], threshold)
-                held[s] = {"steepness_fitted_on_others": s_fit,
-                           "held_out_brier": scoring.brier(scoring.logistic(fl.f[te], threshold, s_fit), fl.y[te])}
-            steep = scoring.fit_steepness(fl.f[ok], fl.y[ok], threshold)
-            manifest["calibration"] = {"kind": "logistic", "steepness": steep}
-            hb = [v["held_out_brier"] for v in held.values()]
-            calib_info.update(method="leave-one-val-subject-out Brier minimisation; final s fitted on all val subjects",
-                              val_dataset=val.dataset_id, per_subject=held,
-                              loso_brier_mean=float(np.mean(hb)) if hb else None, steepness=steep)
-        else:
-            calib_info.update(method="identity: p(OOD) = filtered 1 - D(x), no fit")
-        summ = evaluate_filtered(fl, threshold, lambda f: scorer_p(manifest, f))
-        evaluation = {"split": "val", "dataset_id": val.dataset_id, "dataset_sha256": val.sha256,
-                      "eval_hop": cfg["eval_hop"], "median_filter": median_n, "windows": summ["windows"],
-                      "ood_fraction": summ["ood_fraction"],
-                      **{k: v for k, v in summ["summary"].items()},
-                      "per_activity_accuracy": {a: v["accuracy"] for a, v in summ["per_activity"].items()},
-                      "calibration": calib_info}
+        evaluation = calibrate_on_val(scorer, manifest, val, cfg["eval_hop"], progress)
     elif arch != "gan":
-        med = float(np.median(train_scores))
-        steep = math.log(99.0) / (threshold - med) if threshold > med else 1.0
-        manifest["calibration"] = {"kind": "logistic", "steepness": steep}
-        calib_info.update(method="no --val data: heuristic s = ln(99) / (threshold - median training score), "
-                                 "i.e. p(OOD) = 0.01 at the median training score")
-        evaluation = {"calibration": calib_info}
+        evaluation = heuristic_calibration(manifest, train_scores)
     else:
         evaluation = {"calibration": {"method": "identity: p(OOD) = filtered 1 - D(x), no fit"}}
-
-    golden, ginfo = pick_golden(val, win, w, cfg["golden_n"], cfg["seed"])
-    if len(golden) < 24:
-        raise TrainError(f"only {len(golden)} windows available for golden vectors (need 24)")
-    gscores = scorer.scores(golden)
-    np.save(out / "golden_inputs.npy", golden.astype(np.float32))
-    np.save(out / "golden_scores.npy", gscores.astype(np.float64))
+    golden, ginfo = pick_golden(val, win.x, w, cfg["golden_n"], cfg["seed"])
+    write_golden(out, scorer, golden)
+    if arch.startswith("ensemble"):
+        # weights for the server's incremental (sample-by-sample) mode, verified there on load
+        write_tcn_weights(out, model, manifest)
     post_s = time.time() - t_post
 
     manifest["provenance"] = {

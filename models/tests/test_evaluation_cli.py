@@ -10,6 +10,7 @@ from exogate_train.evaluation import Filtered, TrialScores, decide, evaluate_fil
 from exogate_train.testdata import write_dataset
 from exogate_train.train import TrainError, training_windows
 from exogate_train.config import resolve
+from exogate_train.scoring import logistic
 
 
 def test_filter_warm_up_and_faults():
@@ -39,7 +40,7 @@ def test_auroc_ranks_by_filtered_score_not_saturated_p():
     trials = [TrialScores("s1", "t1", np.array([0.0, 0.5, 2.0, 3.0, 4.0]), np.zeros(5, bool), np.array([0, 0, 0, 1, 1]),
                           np.array(["w", "w", "w", "j", "j"], object))]
     fl = filter_trials(trials, 1)
-    r = evaluate_filtered(fl, 1.0, lambda f: 1.0 / (1.0 + np.exp(-1e4 * (f - 1.0))))
+    r = evaluate_filtered(fl, 1.0, lambda f: logistic(f, 1.0, 1e4))
     assert r["per_subject"]["s1"]["auroc"] == 1.0
     fault = np.array([False, False, False, False, True])
     trials[0].fault = fault
