@@ -56,10 +56,13 @@ pub fn apply_fault(
     rng: &mut impl Rng,
 ) {
     let n = td.samples();
-    if n < 400 {
+    if n < 20 {
         return;
     }
-    let len = rng.random_range(88..(525).min(n / 4));
+    // 0.5-3 s (88-525 samples) in long trials, a tenth to a quarter of short ones.
+    let lo = (n / 10).clamp(1, 88);
+    let hi = (n / 4).clamp(lo + 1, 525);
+    let len = rng.random_range(lo..hi);
     let start = rng.random_range(n / 5..(n - len - n / 10).max(n / 5 + 1));
     let end = start + len;
     let ch = rng.random_range(0..CHANNELS);

@@ -375,3 +375,16 @@ fn streaming_course_and_stream_faults() {
     let acts: BTreeSet<&str> = out.iter().map(|s| s.activity.name()).collect();
     assert!(acts.contains("walk") && acts.contains("jog") && acts.contains("transition"));
 }
+
+#[test]
+fn short_trials_get_their_fault_too() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut c = cfg(tmp.path(), 3, Split::Train, 1, 1.0);
+    c.faults = true;
+    generate_split(&c).expect("gen");
+    let ds = Dataset::open(tmp.path()).expect("open");
+    for (i, t) in ds.index.trials.iter().enumerate() {
+        assert_eq!(t.faults.len(), 1, "{}", t.file);
+        ds.load_trial(i).expect("load");
+    }
+}
