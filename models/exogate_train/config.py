@@ -31,10 +31,10 @@ ENSEMBLE = {
     "kernel": 20,  # reduced automatically if the receptive field would exceed the window
     "dilations": [1, 2, 4],
     "epochs": 0,  # 0 = from leave-subject-out early stopping; N = skip it and train N epochs
-    "loso_folds": 3,  # subjects grouped into this many held-out folds (0 or >= subjects: one per subject)
-    "loso_max_epochs": 12,  # cap per fold (time budget; the paper runs each fold to early stopping)
+    "loso_folds": 2,  # subjects grouped into this many held-out folds (0 or >= subjects: one per subject)
+    "loso_max_epochs": 8,  # cap per fold (time budget; the paper runs each fold to early stopping)
     "patience": 10,
-    "max_epochs": 15,  # cap on the final fit's epochs
+    "max_epochs": 10,  # cap on the final fit's epochs
 }
 
 DEFAULTS = {
