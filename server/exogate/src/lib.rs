@@ -4,6 +4,7 @@
 //! the real server in-process on ephemeral loopback ports.
 
 pub mod batcher;
+pub mod bench;
 pub mod dashboard;
 pub mod eval;
 pub mod grpc;

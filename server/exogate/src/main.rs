@@ -32,6 +32,36 @@ enum Command {
     Serve(ServeArgs),
     /// Evaluate models offline on a labelled dataset (the paper's Table I).
     Eval(EvalArgs),
+    /// Measure throughput and fleet capacity on this machine (writes JSON, markdown and SVG).
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, Args)]
+struct BenchArgs {
+    /// Model repository (the default bundles).
+    #[arg(long, default_value_os_t = default_repository())]
+    repository: PathBuf,
+    /// Output directory for bench.json, bench.md and latency.svg.
+    #[arg(long, default_value = "target/bench")]
+    out: PathBuf,
+    /// Seconds per load level (after 1.5 s of warm-up).
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+    /// Python with grpcio and onnxruntime for the peer server.
+    #[arg(long, default_value_os_t = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../.venv/bin/python")))]
+    python: PathBuf,
+    /// The peer server script.
+    #[arg(long, default_value_os_t = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../peer/gate_peer.py")))]
+    peer_script: PathBuf,
+    /// Skip the Python peer.
+    #[arg(long)]
+    skip_peer: bool,
+    /// A short run (two levels per sweep, 100 streams for memory) to check the bench itself.
+    #[arg(long)]
+    quick: bool,
+    /// ONNX Runtime intra-op threads (ceiling and server).
+    #[arg(long, default_value_t = 1)]
+    intra_threads: usize,
 }
 
 #[derive(Debug, Args)]
@@ -143,6 +173,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(a) => serve(a),
         Command::Eval(a) => eval(a),
+        Command::Bench(a) => bench(a),
     }
 }
 
@@ -246,5 +277,39 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         std::fs::write(&path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> anyhow::Result<()> {
+    use exogate::bench::{BenchConfig, markdown, run, svg};
+    let cfg = BenchConfig {
+        repository: a.repository,
+        out: a.out.clone(),
+        seconds: a.seconds,
+        python: a.python,
+        peer_script: a.peer_script,
+        skip_peer: a.skip_peer,
+        quick: a.quick,
+        intra_threads: a.intra_threads,
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let report = rt.block_on(run(cfg))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::write(
+        a.out.join("bench.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    let md = markdown(&report);
+    std::fs::write(a.out.join("bench.md"), &md)?;
+    std::fs::write(a.out.join("latency.svg"), svg(&report))?;
+    print!("{md}");
+    eprintln!(
+        "wrote {}/bench.json, bench.md, latency.svg",
+        a.out.display()
+    );
     Ok(())
 }

@@ -356,9 +356,48 @@ impl TcnModel {
 /// product), through matrixmultiply's sgemm.
 fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
     assert!(a.len() >= m * kk && b.len() >= n * kk && c.len() >= m * n);
+    #[cfg(target_arch = "x86_64")]
+    if n > SMALL_BATCH
+        && std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma")
+    {
+        avx2::gemm(m, kk, n, a, b, c);
+        return;
+    }
+    if n <= SMALL_BATCH || cfg!(target_arch = "x86_64") {
+        // A handful of streams: packing the weight matrix for a GEMM would cost more than the
+        // product itself; plain dot products (8 independent accumulators, so they vectorise).
+        for i in 0..m {
+            let row = &a[i * kk..(i + 1) * kk];
+            for j in 0..n {
+                c[i * n + j] = dot(row, &b[j * kk..(j + 1) * kk]);
+            }
+        }
+        return;
+    }
     // The strides below address exactly a[m, kk] (row stride kk), b as [kk, n] with row stride 1
     // and column stride kk, c[m, n] (row stride n); the assert above bounds every access.
     matrix_gemm(m, kk, n, a, b, c);
+}
+
+/// Up to this many streams per step use plain dot products (without AVX2, always on x86-64:
+/// matrixmultiply's packing costs more than it saves at these sizes); elsewhere a packed GEMM.
+const SMALL_BATCH: usize = 4;
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, ra) = a.split_at(a.len() - a.len() % 8);
+    let (cb, rb) = b.split_at(ca.len());
+    for (x, y) in ca.chunks_exact(8).zip(cb.chunks_exact(8)) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut sum = acc.iter().sum::<f32>();
+    for (x, y) in ra.iter().zip(rb) {
+        sum += x * y;
+    }
+    sum
 }
 
 #[allow(unsafe_code)]
@@ -446,5 +485,109 @@ impl TcnModel {
             worst = worst.max((got - want).abs() / want.abs().max(1e-3));
         }
         Ok(worst)
+    }
+}
+
+/// A register-blocked kernel for `c[m, n] = a[m, kk] * b[n, kk]^T` with AVX2 and FMA: two weight
+/// rows against four streams at a time, eight lanes along `kk`.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    pub fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+        assert!(a.len() >= m * kk && b.len() >= n * kk && c.len() >= m * n);
+        // SAFETY: the caller checked at run time that the CPU has AVX2 and FMA; every pointer
+        // offset below stays inside the slices by the assert above (rows < m, streams < n,
+        // lanes < kk).
+        unsafe { gemm_inner(m, kk, n, a, b, c) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn hsum(v: __m256) -> f32 {
+        let hi = _mm256_extractf128_ps(v, 1);
+        let lo = _mm256_castps256_ps128(v);
+        let s = _mm_add_ps(hi, lo);
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
+        _mm_cvtss_f32(s)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn gemm_inner(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+        // SAFETY: see `gemm`: AVX2/FMA present, every offset in bounds.
+        unsafe { gemm_body(m, kk, n, a, b, c) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn gemm_body(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+        unsafe {
+            let k8 = kk - kk % 8;
+            let ap = a.as_ptr();
+            let bp = b.as_ptr();
+            let tail = |i: usize, j: usize| -> f32 {
+                let mut t = 0.0;
+                for q in k8..kk {
+                    t += a[i * kk + q] * b[j * kk + q];
+                }
+                t
+            };
+            let mut i = 0;
+            while i + 2 <= m {
+                let mut j = 0;
+                while j + 4 <= n {
+                    let mut acc = [_mm256_setzero_ps(); 8];
+                    let mut q = 0;
+                    while q < k8 {
+                        let a0 = _mm256_loadu_ps(ap.add(i * kk + q));
+                        let a1 = _mm256_loadu_ps(ap.add((i + 1) * kk + q));
+                        for s in 0..4 {
+                            let bv = _mm256_loadu_ps(bp.add((j + s) * kk + q));
+                            acc[s] = _mm256_fmadd_ps(a0, bv, acc[s]);
+                            acc[4 + s] = _mm256_fmadd_ps(a1, bv, acc[4 + s]);
+                        }
+                        q += 8;
+                    }
+                    for s in 0..4 {
+                        c[i * n + j + s] = hsum(acc[s]) + tail(i, j + s);
+                        c[(i + 1) * n + j + s] = hsum(acc[4 + s]) + tail(i + 1, j + s);
+                    }
+                    j += 4;
+                }
+                while j < n {
+                    for r in i..i + 2 {
+                        let mut acc = _mm256_setzero_ps();
+                        let mut q = 0;
+                        while q < k8 {
+                            acc = _mm256_fmadd_ps(
+                                _mm256_loadu_ps(ap.add(r * kk + q)),
+                                _mm256_loadu_ps(bp.add(j * kk + q)),
+                                acc,
+                            );
+                            q += 8;
+                        }
+                        c[r * n + j] = hsum(acc) + tail(r, j);
+                    }
+                    j += 1;
+                }
+                i += 2;
+            }
+            while i < m {
+                for j in 0..n {
+                    let mut acc = _mm256_setzero_ps();
+                    let mut q = 0;
+                    while q < k8 {
+                        acc = _mm256_fmadd_ps(
+                            _mm256_loadu_ps(ap.add(i * kk + q)),
+                            _mm256_loadu_ps(bp.add(j * kk + q)),
+                            acc,
+                        );
+                        q += 8;
+                    }
+                    c[i * n + j] = hsum(acc) + tail(i, j);
+                }
+                i += 1;
+            }
+        }
     }
 }

@@ -1,0 +1,916 @@
+//! `exogate bench`: what one edge box serves, measured on this machine in one run.
+//!
+//! 1. The ceiling: raw in-process ONNX Runtime throughput of every default model at batch 1, 8, 32
+//!    and 64, and of the incremental TCN step at several stream counts.
+//! 2. The server under fleet load: N devices streaming one sample per frame at 105 and 175 Hz to an
+//!    `exogate serve` child process, in incremental mode (hop 1) and full-window mode (hop 1 and
+//!    5): decision latency p50 / p99 / max (client send of the window's last sample to decision
+//!    received), decisions per second, missed deadlines, server CPU and memory.
+//! 3. The largest N whose p99 stays within the control period (1 / rate).
+//! 4. The same load against the Python peer (`server/peer/gate_peer.py`: grpcio + onnxruntime, one
+//!    process, no batching, the way a lab would write it) over the same bundles; the report gives
+//!    exogate / peer ratios.
+//!
+//! Load loops are bounded in time (each level runs `--seconds`) and talk to 127.0.0.1 only.
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use exogate_gate::bundle::GateModel;
+use exogate_gate::infer::Backend;
+use exogate_gate::tcn::TcnScratch;
+use exogate_ort::SessionConfig;
+use exogate_proto::v1 as pb;
+use serde::Serialize;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::eval::default_bundles;
+use crate::registry::open_backend;
+
+#[derive(Debug, Clone)]
+pub struct BenchConfig {
+    pub repository: PathBuf,
+    pub out: PathBuf,
+    pub seconds: f64,
+    pub python: PathBuf,
+    pub peer_script: PathBuf,
+    pub skip_peer: bool,
+    pub quick: bool,
+    /// Threads for the ceiling runs and the server's ONNX Runtime sessions.
+    pub intra_threads: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Ceiling {
+    pub model: String,
+    pub mode: String,
+    pub batch: usize,
+    pub threads: usize,
+    /// Windows (full-window) or samples (incremental) per second.
+    pub per_second: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Level {
+    pub server: String,
+    pub mode: String,
+    pub rate_hz: f64,
+    pub hop: usize,
+    pub devices: usize,
+    pub decisions: usize,
+    pub decisions_per_s: f64,
+    pub p50_ms: f64,
+    pub p90_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+    /// Decisions whose reason was deadline, or that arrived later than one control period.
+    pub missed: usize,
+    /// Decisions expected but never received within the run.
+    pub lost: usize,
+    pub cpu_percent: f64,
+    pub rss_mb: f64,
+    pub within_period: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Sweep {
+    pub server: String,
+    pub mode: String,
+    pub rate_hz: f64,
+    pub hop: usize,
+    pub period_ms: f64,
+    pub max_devices_within_period: usize,
+    pub levels: Vec<Level>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub date: String,
+    pub machine: String,
+    pub seconds_per_level: f64,
+    pub ceiling: Vec<Ceiling>,
+    pub sweeps: Vec<Sweep>,
+    pub ratios: BTreeMap<String, f64>,
+    pub memory: Option<MemoryCheck>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MemoryCheck {
+    pub streams: usize,
+    pub rss_idle_mb: f64,
+    pub rss_open_mb: f64,
+    pub state_bytes_per_stream: usize,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// Raw in-process throughput of each default model.
+pub fn ceilings(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
+    let mut out = Vec::new();
+    let budget = Duration::from_secs_f64(if cfg.quick { 0.3 } else { 1.0 });
+    for dir in default_bundles(&cfg.repository, &[])? {
+        let model = Arc::new(GateModel::load(&dir)?);
+        let name = model.manifest.name.clone();
+        let mut backend = open_backend(
+            &model,
+            SessionConfig {
+                intra_threads: cfg.intra_threads,
+            },
+        )
+        .map_err(anyhow::Error::msg)?;
+        for batch in [1usize, 8, 32, 64] {
+            let input = vec![0.1f32; batch * model.window_len()];
+            backend.run(&input, batch)?; // warm
+            let started = Instant::now();
+            let mut windows = 0usize;
+            while started.elapsed() < budget || windows < 3 * batch {
+                let o = backend.run(&input, batch)?;
+                model.scorer.scores(&o, batch)?;
+                windows += batch;
+            }
+            out.push(Ceiling {
+                model: name.clone(),
+                mode: "full-window".into(),
+                batch,
+                threads: cfg.intra_threads,
+                per_second: windows as f64 / started.elapsed().as_secs_f64(),
+            });
+        }
+        if let Some(tcn) = model.incremental.model() {
+            let c = model.channels();
+            for batch in [1usize, 64, 256] {
+                let mut states: Vec<_> = (0..batch).map(|_| tcn.new_state()).collect();
+                let mut scratch = TcnScratch::default();
+                let mut outv = Vec::new();
+                let input = vec![0.1f32; batch * c];
+                let started = Instant::now();
+                let mut samples = 0usize;
+                while started.elapsed() < budget || samples < 3 * batch {
+                    let mut refs: Vec<_> = states.iter_mut().collect();
+                    tcn.step(&mut refs, &input, &mut outv, &mut scratch);
+                    samples += batch;
+                }
+                out.push(Ceiling {
+                    model: name.clone(),
+                    mode: "incremental".into(),
+                    batch,
+                    threads: 1,
+                    per_second: samples as f64 / started.elapsed().as_secs_f64(),
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A server under test: a child process that printed `grpc listening on ADDR`.
+struct ServerProc {
+    child: Child,
+    addr: String,
+}
+
+impl Drop for ServerProc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl ServerProc {
+    fn spawn(mut cmd: Command) -> anyhow::Result<Self> {
+        let mut child = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .context("cannot start the server under test")?;
+        let stdout = child.stdout.take().context("no stdout")?;
+        let mut lines = BufReader::new(stdout).lines();
+        let deadline = Instant::now() + Duration::from_secs(120);
+        let addr = loop {
+            let Some(line) = lines.next() else {
+                bail!("the server under test exited before listening");
+            };
+            let line = line?;
+            if let Some(a) = line.strip_prefix("grpc listening on ") {
+                break a.trim().to_string();
+            }
+            if Instant::now() > deadline {
+                bail!("the server under test did not start within 120 s");
+            }
+        };
+        std::thread::spawn(move || for _ in lines {});
+        Ok(Self { child, addr })
+    }
+
+    /// (user+system CPU seconds, RSS MB) from /proc.
+    fn usage(&self) -> (f64, f64) {
+        let pid = self.child.id();
+        let ticks = 100.0; // USER_HZ on Linux
+        let cpu = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .ok()
+            .and_then(|s| {
+                let rest = s.rsplit_once(')')?.1.to_string();
+                let f: Vec<&str> = rest.split_whitespace().collect();
+                let u: f64 = f.get(11)?.parse().ok()?;
+                let k: f64 = f.get(12)?.parse().ok()?;
+                Some((u + k) / ticks)
+            })
+            .unwrap_or(f64::NAN);
+        let rss = std::fs::read_to_string(format!("/proc/{pid}/status"))
+            .ok()
+            .and_then(|s| {
+                let line = s.lines().find(|l| l.starts_with("VmRSS:"))?.to_string();
+                let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+                Some(kb / 1024.0)
+            })
+            .unwrap_or(f64::NAN);
+        (cpu, rss)
+    }
+}
+
+fn channel_names() -> Vec<String> {
+    let mut v = Vec::new();
+    for side in ["l", "r"] {
+        for k in [
+            "accel_x",
+            "accel_y",
+            "accel_z",
+            "gyro_x",
+            "gyro_y",
+            "gyro_z",
+            "ankle_angle",
+            "ankle_velocity",
+        ] {
+            v.push(format!("{side}_{k}"));
+        }
+    }
+    v
+}
+
+/// 20 s of generated level walking per subject, one per device (cycled), row-major 16 channels.
+fn walking_data(subjects: usize) -> Vec<Arc<Vec<f32>>> {
+    use exo_sim::{Activity, Condition, Setting, Subject, synthesize_trial};
+    (0..subjects)
+        .map(|i| {
+            let s = Subject::from_seed(&format!("bench{i:02}"), 1000 + i as u64);
+            let t = synthesize_trial(
+                &s,
+                Activity::Walk,
+                Condition::new(Setting::Treadmill, true, 1.2, 0.0),
+                20.0,
+                77 + i as u64,
+            );
+            Arc::new(t.data)
+        })
+        .collect()
+}
+
+/// N devices streaming one sample per frame at `rate` to `addr` for `seconds`; latency from the
+/// send of each window's last sample to its decision.
+async fn run_level(
+    addr: &str,
+    model: &str,
+    devices: usize,
+    rate: f64,
+    hop: usize,
+    seconds: f64,
+    data: &[Arc<Vec<f32>>],
+) -> anyhow::Result<(Vec<f64>, usize, usize, usize)> {
+    let period = Duration::from_secs_f64(1.0 / rate);
+    let warmup = Duration::from_secs_f64(1.5);
+    let total = Duration::from_secs_f64(seconds) + warmup;
+    let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))?
+        .connect()
+        .await?;
+    let mut senders = Vec::with_capacity(devices);
+    let mut receivers = Vec::with_capacity(devices);
+    let start = Instant::now();
+    // send_times[d][seq] for the latency of the decision at seq.
+    let steps = (total.as_secs_f64() * rate).ceil() as usize + 2;
+    let times: Arc<Vec<std::sync::Mutex<Vec<Option<Instant>>>>> = Arc::new(
+        (0..devices)
+            .map(|_| std::sync::Mutex::new(vec![None; steps]))
+            .collect(),
+    );
+    for d in 0..devices {
+        let (tx, rx) = mpsc::channel::<pb::StreamRequest>(1024);
+        tx.send(pb::StreamRequest {
+            msg: Some(pb::stream_request::Msg::Open(pb::Open {
+                device_id: format!("bench-{d}"),
+                model: model.into(),
+                version: 0,
+                channels: channel_names(),
+                sample_rate_hz: rate,
+                hop: hop as u32,
+            })),
+        })
+        .await?;
+        let mut client = pb::gate_client::GateClient::new(channel.clone());
+        let resp = client
+            .stream(ReceiverStream::new(rx))
+            .await
+            .with_context(|| format!("opening stream {d}"))?;
+        senders.push(tx);
+        receivers.push(resp.into_inner());
+    }
+    let mut handles = Vec::new();
+    for (d, mut rx) in receivers.into_iter().enumerate() {
+        let times = times.clone();
+        handles.push(tokio::spawn(async move {
+            let mut lat = Vec::new();
+            let mut missed = 0usize;
+            let mut got = 0usize;
+            while let Ok(Ok(Some(dec))) =
+                tokio::time::timeout(Duration::from_secs(5), rx.message()).await
+            {
+                let now = Instant::now();
+                let sent = times[d]
+                    .lock()
+                    .ok()
+                    .and_then(|t| t.get(dec.seq as usize).copied().flatten());
+                if let Some(sent) = sent
+                    && sent.duration_since(start) >= warmup
+                {
+                    got += 1;
+                    let l = now.duration_since(sent);
+                    if dec.reason == pb::Reason::Deadline as i32 || l > period {
+                        missed += 1;
+                    }
+                    lat.push(l.as_secs_f64() * 1000.0);
+                }
+            }
+            (lat, missed, got)
+        }));
+    }
+    // One pacing loop for all devices: each tick sends the next sample of every device.
+    let mut ticker = tokio::time::interval(period);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+    let mut expected = 0usize;
+    for step in 0..steps - 2 {
+        ticker.tick().await;
+        if start.elapsed() > total {
+            break;
+        }
+        let now = Instant::now();
+        for (d, tx) in senders.iter().enumerate() {
+            let src = &data[d % data.len()];
+            let rows = src.len() / 16;
+            let row = (step + d * 37) % rows;
+            if let Ok(mut t) = times[d].lock() {
+                t[step] = Some(now);
+            }
+            let _ = tx.try_send(pb::StreamRequest {
+                msg: Some(pb::stream_request::Msg::Frames(pb::Frames {
+                    seq: step as u64,
+                    samples: src[row * 16..(row + 1) * 16].to_vec(),
+                })),
+            });
+        }
+        if now.duration_since(start) >= warmup && step >= 174 && (step - 174) % hop == 0 {
+            expected += devices;
+        }
+    }
+    drop(senders);
+    let mut lat = Vec::new();
+    let (mut missed, mut got) = (0, 0);
+    for h in handles {
+        let (l, m, g) = h.await?;
+        lat.extend(l);
+        missed += m;
+        got += g;
+    }
+    Ok((lat, missed, got, expected.saturating_sub(got)))
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn sweep(
+    server: &str,
+    mode: &str,
+    start_server: &dyn Fn() -> anyhow::Result<ServerProc>,
+    model: &str,
+    rate: f64,
+    hop: usize,
+    counts: &[usize],
+    seconds: f64,
+    data: &[Arc<Vec<f32>>],
+) -> anyhow::Result<Sweep> {
+    let period_ms = 1000.0 / rate;
+    let mut levels = Vec::new();
+    let mut best = 0;
+    for &n in counts {
+        let proc = start_server()?;
+        let (cpu0, _) = proc.usage();
+        let t0 = Instant::now();
+        let (mut lat, missed, got, lost) =
+            run_level(&proc.addr, model, n, rate, hop, seconds, data).await?;
+        let wall = t0.elapsed().as_secs_f64();
+        let (cpu1, rss) = proc.usage();
+        drop(proc);
+        lat.sort_by(f64::total_cmp);
+        let p99 = percentile(&lat, 0.99);
+        let within = !lat.is_empty() && p99 <= period_ms && lost * 100 <= got.max(1);
+        let level = Level {
+            server: server.into(),
+            mode: mode.into(),
+            rate_hz: rate,
+            hop,
+            devices: n,
+            decisions: got,
+            decisions_per_s: got as f64 / seconds,
+            p50_ms: percentile(&lat, 0.5),
+            p90_ms: percentile(&lat, 0.9),
+            p99_ms: p99,
+            max_ms: lat.last().copied().unwrap_or(f64::NAN),
+            missed,
+            lost,
+            cpu_percent: 100.0 * (cpu1 - cpu0) / wall,
+            rss_mb: rss,
+            within_period: within,
+        };
+        eprintln!(
+            "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  {:.0} decisions/s  missed {missed}  lost {lost}  cpu {:.0}%  rss {:.0} MB",
+            level.p50_ms,
+            level.p99_ms,
+            level.max_ms,
+            level.decisions_per_s,
+            level.cpu_percent,
+            level.rss_mb
+        );
+        levels.push(level);
+        if within {
+            best = n;
+        } else {
+            break;
+        }
+    }
+    Ok(Sweep {
+        server: server.into(),
+        mode: mode.into(),
+        rate_hz: rate,
+        hop,
+        period_ms,
+        max_devices_within_period: best,
+        levels,
+    })
+}
+
+/// Open `streams` idle incremental streams on a fresh server and read its memory.
+async fn memory_check(
+    exe: &Path,
+    cfg: &BenchConfig,
+    streams: usize,
+) -> anyhow::Result<MemoryCheck> {
+    let proc = exogate_proc(exe, cfg, true)?;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (_, idle) = proc.usage();
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", proc.addr))?
+        .connect()
+        .await?;
+    let mut keep = Vec::new();
+    for d in 0..streams {
+        let (tx, rx) = mpsc::channel::<pb::StreamRequest>(4);
+        tx.send(pb::StreamRequest {
+            msg: Some(pb::stream_request::Msg::Open(pb::Open {
+                device_id: format!("mem-{d}"),
+                model: "ensemble-gait-phase".into(),
+                version: 0,
+                channels: channel_names(),
+                sample_rate_hz: 175.0,
+                hop: 1,
+            })),
+        })
+        .await?;
+        // One sample makes the stream allocate its ring and incremental state.
+        tx.send(pb::StreamRequest {
+            msg: Some(pb::stream_request::Msg::Frames(pb::Frames {
+                seq: 0,
+                samples: vec![0.05; 16],
+            })),
+        })
+        .await?;
+        let resp = pb::gate_client::GateClient::new(channel.clone())
+            .stream(ReceiverStream::new(rx))
+            .await?;
+        keep.push((tx, resp.into_inner()));
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (_, open) = proc.usage();
+    let model = GateModel::load(cfg.repository.join("ensemble-gait-phase").join("1"))?;
+    let state = model
+        .incremental
+        .model()
+        .map_or(0, |t| t.new_state().bytes());
+    drop(keep);
+    Ok(MemoryCheck {
+        streams,
+        rss_idle_mb: idle,
+        rss_open_mb: open,
+        state_bytes_per_stream: state,
+    })
+}
+
+fn exogate_proc(exe: &Path, cfg: &BenchConfig, incremental: bool) -> anyhow::Result<ServerProc> {
+    let mut cmd = Command::new(exe);
+    cmd.args([
+        "serve",
+        "--grpc-addr",
+        "127.0.0.1:0",
+        "--http-addr",
+        "127.0.0.1:0",
+        "--deadline-ms",
+        "50",
+    ])
+    .arg("--repository")
+    .arg(&cfg.repository)
+    .arg("--intra-threads")
+    .arg(cfg.intra_threads.to_string())
+    .env("RUST_LOG", "warn");
+    if !incremental {
+        cmd.arg("--full-window");
+    }
+    // No Zenoh session: the bench measures the gate path (telemetry publishing is measured by the
+    // observability tests).
+    cmd.arg("--no-zenoh");
+    ServerProc::spawn(cmd)
+}
+
+pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
+    let exe = std::env::current_exe()?;
+    eprintln!("ceiling: raw ONNX Runtime and incremental step throughput");
+    let ceiling = tokio::task::block_in_place(|| ceilings(&cfg))?;
+    for c in &ceiling {
+        eprintln!(
+            "  {:22} {:12} batch {:>3}: {:>10.0}/s",
+            c.model, c.mode, c.batch, c.per_second
+        );
+    }
+    let data = tokio::task::block_in_place(|| walking_data(8));
+    let s = cfg.seconds;
+    let model = "ensemble-gait-phase";
+    let mut sweeps = Vec::new();
+    let inc = || exogate_proc(&exe, &cfg, true);
+    let full = || exogate_proc(&exe, &cfg, false);
+    let (inc_counts, full1, full5, peer1, peer5): (
+        Vec<usize>,
+        Vec<usize>,
+        Vec<usize>,
+        Vec<usize>,
+        Vec<usize>,
+    ) = if cfg.quick {
+        (vec![8, 32], vec![2, 4], vec![4, 16], vec![1, 2], vec![2, 4])
+    } else {
+        (
+            vec![16, 64, 128, 192, 256, 320, 384, 512],
+            vec![1, 2, 4, 6, 8, 10],
+            vec![8, 16, 24, 32, 40, 48, 56],
+            vec![1, 2, 3, 4],
+            vec![2, 4, 6, 8, 10, 12],
+        )
+    };
+    for rate in [175.0, 105.0] {
+        sweeps.push(
+            sweep(
+                "exogate",
+                "incremental",
+                &inc,
+                model,
+                rate,
+                1,
+                &inc_counts,
+                s,
+                &data,
+            )
+            .await?,
+        );
+        sweeps.push(
+            sweep(
+                "exogate",
+                "full-window",
+                &full,
+                model,
+                rate,
+                1,
+                &full1,
+                s,
+                &data,
+            )
+            .await?,
+        );
+        sweeps.push(
+            sweep(
+                "exogate",
+                "full-window",
+                &full,
+                model,
+                rate,
+                5,
+                &full5,
+                s,
+                &data,
+            )
+            .await?,
+        );
+    }
+    if !cfg.skip_peer {
+        let peer = || {
+            let mut cmd = Command::new(&cfg.python);
+            cmd.arg(&cfg.peer_script)
+                .arg("--repository")
+                .arg(&cfg.repository)
+                .args(["--port", "0"]);
+            ServerProc::spawn(cmd)
+        };
+        for rate in [175.0, 105.0] {
+            sweeps.push(
+                sweep(
+                    "peer",
+                    "full-window",
+                    &peer,
+                    model,
+                    rate,
+                    1,
+                    &peer1,
+                    s,
+                    &data,
+                )
+                .await?,
+            );
+            sweeps.push(
+                sweep(
+                    "peer",
+                    "full-window",
+                    &peer,
+                    model,
+                    rate,
+                    5,
+                    &peer5,
+                    s,
+                    &data,
+                )
+                .await?,
+            );
+        }
+    }
+    let memory = match memory_check(&exe, &cfg, if cfg.quick { 100 } else { 1000 }).await {
+        Ok(m) => Some(m),
+        Err(e) => {
+            eprintln!("memory check failed: {e:#}");
+            None
+        }
+    };
+    let mut ratios = BTreeMap::new();
+    let best = |server: &str, mode: &str, rate: f64, hop: usize| {
+        sweeps
+            .iter()
+            .find(|w| w.server == server && w.mode == mode && w.rate_hz == rate && w.hop == hop)
+            .map(|w| w.max_devices_within_period)
+    };
+    let ceil = |mode: &str, batch: usize| {
+        ceiling
+            .iter()
+            .find(|c| c.model == model && c.mode == mode && c.batch == batch)
+            .map(|c| c.per_second)
+    };
+    for rate in [175.0, 105.0] {
+        for hop in [1usize, 5] {
+            if let (Some(e), Some(p)) = (
+                best("exogate", "full-window", rate, hop),
+                best("peer", "full-window", rate, hop),
+            ) {
+                ratios.insert(
+                    format!("devices exogate full-window / peer, {rate} Hz hop {hop}"),
+                    e as f64 / (p.max(1) as f64),
+                );
+            }
+            if let (Some(e), Some(c)) = (
+                best("exogate", "full-window", rate, hop),
+                ceil("full-window", 64),
+            ) {
+                let allowed = c / (rate / hop as f64);
+                ratios.insert(
+                    format!("devices full-window / ceiling-allowed, {rate} Hz hop {hop}"),
+                    e as f64 / allowed,
+                );
+            }
+        }
+        if let (Some(e), Some(p)) = (
+            best("exogate", "incremental", rate, 1),
+            best("peer", "full-window", rate, 1),
+        ) {
+            ratios.insert(
+                format!("devices exogate incremental / peer, {rate} Hz hop 1"),
+                e as f64 / (p.max(1) as f64),
+            );
+        }
+    }
+    Ok(Report {
+        date: chrono_now(),
+        machine: machine(),
+        seconds_per_level: s,
+        ceiling,
+        sweeps,
+        ratios,
+        memory,
+    })
+}
+
+fn chrono_now() -> String {
+    Command::new("date")
+        .args(["-u", "+%Y-%m-%dT%H:%M:%SZ"])
+        .output()
+        .ok()
+        .and_then(|o| String::from_utf8(o.stdout).ok())
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_default();
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(0);
+    format!("{cpu}, {cores} cores")
+}
+
+/// Markdown tables of the report.
+pub fn markdown(r: &Report) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "Machine: {}. Date: {}. {} s per load level.\n",
+        r.machine, r.date, r.seconds_per_level
+    );
+    let _ = writeln!(
+        s,
+        "### Ceiling (in-process, no server)\n\n| model | mode | batch | per second |\n|---|---|---|---|"
+    );
+    for c in &r.ceiling {
+        let unit = if c.mode == "incremental" {
+            "samples"
+        } else {
+            "windows"
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.0} {unit} |",
+            c.model, c.mode, c.batch, c.per_second
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n### Largest fleet within the control period (p99 latency <= 1 / rate)\n\n| server | mode | rate | hop | devices |\n|---|---|---|---|---|"
+    );
+    for w in &r.sweeps {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} Hz | {} | {} |",
+            w.server, w.mode, w.rate_hz, w.hop, w.max_devices_within_period
+        );
+    }
+    let _ = writeln!(s, "\n### Ratios\n\n| ratio | value |\n|---|---|");
+    for (k, v) in &r.ratios {
+        let _ = writeln!(s, "| {k} | {v:.2} |");
+    }
+    if let Some(m) = &r.memory {
+        let _ = writeln!(
+            s,
+            "\n### Memory\n\n{} open incremental streams: server RSS {:.0} MB (idle {:.0} MB); incremental state {} bytes per stream.",
+            m.streams, m.rss_open_mb, m.rss_idle_mb, m.state_bytes_per_stream
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n### Every load level\n\n| server | mode | rate | hop | devices | decisions/s | p50 ms | p90 ms | p99 ms | max ms | missed | lost | CPU % | RSS MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
+    for w in &r.sweeps {
+        for l in &w.levels {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.1} | {} | {} | {:.0} | {:.0} |",
+                l.server,
+                l.mode,
+                l.rate_hz,
+                l.hop,
+                l.devices,
+                l.decisions_per_s,
+                l.p50_ms,
+                l.p90_ms,
+                l.p99_ms,
+                l.max_ms,
+                l.missed,
+                l.lost,
+                l.cpu_percent,
+                l.rss_mb
+            );
+        }
+    }
+    s
+}
+
+/// p99 latency against devices, one line per sweep, as SVG.
+pub fn svg(r: &Report) -> String {
+    use std::fmt::Write;
+    let (w, h, pad) = (760.0, 420.0, 60.0);
+    let max_n = r
+        .sweeps
+        .iter()
+        .flat_map(|s| s.levels.iter().map(|l| l.devices))
+        .max()
+        .unwrap_or(1) as f64;
+    let max_ms = r
+        .sweeps
+        .iter()
+        .flat_map(|s| s.levels.iter().map(|l| l.p99_ms))
+        .filter(|v| v.is_finite())
+        .fold(10.0f64, f64::max)
+        .min(100.0);
+    let x = |n: f64| pad + (w - 2.0 * pad) * (n.max(1.0).ln() / max_n.max(2.0).ln());
+    let y = |ms: f64| h - pad - (h - 2.0 * pad) * (ms.min(max_ms) / max_ms);
+    let colors = [
+        "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+        "#bcbd22", "#17becf",
+    ];
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">"#
+    );
+    let _ = writeln!(
+        s,
+        r#"<rect width="100%" height="100%" fill="white"/><text x="{pad}" y="20" font-size="14">p99 decision latency vs devices (log x)</text>"#
+    );
+    let _ = writeln!(
+        s,
+        r#"<line x1="{pad}" y1="{}" x2="{}" y2="{}" stroke="black"/><line x1="{pad}" y1="{pad}" x2="{pad}" y2="{}" stroke="black"/>"#,
+        h - pad,
+        w - pad,
+        h - pad,
+        h - pad
+    );
+    for p in [1000.0 / 175.0, 1000.0 / 105.0] {
+        let _ = writeln!(
+            s,
+            r##"<line x1="{pad}" y1="{0}" x2="{1}" y2="{0}" stroke="#999" stroke-dasharray="4"/><text x="{2}" y="{0}">{p:.1} ms</text>"##,
+            y(p),
+            w - pad,
+            w - pad + 2.0
+        );
+    }
+    for t in [1.0, 10.0, 100.0, 1000.0] {
+        if t <= max_n {
+            let _ = writeln!(s, r#"<text x="{}" y="{}">{t}</text>"#, x(t), h - pad + 14.0);
+        }
+    }
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="{}">devices</text><text x="8" y="{pad}">ms</text>"#,
+        w / 2.0,
+        h - 20.0
+    );
+    for (i, sw) in r.sweeps.iter().enumerate() {
+        let c = colors[i % colors.len()];
+        let pts: Vec<String> = sw
+            .levels
+            .iter()
+            .filter(|l| l.p99_ms.is_finite())
+            .map(|l| format!("{:.1},{:.1}", x(l.devices as f64), y(l.p99_ms)))
+            .collect();
+        let _ = writeln!(
+            s,
+            r#"<polyline fill="none" stroke="{c}" stroke-width="2" points="{}"/>"#,
+            pts.join(" ")
+        );
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="{}" fill="{c}">{} {} {} Hz hop {}</text>"#,
+            w - pad - 200.0,
+            pad + 14.0 * i as f64,
+            sw.server,
+            sw.mode,
+            sw.rate_hz,
+            sw.hop
+        );
+    }
+    s.push_str("</svg>\n");
+    s
+}
