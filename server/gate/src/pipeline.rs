@@ -543,7 +543,7 @@ mod tests {
         let kinds: Vec<(u64, Option<Reason>)> = steps
             .iter()
             .map(|s| match s {
-                Step::Score { seq, .. } => (*seq, None),
+                Step::Score { seq, .. } | Step::Advance { seq, .. } => (*seq, None),
                 Step::Problem { seq, reason, .. } => (*seq, Some(*reason)),
             })
             .collect();
@@ -571,5 +571,117 @@ mod tests {
             b.push_window(end as u64, &data[start..start + 8], &mut sb);
         }
         assert_eq!(sa, sb);
+    }
+
+    fn incremental_model(window: usize) -> Arc<GateModel> {
+        use crate::tcn::{TcnModel, TcnSpec};
+        let spec = TcnSpec {
+            kind: "tcn".into(),
+            weights: String::new(),
+            branches: 2,
+            heads: 1,
+            channels: 2,
+            filters: 2,
+            kernel: 2,
+            dilations: vec![1],
+            order: "conv_relu_bn".into(),
+            tanh: false,
+        };
+        // per branch: conv 2x2x2 + 3x2, head 1x2 + 1 = 17; two branches.
+        let tcn = TcnModel::from_flat(spec, &[0.1; 34]).unwrap_or_else(|e| panic!("{e}"));
+        let base = model(window, 2);
+        let mut m = GateModel {
+            dir: base.dir.clone(),
+            manifest: base.manifest.clone(),
+            scorer: base.scorer.clone(),
+            mean: base.mean.clone(),
+            inv_std: base.inv_std.clone(),
+            golden: base.golden.clone(),
+            incremental: crate::bundle::Incremental::Unavailable,
+        };
+        m.incremental = crate::bundle::Incremental::Ready {
+            model: Arc::new(tcn),
+            max_deviation: 0.0,
+        };
+        Arc::new(m)
+    }
+
+    fn advances(steps: &[Step]) -> Vec<(u64, bool, usize)> {
+        steps
+            .iter()
+            .filter_map(|s| match s {
+                Step::Advance {
+                    seq,
+                    reset,
+                    samples,
+                } => Some((*seq, *reset, samples.len() / 2)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn incremental_frames_feed_every_sample_exactly_once() {
+        let mut g = StreamGate::with_incremental(incremental_model(4), 2, GateConfig::default());
+        assert!(g.is_incremental());
+        let mut steps = Vec::new();
+        // 3 + 4 + 3 samples: windows end at 3, 5, 7, 9.
+        g.push_frames(0, &samples(0, 3), &mut steps);
+        g.push_frames(3, &samples(3, 4), &mut steps);
+        g.push_frames(7, &samples(7, 3), &mut steps);
+        assert_eq!(
+            advances(&steps),
+            vec![(3, true, 4), (5, false, 2), (7, false, 2), (9, false, 2)]
+        );
+        // The samples are standardised ((x - mean) / std) in order.
+        let Step::Advance { samples: fed, .. } = &steps[1] else {
+            panic!()
+        };
+        let raw = samples(4, 2);
+        let want: Vec<f32> = raw
+            .chunks_exact(2)
+            .flat_map(|r| [(r[0] - 1.0) * 0.5, (r[1] + 2.0) * 0.25])
+            .collect();
+        assert_eq!(fed, &want);
+        // A gap restarts the model state: the next advance resets and carries a whole window.
+        steps.clear();
+        g.push_frames(20, &samples(20, 4), &mut steps);
+        assert_eq!(steps.len(), 2, "{steps:?}");
+        assert!(matches!(
+            steps[0],
+            Step::Problem {
+                reason: Reason::SensorFault,
+                ..
+            }
+        ));
+        assert_eq!(advances(&steps), vec![(23, true, 4)]);
+        // Whole windows are scored as windows even in incremental mode.
+        steps.clear();
+        g.push_window(3, &samples(0, 4), &mut steps);
+        assert!(matches!(steps[0], Step::Score { seq: 3, .. }));
+    }
+
+    #[test]
+    fn incremental_feed_survives_window_faults_and_is_capped() {
+        let mut g = StreamGate::with_incremental(incremental_model(4), 1, GateConfig::default());
+        let mut steps = Vec::new();
+        // A frozen channel for 8 samples: windows are faults, the samples keep flowing into the
+        // feed (capped at one window), and the first clean window's advance resets onto them.
+        let frozen: Vec<f32> = (0..8u64).flat_map(|t| [2.0, (t as f32).sin()]).collect();
+        g.push_frames(0, &frozen, &mut steps);
+        assert!(advances(&steps).is_empty());
+        assert_eq!(steps.len(), 5, "windows at 3..=7 are all frozen faults");
+        steps.clear();
+        g.push_frames(8, &samples(8, 1), &mut steps);
+        assert_eq!(advances(&steps), vec![(8, true, 4)], "{steps:?}");
+        // A failed step makes the next scores untrusted for a window of samples.
+        let d = g.resolve_score(8, Err(ScoreFailure::Deadline("late".into())));
+        assert_eq!(d.reason, Reason::Deadline);
+        let d = g.resolve_score(9, Ok(0.1));
+        assert_eq!(d.reason, Reason::WarmUp);
+        assert!(d.detail.contains("resynchronising"));
+        let d = g.resolve_score(12, Ok(0.1));
+        assert_eq!(d.reason, Reason::WarmUp, "filter of 2 warming up again");
+        assert!(!d.detail.contains("resynchronising"));
     }
 }
