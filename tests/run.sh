@@ -36,3 +36,6 @@ step "python client (clients/python: stubs generated from proto/ by its build)"
     .venv/bin/python -m pip install --disable-pip-version-check -q "setuptools>=77" grpcio-tools
 .venv/bin/python -m pip install --disable-pip-version-check -q --no-build-isolation -e clients/python
 .venv/bin/python -m pytest -q clients/python/tests
+
+step "cross-language: exogate eval (Rust) and exogate-train evaluate (Python) agree"
+.venv/bin/python -m pytest -q tests/test_eval_agreement.py
