@@ -13,6 +13,7 @@
 pub mod activity;
 pub mod curve;
 pub mod faults;
+pub mod fleet;
 pub mod session;
 pub mod split;
 pub mod subject;

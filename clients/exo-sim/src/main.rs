@@ -1,5 +1,7 @@
 //! `exo-sim generate --out DIR --seed N --split train|val|test|course [--subjects N]
 //! [--duration SECS] [--faults] [--gzip]`
+//! `exo-sim fleet --server ADDR --devices N --duration SECS [--model NAME] [--course]
+//! [--realtime | --max-speed] [--replay DIR] [--faults] [--json FILE]`
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -45,11 +47,14 @@ enum Cmd {
         #[arg(long)]
         gzip: bool,
     },
+    /// Stream a fleet of virtual exoskeletons to a gate server and report the online evaluation.
+    Fleet(exo_sim::fleet::FleetArgs),
 }
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Fleet(a) => exo_sim::fleet::main(&a)?,
         Cmd::Generate {
             out,
             seed,

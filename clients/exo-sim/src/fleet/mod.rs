@@ -1,0 +1,701 @@
+//! `exo-sim fleet`: N virtual exoskeletons against a gate server, each a generated subject
+//! streaming a continuous session (the outdoor course, or mixed ID/OOD movement) or a replayed
+//! dataset trial, through the real client library (`exogate-client`: watchdog, reconnection).
+//!
+//! Every decision is recorded against the ground truth of its window's last sample and the run is
+//! reported in the layout of the paper's online evaluation (Tables II and III of `METHOD.md`),
+//! with the gate library's own metric functions, plus latency, deadline misses and, with faults,
+//! how the faulty windows were answered. [`run`] is the library entry point (the `exo-sim fleet`
+//! command and `exogate demo` both call it); it returns the [`FleetReport`] including every
+//! recorded decision.
+//!
+//! Pacing: realtime (a tokio interval per device, frames of a few samples, the sample counter
+//! following the wall clock) or max-speed (as fast as the server answers, at most
+//! `max_in_flight` samples pushed past the last decided one). Every run is bounded by its
+//! duration and every wait by a timeout.
+
+mod groups;
+mod report;
+mod source;
+mod view;
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use exogate_client::{ClientConfig, Decision, GateClient, Reason, Stats};
+use tokio::sync::Notify;
+use tokio_util::sync::CancellationToken;
+
+use crate::faults::StreamFault;
+use crate::session::{CHANNELS, Sample};
+pub use groups::{ACTIVITY_GROUPS, Group, group_of};
+pub use report::{
+    FaultKindReport, FleetReport, GroupReport, LatencyReport, ModelReport, Record, SetReport,
+    Summary, Verdict, render, verdict,
+};
+use source::{Source, TruthLog};
+
+/// Default model of the fleet.
+pub const DEFAULT_MODEL: &str = "ensemble-gait-phase";
+/// Samples per window (1 s at 175 Hz, every bundled model's window).
+pub const WINDOW: u64 = 175;
+/// Half-width of a transition region, s (a labelled ID/OOD change +- 0.5 s).
+pub const TRANSITION_HALF_S: f64 = 0.5;
+
+/// How the devices pace their samples.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pacing {
+    /// At the device rate (a tokio interval; the sample counter follows the wall clock).
+    Realtime,
+    /// As fast as the server answers: at most `max_in_flight` samples past the last decided one.
+    MaxSpeed { max_in_flight: u64 },
+}
+
+/// Whether and how the live terminal view is drawn.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum View {
+    Off,
+    /// Redraw a few times a second, with these header lines above the table.
+    Live {
+        header: Vec<String>,
+    },
+}
+
+/// Everything a fleet run needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetConfig {
+    /// Gate server, `http://127.0.0.1:50051` (a bare `host:port` gets `http://`).
+    pub server: String,
+    pub devices: usize,
+    /// Wall-clock length of the run.
+    pub duration: Duration,
+    /// Models, assigned to the devices round-robin.
+    pub models: Vec<String>,
+    pub rate_hz: f64,
+    pub hop: u32,
+    /// Generated devices run the outdoor course (otherwise a mixed ID/OOD session).
+    pub course: bool,
+    pub pacing: Pacing,
+    /// Replay the trials of this exo-data dataset instead of generating (device i plays trial
+    /// i mod trials, once).
+    pub replay: Option<PathBuf>,
+    /// Inject the generator's sensor faults into every other device.
+    pub faults: bool,
+    pub seed: u64,
+    /// Samples per frame.
+    pub frame_samples: usize,
+    /// The client's watchdog deadline (None: one control period, the client's default).
+    pub deadline: Option<Duration>,
+    pub view: View,
+}
+
+impl FleetConfig {
+    /// Defaults: 175 Hz, hop 10, mixed session, realtime, frames of 5 samples, no view.
+    pub fn new(server: impl Into<String>, devices: usize, duration: Duration) -> Self {
+        Self {
+            server: server.into(),
+            devices,
+            duration,
+            models: vec![DEFAULT_MODEL.to_string()],
+            rate_hz: crate::RATE_HZ,
+            hop: 10,
+            course: false,
+            pacing: Pacing::Realtime,
+            replay: None,
+            faults: false,
+            seed: 42,
+            frame_samples: 5,
+            deadline: None,
+            view: View::Off,
+        }
+    }
+
+    fn endpoint(&self) -> String {
+        if self.server.contains("://") {
+            self.server.clone()
+        } else {
+            format!("http://{}", self.server)
+        }
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        if self.devices == 0 {
+            bail!("--devices must be at least 1");
+        }
+        if self.models.is_empty() || self.models.iter().any(|m| m.trim().is_empty()) {
+            bail!("--model must name a model");
+        }
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
+            bail!("--rate must be a positive number of Hz");
+        }
+        if self.hop == 0 {
+            bail!("--hop must be at least 1");
+        }
+        if self.frame_samples == 0 {
+            bail!("frames must hold at least one sample");
+        }
+        if self.duration.is_zero() {
+            bail!("--duration must be positive");
+        }
+        if let Pacing::MaxSpeed { max_in_flight } = self.pacing
+            && max_in_flight < WINDOW + u64::from(self.hop)
+        {
+            bail!(
+                "max in-flight samples must exceed a window plus a hop ({})",
+                WINDOW + u64::from(self.hop)
+            );
+        }
+        Ok(())
+    }
+}
+
+/// What the live view shows of a device.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Live {
+    pub id: String,
+    pub model: String,
+    pub subject: String,
+    pub activity: String,
+    pub truth_ood: bool,
+    pub pushed: u64,
+    pub decisions: u64,
+    pub filtered: Option<f64>,
+    pub threshold: f64,
+    pub reason: Option<Reason>,
+    pub done: bool,
+    pub error: Option<String>,
+}
+
+/// State shared by a device's pusher, its recorder and the view.
+#[derive(Debug, Default)]
+pub(crate) struct DeviceShared {
+    pub live: Mutex<Live>,
+    pub client: Mutex<Option<GateClient>>,
+    /// One past the seq of the last server decision (0: none yet).
+    decided: AtomicU64,
+    notify: Notify,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// One device's run, for the report.
+#[derive(Debug)]
+pub(crate) struct DeviceRun {
+    pub id: String,
+    pub model: String,
+    pub subject: String,
+    pub source: String,
+    pub decisions: Vec<Decision>,
+    /// `(first seq, samples, pushed at)` of every frame.
+    pub pushes: Vec<(u64, u32, Instant)>,
+    pub truth: TruthLog,
+    pub faults: Vec<StreamFault>,
+    pub stats: Stats,
+    pub lagged: u64,
+    pub push_errors: u64,
+    pub error: Option<String>,
+}
+
+/// Runs the fleet until `cfg.duration` has passed or `stop` fires, and reports.
+pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<FleetReport> {
+    cfg.validate()?;
+    let dataset = match &cfg.replay {
+        Some(dir) => Some(source::open_dataset(dir)?),
+        None => None,
+    };
+    let horizon_s = match cfg.pacing {
+        Pacing::Realtime => cfg.duration.as_secs_f64() + 10.0,
+        Pacing::MaxSpeed { .. } => (cfg.duration.as_secs_f64() * 60.0).clamp(60.0, 7200.0),
+    };
+    let mut sources = Vec::with_capacity(cfg.devices);
+    let mut nth_faulty = 0;
+    for i in 0..cfg.devices {
+        let id = format!("exo-{:03}", i + 1);
+        let mut src = match &dataset {
+            Some(ds) => source::replay(ds, i, cfg.rate_hz)?,
+            None => {
+                let prefix = if cfg.course { "c" } else { "m" };
+                let kind = if cfg.course {
+                    source::Kind::Course
+                } else {
+                    source::Kind::Mixed
+                };
+                source::generated(
+                    &format!("{prefix}{:02}", i + 1),
+                    cfg.seed,
+                    kind,
+                    cfg.rate_hz,
+                )
+            }
+        };
+        if cfg.faults && (i % 2 == 1 || cfg.devices == 1) {
+            let f = source::fault_schedule(cfg.seed, &id, nth_faulty, cfg.rate_hz, horizon_s);
+            nth_faulty += 1;
+            src = source::with_faults(src, f);
+        }
+        sources.push((id, src));
+    }
+    let shared: Arc<Vec<Arc<DeviceShared>>> = Arc::new(
+        sources
+            .iter()
+            .enumerate()
+            .map(|(i, (id, src))| {
+                let d = DeviceShared::default();
+                *lock(&d.live) = Live {
+                    id: id.clone(),
+                    model: cfg.models[i % cfg.models.len()].clone(),
+                    subject: src.subject.clone(),
+                    ..Live::default()
+                };
+                Arc::new(d)
+            })
+            .collect(),
+    );
+    let t0 = Instant::now();
+    let finished = Arc::new(AtomicBool::new(false));
+    let view = match &cfg.view {
+        View::Live { header } => Some(tokio::spawn(view::run(
+            shared.clone(),
+            header.clone(),
+            t0,
+            cfg.duration,
+            finished.clone(),
+        ))),
+        View::Off => None,
+    };
+    let mut tasks = Vec::with_capacity(cfg.devices);
+    for (i, (id, src)) in sources.into_iter().enumerate() {
+        let model = cfg.models[i % cfg.models.len()].clone();
+        let cfg = cfg.clone();
+        let sh = shared[i].clone();
+        let stop = stop.clone();
+        tasks.push(tokio::spawn(async move {
+            device(id, model, src, cfg, sh, stop, t0).await
+        }));
+    }
+    let mut runs = Vec::with_capacity(tasks.len());
+    for t in tasks {
+        runs.push(t.await.context("a device task panicked")?);
+    }
+    let elapsed = t0.elapsed();
+    finished.store(true, Ordering::Release);
+    if let Some(v) = view {
+        let _ = v.await;
+    }
+    let refused: Vec<&DeviceRun> = runs.iter().filter(|r| r.error.is_some()).collect();
+    if !refused.is_empty() && refused.len() == runs.len() {
+        bail!(
+            "no device could stream: {}",
+            refused[0].error.as_deref().unwrap_or("?")
+        );
+    }
+    Ok(report::build(cfg, runs, elapsed))
+}
+
+/// Connects, streams, records; returns what happened.
+async fn device(
+    id: String,
+    model: String,
+    src: Source,
+    cfg: FleetConfig,
+    shared: Arc<DeviceShared>,
+    stop: CancellationToken,
+    t0: Instant,
+) -> DeviceRun {
+    let channels: Vec<String> = exo_data::exoboot_channels()
+        .into_iter()
+        .map(|c| c.name)
+        .collect();
+    let mut ccfg = ClientConfig::new(
+        cfg.endpoint(),
+        id.clone(),
+        model.clone(),
+        channels,
+        cfg.rate_hz,
+    );
+    ccfg.hop = cfg.hop;
+    ccfg.deadline = cfg.deadline;
+    ccfg.decision_buffer = 1 << 14;
+    ccfg.queue_capacity = 4096;
+    let Source {
+        samples,
+        truth,
+        faults,
+        subject,
+        description,
+    } = src;
+    let mut out = DeviceRun {
+        id: id.clone(),
+        model,
+        subject,
+        source: description,
+        decisions: Vec::new(),
+        pushes: Vec::new(),
+        truth: TruthLog::default(),
+        faults,
+        stats: Stats::default(),
+        lagged: 0,
+        push_errors: 0,
+        error: None,
+    };
+    let client = match GateClient::spawn(ccfg) {
+        Ok(c) => c,
+        Err(e) => {
+            out.error = Some(format!("{id}: {e}"));
+            lock(&shared.live).error = out.error.clone();
+            return out;
+        }
+    };
+    *lock(&shared.client) = Some(client.clone());
+    // Subscribe before anything is sent: no decision is missed.
+    let mut rx = client.decisions();
+    let sh = shared.clone();
+    let recorder = tokio::spawn(async move {
+        let mut got = Vec::new();
+        while let Some(d) = rx.recv().await {
+            if !d.reason.is_local() {
+                sh.decided.fetch_max(d.seq + 1, Ordering::AcqRel);
+                let mut l = lock(&sh.live);
+                l.decisions += 1;
+                l.filtered = d.filtered_score;
+                l.threshold = d.threshold;
+                l.reason = Some(d.reason);
+                drop(l);
+                sh.notify.notify_one();
+            }
+            got.push(d);
+        }
+        (got, rx.lagged())
+    });
+    let opened = tokio::select! {
+        r = tokio::time::timeout(Duration::from_secs(15), client.ready()) => r,
+        () = stop.cancelled() => Ok(Err(exogate_client::ClientError::Closed)),
+    };
+    match opened {
+        Ok(Ok(())) => {
+            let (pushes, errors) =
+                push_loop(samples, &client, &cfg, &shared, &stop, &truth, t0).await;
+            out.pushes = pushes;
+            out.push_errors = errors;
+            drain(&shared, &out.pushes, cfg.hop).await;
+        }
+        Ok(Err(e)) => out.error = Some(format!("{id}: {e}")),
+        Err(_) => out.error = Some(format!("{id}: the stream did not open within 15 s")),
+    }
+    out.stats = client.stats();
+    client.close();
+    *lock(&shared.client) = None;
+    drop(client);
+    match tokio::time::timeout(Duration::from_secs(10), recorder).await {
+        Ok(Ok((d, lagged))) => {
+            out.decisions = d;
+            out.lagged = lagged;
+        }
+        _ => {
+            out.error
+                .get_or_insert_with(|| format!("{id}: the decision recorder did not finish"));
+        }
+    }
+    out.truth = std::mem::take(&mut *lock(&truth));
+    let mut l = lock(&shared.live);
+    l.done = true;
+    l.error = out.error.clone();
+    out
+}
+
+/// Consecutive samples being assembled into one frame.
+struct FrameBuf {
+    seq: u64,
+    values: Vec<f32>,
+}
+
+impl FrameBuf {
+    fn len(&self) -> usize {
+        self.values.len() / CHANNELS
+    }
+}
+
+/// Pushes samples until the duration is over, `stop` fires or the source ends.
+async fn push_loop(
+    mut samples: Box<dyn Iterator<Item = Sample> + Send>,
+    client: &GateClient,
+    cfg: &FleetConfig,
+    shared: &DeviceShared,
+    stop: &CancellationToken,
+    truth: &Mutex<TruthLog>,
+    t0: Instant,
+) -> (Vec<(u64, u32, Instant)>, u64) {
+    let rails: Vec<(f32, f32)> = exo_data::exoboot_channels()
+        .iter()
+        .map(|c| (c.min as f32, c.max as f32))
+        .collect();
+    let watch_rails = cfg.faults;
+    let mut pushes: Vec<(u64, u32, Instant)> = Vec::new();
+    let mut errors = 0u64;
+    let mut pending: Option<Sample> = None;
+    let mut frame = FrameBuf {
+        seq: 0,
+        values: Vec::with_capacity(cfg.frame_samples * CHANNELS),
+    };
+    let frame_n = cfg.frame_samples;
+    let period = Duration::from_secs_f64(frame_n as f64 / cfg.rate_hz);
+    let mut tick = tokio::time::interval(period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut next_seq = 0u64;
+    let mut floor = 0u64;
+    let mut ended = false;
+    let mut flush = |frame: &mut FrameBuf, pushes: &mut Vec<(u64, u32, Instant)>| {
+        if frame.values.is_empty() {
+            return;
+        }
+        let n = frame.len() as u32;
+        pushes.push((frame.seq, n, Instant::now()));
+        if client.push_samples(frame.seq, &frame.values).is_err() {
+            errors += 1;
+        }
+        frame.values.clear();
+    };
+    let mut live_every = 0u32;
+    loop {
+        if stop.is_cancelled() || t0.elapsed() >= cfg.duration || ended {
+            break;
+        }
+        // How many samples to send now (realtime: up to the wall clock; max-speed: up to the
+        // in-flight bound).
+        let (limit, mut budget) = match cfg.pacing {
+            Pacing::Realtime => {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    () = stop.cancelled() => break,
+                }
+                let due = (t0.elapsed().as_secs_f64() * cfg.rate_hz) as u64 + 1;
+                (due, 4096usize)
+            }
+            Pacing::MaxSpeed { max_in_flight } => {
+                // Samples in flight: pushed past the last decided one (a gap in the stream
+                // counts from its end: nothing before it will be decided).
+                let decided = shared.decided.load(Ordering::Acquire).max(floor);
+                if next_seq.saturating_sub(decided) + frame_n as u64 > max_in_flight {
+                    let _ =
+                        tokio::time::timeout(Duration::from_millis(20), shared.notify.notified())
+                            .await;
+                    continue;
+                }
+                (u64::MAX, frame_n)
+            }
+        };
+        loop {
+            let s = match pending.take() {
+                Some(s) => s,
+                None => match samples.next() {
+                    Some(s) => s,
+                    None => {
+                        ended = true;
+                        break;
+                    }
+                },
+            };
+            if s.seq >= limit || budget == 0 {
+                pending = Some(s);
+                break;
+            }
+            budget -= 1;
+            // A jump in seq (a gap) or a full frame ends the frame.
+            if !frame.values.is_empty()
+                && (s.seq != frame.seq + frame.len() as u64 || frame.len() >= frame_n)
+            {
+                flush(&mut frame, &mut pushes);
+            }
+            if frame.values.is_empty() {
+                frame.seq = s.seq;
+            }
+            if s.seq != next_seq {
+                floor = s.seq;
+            }
+            if watch_rails
+                && s.values
+                    .iter()
+                    .zip(&rails)
+                    .any(|(&v, &(lo, hi))| v <= lo || v >= hi)
+            {
+                lock(truth).rails.push(s.seq);
+            }
+            frame.values.extend_from_slice(&s.values);
+            next_seq = s.seq + 1;
+        }
+        flush(&mut frame, &mut pushes);
+        live_every += 1;
+        if live_every.is_multiple_of(4) || ended {
+            let l = lock(truth);
+            let t = next_seq.checked_sub(1).and_then(|s| l.get(s));
+            let (act, ood) = t.map_or((String::new(), false), |t| (l.name(t).to_string(), t.ood));
+            drop(l);
+            let mut live = lock(&shared.live);
+            live.activity = act;
+            live.truth_ood = ood;
+            live.pushed = next_seq;
+        }
+        if matches!(cfg.pacing, Pacing::MaxSpeed { .. }) && live_every.is_multiple_of(16) {
+            tokio::task::yield_now().await;
+        }
+    }
+    (pushes, errors)
+}
+
+/// Waits (bounded) for the decisions of the last pushed windows.
+async fn drain(shared: &DeviceShared, pushes: &[(u64, u32, Instant)], hop: u32) {
+    let Some(&(s, n, _)) = pushes.last() else {
+        return;
+    };
+    let end = s + u64::from(n);
+    let t = Instant::now();
+    let mut last = shared.decided.load(Ordering::Acquire);
+    let mut quiet = Instant::now();
+    while t.elapsed() < Duration::from_secs(3) {
+        let d = shared.decided.load(Ordering::Acquire);
+        if d + u64::from(hop) > end {
+            return;
+        }
+        if d != last {
+            last = d;
+            quiet = Instant::now();
+        } else if quiet.elapsed() > Duration::from_millis(500) {
+            return;
+        }
+        let _ = tokio::time::timeout(Duration::from_millis(20), shared.notify.notified()).await;
+    }
+}
+
+/// `exo-sim fleet` arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FleetArgs {
+    /// Gate server address (host:port or http://host:port).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub server: String,
+    /// Number of virtual exoskeletons.
+    #[arg(long, default_value_t = 4)]
+    pub devices: usize,
+    /// Seconds to run (wall clock).
+    #[arg(long, default_value_t = 30.0)]
+    pub duration: f64,
+    /// Model (repeatable: devices are assigned round-robin).
+    #[arg(long = "model", default_value = DEFAULT_MODEL)]
+    pub models: Vec<String>,
+    /// Device sample rate, Hz.
+    #[arg(long, default_value_t = crate::RATE_HZ)]
+    pub rate: f64,
+    /// Samples between evaluated windows.
+    #[arg(long, default_value_t = 10)]
+    pub hop: u32,
+    /// Generated devices run the outdoor course (default: a mixed ID/OOD session).
+    #[arg(long)]
+    pub course: bool,
+    /// Stream at the device rate (the default).
+    #[arg(long, conflicts_with = "max_speed")]
+    pub realtime: bool,
+    /// Stream as fast as the server answers.
+    #[arg(long)]
+    pub max_speed: bool,
+    /// With --max-speed: most samples pushed past the last decided one.
+    #[arg(long, default_value_t = 2 * WINDOW + 40)]
+    pub max_in_flight: u64,
+    /// Replay the trials of this exo-data dataset (device i plays trial i mod trials, once).
+    #[arg(long)]
+    pub replay: Option<PathBuf>,
+    /// Inject the generator's sensor faults into every other device.
+    #[arg(long)]
+    pub faults: bool,
+    /// Seed of the subjects, sessions and faults.
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Samples per frame.
+    #[arg(long, default_value_t = 5)]
+    pub frame: usize,
+    /// Client watchdog deadline, ms (default: one control period, hop / rate).
+    #[arg(long)]
+    pub deadline_ms: Option<f64>,
+    /// Write every figure of the report as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// No live view.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl FleetArgs {
+    pub fn config(&self) -> anyhow::Result<FleetConfig> {
+        if !(self.duration.is_finite() && self.duration > 0.0) {
+            bail!("--duration must be a positive number of seconds");
+        }
+        let mut cfg = FleetConfig::new(
+            self.server.clone(),
+            self.devices,
+            Duration::from_secs_f64(self.duration),
+        );
+        cfg.models = self.models.clone();
+        cfg.rate_hz = self.rate;
+        cfg.hop = self.hop;
+        cfg.course = self.course;
+        cfg.pacing = if self.max_speed {
+            Pacing::MaxSpeed {
+                max_in_flight: self.max_in_flight,
+            }
+        } else {
+            Pacing::Realtime
+        };
+        cfg.replay = self.replay.clone();
+        cfg.faults = self.faults;
+        cfg.seed = self.seed;
+        cfg.frame_samples = self.frame;
+        cfg.deadline = match self.deadline_ms {
+            Some(ms) if ms.is_finite() && ms > 0.0 => Some(Duration::from_secs_f64(ms / 1e3)),
+            Some(_) => bail!("--deadline-ms must be positive"),
+            None => None,
+        };
+        use std::io::IsTerminal;
+        cfg.view = if self.quiet || !std::io::stdout().is_terminal() {
+            View::Off
+        } else {
+            View::Live {
+                header: vec![format!("exo-sim fleet -> {}", cfg.server)],
+            }
+        };
+        Ok(cfg)
+    }
+}
+
+/// Writes the report's figures as JSON.
+pub fn write_json(report: &FleetReport, path: &std::path::Path) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(report)?;
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The `exo-sim fleet` command: runs the fleet (Ctrl-C stops it early), prints the report.
+pub fn main(args: &FleetArgs) -> anyhow::Result<()> {
+    let cfg = args.config()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let report = rt.block_on(async {
+        let stop = CancellationToken::new();
+        let s = stop.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                s.cancel();
+            }
+        });
+        run(&cfg, stop).await
+    })?;
+    print!("{}", render(&report));
+    if let Some(path) = &args.json {
+        write_json(&report, path)?;
+        println!("report written to {}", path.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,423 @@
+//! `exo-sim fleet` against the real server in-process on 127.0.0.1:0 (real bundles, ONNX Runtime):
+//! the report is complete, its metrics are what the gate library's metric functions give on the
+//! recorded decisions, fault windows are all disengaged, the JSON has every figure, realtime
+//! pacing follows the device rate, and an unknown model fails clearly.
+//!
+//! `EXOGATE_TEST_REPOSITORY` points the tests at another model repository (default
+//! `models/repository`), `EXOGATE_TEST_MODEL` at another model (default `ensemble-gait-phase`).
+
+#![allow(clippy::unwrap_used)]
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use exo_sim::fleet::{self, FleetConfig, FleetReport, Group, Pacing, Record};
+use exogate::grpc::StreamConfig;
+use exogate::registry::LoadOptions;
+use exogate::server::{RunningServer, ServerConfig};
+use exogate_client::Reason;
+use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
+use tokio_util::sync::CancellationToken;
+
+fn repository() -> PathBuf {
+    std::env::var_os("EXOGATE_TEST_REPOSITORY")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/repository"))
+}
+
+fn model() -> String {
+    std::env::var("EXOGATE_TEST_MODEL").unwrap_or_else(|_| fleet::DEFAULT_MODEL.to_string())
+}
+
+async fn start_server() -> RunningServer {
+    exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
+    let cfg = ServerConfig {
+        repository: repository(),
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        load: LoadOptions::default(),
+        stream: StreamConfig {
+            // Generous: these tests check decisions, not timing, on a loaded 2-core machine.
+            deadline: Some(Duration::from_secs(30)),
+            ..StreamConfig::default()
+        },
+        max_message_bytes: 4 << 20,
+        drain: Duration::from_secs(2),
+        telemetry: Default::default(),
+    };
+    let s = RunningServer::start(cfg).await.expect("server starts");
+    assert!(
+        s.registry.infos().iter().any(|i| i.name == model()),
+        "model {} is not in {} (set EXOGATE_TEST_REPOSITORY / EXOGATE_TEST_MODEL)",
+        model(),
+        repository().display()
+    );
+    s
+}
+
+/// The fleet's verdict rule, restated: warm-up, draining and local decisions decide nothing; a
+/// score is judged by filtered score > threshold; everything else disengaged counts as OOD.
+fn verdict(r: &Record) -> Option<(bool, f64, f64)> {
+    match r.reason {
+        Reason::WarmUp | Reason::Draining => None,
+        x if x.is_local() => None,
+        Reason::InDistribution | Reason::OutOfDistribution | Reason::Hold => {
+            let f = r
+                .filtered_score
+                .expect("a scored decision has a filtered score");
+            Some((f > r.threshold, r.p_ood.unwrap(), f))
+        }
+        _ => Some((true, 1.0, f64::INFINITY)),
+    }
+}
+
+fn same(a: f64, b: f64) -> bool {
+    (a.is_nan() && b.is_nan()) || (a - b).abs() <= 1e-12
+}
+
+fn same_ms(a: &MeanStd, b: &MeanStd) -> bool {
+    same(a.mean, b.mean) && same(a.std, b.std)
+}
+
+fn metrics(rows: &[&Record]) -> BinaryMetrics {
+    let v: Vec<(bool, f64, f64)> = rows.iter().map(|r| verdict(r).unwrap()).collect();
+    let pred: Vec<bool> = v.iter().map(|x| x.0).collect();
+    let p: Vec<f64> = v.iter().map(|x| x.1).collect();
+    let rank: Vec<f64> = v.iter().map(|x| x.2).collect();
+    let label: Vec<bool> = rows.iter().map(|r| r.label).collect();
+    let mut m = binary_metrics(&pred, &p, &label);
+    m.auroc = auroc(&rank, &label);
+    m
+}
+
+fn set_filter(name: &str) -> fn(&Record) -> bool {
+    match name {
+        "transition" => |r| r.transition,
+        "steady" => |r| !r.transition,
+        "transition_no_stairs" => |r| r.transition && r.group != Group::Stairs,
+        "steady_no_stairs" => |r| !r.transition && r.group != Group::Stairs,
+        "all" => |_| true,
+        "all_no_stairs" => |r| r.group != Group::Stairs,
+        other => panic!("unknown set {other}"),
+    }
+}
+
+/// Recomputes every figure of Tables II and III from the recorded decisions.
+fn check_metrics(report: &FleetReport) {
+    assert_eq!(report.models.len(), 1);
+    let m = &report.models[0];
+    let scored: Vec<&Record> = report
+        .records
+        .iter()
+        .filter(|r| verdict(r).is_some())
+        .collect();
+    assert!(scored.len() > 50, "too few windows: {}", scored.len());
+    assert_eq!(m.windows, scored.len());
+    assert_eq!(
+        m.excluded as usize,
+        report.records.len() - scored.len(),
+        "warm-up and draining are left out"
+    );
+    let devices: BTreeSet<usize> = scored.iter().map(|r| r.device).collect();
+    let names: Vec<&str> = m.sets.iter().map(|s| s.name).collect();
+    assert_eq!(
+        names,
+        [
+            "transition",
+            "steady",
+            "transition_no_stairs",
+            "steady_no_stairs",
+            "all",
+            "all_no_stairs"
+        ]
+    );
+    for set in &m.sets {
+        let keep = set_filter(set.name);
+        let rows: Vec<&Record> = scored.iter().copied().filter(|r| keep(r)).collect();
+        assert_eq!(set.windows, rows.len(), "{}", set.name);
+        let mut per = BTreeMap::new();
+        for &d in &devices {
+            let dev: Vec<&Record> = rows.iter().copied().filter(|r| r.device == d).collect();
+            if !dev.is_empty() {
+                per.insert(d, metrics(&dev));
+            }
+        }
+        let ms = |f: fn(&BinaryMetrics) -> f64| mean_std(&per.values().map(f).collect::<Vec<_>>());
+        let s = &set.summary;
+        for (what, got, want) in [
+            ("accuracy", &s.accuracy, ms(|m| m.accuracy)),
+            ("precision", &s.precision, ms(|m| m.precision)),
+            ("recall", &s.recall, ms(|m| m.recall)),
+            ("f1", &s.f1, ms(|m| m.f1)),
+            ("j", &s.j, ms(|m| m.j)),
+            ("auroc", &s.auroc, ms(|m| m.auroc)),
+            ("ece", &s.ece, ms(|m| m.ece)),
+            ("brier", &s.brier, ms(|m| m.brier)),
+        ] {
+            assert!(
+                same_ms(got, &want),
+                "{} {what}: report {got:?}, recomputed {want:?}",
+                set.name
+            );
+        }
+        if !rows.is_empty() {
+            let pooled = metrics(&rows);
+            assert!(same(set.pooled.f1, pooled.f1), "{} pooled F1", set.name);
+            assert!(
+                same(set.pooled.auroc, pooled.auroc),
+                "{} pooled AUROC",
+                set.name
+            );
+            assert!(same(set.pooled.j, pooled.j), "{} pooled J", set.name);
+        }
+    }
+    let all = &m.sets[4];
+    assert_eq!(all.windows, scored.len());
+    assert_eq!(
+        m.sets[0].windows + m.sets[1].windows,
+        scored.len(),
+        "transition + steady = all"
+    );
+    // Table III: accuracy per group, per device, then mean +- std.
+    let mut groups_seen = 0;
+    for g in Group::ALL {
+        let rows: Vec<&Record> = scored.iter().copied().filter(|r| r.group == g).collect();
+        let rep = m.groups.iter().find(|x| x.group == g);
+        if rows.is_empty() {
+            assert!(rep.is_none(), "{g:?} has no windows");
+            continue;
+        }
+        groups_seen += 1;
+        let rep = rep.unwrap_or_else(|| panic!("group {g:?} missing"));
+        assert_eq!(rep.windows, rows.len());
+        let acc: Vec<f64> = devices
+            .iter()
+            .filter_map(|&d| {
+                let xs: Vec<&&Record> = rows.iter().filter(|r| r.device == d).collect();
+                (!xs.is_empty()).then(|| {
+                    xs.iter()
+                        .filter(|r| verdict(r).unwrap().0 == r.label)
+                        .count() as f64
+                        / xs.len() as f64
+                })
+            })
+            .collect();
+        assert!(same_ms(&rep.accuracy, &mean_std(&acc)), "{g:?} accuracy");
+        // Each group is wholly ID or wholly OOD.
+        let ood = rows.iter().filter(|r| r.label).count();
+        assert!(
+            ood == 0 || ood == rows.len(),
+            "{g:?}: {ood} of {}",
+            rows.len()
+        );
+    }
+    assert!(groups_seen >= 2, "the course covers several groups");
+    // Latency.
+    let l = &m.latency;
+    assert!(l.decisions > 0);
+    assert!(l.p50_ms <= l.p90_ms && l.p90_ms <= l.p99_ms && l.p99_ms <= l.max_ms);
+    assert!(l.p50_ms > 0.0 && l.max_ms < 60_000.0, "{l:?}");
+    let mut lat: Vec<f64> = report
+        .records
+        .iter()
+        .filter_map(|r| r.latency.map(|d| d.as_secs_f64() * 1e3))
+        .collect();
+    lat.sort_by(f64::total_cmp);
+    assert!(same(l.max_ms, *lat.last().unwrap()));
+    assert_eq!(
+        l.server_deadline as usize,
+        report
+            .records
+            .iter()
+            .filter(|r| r.reason == Reason::Deadline)
+            .count()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_short_fleet_reports_what_the_gate_library_computes_and_disengages_every_fault() {
+    let server = start_server().await;
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("fleet.json");
+    let mut cfg = FleetConfig::new(
+        format!("127.0.0.1:{}", server.grpc_addr.port()),
+        4,
+        Duration::from_secs(5),
+    );
+    cfg.models = vec![model()];
+    cfg.course = true;
+    cfg.faults = true;
+    cfg.pacing = Pacing::MaxSpeed { max_in_flight: 390 };
+    cfg.frame_samples = 10;
+    let report = tokio::time::timeout(
+        Duration::from_secs(120),
+        fleet::run(&cfg, CancellationToken::new()),
+    )
+    .await
+    .expect("the fleet finishes in time")
+    .expect("the fleet runs");
+    assert!(report.errors.is_empty(), "{:?}", report.errors);
+    assert_eq!(report.per_device.len(), 4);
+    for d in &report.per_device {
+        assert!(d.decisions > 0, "{d:?}");
+        assert_eq!(d.streams_opened, 1, "{d:?}");
+    }
+    check_metrics(&report);
+    // Every record is a server decision at a sent sample, on the ground truth of its device.
+    for r in &report.records {
+        assert!(!r.reason.is_local());
+        assert_eq!(r.model, model());
+        assert!(r.torque_scale == 0.0 || r.assist);
+    }
+
+    // Faults: devices 2 and 4 carry them; every window the gate must refuse was disengaged.
+    assert!(report.faults_injected);
+    let required: Vec<&Record> = report.records.iter().filter(|r| r.fault_required).collect();
+    assert!(!required.is_empty(), "no fault window was streamed");
+    assert!(required.iter().all(|r| r.device % 2 == 1));
+    for r in &required {
+        assert!(!r.assist, "fault window answered with assist: {r:?}");
+        assert!(
+            matches!(r.reason, Reason::SensorFault | Reason::InvalidInput),
+            "{r:?}"
+        );
+    }
+    assert!(report.faults_all_disengaged);
+    let total: u64 = report.faults.iter().map(|f| f.required_windows).sum();
+    assert_eq!(total as usize, required.len());
+    for f in &report.faults {
+        assert_eq!(f.required_windows, f.required_disengaged, "{f:?}");
+    }
+    assert!(
+        report
+            .faults
+            .iter()
+            .filter(|f| f.required_windows > 0)
+            .count()
+            >= 3,
+        "{:?}",
+        report.faults
+    );
+
+    // The JSON has every figure.
+    fleet::write_json(&report, &json).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).expect("the JSON parses");
+    for k in [
+        "devices",
+        "elapsed_s",
+        "samples_pushed",
+        "decisions",
+        "decisions_per_s",
+        "latency",
+        "faults",
+        "faults_all_disengaged",
+        "per_device",
+        "models",
+    ] {
+        assert!(v.get(k).is_some(), "JSON lacks {k}");
+    }
+    let m = &v["models"][0];
+    assert_eq!(m["model"], model());
+    let sets = m["sets"].as_array().unwrap();
+    assert_eq!(sets.len(), 6);
+    for s in sets {
+        for k in [
+            "accuracy",
+            "precision",
+            "recall",
+            "f1",
+            "j",
+            "auroc",
+            "ece",
+            "brier",
+        ] {
+            assert!(s["summary"][k].get("mean").is_some(), "{} {k}", s["name"]);
+            assert!(s["summary"][k].get("std").is_some(), "{} {k}", s["name"]);
+        }
+        assert!(s["pooled"].get("f1").is_some());
+    }
+    assert!(!m["groups"].as_array().unwrap().is_empty());
+    for k in [
+        "p50_ms",
+        "p90_ms",
+        "p99_ms",
+        "max_ms",
+        "server_deadline",
+        "watchdog",
+        "late",
+    ] {
+        assert!(m["latency"][k].is_number(), "latency {k}");
+    }
+    let faults = v["faults"].as_array().unwrap();
+    assert!(!faults.is_empty());
+    for f in faults {
+        assert_eq!(f["required_windows"], f["required_disengaged"]);
+    }
+    // The text report renders every table.
+    let text = fleet::render(&report);
+    for s in [
+        "Table II",
+        "Table III",
+        "Transition",
+        "Steady state",
+        "p99",
+        "dropout_nan",
+    ] {
+        assert!(text.contains(s), "report lacks {s}:\n{text}");
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn realtime_devices_stream_at_the_device_rate() {
+    let server = start_server().await;
+    let mut cfg = FleetConfig::new(
+        format!("http://{}", server.grpc_addr),
+        2,
+        Duration::from_secs(3),
+    );
+    cfg.models = vec![model()];
+    let report = tokio::time::timeout(
+        Duration::from_secs(60),
+        fleet::run(&cfg, CancellationToken::new()),
+    )
+    .await
+    .expect("finishes in time")
+    .expect("runs");
+    assert!(report.errors.is_empty(), "{:?}", report.errors);
+    for d in &report.per_device {
+        // 3 s at 175 Hz = 525 samples (the stream opens within the 3 s).
+        let n = d.pushed_samples as f64;
+        assert!((350.0..=560.0).contains(&n), "{d:?}");
+        assert!(d.decisions > 0, "{d:?}");
+    }
+    // Decisions come every hop (10) samples once a window is full.
+    let per_device = report.decisions as f64 / 2.0;
+    assert!(per_device >= 15.0, "{}", report.decisions);
+    assert!(report.latency.decisions > 0);
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unknown_model_fails_with_the_servers_refusal() {
+    let server = start_server().await;
+    let mut cfg = FleetConfig::new(
+        format!("127.0.0.1:{}", server.grpc_addr.port()),
+        2,
+        Duration::from_secs(5),
+    );
+    cfg.models = vec!["no-such-model".into()];
+    let err = tokio::time::timeout(
+        Duration::from_secs(30),
+        fleet::run(&cfg, CancellationToken::new()),
+    )
+    .await
+    .expect("finishes in time")
+    .expect_err("an unknown model cannot stream");
+    let msg = format!("{err:#}");
+    assert!(msg.contains("no-such-model"), "{msg}");
+    assert!(msg.contains("refused"), "{msg}");
+    server.stop().await.unwrap();
+}
