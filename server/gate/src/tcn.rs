@@ -121,7 +121,6 @@ impl TcnState {
 pub struct TcnScratch {
     cols: Vec<f32>,
     out: Vec<f32>,
-    last: Vec<f32>,
 }
 
 impl TcnModel {
@@ -200,7 +199,16 @@ impl TcnModel {
         for _ in 0..b {
             for layer in layers.iter_mut().take(n_layers) {
                 let cin = layer.cin;
-                layer.weight.extend_from_slice(take(f * cin * k));
+                // Stored [F, cin, K]; kept tap-major [F, K, cin] so a step's im2col row is a
+                // run of contiguous copies out of the ring.
+                let w = take(f * cin * k);
+                for o in 0..f {
+                    for j in 0..k {
+                        for ci in 0..cin {
+                            layer.weight.push(w[(o * cin + ci) * k + j]);
+                        }
+                    }
+                }
                 layer.bias.extend_from_slice(take(f));
                 layer.scale.extend_from_slice(take(f));
                 layer.shift.extend_from_slice(take(f));
@@ -266,7 +274,7 @@ impl TcnModel {
             let kk = layer.cin * k;
             scratch.out.resize(b * f * n, 0.0);
             for g in 0..groups {
-                // im2col: [n, cin*K], row s = stream s's taps.
+                // im2col: [n, K*cin], row s = stream s's taps, tap-major like the weights.
                 scratch.cols.resize(n * kk, 0.0);
                 for (s, st) in states.iter().enumerate() {
                     let ring = &st.rings[l];
@@ -276,49 +284,39 @@ impl TcnModel {
                         let back = ((k - 1 - j) * layer.dilation) as u64;
                         let slot = ((st.t + span - back) % span) as usize;
                         let base = slot * width + g * layer.cin;
-                        for ci in 0..layer.cin {
-                            row[ci * k + j] = ring[base + ci];
-                        }
+                        row[j * layer.cin..(j + 1) * layer.cin]
+                            .copy_from_slice(&ring[base..base + layer.cin]);
                     }
                 }
                 let w = &layer.weight[g * gout * kk..(g + 1) * gout * kk];
-                // out[g*gout + o, s] (row-major [B*F, n]) = sum_q w[o, q] * cols[s, q]
-                let c_off = g * gout * n;
+                // out[s, g*gout + o] (stream-major [n, B*F]) = sum_q w[o, q] * cols[s, q]
                 gemm(
                     gout,
                     kk,
                     n,
                     w,
                     &scratch.cols,
-                    &mut scratch.out[c_off..c_off + gout * n],
+                    &mut scratch.out[g * gout..],
+                    b * f,
                 );
             }
             // Bias, ReLU, BN affine; write into the next ring (or keep for the head).
             let is_last = l + 1 == n_layers;
-            if is_last {
-                scratch.last.resize(n * b * f, 0.0);
-            }
             for (s, st) in states.iter_mut().enumerate() {
-                let next_slot = if is_last {
-                    0
-                } else {
-                    (st.t % self.layers[l + 1].span as u64) as usize
-                };
-                for o in 0..b * f {
-                    let v = scratch.out[o * n + s] + layer.bias[o];
-                    let y = layer.scale[o] * v.max(0.0) + layer.shift[o];
-                    if is_last {
-                        scratch.last[s * b * f + o] = y;
-                    } else {
-                        st.rings[l + 1][next_slot * b * f + o] = y;
-                    }
+                let y = &mut scratch.out[s * b * f..(s + 1) * b * f];
+                for (o, v) in y.iter_mut().enumerate() {
+                    *v = layer.scale[o] * (*v + layer.bias[o]).max(0.0) + layer.shift[o];
+                }
+                if !is_last {
+                    let next_slot = (st.t % self.layers[l + 1].span as u64) as usize;
+                    st.rings[l + 1][next_slot * b * f..(next_slot + 1) * b * f].copy_from_slice(y);
                 }
             }
         }
         out.clear();
         out.reserve(n * b * h);
         for s in 0..n {
-            let y = &scratch.last[s * b * f..(s + 1) * b * f];
+            let y = &scratch.out[s * b * f..(s + 1) * b * f];
             for br in 0..b {
                 for hh in 0..h {
                     let w = &self.head_w[(br * h + hh) * f..(br * h + hh + 1) * f];
@@ -349,78 +347,6 @@ impl TcnModel {
             self.step(&mut [&mut *state], row, &mut out, scratch);
         }
         out
-    }
-}
-
-/// `c[m, n] = a[m, kk] * b[n, kk]^T` (a row-major, b row-major with rows = columns of the
-/// product), through matrixmultiply's sgemm.
-fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    assert!(a.len() >= m * kk && b.len() >= n * kk && c.len() >= m * n);
-    #[cfg(target_arch = "x86_64")]
-    if n > SMALL_BATCH
-        && std::arch::is_x86_feature_detected!("avx2")
-        && std::arch::is_x86_feature_detected!("fma")
-    {
-        avx2::gemm(m, kk, n, a, b, c);
-        return;
-    }
-    if n <= SMALL_BATCH || cfg!(target_arch = "x86_64") {
-        // A handful of streams: packing the weight matrix for a GEMM would cost more than the
-        // product itself; plain dot products (8 independent accumulators, so they vectorise).
-        for i in 0..m {
-            let row = &a[i * kk..(i + 1) * kk];
-            for j in 0..n {
-                c[i * n + j] = dot(row, &b[j * kk..(j + 1) * kk]);
-            }
-        }
-        return;
-    }
-    // The strides below address exactly a[m, kk] (row stride kk), b as [kk, n] with row stride 1
-    // and column stride kk, c[m, n] (row stride n); the assert above bounds every access.
-    matrix_gemm(m, kk, n, a, b, c);
-}
-
-/// Up to this many streams per step use plain dot products (without AVX2, always on x86-64:
-/// matrixmultiply's packing costs more than it saves at these sizes); elsewhere a packed GEMM.
-const SMALL_BATCH: usize = 4;
-
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ca, ra) = a.split_at(a.len() - a.len() % 8);
-    let (cb, rb) = b.split_at(ca.len());
-    for (x, y) in ca.chunks_exact(8).zip(cb.chunks_exact(8)) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    let mut sum = acc.iter().sum::<f32>();
-    for (x, y) in ra.iter().zip(rb) {
-        sum += x * y;
-    }
-    sum
-}
-
-#[allow(unsafe_code)]
-fn matrix_gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    // SAFETY: the caller asserted the slice lengths cover every element the strides address:
-    // a: i*kk + q < m*kk; b: q + j*kk < n*kk; c: i*n + j < m*n.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            kk,
-            n,
-            1.0,
-            a.as_ptr(),
-            kk as isize,
-            1,
-            b.as_ptr(),
-            1,
-            kk as isize,
-            0.0,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
     }
 }
 
@@ -488,19 +414,55 @@ impl TcnModel {
     }
 }
 
-/// A register-blocked kernel for `c[m, n] = a[m, kk] * b[n, kk]^T` with AVX2 and FMA: two weight
-/// rows against four streams at a time, eight lanes along `kk`.
+/// `c[j * ldc + i] = sum_q a[i, q] * b[j, q]` for `i < m`, `j < n`: weights `a` row-major
+/// `[m, kk]`, one im2col row per stream in `b` (`[n, kk]`), the result stream-major with row
+/// stride `ldc`.
+fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
+    assert!(a.len() >= m * kk && b.len() >= n * kk && m <= ldc);
+    assert!(n == 0 || c.len() >= (n - 1) * ldc + m);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        avx2::gemm(m, kk, n, a, b, c, ldc);
+        return;
+    }
+    for j in 0..n {
+        let col = &b[j * kk..(j + 1) * kk];
+        for i in 0..m {
+            c[j * ldc + i] = dot(&a[i * kk..(i + 1) * kk], col);
+        }
+    }
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, ra) = a.split_at(a.len() - a.len() % 8);
+    let (cb, rb) = b.split_at(ca.len());
+    for (x, y) in ca.chunks_exact(8).zip(cb.chunks_exact(8)) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut sum = acc.iter().sum::<f32>();
+    for (x, y) in ra.iter().zip(rb) {
+        sum += x * y;
+    }
+    sum
+}
+
+/// A register-blocked kernel with AVX2 and FMA: two weight rows against four streams at a time,
+/// eight lanes along `kk`.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
     use std::arch::x86_64::*;
 
-    pub fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-        assert!(a.len() >= m * kk && b.len() >= n * kk && c.len() >= m * n);
-        // SAFETY: the caller checked at run time that the CPU has AVX2 and FMA; every pointer
-        // offset below stays inside the slices by the assert above (rows < m, streams < n,
-        // lanes < kk).
-        unsafe { gemm_inner(m, kk, n, a, b, c) }
+    pub fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
+        assert!(a.len() >= m * kk && b.len() >= n * kk && m <= ldc);
+        assert!(n == 0 || c.len() >= (n - 1) * ldc + m);
+        // SAFETY: the caller checked at run time that the CPU has AVX2 and FMA; the loads below
+        // read a[i * kk + q .. + 8] with i < m, q + 8 <= kk and b[j * kk + q .. + 8] with j < n,
+        // inside the slices by the asserts above; c is written through safe indexing.
+        unsafe { gemm_inner(m, kk, n, a, b, c, ldc) }
     }
 
     #[target_feature(enable = "avx2,fma")]
@@ -514,28 +476,31 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn gemm_inner(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-        // SAFETY: see `gemm`: AVX2/FMA present, every offset in bounds.
-        unsafe { gemm_body(m, kk, n, a, b, c) }
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn gemm_body(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    unsafe fn gemm_inner(
+        m: usize,
+        kk: usize,
+        n: usize,
+        a: &[f32],
+        b: &[f32],
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        let k8 = kk - kk % 8;
+        let ap = a.as_ptr();
+        let bp = b.as_ptr();
+        let tail = |i: usize, j: usize| -> f32 {
+            let mut t = 0.0;
+            for q in k8..kk {
+                t += a[i * kk + q] * b[j * kk + q];
+            }
+            t
+        };
+        // SAFETY: see `gemm`.
         unsafe {
-            let k8 = kk - kk % 8;
-            let ap = a.as_ptr();
-            let bp = b.as_ptr();
-            let tail = |i: usize, j: usize| -> f32 {
-                let mut t = 0.0;
-                for q in k8..kk {
-                    t += a[i * kk + q] * b[j * kk + q];
-                }
-                t
-            };
-            let mut i = 0;
-            while i + 2 <= m {
-                let mut j = 0;
-                while j + 4 <= n {
+            let mut j = 0;
+            while j + 4 <= n {
+                let mut i = 0;
+                while i + 2 <= m {
                     let mut acc = [_mm256_setzero_ps(); 8];
                     let mut q = 0;
                     while q < k8 {
@@ -549,45 +514,113 @@ mod avx2 {
                         q += 8;
                     }
                     for s in 0..4 {
-                        c[i * n + j + s] = hsum(acc[s]) + tail(i, j + s);
-                        c[(i + 1) * n + j + s] = hsum(acc[4 + s]) + tail(i + 1, j + s);
+                        c[(j + s) * ldc + i] = hsum(acc[s]) + tail(i, j + s);
+                        c[(j + s) * ldc + i + 1] = hsum(acc[4 + s]) + tail(i + 1, j + s);
                     }
-                    j += 4;
+                    i += 2;
                 }
-                while j < n {
-                    for r in i..i + 2 {
-                        let mut acc = _mm256_setzero_ps();
-                        let mut q = 0;
-                        while q < k8 {
-                            acc = _mm256_fmadd_ps(
-                                _mm256_loadu_ps(ap.add(r * kk + q)),
-                                _mm256_loadu_ps(bp.add(j * kk + q)),
-                                acc,
-                            );
-                            q += 8;
-                        }
-                        c[r * n + j] = hsum(acc) + tail(r, j);
+                while i < m {
+                    for s in 0..4 {
+                        c[(j + s) * ldc + i] = row_dot(ap, bp, i, j + s, kk, k8) + tail(i, j + s);
                     }
-                    j += 1;
+                    i += 1;
                 }
-                i += 2;
+                j += 4;
             }
-            while i < m {
-                for j in 0..n {
-                    let mut acc = _mm256_setzero_ps();
-                    let mut q = 0;
-                    while q < k8 {
-                        acc = _mm256_fmadd_ps(
-                            _mm256_loadu_ps(ap.add(i * kk + q)),
-                            _mm256_loadu_ps(bp.add(j * kk + q)),
-                            acc,
-                        );
-                        q += 8;
-                    }
-                    c[i * n + j] = hsum(acc) + tail(i, j);
+            while j < n {
+                for i in 0..m {
+                    c[j * ldc + i] = row_dot(ap, bp, i, j, kk, k8) + tail(i, j);
                 }
-                i += 1;
+                j += 1;
             }
         }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_dot(
+        ap: *const f32,
+        bp: *const f32,
+        i: usize,
+        j: usize,
+        kk: usize,
+        k8: usize,
+    ) -> f32 {
+        // SAFETY: see `gemm`: i < m, j < n, q + 8 <= k8 <= kk.
+        unsafe {
+            let mut acc = _mm256_setzero_ps();
+            let mut q = 0;
+            while q < k8 {
+                acc = _mm256_fmadd_ps(
+                    _mm256_loadu_ps(ap.add(i * kk + q)),
+                    _mm256_loadu_ps(bp.add(j * kk + q)),
+                    acc,
+                );
+                q += 8;
+            }
+            hsum(acc)
+        }
+    }
+}
+
+#[cfg(test)]
+mod kernel_tests {
+    use super::*;
+
+    fn reference(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
+        let mut c = vec![0.0; n * m];
+        for j in 0..n {
+            for i in 0..m {
+                let mut s = 0.0f64;
+                for q in 0..kk {
+                    s += f64::from(a[i * kk + q]) * f64::from(b[j * kk + q]);
+                }
+                c[j * m + i] = s as f32;
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn gemm_matches_a_plain_triple_loop_on_odd_shapes() {
+        for (m, kk, n) in [
+            (1, 1, 1),
+            (3, 13, 5),
+            (30, 600, 9),
+            (210, 320, 4),
+            (7, 24, 3),
+        ] {
+            let a: Vec<f32> = (0..m * kk)
+                .map(|i| ((i * 7919) % 97) as f32 / 97.0 - 0.5)
+                .collect();
+            let b: Vec<f32> = (0..n * kk)
+                .map(|i| ((i * 104729) % 89) as f32 / 89.0 - 0.5)
+                .collect();
+            let mut c = vec![f32::NAN; n * m];
+            gemm(m, kk, n, &a, &b, &mut c, m);
+            let want = reference(m, kk, n, &a, &b);
+            for (x, y) in c.iter().zip(&want) {
+                assert!(
+                    (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                    "{m}x{kk}x{n}: {x} vs {y}"
+                );
+            }
+        }
+    }
+
+    /// `cargo test -p exogate-gate --release -- --ignored --nocapture kernel_speed`
+    #[test]
+    #[ignore = "a measurement, not a test"]
+    fn kernel_speed() {
+        let (m, kk, n) = (30, 600, 256);
+        let a = vec![0.01f32; m * kk];
+        let b = vec![0.02f32; n * kk];
+        let mut c = vec![0.0; n * m];
+        let t = std::time::Instant::now();
+        let reps = 200;
+        for _ in 0..reps {
+            gemm(m, kk, n, &a, &b, &mut c, m);
+        }
+        let macs = (m * kk * n * reps) as f64;
+        eprintln!("{:.1} GMAC/s", macs / t.elapsed().as_secs_f64() / 1e9);
     }
 }
