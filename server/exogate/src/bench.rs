@@ -241,22 +241,7 @@ impl ServerProc {
 }
 
 fn channel_names() -> Vec<String> {
-    let mut v = Vec::new();
-    for side in ["l", "r"] {
-        for k in [
-            "accel_x",
-            "accel_y",
-            "accel_z",
-            "gyro_x",
-            "gyro_y",
-            "gyro_z",
-            "ankle_angle",
-            "ankle_velocity",
-        ] {
-            v.push(format!("{side}_{k}"));
-        }
-    }
-    v
+    exo_data::exoboot_channels().into_iter().map(|c| c.name).collect()
 }
 
 /// 20 s of generated level walking per subject, one per device (cycled), row-major 16 channels.

@@ -6,6 +6,7 @@
 pub mod batcher;
 pub mod bench;
 pub mod dashboard;
+pub mod demo;
 pub mod eval;
 pub mod grpc;
 pub mod http;

@@ -34,6 +34,9 @@ enum Command {
     Eval(EvalArgs),
     /// Measure throughput and fleet capacity on this machine (writes JSON, markdown and SVG).
     Bench(BenchArgs),
+    /// The main job: the server on the bundled models and a small simulated fleet running the
+    /// outdoor course against it, live in the terminal; prints the fleet report at the end.
+    Demo(exogate::demo::DemoArgs),
 }
 
 #[derive(Debug, Args)]
@@ -161,19 +164,23 @@ fn default_repository() -> PathBuf {
 }
 
 fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    // The demo draws a live view on the terminal: only warnings and errors go to stderr.
+    let filter = match cli.command {
+        Command::Demo(_) => "warn,ort=warn",
+        _ => "info,ort=warn",
+    };
     tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,ort=warn")),
-        )
+        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(filter)))
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     let lib = exogate_ort::init_default(cli.ort_dylib.as_deref())?;
     tracing::info!(path = %lib.display(), "ONNX Runtime loaded");
     match cli.command {
         Command::Serve(a) => serve(a),
         Command::Eval(a) => eval(a),
         Command::Bench(a) => bench(a),
+        Command::Demo(a) => exogate::demo::main(a),
     }
 }
 

@@ -31,22 +31,7 @@ pub const MODEL: &str = "ensemble-gait-phase";
 
 /// The 16 standard channels.
 pub fn channels() -> Vec<String> {
-    let mut v = Vec::new();
-    for side in ["l", "r"] {
-        for k in [
-            "accel_x",
-            "accel_y",
-            "accel_z",
-            "gyro_x",
-            "gyro_y",
-            "gyro_z",
-            "ankle_angle",
-            "ankle_velocity",
-        ] {
-            v.push(format!("{side}_{k}"));
-        }
-    }
-    v
+    exo_data::exoboot_channels().into_iter().map(|c| c.name).collect()
 }
 
 /// A smooth, valid, never-constant 16-channel sample at time step `t` (175 Hz).
