@@ -1,9 +1,17 @@
 #!/usr/bin/env bash
-# The main job (`make demo`): set up ONNX Runtime, build exogate, serve the bundled default models
-# on 127.0.0.1 (gRPC :50051, HTTP :8080). Ctrl-C drains and stops.
+# The main job (`make demo`): set up ONNX Runtime, build exogate, then `exogate demo`: the server on
+# the bundled default models on 127.0.0.1 (gRPC :50051, HTTP :8080 with the live dashboard at /)
+# and four simulated exoskeletons running the outdoor course against it, live in the terminal.
+# Ctrl-C stops the fleet, prints its report (the paper's Tables II and III for this run, latency,
+# deadline misses) and drains the server. Arguments go to `exogate demo` (see `--help`);
+# `--serve-only` (`make serve`) serves the models without the fleet.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
 bash models/setup-venv.sh
 cargo build --release -p exogate
-exec ./target/release/exogate serve --repository models/repository
+if [[ "${1:-}" == "--serve-only" ]]; then
+    shift
+    exec ./target/release/exogate serve --repository models/repository "$@"
+fi
+exec ./target/release/exogate demo --repository models/repository "$@"

@@ -37,9 +37,10 @@ pub struct DemoArgs {
     /// Seconds to run (default: until Ctrl-C).
     #[arg(long)]
     pub duration: Option<f64>,
-    /// The model the devices stream to.
-    #[arg(long, default_value = fleet::DEFAULT_MODEL)]
-    pub model: String,
+    /// The model the devices stream to (default: ensemble-gait-phase, or the first loaded model
+    /// when that one is not loaded).
+    #[arg(long)]
+    pub model: Option<String>,
     /// Samples between evaluated windows.
     #[arg(long, default_value_t = 10)]
     pub hop: u32,
@@ -82,7 +83,10 @@ pub async fn run(
     stop: CancellationToken,
     live: bool,
 ) -> anyhow::Result<DemoOutcome> {
-    for (what, a) in [("--grpc-addr", args.grpc_addr), ("--http-addr", args.http_addr)] {
+    for (what, a) in [
+        ("--grpc-addr", args.grpc_addr),
+        ("--http-addr", args.http_addr),
+    ] {
         if !a.ip().is_loopback() {
             bail!("{what} {a}: the demo binds loopback only (use `exogate serve` for a network)");
         }
@@ -117,7 +121,23 @@ pub async fn run(
     };
     let server = RunningServer::start(cfg).await?;
     let infos = server.registry.infos();
-    if !infos.iter().any(|i| i.name == args.model) {
+    let loaded = |m: &str| infos.iter().any(|i| i.name == m);
+    let model = match &args.model {
+        Some(m) => m.clone(),
+        None if loaded(fleet::DEFAULT_MODEL) => fleet::DEFAULT_MODEL.to_string(),
+        None => match infos.iter().find(|i| i.default).or(infos.first()) {
+            Some(i) => {
+                tracing::warn!(
+                    model = fleet::DEFAULT_MODEL,
+                    instead = %i.name,
+                    "the default model is not loaded; the demo streams to another one"
+                );
+                i.name.clone()
+            }
+            None => fleet::DEFAULT_MODEL.to_string(),
+        },
+    };
+    if !loaded(&model) {
         let loaded: Vec<String> = infos
             .iter()
             .map(|i| format!("{} v{}", i.name, i.version))
@@ -131,7 +151,7 @@ pub async fn run(
         let _ = server.stop().await;
         bail!(
             "model {} is not loaded from {} (loaded: {}{}); pick one with --model",
-            args.model,
+            model,
             args.repository.display(),
             if loaded.is_empty() {
                 "none".to_string()
@@ -149,7 +169,7 @@ pub async fn run(
     let header = vec![
         format!(
             "exogate demo: {} devices on the outdoor course -> model {} (gRPC {grpc_addr})",
-            args.devices, args.model
+            args.devices, model
         ),
         format!("dashboard: http://{http_addr}/    Ctrl-C stops and prints the fleet report"),
     ];
@@ -159,7 +179,7 @@ pub async fn run(
         }
     }
     let mut fc = FleetConfig::new(format!("http://{grpc_addr}"), args.devices, duration);
-    fc.models = vec![args.model.clone()];
+    fc.models = vec![model.clone()];
     fc.hop = args.hop;
     fc.course = true;
     fc.pacing = Pacing::Realtime;

@@ -171,7 +171,9 @@ fn main() -> anyhow::Result<()> {
         _ => "info,ort=warn",
     };
     tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(filter)))
+        .with_env_filter(
+            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(filter)),
+        )
         .with_writer(std::io::stderr)
         .init();
     let lib = exogate_ort::init_default(cli.ort_dylib.as_deref())?;

@@ -47,7 +47,7 @@ pub(crate) fn frame(
         total as f64 / secs.max(1e-9)
     ));
     out.push_str(&format!(
-        "{:<8} {:<5} {:<20} {:<20} {:>5} {:>10} {:>10} {:<22} {:<12}\x1b[K\n",
+        "{:<8} {:<5} {:<20} {:<20} {:>5} {:>10} {:>10} {:<32} {:<12}\x1b[K\n",
         "device", "subj", "model", "activity", "truth", "score", "threshold", "decision", "torque"
     ));
     for d in devices.iter().take(MAX_ROWS) {
@@ -76,7 +76,7 @@ pub(crate) fn frame(
         let model: String = l.model.chars().take(20).collect();
         let decision: String = decision.chars().take(40).collect();
         out.push_str(&format!(
-            "{:<8} {:<5} {:<20} {:<20} {:>5} {:>10} {:>10} {:<22} {} {:.2}\x1b[K\n",
+            "{:<8} {:<5} {:<20} {:<20} {:>5} {:>10} {:>10} {:<32} {} {:.2}\x1b[K\n",
             l.id,
             l.subject,
             model,
