@@ -241,7 +241,10 @@ impl ServerProc {
 }
 
 fn channel_names() -> Vec<String> {
-    exo_data::exoboot_channels().into_iter().map(|c| c.name).collect()
+    exo_data::exoboot_channels()
+        .into_iter()
+        .map(|c| c.name)
+        .collect()
 }
 
 /// 20 s of generated level walking per subject, one per device (cycled), row-major 16 channels.

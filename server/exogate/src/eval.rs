@@ -447,3 +447,40 @@ pub fn markdown(r: &EvalReport) -> String {
     }
     s
 }
+
+/// A markdown document around the tables: what was evaluated, on what, how to regenerate it.
+pub fn document(r: &EvalReport, tables: &str, command: &str) -> String {
+    let mut s = String::from("# Offline evaluation of the default models\n\n");
+    s.push_str(
+        "**These are figures on synthetic data**: the bundles were trained on the `exo-sim` train split \
+         (9 simulated subjects, treadmill walking and jogging) and are evaluated on its test split \
+         (new simulated subjects, ID and OOD activities, new tasks), not on human recordings. They \
+         show that the pipeline and the server work end to end and how the four estimators compare \
+         on this generator; they are not the paper's figures (Table I in `../../shared/METHOD.md`).\n\n",
+    );
+    s.push_str(
+        "Computed by `exogate eval`: the gate library and ONNX Runtime path the server serves, \
+         windows every `hop` samples, causal median filter, threshold and calibration from each \
+         bundle's manifest; warm-up windows left out; a window refused for a sensor fault counts \
+         as predicted OOD (convention in `server/exogate/src/eval.rs`).\n\n",
+    );
+    s.push_str(&format!(
+        "Regenerate (after `models/train-defaults.sh` and the data commands in `models/README.md`):\n\n```sh\n{command}\n```\n\n",
+    ));
+    for m in &r.models {
+        s.push_str(&format!(
+            "- `{}` v{} ({}): threshold {:.6}, median filter {} at hop {}, {} windows, {:.1} % OOD\n",
+            m.model,
+            m.version,
+            m.architecture,
+            m.threshold,
+            m.filter_len,
+            r.hop,
+            m.windows,
+            100.0 * m.ood_fraction
+        ));
+    }
+    s.push('\n');
+    s.push_str(tables);
+    s
+}

@@ -153,6 +153,9 @@ struct EvalArgs {
     /// Write the full report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write the report as a markdown document (the tables, the dataset, the command) here.
+    #[arg(long)]
+    markdown: Option<PathBuf>,
 }
 
 /// The bundled repository: `models/repository` of the source tree this binary was built from.
@@ -281,7 +284,13 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         },
     };
     let report = evaluate(&cfg)?;
-    print!("{}", markdown(&report));
+    let tables = markdown(&report);
+    print!("{tables}");
+    if let Some(path) = a.markdown {
+        let command: Vec<String> = std::env::args().collect();
+        let doc = exogate::eval::document(&report, &tables, &command.join(" "));
+        std::fs::write(&path, doc).with_context(|| format!("cannot write {}", path.display()))?;
+    }
     if let Some(path) = a.json {
         std::fs::write(&path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("cannot write {}", path.display()))?;

@@ -31,7 +31,10 @@ pub const MODEL: &str = "ensemble-gait-phase";
 
 /// The 16 standard channels.
 pub fn channels() -> Vec<String> {
-    exo_data::exoboot_channels().into_iter().map(|c| c.name).collect()
+    exo_data::exoboot_channels()
+        .into_iter()
+        .map(|c| c.name)
+        .collect()
 }
 
 /// A smooth, valid, never-constant 16-channel sample at time step `t` (175 Hz).
