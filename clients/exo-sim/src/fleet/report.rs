@@ -624,7 +624,7 @@ pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) 
         rate_hz: cfg.rate_hz,
         hop: cfg.hop,
         seed: cfg.seed,
-        faults_injected: cfg.faults,
+        faults_injected: cfg.faults || runs.iter().any(|r| !r.faults.is_empty()),
         samples_pushed,
         samples_per_s: samples_pushed as f64 / secs,
         decisions: records.len(),

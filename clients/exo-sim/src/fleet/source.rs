@@ -443,6 +443,39 @@ pub(crate) fn replay(ds: &Dataset, i: usize, rate: f64) -> anyhow::Result<Source
             incline_deg: incline,
         }],
     };
+    // The faults recorded in the dataset, in sequence numbers (a gap: the missing numbers).
+    let std_names = exoboot_channels();
+    let seq_at = |row: usize| {
+        seq.get(row)
+            .copied()
+            .unwrap_or_else(|| seq.last().map_or(0, |&s| s + 1))
+    };
+    let recorded: Vec<StreamFault> = trial
+        .meta
+        .faults
+        .iter()
+        .filter_map(|f| {
+            let kind = FaultKind::ALL.into_iter().find(|k| k.name() == f.kind)?;
+            let channel = f
+                .channel
+                .as_ref()
+                .and_then(|c| std_names.iter().position(|s| &s.name == c))
+                .unwrap_or(0);
+            let (start, end) = match (kind, f.missing) {
+                (FaultKind::Gap, Some(m)) => {
+                    let e = seq_at(f.start);
+                    (e.saturating_sub(m as u64), e)
+                }
+                _ => (seq_at(f.start), seq_at(f.end)),
+            };
+            Some(StreamFault {
+                kind,
+                channel,
+                start,
+                end,
+            })
+        })
+        .collect();
     let log = Arc::new(Mutex::new(TruthLog::default()));
     let description = format!("replay {}", trial.meta.file);
     let subject = trial.meta.subject.clone();
@@ -459,7 +492,7 @@ pub(crate) fn replay(ds: &Dataset, i: usize, rate: f64) -> anyhow::Result<Source
     Ok(Source {
         samples: Box::new(r),
         truth: log,
-        faults: Vec::new(),
+        faults: recorded,
         subject,
         description,
     })
@@ -501,12 +534,14 @@ pub(crate) fn fault_schedule(
     out
 }
 
-/// Wraps the source's samples with its fault schedule.
+/// Wraps the source's samples with a fault schedule (added to the faults already recorded in a
+/// replayed dataset).
 pub(crate) fn with_faults(mut src: Source, faults: Vec<StreamFault>) -> Source {
     let channels = exoboot_channels();
     let inner = std::mem::replace(&mut src.samples, Box::new(std::iter::empty()));
     src.samples = Box::new(FaultyStream::new(inner, faults.clone(), &channels));
-    src.faults = faults;
+    src.faults.extend(faults);
+    src.faults.sort_by_key(|f| f.start);
     src
 }
 
