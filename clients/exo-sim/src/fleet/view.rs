@@ -32,7 +32,8 @@ pub(crate) fn frame(
     let total: u64 = devices.iter().map(|d| lock(&d.live).decisions).sum();
     let secs = elapsed.as_secs_f64();
     let dur = duration.as_secs_f64();
-    let progress = if dur.is_finite() && dur < 1e9 {
+    // A run of a day or more is "until Ctrl-C" (the demo without --duration).
+    let progress = if dur.is_finite() && dur < 86_400.0 {
         format!(
             "{:6.1} / {:.0} s [{}]",
             secs,
@@ -120,5 +121,53 @@ pub(crate) async fn run(
         if done {
             break;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fleet::Live;
+
+    #[test]
+    fn a_frame_shows_every_device_and_the_header() {
+        let d = DeviceShared::default();
+        *lock(&d.live) = Live {
+            id: "exo-001".into(),
+            model: "ae-lof".into(),
+            subject: "c01".into(),
+            activity: "stair_ascent".into(),
+            truth_ood: true,
+            decisions: 12,
+            filtered: Some(1.25),
+            threshold: 1.19,
+            ..Live::default()
+        };
+        let devices = vec![Arc::new(d)];
+        let f = frame(
+            &devices,
+            &["dashboard: http://127.0.0.1:8080/".into()],
+            Duration::from_secs(5),
+            Duration::from_secs(20),
+        );
+        for s in [
+            "dashboard: http://127.0.0.1:8080/",
+            "5.0 / 20 s",
+            "12 decisions",
+            "exo-001",
+            "stair_ascent",
+            "OOD",
+            "1.2500",
+            "connecting",
+        ] {
+            assert!(f.contains(s), "{s} missing from\n{f}");
+        }
+        let f = frame(
+            &devices,
+            &[],
+            Duration::from_secs(5),
+            Duration::from_secs(86_400),
+        );
+        assert!(f.contains("Ctrl-C"), "{f}");
     }
 }
