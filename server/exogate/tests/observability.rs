@@ -92,18 +92,37 @@ fn mixed(from: u64, n: u64) -> Vec<f32> {
     v
 }
 
-/// Streams `samples` samples from `device` (in frames of 25, `pace` apart), then closes the
-/// stream and returns every decision it got, in order.
+/// The first `seconds` of a generated course session (exo-sim: walking with transitions to
+/// out-of-distribution activities), row-major, the 16 standard channels.
+fn course(seconds: usize) -> Vec<f32> {
+    static COURSE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    let all = COURSE.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = exo_sim::GenerateConfig::new(dir.path(), 7, exo_sim::Split::Course);
+        cfg.subjects = Some(1);
+        cfg.duration_s = Some(4.0);
+        exo_sim::generate_split(&cfg).unwrap();
+        let trial = exo_data::Dataset::open(dir.path())
+            .unwrap()
+            .load_trial(0)
+            .unwrap();
+        assert_eq!(trial.channels, 16);
+        trial.data.clone()
+    });
+    all[..(seconds * 175 * 16).min(all.len())].to_vec()
+}
+
+/// Streams `data` from `device` (in frames of 25 samples, `pace` apart), then closes the stream
+/// and returns every decision it got, in order.
 async fn stream_paced(
     server: &exogate::RunningServer,
     device: &str,
     hop: u32,
-    samples: u64,
+    data: Vec<f32>,
     pace: Duration,
 ) -> Vec<pb::Decision> {
     let mut c = client(server).await;
     let mut s = open(&mut c, open_device(device, hop)).await.unwrap();
-    let data = mixed(0, samples);
     let tx = s.tx.clone();
     let sender = tokio::spawn(async move {
         for (k, chunk) in data.chunks(25 * 16).enumerate() {
@@ -134,7 +153,7 @@ async fn stream_all(
     hop: u32,
     samples: u64,
 ) -> Vec<pb::Decision> {
-    stream_paced(server, device, hop, samples, Duration::ZERO).await
+    stream_paced(server, device, hop, mixed(0, samples), Duration::ZERO).await
 }
 
 /// The JSON form the server publishes, rebuilt from a decision the client received.
@@ -634,11 +653,30 @@ async fn prometheus_scrapes_the_server_and_answers_the_ood_rate() {
         (r.first()?["value"][1] == "1").then_some(())
     })
     .await;
-    // Decisions while Prometheus scrapes every second: a first short stream creates the counter
-    // series, a second one paced over ~3 s moves them.
-    let mut decisions = stream_all(&server, "exo-prom-1", 5, 300).await;
+    // A simulated course (walking, then out-of-distribution activities) while Prometheus scrapes
+    // every second: a first short stream creates the counter series, a second one paced over
+    // ~6 s moves them.
+    let data = course(24);
+    let split = 300 * 16;
+    let mut decisions = stream_paced(
+        &server,
+        "exo-prom-1",
+        5,
+        data[..split].to_vec(),
+        Duration::ZERO,
+    )
+    .await;
     tokio::time::sleep(Duration::from_millis(2500)).await;
-    decisions.extend(stream_paced(&server, "exo-prom-2", 5, 1400, Duration::from_millis(50)).await);
+    decisions.extend(
+        stream_paced(
+            &server,
+            "exo-prom-2",
+            5,
+            data[split..].to_vec(),
+            Duration::from_millis(40),
+        )
+        .await,
+    );
     let judged: Vec<&pb::Decision> = decisions
         .iter()
         .filter(|d| {
@@ -887,6 +925,7 @@ fn base64_decode(s: &str) -> Vec<u8> {
 async fn keep_streaming(
     server_grpc: SocketAddr,
     device: String,
+    start_s: u64,
     stop: tokio_util::sync::CancellationToken,
 ) {
     let mut c = pb::gate_client::GateClient::connect(format!("http://{server_grpc}"))
@@ -894,9 +933,12 @@ async fn keep_streaming(
         .unwrap();
     let mut s = open(&mut c, open_device(&device, 5)).await.unwrap();
     let reader = tokio::spawn(async move { while let Ok(Some(_)) = s.rx.message().await {} });
-    let mut t = 0u64;
+    let course = course(24);
+    let rows = (course.len() / 16) as u64;
+    let mut t = start_s * 175;
     while !stop.is_cancelled() {
-        let data = mixed(t % 700, 25);
+        let from = (t % (rows - 25)) as usize * 16;
+        let data = course[from..from + 25 * 16].to_vec();
         if s.tx.send(frames(t, data)).await.is_err() {
             break;
         }
@@ -911,12 +953,13 @@ async fn keep_streaming(
 async fn the_dashboard_shows_live_devices_in_headless_chromium() {
     let server = start(obs_config(None, DecisionEncoding::Json)).await;
     let stop = tokio_util::sync::CancellationToken::new();
-    let streams: Vec<_> = ["exo-alpha", "exo-beta"]
+    let streams: Vec<_> = [("exo-alpha", 0), ("exo-beta", 9)]
         .into_iter()
-        .map(|d| {
+        .map(|(d, start_s)| {
             tokio::spawn(keep_streaming(
                 server.grpc_addr,
                 d.to_string(),
+                start_s,
                 stop.clone(),
             ))
         })
