@@ -1,32 +1,50 @@
 #!/usr/bin/env bash
 # Retrain the four default bundles (models/repository/<arch>/1) from the generated data, then write
 # models/repository/EVALUATION.md. Usage, from the repository root:
-#   models/train-defaults.sh                      # ~30-45 min on 2 CPU cores
-#   ARCHS="ae-lof gan" models/train-defaults.sh   # a subset
+#   models/train-defaults.sh                      # ~26 min on 2 CPU cores (two lanes, 1 torch thread each)
+#   ARCHS="ae-lof gan" models/train-defaults.sh   # a subset, one lane
 # Data (seed 42) must exist: see models/README.md for the exo-sim commands that regenerate it.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
-py=.venv/bin/python
 exo=.venv/bin/exogate-train
 data="${DATA:-data}"
-archs="${ARCHS:-ae-lof gan ensemble-gait-phase ensemble-synthetic}"
 for s in train val test; do
     [ -f "$data/$s/index.json" ] || { echo "missing $data/$s/index.json (generate the data first)" >&2; exit 1; }
 done
 mkdir -p models/.cache/logs
-start=$(date +%s)
-for arch in $archs; do
+
+fit_one() {
+    local arch="$1" t0
     t0=$(date +%s)
-    echo "== $arch: $(date -u +%H:%M:%S)"
+    echo "== $arch: start $(date -u +%H:%M:%S)"
     nice -n "${NICE:-10}" "$exo" fit --arch "$arch" --data "$data/train" --val "$data/val" \
         --out "models/repository/$arch/1" --seed 0 --threads "${THREADS:-1}" \
         --checkpoint-dir "models/.cache/checkpoints/$arch" --save-weights models/.cache/weights \
-        2>&1 | tee "models/.cache/logs/$arch.log"
+        --no-progress > "models/.cache/logs/$arch.log" 2>&1 \
+        || { echo "== $arch: FAILED (models/.cache/logs/$arch.log)"; tail -5 "models/.cache/logs/$arch.log"; return 1; }
     echo "== $arch: $(( $(date +%s) - t0 )) s"
-done
+}
+
+lane() { local a; for a in "$@"; do fit_one "$a" || return 1; done; }
+
+start=$(date +%s)
+if [ -n "${ARCHS:-}" ]; then
+    # shellcheck disable=SC2086
+    lane $ARCHS
+else
+    # two lanes of about equal length on two cores: the gait-phase ensemble | the three others
+    lane ensemble-gait-phase & a=$!
+    lane ae-lof gan ensemble-synthetic & b=$!
+    ra=0; rb=0
+    wait "$a" || ra=$?
+    wait "$b" || rb=$?
+    [ "$ra" -eq 0 ] && [ "$rb" -eq 0 ] || { echo "== a lane failed" >&2; exit 1; }
+fi
 echo "== all trained in $(( $(date +%s) - start )) s"
 "$exo" validate models/repository/*/1
 "$exo" evaluate --repository models/repository --data "$data/test" --no-progress \
     --json models/repository/evaluation.json --markdown models/repository/EVALUATION.md \
-    --command ".venv/bin/exogate-train evaluate --repository models/repository --data data/test --json models/repository/evaluation.json --markdown models/repository/EVALUATION.md   # models/train-defaults.sh retrains the four bundles first"
+    --command ".venv/bin/exogate-train evaluate --repository models/repository --data data/test --json models/repository/evaluation.json --markdown models/repository/EVALUATION.md   # models/train-defaults.sh retrains the four bundles first" \
+    > /dev/null
+echo "== evaluation written to models/repository/EVALUATION.md ($(( $(date +%s) - start )) s in all)"
