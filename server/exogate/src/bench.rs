@@ -550,23 +550,14 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     let mut sweeps = Vec::new();
     let inc = || exogate_proc(&exe, &cfg, true);
     let full = || exogate_proc(&exe, &cfg, false);
-    let (inc_counts, full1, full5, peer1, peer5): (
-        Vec<usize>,
-        Vec<usize>,
-        Vec<usize>,
-        Vec<usize>,
-        Vec<usize>,
-    ) = if cfg.quick {
-        (vec![8, 32], vec![2, 4], vec![4, 16], vec![1, 2], vec![2, 4])
-    } else {
-        (
-            vec![16, 64, 128, 192, 256, 320, 384, 512],
-            vec![1, 2, 4, 6, 8, 10],
-            vec![8, 16, 24, 32, 40, 48, 56],
-            vec![1, 2, 3, 4],
-            vec![2, 4, 6, 8, 10, 12],
-        )
-    };
+    // Device counts per sweep, ascending; a sweep stops at the first level past the period.
+    let quick = cfg.quick;
+    let counts = |full: &'static [usize], short: &'static [usize]| if quick { short } else { full };
+    let inc_counts = counts(&[16, 64, 128, 192, 256, 320, 384, 512], &[8, 32]);
+    let full1 = counts(&[1, 2, 4, 6, 8, 10], &[2, 4]);
+    let full5 = counts(&[8, 16, 24, 32, 40, 48, 56], &[4, 16]);
+    let peer1 = counts(&[1, 2, 3, 4], &[1, 2]);
+    let peer5 = counts(&[2, 4, 6, 8, 10, 12], &[2, 4]);
     for rate in [175.0, 105.0] {
         sweeps.push(
             sweep(
@@ -576,7 +567,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 model,
                 rate,
                 1,
-                &inc_counts,
+                inc_counts,
                 s,
                 &data,
             )
@@ -590,7 +581,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 model,
                 rate,
                 1,
-                &full1,
+                full1,
                 s,
                 &data,
             )
@@ -604,7 +595,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 model,
                 rate,
                 5,
-                &full5,
+                full5,
                 s,
                 &data,
             )
@@ -629,7 +620,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                     model,
                     rate,
                     1,
-                    &peer1,
+                    peer1,
                     s,
                     &data,
                 )
@@ -643,7 +634,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                     model,
                     rate,
                     5,
-                    &peer5,
+                    peer5,
                     s,
                     &data,
                 )

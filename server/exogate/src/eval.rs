@@ -52,6 +52,15 @@ pub struct Scored {
     pub filtered_score: Option<f64>,
 }
 
+/// One subject's evaluated windows: verdict, p(OOD), label, ranking score (for AUROC).
+#[derive(Debug, Default)]
+struct SubjectRows {
+    pred: Vec<bool>,
+    p: Vec<f64>,
+    label: Vec<bool>,
+    rank: Vec<f64>,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
     pub accuracy: MeanStd,
@@ -257,15 +266,14 @@ pub fn evaluate_model(
     if rows.is_empty() {
         bail!("no window to evaluate (trials shorter than window + filter?)");
     }
-    let mut by_subject: BTreeMap<String, (Vec<bool>, Vec<f64>, Vec<bool>, Vec<f64>)> =
-        BTreeMap::new();
+    let mut by_subject: BTreeMap<String, SubjectRows> = BTreeMap::new();
     let mut by_activity: BTreeMap<String, (usize, usize, bool)> = BTreeMap::new();
     for r in &rows {
         let e = by_subject.entry(r.subject.clone()).or_default();
-        e.0.push(r.pred);
-        e.1.push(r.p_ood);
-        e.2.push(r.label);
-        e.3.push(r.filtered_score.unwrap_or(f64::INFINITY));
+        e.pred.push(r.pred);
+        e.p.push(r.p_ood);
+        e.label.push(r.label);
+        e.rank.push(r.filtered_score.unwrap_or(f64::INFINITY));
         let a = by_activity
             .entry(r.activity.clone())
             .or_insert((0, 0, r.label));
@@ -274,11 +282,21 @@ pub fn evaluate_model(
     }
     let per_subject: BTreeMap<String, BinaryMetrics> = by_subject
         .into_iter()
-        .map(|(s, (pred, p, label, rank))| {
-            let mut m = binary_metrics(&pred, &p, &label);
-            m.auroc = auroc(&rank, &label);
-            (s, m)
-        })
+        .map(
+            |(
+                s,
+                SubjectRows {
+                    pred,
+                    p,
+                    label,
+                    rank,
+                },
+            )| {
+                let mut m = binary_metrics(&pred, &p, &label);
+                m.auroc = auroc(&rank, &label);
+                (s, m)
+            },
+        )
         .collect();
     let pick =
         |f: fn(&BinaryMetrics) -> f64| mean_std(&per_subject.values().map(f).collect::<Vec<_>>());

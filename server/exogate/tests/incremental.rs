@@ -69,7 +69,7 @@ fn incremental_scores_match_full_window_on_long_streams() {
         }
         let mut refs: Vec<_> = states.iter_mut().collect();
         tcn.step(&mut refs, &inputs, &mut out, &mut scratch);
-        if t + 1 >= w && (t + 1 - w) % HOP == 0 {
+        if t + 1 >= w && (t + 1 - w).is_multiple_of(HOP) {
             let per = tcn.spec.branches * tcn.spec.heads;
             for (s, d) in data.iter().enumerate() {
                 let inc = ensemble_variance(

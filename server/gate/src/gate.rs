@@ -193,7 +193,7 @@ mod tests {
     #[test]
     fn hold_then_linear_ramp_timing() {
         let cfg = GateConfig::default(); // hold 0.5 s, ramp 0.5 s
-        let e = run(cfg, &vec![true; 200]);
+        let e = run(cfg, &[true; 200]);
         let hold_samples = (0.5 * RATE).ceil() as usize; // 88: first t >= 0.5 s is sample 88
         for (i, x) in e.iter().enumerate().take(hold_samples + 1) {
             assert_eq!((x.assist, x.reason), (false, Reason::Hold), "sample {i}");
