@@ -65,6 +65,11 @@ def main(argv=None) -> int:
                                                "from its saved state dict (fit --save-weights)")
     i.add_argument("bundle")
     i.add_argument("--weights", required=True)
+    c = sub.add_parser("compare-eval", help="check that `exogate eval --json` and `exogate-train evaluate --json` "
+                                            "give the same figures")
+    c.add_argument("rust_json")
+    c.add_argument("python_json")
+    c.add_argument("--tol", type=float, default=1e-6)
     d = sub.add_parser("defaults", help="print the default hyperparameters")
     d.add_argument("--arch", choices=ARCHITECTURES)
     args = ap.parse_args(argv)
@@ -86,6 +91,13 @@ def main(argv=None) -> int:
                 print(f"{b}: REJECTED: {ex}", file=sys.stderr)
                 rc = 1
         return rc
+    if args.cmd == "compare-eval":
+        worst, problems = compare_eval(json.loads(Path(args.rust_json).read_text()),
+                                       json.loads(Path(args.python_json).read_text()))
+        for p in problems:
+            print(p, file=sys.stderr)
+        print(f"largest difference {worst:.3g} (tolerance {args.tol:g})")
+        return 0 if worst <= args.tol and not problems else 1
     if args.cmd == "recalibrate":
         from .calibrate import recalibrate
 
@@ -134,6 +146,38 @@ def main(argv=None) -> int:
     if args.cmd == "evaluate":
         return evaluate_cmd(args)
     return 1
+
+
+def compare_eval(rust: dict, py: dict) -> tuple[float, list[str]]:
+    """Largest absolute difference between the Rust and the Python reports (summary mean and std of
+    every metric, per-activity accuracy, window counts)."""
+    worst, problems = 0.0, []
+    r_models = {m["model"]: m for m in rust.get("models", [])}
+    for name, p in py["results"].items():
+        r = r_models.get(name)
+        if r is None:
+            problems.append(f"{name}: not in the Rust report")
+            continue
+        if r["windows"] != p["windows"]:
+            problems.append(f"{name}: {r['windows']} windows (Rust) vs {p['windows']} (Python)")
+        for k in ("accuracy", "precision", "recall", "f1", "j", "auroc", "ece", "brier"):
+            for part in ("mean", "std"):
+                a, b = r["summary"][k][part], p["summary"][k][part]
+                if a is None or b is None:
+                    if (a is None) != (b is None):
+                        problems.append(f"{name}: {k} {part} {a} vs {b}")
+                    continue
+                worst = max(worst, abs(a - b))
+        for act, v in p["per_activity"].items():
+            ra = r["per_activity"].get(act)
+            if ra is None:
+                problems.append(f"{name}: activity {act} not in the Rust report")
+                continue
+            worst = max(worst, abs(ra["accuracy"] - v["accuracy"]))
+    for name in r_models:
+        if name not in py["results"]:
+            problems.append(f"{name}: not in the Python report")
+    return worst, problems
 
 
 def find_bundles(repo: Path) -> list[Path]:
@@ -232,6 +276,10 @@ Layout of the paper's Table I: metrics per test subject (OOD positive), mean ± 
 subjects. Convention (models/README.md, identical in `exogate eval`): windows every 10 samples,
 causal median filter of 9 scores, warm-up windows left out, label at the window's last sample,
 OOD when the filtered score > threshold, p(OOD) from the bundle's calibration.
+
+Computed by `exogate-train evaluate` (Python: onnxruntime + numpy score heads) and checked against
+the server's own `exogate eval` (Rust: the gate library and ONNX Runtime, the path it serves) with
+`exogate-train compare-eval`: `models/train-defaults.sh` fails if any figure differs by more than 1e-6.
 """
 
 PAPER = """

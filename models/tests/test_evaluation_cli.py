@@ -100,3 +100,17 @@ def test_cli_rejects_unknown_hyperparameter(tmp_path, toy, capsys):
     cfg.write_text(json.dumps({"filterz": 3}))
     assert main(["fit", "--arch", "gan", "--data", str(toy["train"]), "--out", str(tmp_path / "b"), "--config", str(cfg)]) == 2
     assert "unknown hyperparameter 'filterz'" in capsys.readouterr().err
+
+
+def test_compare_eval_flags_differences():
+    from exogate_train.cli import compare_eval
+
+    summ = {k: {"mean": 0.5, "std": 0.1} for k in ("accuracy", "precision", "recall", "f1", "j", "auroc", "ece", "brier")}
+    py = {"results": {"m": {"windows": 10, "summary": summ, "per_activity": {"walk": {"accuracy": 0.9}}}}}
+    rust = {"models": [{"model": "m", "windows": 10, "summary": json.loads(json.dumps(summ)),
+                        "per_activity": {"walk": {"accuracy": 0.9}}}]}
+    assert compare_eval(rust, py) == (0.0, [])
+    rust["models"][0]["summary"]["auroc"]["mean"] = 0.6
+    rust["models"][0]["windows"] = 11
+    worst, problems = compare_eval(rust, py)
+    assert worst == pytest.approx(0.1) and "11 windows (Rust) vs 10 (Python)" in problems[0]
