@@ -240,6 +240,10 @@ impl ServerProc {
     }
 }
 
+/// The boots' sample rate (the default models are trained at it); the load's `rate` is the
+/// device's control loop rate, i.e. how often it sends a frame and needs a decision.
+const SAMPLE_RATE: f64 = 175.0;
+
 fn channel_names() -> Vec<String> {
     exo_data::exoboot_channels()
         .into_iter()
@@ -286,7 +290,7 @@ async fn run_level(
     let mut receivers = Vec::with_capacity(devices);
     let start = Instant::now();
     // send_times[d][seq] for the latency of the decision at seq.
-    let steps = (total.as_secs_f64() * rate).ceil() as usize + 2;
+    let steps = (total.as_secs_f64() * SAMPLE_RATE).ceil() as usize + 2;
     let times: Arc<Vec<std::sync::Mutex<Vec<Option<Instant>>>>> = Arc::new(
         (0..devices)
             .map(|_| std::sync::Mutex::new(vec![None; steps]))
@@ -300,7 +304,7 @@ async fn run_level(
                 model: model.into(),
                 version: 0,
                 channels: channel_names(),
-                sample_rate_hz: rate,
+                sample_rate_hz: SAMPLE_RATE,
                 hop: hop as u32,
             })),
         })
@@ -342,32 +346,53 @@ async fn run_level(
             (lat, missed, got)
         }));
     }
-    // One pacing loop for all devices: each tick sends the next sample of every device.
+    // One pacing loop for all devices. Each tick (the device's control period) sends, per device,
+    // the sensor samples that arrived since the previous tick: one at a 175 Hz loop, one or two at
+    // 105 Hz (5 samples per 3 frames), like a controller reading a 175 Hz boot.
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
     let mut expected = 0usize;
-    for step in 0..steps - 2 {
+    let mut sent = 0usize;
+    for tick in 0.. {
         ticker.tick().await;
-        if start.elapsed() > total {
+        let now = Instant::now();
+        if now.duration_since(start) > total {
             break;
         }
-        let now = Instant::now();
+        let due = (((tick + 1) as f64) * SAMPLE_RATE / rate).floor() as usize;
+        let due = due.min(steps - 2);
+        if due <= sent {
+            continue;
+        }
         for (d, tx) in senders.iter().enumerate() {
             let src = &data[d % data.len()];
             let rows = src.len() / 16;
-            let row = (step + d * 37) % rows;
+            let mut samples = Vec::with_capacity((due - sent) * 16);
+            for seq in sent..due {
+                let row = (seq + d * 37) % rows;
+                samples.extend_from_slice(&src[row * 16..(row + 1) * 16]);
+            }
             if let Ok(mut t) = times[d].lock() {
-                t[step] = Some(now);
+                for slot in &mut t[sent..due] {
+                    *slot = Some(now);
+                }
             }
             let _ = tx.try_send(pb::StreamRequest {
                 msg: Some(pb::stream_request::Msg::Frames(pb::Frames {
-                    seq: step as u64,
-                    samples: src[row * 16..(row + 1) * 16].to_vec(),
+                    seq: sent as u64,
+                    samples,
                 })),
             });
         }
-        if now.duration_since(start) >= warmup && step >= 174 && (step - 174) % hop == 0 {
-            expected += devices;
+        if now.duration_since(start) >= warmup {
+            expected += devices
+                * (sent..due)
+                    .filter(|&q| q >= 174 && (q - 174).is_multiple_of(hop))
+                    .count();
+        }
+        sent = due;
+        if sent >= steps - 2 {
+            break;
         }
     }
     drop(senders);
@@ -677,7 +702,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 best("exogate", "full-window", rate, hop),
                 ceil("full-window", 64),
             ) {
-                let allowed = c / (rate / hop as f64);
+                let allowed = c / (SAMPLE_RATE / hop as f64);
                 ratios.insert(
                     format!("devices full-window / ceiling-allowed, {rate} Hz hop {hop}"),
                     e as f64 / allowed,

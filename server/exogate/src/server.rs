@@ -10,7 +10,6 @@ use anyhow::Context;
 use exogate_proto::v1 as pb;
 use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 
 use crate::grpc::{GateService, StreamConfig};
@@ -117,7 +116,10 @@ impl RunningServer {
                 .add_service(reflection)
                 .add_service(gate)
                 .serve_with_incoming_shutdown(
-                    TcpListenerStream::new(grpc_listener),
+                    // TCP_NODELAY: a decision is a small write that must leave at once; with
+                    // Nagle it waits for the device's next frame to carry the ACK (one period).
+                    tonic::transport::server::TcpIncoming::from(grpc_listener)
+                        .with_nodelay(Some(true)),
                     token.cancelled_owned(),
                 )
                 .await
