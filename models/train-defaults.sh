@@ -43,20 +43,24 @@ else
 fi
 echo "== all trained in $(( $(date +%s) - start )) s"
 "$exo" validate models/repository/*/1
+# Table I twice: the Python pipeline (onnxruntime + numpy heads) and the server's path
+# (`exogate eval`, Rust gate library + ONNX Runtime), which writes EVALUATION.md when it is built;
+# the two must agree to 1e-6.
 "$exo" evaluate --repository models/repository --data "$data/test" --no-progress \
-    --json models/repository/evaluation.json --markdown models/repository/EVALUATION.md \
-    --command "$(printf '%s\n%s\n%s' '.venv/bin/exogate-train evaluate --repository models/repository --data data/test --json models/repository/evaluation.json --markdown models/repository/EVALUATION.md   # models/train-defaults.sh retrains the four bundles first' 'cargo build --release -p exogate && target/release/exogate eval --repository models/repository --data data/test --json /tmp/exogate-eval.json' '.venv/bin/exogate-train compare-eval /tmp/exogate-eval.json models/repository/evaluation.json')" \
-    > /dev/null
-echo "== evaluation written to models/repository/EVALUATION.md ($(( $(date +%s) - start )) s in all)"
-# The same figures from the server's path (`exogate eval`, Rust), when the binary is built.
+    --json models/.cache/evaluation-python.json --markdown models/.cache/evaluation-python.md \
+    --command ".venv/bin/exogate-train evaluate --repository models/repository --data data/test" > /dev/null
 exogate="${EXOGATE:-}"
 for b in target/release/exogate target/debug/exogate; do
     [ -z "$exogate" ] && [ -x "$b" ] && exogate="$b"
 done
 if [ -n "$exogate" ]; then
     "$exogate" eval --repository models/repository --data "$data/test" --intra-threads "${THREADS:-1}" \
-        --json models/.cache/exogate-eval.json > models/.cache/logs/exogate-eval.log 2>&1
-    "$exo" compare-eval models/.cache/exogate-eval.json models/repository/evaluation.json --tol 1e-6
+        --markdown models/repository/EVALUATION.md --json models/repository/evaluation.json \
+        > models/.cache/logs/exogate-eval.log 2>&1
+    "$exo" compare-eval models/repository/evaluation.json models/.cache/evaluation-python.json --tol 1e-6
 else
-    echo "== no exogate binary (cargo build --release -p exogate): the Rust cross-check was skipped" >&2
+    echo "== no exogate binary (cargo build --release -p exogate): EVALUATION.md from the Python evaluation" >&2
+    cp models/.cache/evaluation-python.md models/repository/EVALUATION.md
+    cp models/.cache/evaluation-python.json models/repository/evaluation.json
 fi
+echo "== evaluation written to models/repository/EVALUATION.md ($(( $(date +%s) - start )) s in all)"

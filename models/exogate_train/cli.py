@@ -277,9 +277,10 @@ subjects. Convention (models/README.md, identical in `exogate eval`): windows ev
 causal median filter of 9 scores, warm-up windows left out, label at the window's last sample,
 OOD when the filtered score > threshold, p(OOD) from the bundle's calibration.
 
-Computed by `exogate-train evaluate` (Python: onnxruntime + numpy score heads) and checked against
-the server's own `exogate eval` (Rust: the gate library and ONNX Runtime, the path it serves) with
-`exogate-train compare-eval`: `models/train-defaults.sh` fails if any figure differs by more than 1e-6.
+Computed by `exogate-train evaluate` (Python: onnxruntime + numpy score heads). The repository's
+EVALUATION.md comes from the server's own `exogate eval` (Rust: the gate library and ONNX Runtime,
+the path it serves); `models/train-defaults.sh` computes both and fails if any figure differs by
+more than 1e-6 (`exogate-train compare-eval`).
 """
 
 PAPER = """
