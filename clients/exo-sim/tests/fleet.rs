@@ -248,7 +248,7 @@ async fn a_short_fleet_reports_what_the_gate_library_computes_and_disengages_eve
     cfg.models = vec![model()];
     cfg.course = true;
     cfg.faults = true;
-    cfg.pacing = Pacing::MaxSpeed { max_in_flight: 390 };
+    cfg.pacing = Pacing::MaxSpeed { max_in_flight: 4 };
     cfg.frame_samples = 10;
     let report = tokio::time::timeout(
         Duration::from_secs(120),

@@ -11,7 +11,8 @@
 //!
 //! Pacing: realtime (a tokio interval per device, frames of a few samples, the sample counter
 //! following the wall clock) or max-speed (as fast as the server answers, at most
-//! `max_in_flight` samples pushed past the last decided one). Every run is bounded by its
+//! `max_in_flight` windows pushed past the last decided one, plus a whole window while the
+//! server refills its buffer after a fault). Every run is bounded by its
 //! duration and every wait by a timeout.
 
 mod groups;
@@ -42,6 +43,8 @@ use source::{Source, TruthLog};
 pub const DEFAULT_MODEL: &str = "ensemble-gait-phase";
 /// Samples per window (1 s at 175 Hz, every bundled model's window).
 pub const WINDOW: u64 = 175;
+/// Most samples the client coalesces into one message.
+const MAX_MESSAGE_SAMPLES: usize = 256;
 /// Half-width of a transition region, s (a labelled ID/OOD change +- 0.5 s).
 pub const TRANSITION_HALF_S: f64 = 0.5;
 
@@ -50,7 +53,9 @@ pub const TRANSITION_HALF_S: f64 = 0.5;
 pub enum Pacing {
     /// At the device rate (a tokio interval; the sample counter follows the wall clock).
     Realtime,
-    /// As fast as the server answers: at most `max_in_flight` samples past the last decided one.
+    /// As fast as the server answers: at most `max_in_flight` windows (`hop` samples each) past
+    /// the last decided sample, plus a whole window while the server (re)fills its buffer (at the
+    /// start and after a fault, when it decides nothing for a window).
     MaxSpeed { max_in_flight: u64 },
 }
 
@@ -141,12 +146,9 @@ impl FleetConfig {
             bail!("--duration must be positive");
         }
         if let Pacing::MaxSpeed { max_in_flight } = self.pacing
-            && max_in_flight < WINDOW + u64::from(self.hop)
+            && max_in_flight == 0
         {
-            bail!(
-                "max in-flight samples must exceed a window plus a hop ({})",
-                WINDOW + u64::from(self.hop)
-            );
+            bail!("--max-in-flight must be at least 1 window");
         }
         Ok(())
     }
@@ -176,6 +178,9 @@ pub(crate) struct DeviceShared {
     pub client: Mutex<Option<GateClient>>,
     /// One past the seq of the last server decision (0: none yet).
     decided: AtomicU64,
+    /// The server's window buffer is (re)filling: no decision yet, or the last one was a sensor
+    /// fault or invalid input (the buffer restarts).
+    refill: AtomicBool,
     notify: Notify,
 }
 
@@ -322,6 +327,7 @@ async fn device(
     ccfg.deadline = cfg.deadline;
     ccfg.decision_buffer = 1 << 14;
     ccfg.queue_capacity = 4096;
+    ccfg.max_frame_samples = MAX_MESSAGE_SAMPLES;
     let Source {
         samples,
         truth,
@@ -360,6 +366,8 @@ async fn device(
         while let Some(d) = rx.recv().await {
             if !d.reason.is_local() {
                 sh.decided.fetch_max(d.seq + 1, Ordering::AcqRel);
+                let restart = matches!(d.reason, Reason::SensorFault | Reason::InvalidInput);
+                sh.refill.store(restart, Ordering::Release);
                 let mut l = lock(&sh.live);
                 l.decisions += 1;
                 l.filtered = d.filtered_score;
@@ -480,7 +488,13 @@ async fn push_loop(
                 // Samples in flight: pushed past the last decided one (a gap in the stream
                 // counts from its end: nothing before it will be decided).
                 let decided = shared.decided.load(Ordering::Acquire).max(floor);
-                if next_seq.saturating_sub(decided) + frame_n as u64 > max_in_flight {
+                let mut bound = max_in_flight * u64::from(cfg.hop);
+                if decided == 0 || shared.refill.load(Ordering::Acquire) {
+                    // A restarted buffer decides nothing for a window after the end of the
+                    // refused message, which the client may have coalesced from several frames.
+                    bound += WINDOW + MAX_MESSAGE_SAMPLES as u64;
+                }
+                if next_seq.saturating_sub(decided) + frame_n as u64 > bound.max(frame_n as u64) {
                     let _ =
                         tokio::time::timeout(Duration::from_millis(20), shared.notify.notified())
                             .await;
@@ -601,8 +615,9 @@ pub struct FleetArgs {
     /// Stream as fast as the server answers.
     #[arg(long)]
     pub max_speed: bool,
-    /// With --max-speed: most samples pushed past the last decided one.
-    #[arg(long, default_value_t = 2 * WINDOW + 40)]
+    /// With --max-speed: most windows pushed past the last decided sample (plus a window while
+    /// the server refills its buffer).
+    #[arg(long, default_value_t = 4)]
     pub max_in_flight: u64,
     /// Replay the trials of this exo-data dataset (device i plays trial i mod trials, once).
     #[arg(long)]

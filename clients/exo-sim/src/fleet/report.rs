@@ -613,7 +613,7 @@ pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) 
         pacing: match cfg.pacing {
             Pacing::Realtime => "realtime".into(),
             Pacing::MaxSpeed { max_in_flight } => {
-                format!("max-speed (at most {max_in_flight} samples in flight)")
+                format!("max-speed (at most {max_in_flight} windows in flight)")
             }
         },
         source: match &cfg.replay {
