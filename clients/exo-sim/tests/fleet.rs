@@ -421,3 +421,74 @@ async fn an_unknown_model_fails_with_the_servers_refusal() {
     assert!(msg.contains("refused"), "{msg}");
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replayed_trials_are_recorded_against_their_own_labels() {
+    // A short course split with the generator's recorded faults (one per trial).
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("course");
+    let mut g = exo_sim::GenerateConfig::new(&data, 11, exo_sim::Split::Course);
+    g.subjects = Some(2);
+    g.duration_s = Some(2.0);
+    g.faults = true;
+    exo_sim::generate_split(&g).unwrap();
+    let ds = exo_data::Dataset::open(&data).unwrap();
+
+    let server = start_server().await;
+    let mut cfg = FleetConfig::new(
+        format!("127.0.0.1:{}", server.grpc_addr.port()),
+        2,
+        Duration::from_secs(20),
+    );
+    cfg.models = vec![model()];
+    cfg.replay = Some(data.clone());
+    cfg.pacing = Pacing::MaxSpeed { max_in_flight: 4 };
+    let report = tokio::time::timeout(
+        Duration::from_secs(120),
+        fleet::run(&cfg, CancellationToken::new()),
+    )
+    .await
+    .expect("finishes in time")
+    .expect("runs");
+    assert!(report.errors.is_empty(), "{:?}", report.errors);
+    assert!(report.records.len() > 100);
+    for (i, d) in report.per_device.iter().enumerate() {
+        let trial = ds.load_trial(i).unwrap();
+        // Each trial is replayed once, whole (the run ends early when both are done).
+        assert_eq!(d.pushed_samples as usize, trial.samples(), "{d:?}");
+    }
+    // Every decision carries the label, activity and transition flag of its sample in the file.
+    let half = 0.5 * 175.0;
+    for i in 0..2 {
+        let trial = ds.load_trial(i).unwrap();
+        let labels = trial.labels.as_ref().unwrap();
+        let seq: Vec<u64> = trial
+            .seq
+            .clone()
+            .unwrap_or_else(|| (0..trial.samples() as u64).collect());
+        let changes: Vec<u64> = (1..seq.len())
+            .filter(|&r| labels.ood[r] != labels.ood[r - 1])
+            .map(|r| seq[r])
+            .collect();
+        let mut n = 0;
+        for r in report.records.iter().filter(|r| r.device == i) {
+            let row = seq
+                .binary_search(&r.seq)
+                .expect("a decision at a sent sample");
+            assert_eq!(r.label, labels.ood[row], "seq {}", r.seq);
+            assert_eq!(r.activity, labels.activity[row], "seq {}", r.seq);
+            let near = changes
+                .iter()
+                .any(|&c| (c as f64 - r.seq as f64).abs() <= half);
+            assert_eq!(r.transition, near, "seq {}", r.seq);
+            n += 1;
+        }
+        assert!(n > 50, "device {i}: {n} decisions");
+    }
+    // The dataset's recorded faults are reported, and their windows disengaged.
+    assert!(report.faults_injected);
+    assert!(report.faults.iter().any(|f| f.injected > 0));
+    assert!(report.faults_all_disengaged, "{:?}", report.faults);
+    check_metrics(&report);
+    server.stop().await.unwrap();
+}

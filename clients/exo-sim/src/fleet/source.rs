@@ -123,16 +123,23 @@ fn group_at(spans: &[Span], seq: u64, label: &str, margin: u64) -> Group {
             })
     };
     if label == Activity::Transition.name() {
-        let cands = [
-            at(seq.saturating_sub(margin)),
-            at(seq),
-            at(seq.saturating_add(margin)),
-        ];
-        let pick = cands
+        // The nearest OOD station within the blend's reach.
+        let (lo, hi) = (seq.saturating_sub(margin), seq.saturating_add(margin));
+        let dist = |sp: &Span| {
+            if seq < sp.start {
+                sp.start - seq
+            } else if seq >= sp.end {
+                seq - sp.end + 1
+            } else {
+                0
+            }
+        };
+        let pick = spans
             .iter()
-            .flatten()
-            .find(|sp| group_is_ood(group_of(&sp.activity, sp.incline_deg)))
-            .or(cands.iter().flatten().next());
+            .filter(|sp| sp.start <= hi && sp.end > lo)
+            .filter(|sp| group_is_ood(group_of(&sp.activity, sp.incline_deg)))
+            .min_by_key(|sp| dist(sp))
+            .or_else(|| at(seq));
         return pick.map_or(Group::Other, |sp| group_of(&sp.activity, sp.incline_deg));
     }
     let incline = at(seq).map_or(0.0, |sp| sp.incline_deg);
