@@ -69,6 +69,8 @@ pub struct Level {
     pub p90_ms: f64,
     pub p99_ms: f64,
     pub max_ms: f64,
+    pub server_p50_ms: f64,
+    pub server_p99_ms: f64,
     /// Decisions whose reason was deadline, or that arrived later than one control period.
     pub missed: usize,
     /// Decisions expected but never received within the run.
@@ -86,6 +88,9 @@ pub struct Sweep {
     pub hop: usize,
     pub period_ms: f64,
     pub max_devices_within_period: usize,
+    /// The same by the server's own latency (window complete to decision sent): the load
+    /// generator shares the machine's two cores, so end-to-end figures include its scheduling.
+    pub max_devices_server_within_period: usize,
     pub levels: Vec<Level>,
 }
 
@@ -279,7 +284,7 @@ async fn run_level(
     hop: usize,
     seconds: f64,
     data: &[Arc<Vec<f32>>],
-) -> anyhow::Result<(Vec<f64>, usize, usize, usize)> {
+) -> anyhow::Result<LevelSamples> {
     let period = Duration::from_secs_f64(1.0 / rate);
     let warmup = Duration::from_secs_f64(1.5);
     let total = Duration::from_secs_f64(seconds) + warmup;
@@ -290,7 +295,7 @@ async fn run_level(
     let mut receivers = Vec::with_capacity(devices);
     let start = Instant::now();
     // send_times[d][seq] for the latency of the decision at seq.
-    let steps = (total.as_secs_f64() * SAMPLE_RATE).ceil() as usize + 2;
+    let steps = (total.as_secs_f64() * SAMPLE_RATE).ceil() as usize + 2 + hop;
     let times: Arc<Vec<std::sync::Mutex<Vec<Option<Instant>>>>> = Arc::new(
         (0..devices)
             .map(|_| std::sync::Mutex::new(vec![None; steps]))
@@ -322,6 +327,7 @@ async fn run_level(
         let times = times.clone();
         handles.push(tokio::spawn(async move {
             let mut lat = Vec::new();
+            let mut server = Vec::new();
             let mut missed = 0usize;
             let mut got = 0usize;
             while let Ok(Ok(Some(dec))) =
@@ -341,9 +347,10 @@ async fn run_level(
                         missed += 1;
                     }
                     lat.push(l.as_secs_f64() * 1000.0);
+                    server.push(dec.server_latency_us as f64 / 1000.0);
                 }
             }
-            (lat, missed, got)
+            (lat, server, missed, got)
         }));
     }
     // One pacing loop for all devices. Each tick (the device's control period) sends, per device,
@@ -360,51 +367,67 @@ async fn run_level(
             break;
         }
         let due = (((tick + 1) as f64) * SAMPLE_RATE / rate).floor() as usize;
-        let due = due.min(steps - 2);
+        let due = due.min(steps - 2 - hop);
         if due <= sent {
             continue;
         }
         for (d, tx) in senders.iter().enumerate() {
+            // Devices are not phase-locked: device d's sample counter runs `d % hop` samples
+            // ahead, so with hop > 1 their decisions fall on different ticks, as in a real fleet.
+            let lead = d % hop;
+            let (from, to) = (if sent == 0 { 0 } else { sent + lead }, due + lead);
             let src = &data[d % data.len()];
             let rows = src.len() / 16;
-            let mut samples = Vec::with_capacity((due - sent) * 16);
-            for seq in sent..due {
+            let mut samples = Vec::with_capacity((to - from) * 16);
+            for seq in from..to {
                 let row = (seq + d * 37) % rows;
                 samples.extend_from_slice(&src[row * 16..(row + 1) * 16]);
             }
             if let Ok(mut t) = times[d].lock() {
-                for slot in &mut t[sent..due] {
+                for slot in &mut t[from..to] {
                     *slot = Some(now);
                 }
             }
             let _ = tx.try_send(pb::StreamRequest {
                 msg: Some(pb::stream_request::Msg::Frames(pb::Frames {
-                    seq: sent as u64,
+                    seq: from as u64,
                     samples,
                 })),
             });
-        }
-        if now.duration_since(start) >= warmup {
-            expected += devices
-                * (sent..due)
+            if now.duration_since(start) >= warmup {
+                expected += (from..to)
                     .filter(|&q| q >= 174 && (q - 174).is_multiple_of(hop))
                     .count();
+            }
         }
         sent = due;
-        if sent >= steps - 2 {
+        if sent >= steps - 2 - hop {
             break;
         }
     }
     drop(senders);
-    let mut lat = Vec::new();
-    let (mut missed, mut got) = (0, 0);
+    let mut out = LevelSamples::default();
     for h in handles {
-        let (l, m, g) = h.await?;
-        lat.extend(l);
-        missed += m;
-        got += g;
+        let (l, sv, m, g) = h.await?;
+        out.latency_ms.extend(l);
+        out.server_ms.extend(sv);
+        out.missed += m;
+        out.got += g;
     }
-    Ok((lat, missed, got, expected.saturating_sub(got)))
+    out.lost = expected.saturating_sub(out.got);
+    Ok(out)
+}
+
+/// What one load level recorded.
+#[derive(Debug, Default)]
+struct LevelSamples {
+    /// Client send of the window's last sample to decision received.
+    latency_ms: Vec<f64>,
+    /// The server's own `server_latency_us` (window complete to decision sent).
+    server_ms: Vec<f64>,
+    missed: usize,
+    got: usize,
+    lost: usize,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -421,50 +444,63 @@ async fn sweep(
 ) -> anyhow::Result<Sweep> {
     let period_ms = 1000.0 / rate;
     let mut levels = Vec::new();
-    let mut best = 0;
+    let (mut best, mut best_server) = (0, 0);
     for &n in counts {
         let proc = start_server()?;
         let (cpu0, _) = proc.usage();
         let t0 = Instant::now();
-        let (mut lat, missed, got, lost) =
-            run_level(&proc.addr, model, n, rate, hop, seconds, data).await?;
+        let mut rec = run_level(&proc.addr, model, n, rate, hop, seconds, data).await?;
         let wall = t0.elapsed().as_secs_f64();
         let (cpu1, rss) = proc.usage();
         drop(proc);
-        lat.sort_by(f64::total_cmp);
-        let p99 = percentile(&lat, 0.99);
-        let within = !lat.is_empty() && p99 <= period_ms && lost * 100 <= got.max(1);
+        rec.latency_ms.sort_by(f64::total_cmp);
+        rec.server_ms.sort_by(f64::total_cmp);
+        let lat = &rec.latency_ms;
+        let p99 = percentile(lat, 0.99);
+        let server_p99 = percentile(&rec.server_ms, 0.99);
+        let complete = !lat.is_empty() && rec.lost * 100 <= rec.got.max(1);
+        let within = complete && p99 <= period_ms;
+        let server_within = complete && server_p99 <= period_ms;
         let level = Level {
             server: server.into(),
             mode: mode.into(),
             rate_hz: rate,
             hop,
             devices: n,
-            decisions: got,
-            decisions_per_s: got as f64 / seconds,
-            p50_ms: percentile(&lat, 0.5),
-            p90_ms: percentile(&lat, 0.9),
+            decisions: rec.got,
+            decisions_per_s: rec.got as f64 / seconds,
+            p50_ms: percentile(lat, 0.5),
+            p90_ms: percentile(lat, 0.9),
             p99_ms: p99,
             max_ms: lat.last().copied().unwrap_or(f64::NAN),
-            missed,
-            lost,
+            server_p50_ms: percentile(&rec.server_ms, 0.5),
+            server_p99_ms: server_p99,
+            missed: rec.missed,
+            lost: rec.lost,
             cpu_percent: 100.0 * (cpu1 - cpu0) / wall,
             rss_mb: rss,
             within_period: within,
         };
         eprintln!(
-            "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  {:.0} decisions/s  missed {missed}  lost {lost}  cpu {:.0}%  rss {:.0} MB",
+            "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  server p99 {:.2} ms  {:.0} decisions/s  missed {}  lost {}  cpu {:.0}%  rss {:.0} MB",
             level.p50_ms,
             level.p99_ms,
             level.max_ms,
+            level.server_p99_ms,
             level.decisions_per_s,
+            level.missed,
+            level.lost,
             level.cpu_percent,
             level.rss_mb
         );
         levels.push(level);
         if within {
             best = n;
-        } else {
+        }
+        if server_within {
+            best_server = n;
+        }
+        if !within && !server_within {
             break;
         }
     }
@@ -475,6 +511,7 @@ async fn sweep(
         hop,
         period_ms,
         max_devices_within_period: best,
+        max_devices_server_within_period: best_server,
         levels,
     })
 }
@@ -578,11 +615,11 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     // Device counts per sweep, ascending; a sweep stops at the first level past the period.
     let quick = cfg.quick;
     let counts = |full: &'static [usize], short: &'static [usize]| if quick { short } else { full };
-    let inc_counts = counts(&[16, 64, 128, 192, 256, 320, 384, 512], &[8, 32]);
-    let full1 = counts(&[1, 2, 4, 6, 8, 10], &[2, 4]);
-    let full5 = counts(&[8, 16, 24, 32, 40, 48, 56], &[4, 16]);
-    let peer1 = counts(&[1, 2, 3, 4], &[1, 2]);
-    let peer5 = counts(&[2, 4, 6, 8, 10, 12], &[2, 4]);
+    let inc_counts = counts(&[16, 32, 64, 128, 192, 256, 320, 384, 512], &[8, 32]);
+    let full1 = counts(&[1, 2, 3, 4, 6, 8], &[2, 4]);
+    let full5 = counts(&[2, 4, 8, 12, 16, 24, 32, 48], &[4, 16]);
+    let peer1 = counts(&[1, 2, 3, 4, 6], &[1, 2]);
+    let peer5 = counts(&[2, 4, 6, 8, 12, 16], &[2, 4]);
     for rate in [175.0, 105.0] {
         sweeps.push(
             sweep(
@@ -675,48 +712,52 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
         }
     };
     let mut ratios = BTreeMap::new();
-    let best = |server: &str, mode: &str, rate: f64, hop: usize| {
+    let best = |server: &str, mode: &str, rate: f64, hop: usize, by_server: bool| {
         sweeps
             .iter()
             .find(|w| w.server == server && w.mode == mode && w.rate_hz == rate && w.hop == hop)
-            .map(|w| w.max_devices_within_period)
+            .map(|w| {
+                if by_server {
+                    w.max_devices_server_within_period
+                } else {
+                    w.max_devices_within_period
+                }
+            })
     };
-    let ceil = |mode: &str, batch: usize| {
-        ceiling
-            .iter()
-            .find(|c| c.model == model && c.mode == mode && c.batch == batch)
-            .map(|c| c.per_second)
-    };
-    for rate in [175.0, 105.0] {
-        for hop in [1usize, 5] {
+    let full_ceiling = ceiling
+        .iter()
+        .filter(|c| c.model == model && c.mode == "full-window")
+        .map(|c| c.per_second)
+        .fold(0.0f64, f64::max);
+    for (by_server, what) in [(false, "end to end"), (true, "server latency")] {
+        for rate in [175.0, 105.0] {
+            for hop in [1usize, 5] {
+                let e = best("exogate", "full-window", rate, hop, by_server);
+                if let (Some(e), Some(p)) = (e, best("peer", "full-window", rate, hop, by_server)) {
+                    ratios.insert(
+                        format!("devices exogate full-window / peer, {rate} Hz hop {hop} ({what})"),
+                        e as f64 / (p.max(1) as f64),
+                    );
+                }
+                if let Some(e) = e {
+                    let allowed = full_ceiling / (SAMPLE_RATE / hop as f64);
+                    ratios.insert(
+                        format!("devices full-window / ceiling-allowed ({allowed:.1}), {rate} Hz hop {hop} ({what})"),
+                        e as f64 / allowed,
+                    );
+                }
+            }
             if let (Some(e), Some(p)) = (
-                best("exogate", "full-window", rate, hop),
-                best("peer", "full-window", rate, hop),
+                best("exogate", "incremental", rate, 1, by_server),
+                best("peer", "full-window", rate, 1, by_server),
             ) {
                 ratios.insert(
-                    format!("devices exogate full-window / peer, {rate} Hz hop {hop}"),
+                    format!(
+                        "devices exogate incremental / peer full-window, {rate} Hz hop 1 ({what})"
+                    ),
                     e as f64 / (p.max(1) as f64),
                 );
             }
-            if let (Some(e), Some(c)) = (
-                best("exogate", "full-window", rate, hop),
-                ceil("full-window", 64),
-            ) {
-                let allowed = c / (SAMPLE_RATE / hop as f64);
-                ratios.insert(
-                    format!("devices full-window / ceiling-allowed, {rate} Hz hop {hop}"),
-                    e as f64 / allowed,
-                );
-            }
-        }
-        if let (Some(e), Some(p)) = (
-            best("exogate", "incremental", rate, 1),
-            best("peer", "full-window", rate, 1),
-        ) {
-            ratios.insert(
-                format!("devices exogate incremental / peer, {rate} Hz hop 1"),
-                e as f64 / (p.max(1) as f64),
-            );
         }
     }
     Ok(Report {
@@ -782,13 +823,18 @@ pub fn markdown(r: &Report) -> String {
     }
     let _ = writeln!(
         s,
-        "\n### Largest fleet within the control period (p99 latency <= 1 / rate)\n\n| server | mode | rate | hop | devices |\n|---|---|---|---|---|"
+        "\n### Largest fleet within the control period (p99 latency <= 1 / rate)\n\nEnd to end: client send to decision received, the load generator sharing the two cores. Server: the server's own window-complete-to-decision-sent latency.\n\n| server | mode | rate | hop | devices (end to end) | devices (server latency) |\n|---|---|---|---|---|---|"
     );
     for w in &r.sweeps {
         let _ = writeln!(
             s,
-            "| {} | {} | {} Hz | {} | {} |",
-            w.server, w.mode, w.rate_hz, w.hop, w.max_devices_within_period
+            "| {} | {} | {} Hz | {} | {} | {} |",
+            w.server,
+            w.mode,
+            w.rate_hz,
+            w.hop,
+            w.max_devices_within_period,
+            w.max_devices_server_within_period
         );
     }
     let _ = writeln!(s, "\n### Ratios\n\n| ratio | value |\n|---|---|");
@@ -804,13 +850,13 @@ pub fn markdown(r: &Report) -> String {
     }
     let _ = writeln!(
         s,
-        "\n### Every load level\n\n| server | mode | rate | hop | devices | decisions/s | p50 ms | p90 ms | p99 ms | max ms | missed | lost | CPU % | RSS MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "\n### Every load level\n\n| server | mode | rate | hop | devices | decisions/s | p50 ms | p90 ms | p99 ms | max ms | server p99 ms | missed | lost | CPU % | RSS MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for w in &r.sweeps {
         for l in &w.levels {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.1} | {} | {} | {:.0} | {:.0} |",
+                "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {} | {} | {:.0} | {:.0} |",
                 l.server,
                 l.mode,
                 l.rate_hz,
@@ -821,6 +867,7 @@ pub fn markdown(r: &Report) -> String {
                 l.p90_ms,
                 l.p99_ms,
                 l.max_ms,
+                l.server_p99_ms,
                 l.missed,
                 l.lost,
                 l.cpu_percent,
