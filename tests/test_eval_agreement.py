@@ -21,7 +21,10 @@ METRICS = ("accuracy", "precision", "recall", "f1", "j", "auroc", "ece", "brier"
 
 def cargo_bin(name: str, package: str) -> pathlib.Path:
     subprocess.run(["cargo", "build", "-q", "-p", package], cwd=ROOT, check=True)
-    return ROOT / "target" / "debug" / name
+    # The target directory may be elsewhere (CARGO_TARGET_DIR, a shared build cache): ask cargo.
+    meta = subprocess.run(["cargo", "metadata", "--format-version", "1", "--no-deps"], cwd=ROOT, check=True,
+                          capture_output=True, text=True)
+    return pathlib.Path(json.loads(meta.stdout)["target_directory"]) / "debug" / name
 
 
 @pytest.fixture(scope="module")
