@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 LABEL_COLUMNS = ("activity", "ood", "l_phase", "r_phase")
+SEQ_COLUMN = "seq"  # optional, last: the sample counter; a jump means missing samples (a gap)
 
 
 class DatasetError(ValueError):
@@ -56,6 +57,7 @@ class Trial:
     ood: np.ndarray  # int8 [samples] (from the file, else from the segments)
     l_phase: np.ndarray | None = None  # float64 [samples], NaN where empty
     r_phase: np.ndarray | None = None
+    seq: np.ndarray | None = None  # int64 [samples], the optional sample counter (gaps = jumps)
 
     @property
     def samples(self) -> int:
@@ -162,7 +164,7 @@ def read_trial_file(path: Path, channel_names: list[str], samples: int) -> dict:
         except (csv.Error, UnicodeDecodeError, OSError) as e:
             raise DatasetError(f"{where}: unreadable: {e}") from e
         header = [h.strip() for h in header]
-        known = set(channel_names) | set(LABEL_COLUMNS)
+        known = set(channel_names) | set(LABEL_COLUMNS) | {SEQ_COLUMN}
         for col, h in enumerate(header):
             if h not in known:
                 raise DatasetError(
@@ -242,6 +244,18 @@ def read_trial_file(path: Path, channel_names: list[str], samples: int) -> dict:
                         f"{where}: line {li + 2}, column {ci + 1} ({header[ci]}): non-numeric value {r[ci]!r}"
                     ) from None
         out.update(activity=activity, ood=ood, l_phase=lp, r_phase=rp)
+    if SEQ_COLUMN in col_of:
+        ci = col_of[SEQ_COLUMN]
+        seq = np.empty(len(rows), dtype=np.int64)
+        for li, r in enumerate(rows):
+            v = r[ci].strip()
+            if not v.isdigit():
+                raise DatasetError(f"{where}: line {li + 2}, column {ci + 1} (seq): {r[ci]!r} is not a sample counter")
+            seq[li] = int(v)
+            if li and seq[li] <= seq[li - 1]:
+                raise DatasetError(f"{where}: line {li + 2}, column {ci + 1} (seq): {seq[li]} does not increase "
+                                   f"(previous {seq[li - 1]})")
+        out["seq"] = seq
     return out
 
 
@@ -316,7 +330,7 @@ def load_dataset(path: str | Path, progress: bool = False) -> Dataset:
             file=file, subject=str(_req(tj, "subject", w, str)), trial=str(tj.get("trial", f"t{i:03d}")),
             x=parsed["x"], segments=segs, condition=dict(tj.get("condition") or {}),
             has_labels=parsed["labels"], activity=activity, ood=ood,
-            l_phase=parsed.get("l_phase"), r_phase=parsed.get("r_phase"),
+            l_phase=parsed.get("l_phase"), r_phase=parsed.get("r_phase"), seq=parsed.get("seq"),
         ))
     sha = dataset_sha256(path, [t.file for t in trials])
     extra = {k: v for k, v in index.items() if k not in {"format", "format_version", "dataset_id",
@@ -334,6 +348,14 @@ def window_ends(samples: int, window: int, stride: int) -> np.ndarray:
     if samples < window:
         return np.zeros(0, dtype=np.int64)
     return np.arange(window - 1, samples, stride, dtype=np.int64)
+
+
+def window_gaps(trial: Trial, window: int, ends: np.ndarray) -> np.ndarray:
+    """bool [n]: windows ending at `ends` that span a gap in the trial's `seq` column (samples
+    missing inside the window): the gate refuses them (a sequence gap is a sensor fault)."""
+    if trial.seq is None or len(ends) == 0:
+        return np.zeros(len(ends), bool)
+    return (trial.seq[ends] - trial.seq[ends - (window - 1)]) != window - 1
 
 
 def trial_windows(trial: Trial, window: int, ends: np.ndarray) -> np.ndarray:
@@ -369,6 +391,7 @@ def make_windows(ds: Dataset, window: int, stride: int, trials: list[int] | None
         if trials is not None and ti not in trials:
             continue
         ends = window_ends(t.samples, window, stride)
+        ends = ends[~window_gaps(t, window, ends)]  # a window across missing samples is no window
         xs.append(trial_windows(t, window, ends))
         subj.append(np.full(len(ends), t.subject, dtype=object))
         tri.append(np.full(len(ends), ti))

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import scoring
-from .data import Dataset, channel_bounds, trial_windows, window_ends, window_faults, window_invalid
+from .data import (Dataset, channel_bounds, trial_windows, window_ends, window_faults, window_gaps,
+                   window_invalid)
 
 METRICS = ("accuracy", "precision", "recall", "f1", "j", "auroc", "ece", "brier")
 
@@ -53,6 +54,7 @@ def score_dataset(scorer, ds: Dataset, window: int, hop: int, progress: bool = F
         ends = window_ends(t.samples, window, hop)
         raw = trial_windows(t, window, ends)
         fault = window_faults(raw, lo, hi) if gate_checks else window_invalid(raw, lo, hi)
+        fault |= window_gaps(t, window, ends)
         s = np.full(len(raw), np.nan)
         if (~fault).any():
             s[~fault] = scorer.scores(raw[~fault])
