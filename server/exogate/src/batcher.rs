@@ -119,7 +119,7 @@ impl Batcher {
 
     /// Bytes of one stream's incremental state (0 in full-window mode).
     pub fn state_bytes(&self) -> usize {
-        self.tcn.as_ref().map_or(0, |t| t.new_state().bytes())
+        self.tcn.as_ref().map_or(0, |t| t.state_bytes())
     }
 
     fn send(&self, job: Job, reply_of: impl FnOnce(Job) -> oneshot::Sender<ScoreReply>) {

@@ -558,10 +558,7 @@ async fn memory_check(
     tokio::time::sleep(Duration::from_millis(500)).await;
     let (_, open) = proc.usage();
     let model = GateModel::load(cfg.repository.join("ensemble-gait-phase").join("1"))?;
-    let state = model
-        .incremental
-        .model()
-        .map_or(0, |t| t.new_state().bytes());
+    let state = model.incremental.model().map_or(0, |t| t.state_bytes());
     drop(keep);
     Ok(MemoryCheck {
         streams,

@@ -104,6 +104,7 @@ impl StreamGate {
         let ready = model.incremental.model().is_some();
         let mut g = Self::new(model, hop, cfg);
         g.incremental = ready;
+        g.buffer.set_copy_windows(!ready);
         g
     }
 

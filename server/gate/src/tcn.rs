@@ -227,6 +227,18 @@ impl TcnModel {
         })
     }
 
+    /// Bytes of one stream's state ([`TcnState::bytes`] of a new state), without allocating one.
+    pub fn state_bytes(&self) -> usize {
+        let bf = self.spec.branches * self.spec.filters;
+        let floats: usize = self
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(l, layer)| layer.span * if l == 0 { self.spec.channels } else { bf })
+            .sum();
+        floats * 4 + std::mem::size_of::<TcnState>()
+    }
+
     pub fn new_state(&self) -> TcnState {
         let (b, f) = (self.spec.branches, self.spec.filters);
         let rings = self
@@ -578,6 +590,25 @@ mod kernel_tests {
             }
         }
         c
+    }
+
+    #[test]
+    fn state_bytes_is_the_size_of_a_new_state() {
+        let spec = TcnSpec {
+            kind: "tcn".into(),
+            weights: String::new(),
+            branches: 3,
+            heads: 2,
+            channels: 4,
+            filters: 5,
+            kernel: 3,
+            dilations: vec![1, 2],
+            order: "conv_relu_bn".into(),
+            tanh: true,
+        };
+        let n = spec.expected_len();
+        let m = TcnModel::from_flat(spec, &vec![0.01; n]).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(m.state_bytes(), m.new_state().bytes());
     }
 
     #[test]

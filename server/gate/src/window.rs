@@ -61,6 +61,9 @@ pub struct WindowBuffer {
     filled: usize,
     since_emit: usize,
     next_seq: Option<u64>,
+    /// Whether emitted windows carry a copy of their samples (full-window scoring needs it; the
+    /// incremental path has already seen every sample and only needs the window's position).
+    copy_windows: bool,
 }
 
 impl WindowBuffer {
@@ -79,7 +82,13 @@ impl WindowBuffer {
             filled: 0,
             since_emit: 0,
             next_seq: None,
+            copy_windows: true,
         }
+    }
+
+    /// `false`: emitted `Item::Window`s carry no samples (the checks still run on the ring).
+    pub fn set_copy_windows(&mut self, on: bool) {
+        self.copy_windows = on;
     }
 
     pub fn channels(&self) -> usize {
@@ -240,16 +249,20 @@ impl WindowBuffer {
     }
 
     fn emit(&self, seq: u64) -> Item {
-        let c = self.channels();
-        // Oldest sample first: rows head..window then 0..head.
-        let split = self.head * c;
-        let mut samples = Vec::with_capacity(self.ring.len());
-        samples.extend_from_slice(&self.ring[split..]);
-        samples.extend_from_slice(&self.ring[..split]);
-        match self.window_faults(seq, &samples, self.saturated_count > 0) {
-            Ok(()) => Item::Window { seq, samples },
-            Err(problem) => problem,
+        // The ring holds exactly the window (in rotated order, which the frozen-channel check does
+        // not depend on), so the checks need no copy.
+        if let Err(problem) = self.window_faults(seq, &self.ring, self.saturated_count > 0) {
+            return problem;
         }
+        let mut samples = Vec::new();
+        if self.copy_windows {
+            // Oldest sample first: rows head..window then 0..head.
+            let split = self.head * self.channels();
+            samples.reserve_exact(self.ring.len());
+            samples.extend_from_slice(&self.ring[split..]);
+            samples.extend_from_slice(&self.ring[..split]);
+        }
+        Item::Window { seq, samples }
     }
 
     fn window_faults(&self, seq: u64, samples: &[f32], saturated: bool) -> Result<(), Item> {
