@@ -10,7 +10,8 @@ python="${PYTHON:-python3}"
 if [ ! -x "$venv/bin/python" ]; then
     "$python" -m venv "$venv"
 fi
-pip=("$venv/bin/python" -m pip install --disable-pip-version-check -q)
+# --no-cache-dir: the torch wheels would otherwise sit twice on disk (cache + venv), ~3 GB more.
+pip=("$venv/bin/python" -m pip install --disable-pip-version-check --no-cache-dir -q)
 deps=(
     "torch>=2.4"
     "onnx>=1.16"

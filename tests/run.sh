@@ -9,6 +9,11 @@ cd "$repo"
 
 step() { printf '\n==> %s\n' "$*"; }
 
+# A clean run builds every crate once: incremental caches would only add gigabytes to the disk.
+export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
+df -h . | tail -1 | awk '{print "disk before: " $4 " free"}'
+trap 'df -h . | tail -1 | awk "{print \"disk after: \" \$4 \" free\"}"' EXIT
+
 step "system tools for the observability tests (prometheus, promtool, chromium)"
 command -v prometheus >/dev/null && command -v promtool >/dev/null \
     || (apt-get update && apt-get install -y --no-install-recommends prometheus)
@@ -33,8 +38,8 @@ step "pytest (training pipeline)"
 step "python client (clients/python: stubs generated from proto/ by its build)"
 # Built with the venv's own setuptools + grpcio-tools (so the stubs match its grpcio; works offline).
 .venv/bin/python -c 'import setuptools, grpc_tools' 2>/dev/null ||
-    .venv/bin/python -m pip install --disable-pip-version-check -q "setuptools>=77" grpcio-tools
-.venv/bin/python -m pip install --disable-pip-version-check -q --no-build-isolation -e clients/python
+    .venv/bin/python -m pip install --disable-pip-version-check --no-cache-dir -q "setuptools>=77" grpcio-tools
+.venv/bin/python -m pip install --disable-pip-version-check --no-cache-dir -q --no-build-isolation -e clients/python
 .venv/bin/python -m pytest -q clients/python/tests
 
 step "cross-language: exogate eval (Rust) and exogate-train evaluate (Python) agree"
