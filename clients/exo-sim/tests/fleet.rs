@@ -45,10 +45,19 @@ async fn start_server() -> RunningServer {
         max_message_bytes: 4 << 20,
         drain: Duration::from_secs(2),
         telemetry: Default::default(),
+        routing: Default::default(),
+        routing_file: None,
+        admin: Default::default(),
+        tls: None,
+        watch_interval: None,
     };
     let s = RunningServer::start(cfg).await.expect("server starts");
     assert!(
-        s.registry.infos().iter().any(|i| i.name == model()),
+        s.registry
+            .snapshot()
+            .infos()
+            .iter()
+            .any(|i| i.name == model()),
         "model {} is not in {} (set EXOGATE_TEST_REPOSITORY / EXOGATE_TEST_MODEL)",
         model(),
         repository().display()

@@ -118,9 +118,14 @@ pub async fn run(
             zenoh_required: false,
             ..TelemetryConfig::default()
         },
+        routing: demo_routing(),
+        routing_file: None,
+        admin: crate::admin::AdminAuth::default(),
+        tls: None,
+        watch_interval: None,
     };
     let server = RunningServer::start(cfg).await?;
-    let infos = server.registry.infos();
+    let infos = server.registry.snapshot().infos();
     let loaded = |m: &str| infos.iter().any(|i| i.name == m);
     let model = match &args.model {
         Some(m) => m.clone(),
@@ -144,6 +149,7 @@ pub async fn run(
             .collect();
         let refused: Vec<String> = server
             .registry
+            .snapshot()
             .refused
             .iter()
             .map(|r| format!("{}: {}", r.path.display(), r.reason))
@@ -224,4 +230,17 @@ pub fn main(args: DemoArgs) -> anyhow::Result<()> {
         println!("report written to {}", path.display());
     }
     Ok(())
+}
+
+/// The demo's routing (`deploy/routing/default.toml`): the gait-phase ensemble gates, the other
+/// three architectures shadow it, so the dashboard shows the live comparison.
+pub fn demo_routing() -> crate::routing::RoutingConfig {
+    const TEXT: &str = include_str!("../../../deploy/routing/default.toml");
+    match toml::from_str::<crate::routing::RoutingConfig>(TEXT) {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::error!(%e, "the built-in demo routing does not parse; serving without groups");
+            crate::routing::RoutingConfig::default()
+        }
+    }
 }

@@ -4,12 +4,13 @@
 use std::sync::Arc;
 
 use axum::Router;
-use axum::extract::State;
+use axum::extract::{Request, State};
 use axum::http::{StatusCode, header};
-use axum::response::{IntoResponse, Json, Response};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
 use axum::routing::get;
-use serde_json::json;
 
+use crate::admin::AdminAuth;
 use crate::metrics::Metrics;
 use crate::registry::Registry;
 use crate::telemetry::Feed;
@@ -20,16 +21,41 @@ pub struct HttpState {
     pub metrics: Metrics,
     /// The dashboard's data (`crate::dashboard`).
     pub feed: Feed,
+    pub admin: AdminAuth,
 }
 
+/// `/live` and `/ready` are always open (probes); `/metrics` and the dashboard need the admin
+/// token when `protect_read` is set; `/v1/` checks its own access (`crate::admin`).
 pub fn router(state: HttpState) -> Router {
+    let guarded = Router::new()
+        .route("/metrics", get(metrics))
+        .merge(crate::dashboard::routes())
+        .route_layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            guard_reads,
+        ));
     Router::new()
         .route("/live", get(live))
         .route("/ready", get(ready))
-        .route("/metrics", get(metrics))
-        .route("/v1/models", get(models))
-        .merge(crate::dashboard::routes())
+        .merge(crate::admin::routes())
+        .merge(guarded)
         .with_state(state)
+}
+
+async fn guard_reads(State(s): State<HttpState>, req: Request, next: Next) -> Response {
+    let h = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    if s.admin.check(h, false).is_err() {
+        return (
+            StatusCode::UNAUTHORIZED,
+            [(header::WWW_AUTHENTICATE, "Bearer realm=\"exogate\"")],
+            "this server protects its read endpoints: authorization: Bearer <admin token>\n",
+        )
+            .into_response();
+    }
+    next.run(req).await
 }
 
 async fn live() -> &'static str {
@@ -38,7 +64,7 @@ async fn live() -> &'static str {
 
 /// Ready once at least one model is loaded (the latch: models load before the ports open).
 async fn ready(State(s): State<HttpState>) -> Response {
-    if s.registry.is_empty() {
+    if s.registry.snapshot().is_empty() {
         (StatusCode::SERVICE_UNAVAILABLE, "no model loaded\n").into_response()
     } else {
         (StatusCode::OK, "ready\n").into_response()
@@ -54,11 +80,4 @@ async fn metrics(State(s): State<HttpState>) -> Response {
         s.metrics.render(),
     )
         .into_response()
-}
-
-async fn models(State(s): State<HttpState>) -> Json<serde_json::Value> {
-    Json(json!({
-        "models": s.registry.infos(),
-        "refused": s.registry.refused,
-    }))
 }

@@ -128,6 +128,35 @@ struct ServeArgs {
     /// Capacity of the telemetry queue; past it, telemetry drops (the gate never waits).
     #[arg(long, env = "EXOGATE_TELEMETRY_QUEUE", default_value_t = 8192)]
     telemetry_queue: usize,
+    /// Routing config (TOML: groups with primaries and shadows, version policies); reloaded on
+    /// SIGHUP and by `POST /v1/routing/reload`. See deploy/routing/default.toml.
+    #[arg(long, env = "EXOGATE_ROUTING")]
+    routing: Option<PathBuf>,
+    /// File holding the admin bearer token (Models service, /v1/ writes). Without a token the
+    /// admin writes are refused.
+    #[arg(long, env = "EXOGATE_ADMIN_TOKEN_FILE")]
+    admin_token_file: Option<PathBuf>,
+    /// Require the admin token for the read endpoints too (/metrics, /v1/ reads, dashboard,
+    /// Models.List/Get); /live and /ready stay open.
+    #[arg(long, env = "EXOGATE_PROTECT_READ")]
+    protect_read: bool,
+    /// TLS certificate chain (PEM) for the gRPC and HTTP ports.
+    #[arg(long, env = "EXOGATE_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM).
+    #[arg(long, env = "EXOGATE_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// CA bundle (PEM) for client certificates: turns on mTLS for gRPC; a stream's device id must
+    /// match its certificate's common name or a subject alternative name.
+    #[arg(long, env = "EXOGATE_TLS_CLIENT_CA", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
+    /// Seconds between scans of the repository for new or removed versions (0: no watch).
+    #[arg(long, env = "EXOGATE_WATCH_INTERVAL_S", default_value_t = 5.0)]
+    watch_interval_s: f64,
+    /// Budget of a shadow window in milliseconds, past which it is skipped (default: the
+    /// shadow's own period).
+    #[arg(long, env = "EXOGATE_SHADOW_BUDGET_MS")]
+    shadow_budget_ms: Option<f64>,
 }
 
 #[derive(Debug, Args)]
@@ -191,6 +220,36 @@ fn main() -> anyhow::Result<()> {
 
 fn serve(a: ServeArgs) -> anyhow::Result<()> {
     let telemetry = telemetry_config(&a)?;
+    let routing = match &a.routing {
+        Some(p) => exogate::routing::RoutingConfig::from_file(p)?,
+        None => exogate::routing::RoutingConfig::default(),
+    };
+    let token = match (
+        &a.admin_token_file,
+        std::env::var("EXOGATE_ADMIN_TOKEN").ok(),
+    ) {
+        (Some(p), _) => Some(
+            std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read the admin token file {}", p.display()))?,
+        ),
+        (None, Some(t)) => Some(t),
+        (None, None) => None,
+    };
+    let admin = exogate::admin::AdminAuth::new(token, a.protect_read)?;
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(cert), Some(key)) => Some(exogate::tls::TlsFiles {
+            cert: cert.clone(),
+            key: key.clone(),
+            client_ca: a.tls_client_ca.clone(),
+        }),
+        _ => None,
+    };
+    anyhow::ensure!(
+        a.watch_interval_s.is_finite() && a.watch_interval_s >= 0.0,
+        "--watch-interval-s must be >= 0"
+    );
+    let watch_interval =
+        (a.watch_interval_s > 0.0).then(|| Duration::from_secs_f64(a.watch_interval_s));
     let cfg = ServerConfig {
         repository: a.repository,
         grpc_addr: a.grpc_addr,
@@ -213,11 +272,19 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
             deadline: a.deadline_ms.map(|ms| Duration::from_secs_f64(ms / 1000.0)),
             max_frame_samples: a.max_frame_samples,
             incremental: !a.full_window,
+            shadow_budget: a
+                .shadow_budget_ms
+                .map(|ms| Duration::from_secs_f64(ms / 1000.0)),
             ..StreamConfig::default()
         },
         max_message_bytes: a.max_message_bytes,
         drain: Duration::from_secs_f64(a.drain_s),
         telemetry,
+        routing,
+        routing_file: a.routing.clone(),
+        admin,
+        tls,
+        watch_interval,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -227,7 +294,8 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         let server = RunningServer::start(cfg).await?;
         println!("grpc listening on {}", server.grpc_addr);
         println!("http listening on {}", server.http_addr);
-        for info in server.registry.infos() {
+        let snapshot = server.registry.snapshot();
+        for info in snapshot.infos() {
             println!(
                 "model {} v{}{} ({}, {}) ready",
                 info.name,
@@ -237,8 +305,27 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 info.mode
             );
         }
-        for r in &server.registry.refused {
+        for r in &snapshot.refused {
             println!("refused {}: {}", r.path.display(), r.reason);
+        }
+        for name in snapshot.groups.keys() {
+            println!("routing group {name}");
+        }
+        #[cfg(unix)]
+        {
+            let registry = server.registry.clone();
+            let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())
+                .context("cannot listen for SIGHUP")?;
+            tokio::spawn(async move {
+                while hup.recv().await.is_some() {
+                    let reg = registry.clone();
+                    match tokio::task::spawn_blocking(move || reg.reload_routing()).await {
+                        Ok(Ok(_)) => tracing::info!("SIGHUP: routing reloaded"),
+                        Ok(Err(e)) => tracing::error!(%e, "SIGHUP: routing not reloaded"),
+                        Err(e) => tracing::error!(%e, "SIGHUP: reload task failed"),
+                    }
+                }
+            });
         }
         let token = server.shutdown_token();
         tokio::spawn(async move {

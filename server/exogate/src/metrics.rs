@@ -31,6 +31,9 @@ pub struct Metrics {
     pub build_info: IntGaugeVec,
     pub ood_ratio: GaugeVec,
     pub telemetry_dropped: IntCounter,
+    pub shadow_skipped: IntCounterVec,
+    pub shadow_agreement: GaugeVec,
+    pub admin_requests: IntCounterVec,
 }
 
 /// The window over which `exogate_ood_ratio` is computed.
@@ -40,7 +43,7 @@ impl Metrics {
     pub fn new() -> Self {
         let registry = Registry::new();
         let decisions = IntCounterVec::new(
-            Opts::new("exogate_decisions_total", "Gate decisions sent, by model, version, role (primary), outcome (assist or disengage) and reason."),
+            Opts::new("exogate_decisions_total", "Gate decisions, by model, version, role (primary: sent to the device; shadow: evaluated beside it), outcome (assist or disengage) and reason."),
             &["model", "version", "role", "outcome", "reason"],
         )
         .expect("valid metric");
@@ -114,6 +117,30 @@ impl Metrics {
             "Telemetry events (decisions, stream events) dropped because the telemetry queue was full; the gate never waits for telemetry.",
         )
         .expect("valid metric");
+        let shadow_skipped = IntCounterVec::new(
+            Opts::new(
+                "exogate_shadow_skipped_total",
+                "Shadow windows skipped because they would have run past their budget (the primary never waits for a shadow), by primary and shadow (model@version).",
+            ),
+            &["primary", "shadow"],
+        )
+        .expect("valid metric");
+        let shadow_agreement = GaugeVec::new(
+            Opts::new(
+                "exogate_shadow_agreement_ratio",
+                "Share of shadow results over the last minute whose would-assist equals the primary's assist on the same window, by primary and shadow (model@version).",
+            ),
+            &["primary", "shadow"],
+        )
+        .expect("valid metric");
+        let admin_requests = IntCounterVec::new(
+            Opts::new(
+                "exogate_admin_requests_total",
+                "Admin and read-only API calls (gRPC Models and HTTP /v1/), by operation and result (ok, unauthenticated, error).",
+            ),
+            &["op", "result"],
+        )
+        .expect("valid metric");
         for c in [
             Box::new(decisions.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(inference_duration.clone()),
@@ -127,6 +154,9 @@ impl Metrics {
             Box::new(build_info.clone()),
             Box::new(ood_ratio.clone()),
             Box::new(telemetry_dropped.clone()),
+            Box::new(shadow_skipped.clone()),
+            Box::new(shadow_agreement.clone()),
+            Box::new(admin_requests.clone()),
         ] {
             registry.register(c).expect("metric names are unique");
         }
@@ -147,6 +177,9 @@ impl Metrics {
             build_info,
             ood_ratio,
             telemetry_dropped,
+            shadow_skipped,
+            shadow_agreement,
+            admin_requests,
         }
     }
 

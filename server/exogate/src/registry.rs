@@ -1,18 +1,28 @@
-//! The model repository: `<repository>/<model-name>/<version>/` bundles, loaded and validated
-//! (manifest, ONNX input/output shapes, golden vectors) at start. A bundle that fails is refused
-//! with its reason and the server keeps serving the others.
+//! The model repository: `<repository>/<model-name>/<version>/` bundles, validated (manifest, ONNX
+//! input/output shapes, golden vectors) before they serve. A bundle that fails is refused with its
+//! reason and the server keeps serving the others.
+//!
+//! The registry changes at run time (load, unload, set default, routing, the repository watch):
+//! every change builds a new immutable [`Snapshot`] and swaps it in, bumping the generation.
+//! Readers take the current snapshot (an `Arc` clone) and never wait on a change in progress.
+//! Streams check the generation at their window boundaries (see `crate::grpc`). Windows in flight
+//! hold an `Arc` of the version they started on, so an unload never cuts them short.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock, RwLock};
+use std::time::SystemTime;
 
 use exogate_gate::bundle::GateModel;
 use exogate_ort::{OrtBackend, SessionConfig};
 use serde::Serialize;
+use serde_json::json;
 
 use crate::batcher::{BatchConfig, Batcher};
 use crate::metrics::Metrics;
-
+use crate::routing::{Group, ModelPolicy, RoutingConfig, RoutingError, VersionPolicy};
+use crate::telemetry::Telemetry;
 #[derive(Debug)]
 pub struct LoadedModel {
     pub model: Arc<GateModel>,
@@ -21,10 +31,22 @@ pub struct LoadedModel {
     pub golden_max_deviation: f64,
 }
 
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone)]
 pub struct ModelVersions {
     pub versions: BTreeMap<u32, Arc<LoadedModel>>,
+    /// The version `version = 0` resolves to.
     pub default: u32,
+    /// Set by `SetDefault` or the routing file's `default`; otherwise the highest loaded wins.
+    pub pinned_default: Option<u32>,
+}
+
+impl ModelVersions {
+    fn settle_default(&mut self) {
+        self.default = match self.pinned_default {
+            Some(v) if self.versions.contains_key(&v) => v,
+            _ => self.versions.keys().next_back().copied().unwrap_or(0),
+        };
+    }
 }
 
 /// A bundle that was not loaded, and why.
@@ -34,10 +56,13 @@ pub struct Refusal {
     pub reason: String,
 }
 
-#[derive(Debug, Default)]
-pub struct Registry {
+/// One immutable state of the registry.
+#[derive(Debug, Default, Clone)]
+pub struct Snapshot {
     pub models: BTreeMap<String, ModelVersions>,
     pub refused: Vec<Refusal>,
+    pub groups: BTreeMap<String, Group>,
+    pub policies: BTreeMap<String, ModelPolicy>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -46,6 +71,29 @@ pub enum ResolveError {
     UnknownModel(String),
     #[error("model {0:?} has no version {1}")]
     UnknownVersion(String, u32),
+}
+
+/// Why a lifecycle operation changed nothing.
+#[derive(Debug, thiserror::Error)]
+pub enum LifecycleError {
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{0}")]
+    Refused(String),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl From<ResolveError> for LifecycleError {
+    fn from(e: ResolveError) -> Self {
+        Self::NotFound(e.to_string())
+    }
+}
+
+impl From<RoutingError> for LifecycleError {
+    fn from(e: RoutingError) -> Self {
+        Self::Invalid(e.to_string())
+    }
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -77,74 +125,17 @@ pub struct ModelInfo {
     pub path: PathBuf,
 }
 
-impl Registry {
-    /// Loads every bundle under `repo`. Fails only when the directory cannot be read.
-    pub fn load(repo: &Path, opts: &LoadOptions, metrics: &Metrics) -> std::io::Result<Self> {
-        let mut reg = Registry::default();
-        let mut names: Vec<PathBuf> = std::fs::read_dir(repo)?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_dir())
-            .collect();
-        names.sort();
-        for name_dir in names {
-            let Some(name) = name_dir
-                .file_name()
-                .and_then(|n| n.to_str())
-                .map(str::to_string)
-            else {
-                continue;
-            };
-            let Ok(entries) = std::fs::read_dir(&name_dir) else {
-                continue;
-            };
-            let mut versions: Vec<(u32, PathBuf)> = entries
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.is_dir())
-                .filter_map(|p| {
-                    let v = p.file_name()?.to_str()?.parse::<u32>().ok()?;
-                    Some((v, p))
-                })
-                .collect();
-            versions.sort();
-            for (version, dir) in versions {
-                match load_one(&dir, &name, version, opts, metrics) {
-                    Ok(loaded) => {
-                        tracing::info!(
-                            model = %name, version, architecture = %loaded.model.manifest.architecture,
-                            golden_max_deviation = loaded.golden_max_deviation,
-                            mode = loaded.model.incremental.mode(), "model loaded"
-                        );
-                        if let exogate_gate::bundle::Incremental::Refused(why) =
-                            &loaded.model.incremental
-                        {
-                            tracing::warn!(model = %name, version, %why, "incremental mode refused; scoring full windows");
-                        }
-                        metrics
-                            .models_loaded
-                            .with_label_values(&[
-                                name.as_str(),
-                                &version.to_string(),
-                                loaded.model.manifest.architecture.as_str(),
-                            ])
-                            .set(1);
-                        let entry = reg.models.entry(name.clone()).or_default();
-                        entry.versions.insert(version, Arc::new(loaded));
-                        entry.default = entry.default.max(version);
-                    }
-                    Err(reason) => {
-                        tracing::error!(path = %dir.display(), %reason, "model bundle refused");
-                        metrics
-                            .model_refusals
-                            .with_label_values(&[name.as_str(), &version.to_string()])
-                            .inc();
-                        reg.refused.push(Refusal { path: dir, reason });
-                    }
-                }
-            }
-        }
-        Ok(reg)
-    }
+/// A model with its versions, default and policy (the admin API's `ModelStatus`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelStatus {
+    pub name: String,
+    pub default_version: u32,
+    pub default_pinned: bool,
+    pub policy: String,
+    pub versions: Vec<ModelInfo>,
+}
 
+impl Snapshot {
     pub fn resolve(&self, name: &str, version: u32) -> Result<Arc<LoadedModel>, ResolveError> {
         let m = self
             .models
@@ -161,33 +152,588 @@ impl Registry {
         self.models.is_empty()
     }
 
+    pub fn policy(&self, name: &str) -> VersionPolicy {
+        self.policies
+            .get(name)
+            .map(|p| p.versions.clone())
+            .unwrap_or_default()
+    }
+
     pub fn infos(&self) -> Vec<ModelInfo> {
-        let mut out = Vec::new();
-        for (name, mv) in &self.models {
-            for (&version, l) in &mv.versions {
-                let m = &l.model.manifest;
-                out.push(ModelInfo {
-                    name: name.clone(),
-                    version,
-                    default: version == mv.default,
-                    architecture: m.architecture.to_string(),
-                    channels: m.channels.iter().map(|c| c.name.clone()).collect(),
-                    sample_rate_hz: m.sample_rate_hz,
-                    window: m.window,
-                    threshold: m.threshold,
-                    median_filter: m.median_filter.length,
-                    golden_max_deviation: l.golden_max_deviation,
-                    mode: l.model.incremental.mode().to_string(),
-                    incremental_refused: match &l.model.incremental {
-                        exogate_gate::bundle::Incremental::Refused(why) => Some(why.clone()),
-                        _ => None,
-                    },
-                    stream_state_bytes: l.batcher.state_bytes(),
-                    path: l.model.dir.clone(),
-                });
+        self.models
+            .iter()
+            .flat_map(|(name, mv)| {
+                mv.versions
+                    .iter()
+                    .map(move |(&v, l)| info(name, v, v == mv.default, l))
+            })
+            .collect()
+    }
+
+    pub fn status(&self, name: &str) -> Option<ModelStatus> {
+        let mv = self.models.get(name)?;
+        Some(ModelStatus {
+            name: name.to_string(),
+            default_version: mv.default,
+            default_pinned: mv.pinned_default.is_some(),
+            policy: self.policy(name).describe(),
+            versions: mv
+                .versions
+                .iter()
+                .map(|(&v, l)| info(name, v, v == mv.default, l))
+                .collect(),
+        })
+    }
+
+    pub fn statuses(&self) -> Vec<ModelStatus> {
+        self.models.keys().filter_map(|n| self.status(n)).collect()
+    }
+
+    /// Checks routing groups against the loaded models: every arm and shadow must resolve.
+    pub fn check_groups(&self, groups: &BTreeMap<String, Group>) -> Result<(), LifecycleError> {
+        crate::routing::check_groups(groups)?;
+        for (name, g) in groups {
+            if self.models.contains_key(name) {
+                tracing::debug!(group = %name, "group shadows the model of the same name");
+            }
+            let arms = g.primaries.iter().map(|a| (&a.model, a.version, "primary"));
+            let shadows = g.shadows.iter().map(|s| (&s.model, s.version, "shadow"));
+            for (model, version, role) in arms.chain(shadows) {
+                self.resolve(model, version)
+                    .map_err(|e| LifecycleError::Invalid(format!("group {name:?}: {role} {e}")))?;
+            }
+            let first = self.resolve(&g.primaries[0].model, g.primaries[0].version)?;
+            let layout = |l: &LoadedModel| {
+                let names: Vec<String> = l
+                    .model
+                    .manifest
+                    .channel_names()
+                    .into_iter()
+                    .map(str::to_string)
+                    .collect();
+                (names, l.model.manifest.sample_rate_hz)
+            };
+            let want = layout(&first);
+            let arms = g.primaries.iter().map(|a| (&a.model, a.version));
+            let shadows = g.shadows.iter().map(|s| (&s.model, s.version));
+            for (model, version) in arms.chain(shadows) {
+                let l = self.resolve(model, version)?;
+                if layout(&l) != want {
+                    return Err(LifecycleError::Invalid(format!(
+                        "group {name:?}: {model} takes other channels or another sample rate than {}",
+                        g.primaries[0].model
+                    )));
+                }
             }
         }
-        out
+        Ok(())
+    }
+}
+
+fn info(name: &str, version: u32, default: bool, l: &LoadedModel) -> ModelInfo {
+    let m = &l.model.manifest;
+    ModelInfo {
+        name: name.to_string(),
+        version,
+        default,
+        architecture: m.architecture.to_string(),
+        channels: m.channels.iter().map(|c| c.name.clone()).collect(),
+        sample_rate_hz: m.sample_rate_hz,
+        window: m.window,
+        threshold: m.threshold,
+        median_filter: m.median_filter.length,
+        golden_max_deviation: l.golden_max_deviation,
+        mode: l.model.incremental.mode().to_string(),
+        incremental_refused: match &l.model.incremental {
+            exogate_gate::bundle::Incremental::Refused(why) => Some(why.clone()),
+            _ => None,
+        },
+        stream_state_bytes: l.batcher.state_bytes(),
+        path: l.model.dir.clone(),
+    }
+}
+
+/// How a version came to be loaded: the watch unloads only what the policy loaded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Origin {
+    Policy,
+    Api,
+}
+
+#[derive(Debug, Default)]
+struct Books {
+    origins: BTreeMap<(String, u32), Origin>,
+    /// Refused bundle directories with the newest modification time of their files when they
+    /// were refused: the watch retries one only after it changes.
+    refused_at: BTreeMap<PathBuf, Option<SystemTime>>,
+    /// Versions unloaded through the admin API: the watch leaves them out until loaded again.
+    held_out: BTreeSet<(String, u32)>,
+}
+
+/// The live model registry.
+#[derive(Debug)]
+pub struct Registry {
+    repo: PathBuf,
+    opts: LoadOptions,
+    metrics: Metrics,
+    routing_file: Option<PathBuf>,
+    current: RwLock<Arc<Snapshot>>,
+    generation: AtomicU64,
+    /// Serialises changes (they are rare and may take seconds: golden vectors).
+    books: Mutex<Books>,
+    events: OnceLock<Telemetry>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// The versions on disk of each model directory under `repo`.
+fn scan_disk(repo: &Path) -> std::io::Result<BTreeMap<String, BTreeSet<u32>>> {
+    let mut out = BTreeMap::new();
+    for e in std::fs::read_dir(repo)? {
+        let Ok(e) = e else { continue };
+        let p = e.path();
+        let (true, Some(name)) = (p.is_dir(), p.file_name().and_then(|n| n.to_str())) else {
+            continue;
+        };
+        let Ok(entries) = std::fs::read_dir(&p) else {
+            continue;
+        };
+        let versions: BTreeSet<u32> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir())
+            .filter_map(|p| p.file_name()?.to_str()?.parse::<u32>().ok())
+            .filter(|&v| v > 0)
+            .collect();
+        out.insert(name.to_string(), versions);
+    }
+    Ok(out)
+}
+
+/// Newest modification time among a bundle's files (a half-copied bundle keeps changing).
+fn newest_mtime(dir: &Path) -> Option<SystemTime> {
+    std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok()?.metadata().ok()?.modified().ok())
+        .chain(std::fs::metadata(dir).ok()?.modified().ok())
+        .max()
+}
+
+/// What one repository scan changed.
+#[derive(Debug, Default, Clone, Serialize)]
+pub struct ScanReport {
+    pub loaded: Vec<(String, u32)>,
+    pub unloaded: Vec<(String, u32)>,
+    pub refused: Vec<Refusal>,
+}
+
+impl ScanReport {
+    pub fn is_empty(&self) -> bool {
+        self.loaded.is_empty() && self.unloaded.is_empty() && self.refused.is_empty()
+    }
+}
+
+impl Registry {
+    /// Loads the bundles under `repo` that the routing's version policies allow. Fails only when
+    /// the directory cannot be read.
+    pub fn open(
+        repo: &Path,
+        opts: &LoadOptions,
+        metrics: &Metrics,
+        routing: RoutingConfig,
+        routing_file: Option<PathBuf>,
+    ) -> std::io::Result<Arc<Self>> {
+        scan_disk(repo)?;
+        let reg = Arc::new(Self {
+            repo: repo.to_path_buf(),
+            opts: *opts,
+            metrics: metrics.clone(),
+            routing_file,
+            current: RwLock::new(Arc::new(Snapshot {
+                policies: routing.models.clone(),
+                ..Snapshot::default()
+            })),
+            generation: AtomicU64::new(0),
+            books: Mutex::new(Books::default()),
+            events: OnceLock::new(),
+        });
+        reg.scan()?;
+        {
+            let _books = lock(&reg.books);
+            let mut next = (*reg.snapshot()).clone();
+            for (name, p) in &routing.models {
+                if let (Some(v), Some(mv)) = (p.default, next.models.get_mut(name)) {
+                    mv.pinned_default = Some(v);
+                    mv.settle_default();
+                }
+            }
+            if let Err(e) = next.check_groups(&routing.groups) {
+                tracing::error!(%e, "routing groups refer to models that are not loaded; groups not applied");
+            } else {
+                next.groups = routing.groups;
+            }
+            reg.publish(next);
+        }
+        Ok(reg)
+    }
+
+    /// A registry with no model and no repository (telemetry tests, tools).
+    pub fn empty(metrics: &Metrics) -> Arc<Self> {
+        Arc::new(Self {
+            repo: PathBuf::new(),
+            opts: LoadOptions::default(),
+            metrics: metrics.clone(),
+            routing_file: None,
+            current: RwLock::new(Arc::new(Snapshot::default())),
+            generation: AtomicU64::new(0),
+            books: Mutex::new(Books::default()),
+            events: OnceLock::new(),
+        })
+    }
+
+    /// The current state (cheap: an `Arc` clone).
+    pub fn snapshot(&self) -> Arc<Snapshot> {
+        self.current
+            .read()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
+    }
+
+    /// Bumped by every change; streams compare it at window boundaries.
+    pub fn generation(&self) -> u64 {
+        self.generation.load(Ordering::Acquire)
+    }
+
+    pub fn repository(&self) -> &Path {
+        &self.repo
+    }
+
+    /// Where lifecycle events go (set once the telemetry worker runs).
+    pub fn set_events(&self, t: Telemetry) {
+        let _ = self.events.set(t);
+    }
+
+    fn event(&self, v: serde_json::Value) {
+        if let Some(t) = self.events.get() {
+            t.event(v);
+        }
+    }
+
+    fn publish(&self, next: Snapshot) {
+        *self
+            .current
+            .write()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Arc::new(next);
+        self.generation.fetch_add(1, Ordering::AcqRel);
+    }
+
+    fn bundle_dir(&self, name: &str, version: u32) -> PathBuf {
+        self.repo.join(name).join(version.to_string())
+    }
+
+    /// Validates and opens one bundle (no registry change).
+    fn open_bundle(&self, name: &str, version: u32) -> Result<LoadedModel, String> {
+        load_one(
+            &self.bundle_dir(name, version),
+            name,
+            version,
+            &self.opts,
+            &self.metrics,
+        )
+    }
+
+    fn note_loaded(&self, name: &str, version: u32, loaded: &LoadedModel, why: &str) {
+        let arch = loaded.model.manifest.architecture.to_string();
+        tracing::info!(
+            model = %name, version, architecture = %arch,
+            golden_max_deviation = loaded.golden_max_deviation,
+            mode = loaded.model.incremental.mode(), why, "model loaded"
+        );
+        if let exogate_gate::bundle::Incremental::Refused(reason) = &loaded.model.incremental {
+            tracing::warn!(model = %name, version, %reason, "incremental mode refused; scoring full windows");
+        }
+        self.metrics
+            .models_loaded
+            .with_label_values(&[name, &version.to_string(), arch.as_str()])
+            .set(1);
+        self.event(json!({"kind": "model_load", "model": name, "version": version, "architecture": arch, "why": why}));
+    }
+
+    fn note_refused(&self, books: &mut Books, name: &str, version: u32, reason: &str) -> Refusal {
+        let path = self.bundle_dir(name, version);
+        tracing::error!(path = %path.display(), %reason, "model bundle refused");
+        self.metrics
+            .model_refusals
+            .with_label_values(&[name, &version.to_string()])
+            .inc();
+        books.refused_at.insert(path.clone(), newest_mtime(&path));
+        self.event(json!({"kind": "model_refused", "model": name, "version": version, "path": path, "reason": reason}));
+        Refusal {
+            path,
+            reason: reason.to_string(),
+        }
+    }
+
+    fn note_unloaded(&self, name: &str, version: u32, arch: &str, why: &str) {
+        tracing::info!(model = %name, version, why, "model unloaded");
+        let _ = self
+            .metrics
+            .models_loaded
+            .remove_label_values(&[name, &version.to_string(), arch]);
+        self.event(json!({"kind": "model_unload", "model": name, "version": version, "why": why}));
+    }
+
+    /// One pass of the repository watch: loads the versions the policy wants that are not
+    /// loaded (a refused bundle is retried only once its files change), unloads versions the
+    /// policy loaded and no longer wants.
+    pub fn scan(&self) -> std::io::Result<ScanReport> {
+        let disk = scan_disk(&self.repo)?;
+        let mut books = lock(&self.books);
+        let mut next = (*self.snapshot()).clone();
+        let mut report = ScanReport::default();
+        for (name, on_disk) in &disk {
+            let want = next.policy(name).select(on_disk);
+            for &v in &want {
+                if next
+                    .models
+                    .get(name)
+                    .is_some_and(|m| m.versions.contains_key(&v))
+                    || books.held_out.contains(&(name.clone(), v))
+                {
+                    continue;
+                }
+                let dir = self.bundle_dir(name, v);
+                if let Some(at) = books.refused_at.get(&dir)
+                    && *at == newest_mtime(&dir)
+                {
+                    continue;
+                }
+                match self.open_bundle(name, v) {
+                    Ok(loaded) => {
+                        self.note_loaded(name, v, &loaded, "repository");
+                        books.refused_at.remove(&dir);
+                        books.origins.insert((name.clone(), v), Origin::Policy);
+                        next.refused.retain(|r| r.path != dir);
+                        let mv = next.models.entry(name.clone()).or_default();
+                        mv.versions.insert(v, Arc::new(loaded));
+                        mv.settle_default();
+                        report.loaded.push((name.clone(), v));
+                    }
+                    Err(reason) => {
+                        let r = self.note_refused(&mut books, name, v, &reason);
+                        next.refused.retain(|x| x.path != dir);
+                        next.refused.push(r.clone());
+                        report.refused.push(r);
+                    }
+                }
+            }
+        }
+        // Versions the policy loaded that it no longer wants (or that left the disk).
+        let mut gone = Vec::new();
+        for (name, mv) in &next.models {
+            let on_disk = disk.get(name).cloned().unwrap_or_default();
+            let want = next.policy(name).select(&on_disk);
+            for &v in mv.versions.keys() {
+                let by_policy = books.origins.get(&(name.clone(), v)) == Some(&Origin::Policy);
+                if by_policy && !want.contains(&v) {
+                    gone.push((name.clone(), v));
+                }
+            }
+        }
+        for (name, v) in gone {
+            if let Some(mv) = next.models.get_mut(&name) {
+                if let Some(l) = mv.versions.remove(&v) {
+                    let arch = l.model.manifest.architecture.to_string();
+                    self.note_unloaded(&name, v, &arch, "version policy");
+                }
+                mv.settle_default();
+                if mv.versions.is_empty() {
+                    next.models.remove(&name);
+                }
+            }
+            books.origins.remove(&(name.clone(), v));
+            report.unloaded.push((name, v));
+        }
+        if !report.loaded.is_empty() || !report.unloaded.is_empty() || !report.refused.is_empty() {
+            self.publish(next);
+        }
+        Ok(report)
+    }
+
+    /// Loads `<repository>/<name>/<version>/` (version 0: the newest on disk). Loading a version
+    /// that is already loaded changes nothing.
+    pub fn load(&self, name: &str, version: u32) -> Result<ModelStatus, LifecycleError> {
+        check_name(name)?;
+        let mut books = lock(&self.books);
+        let version = if version == 0 {
+            let disk = scan_disk(&self.repo)
+                .map_err(|e| LifecycleError::Refused(format!("cannot read the repository: {e}")))?;
+            disk.get(name)
+                .and_then(|v| v.last().copied())
+                .ok_or_else(|| {
+                    LifecycleError::NotFound(format!(
+                        "no version of {name:?} in the repository {}",
+                        self.repo.display()
+                    ))
+                })?
+        } else {
+            version
+        };
+        let dir = self.bundle_dir(name, version);
+        if !dir.is_dir() {
+            return Err(LifecycleError::NotFound(format!(
+                "no bundle at {}",
+                dir.display()
+            )));
+        }
+        let mut next = (*self.snapshot()).clone();
+        if next
+            .models
+            .get(name)
+            .is_some_and(|m| m.versions.contains_key(&version))
+        {
+            return next
+                .status(name)
+                .ok_or_else(|| LifecycleError::NotFound(name.to_string()));
+        }
+        match self.open_bundle(name, version) {
+            Ok(loaded) => {
+                self.note_loaded(name, version, &loaded, "admin");
+                books.refused_at.remove(&dir);
+                books
+                    .origins
+                    .insert((name.to_string(), version), Origin::Api);
+                books.held_out.remove(&(name.to_string(), version));
+                next.refused.retain(|r| r.path != dir);
+                let mv = next.models.entry(name.to_string()).or_default();
+                mv.versions.insert(version, Arc::new(loaded));
+                mv.settle_default();
+                let status = next.status(name);
+                self.publish(next);
+                status.ok_or_else(|| LifecycleError::NotFound(name.to_string()))
+            }
+            Err(reason) => {
+                let r = self.note_refused(&mut books, name, version, &reason);
+                next.refused.retain(|x| x.path != dir);
+                next.refused.push(r);
+                // The refusal is recorded for List; the serving state is unchanged.
+                self.publish(next);
+                Err(LifecycleError::Refused(format!(
+                    "{name} v{version} refused: {reason}"
+                )))
+            }
+        }
+    }
+
+    /// Unloads one version (0: all). Streams on it finish on it (they hold it); unpinned
+    /// streams move to the new default at their next window boundary.
+    pub fn unload(&self, name: &str, version: u32) -> Result<Vec<u32>, LifecycleError> {
+        let mut books = lock(&self.books);
+        let mut next = (*self.snapshot()).clone();
+        let mv = next
+            .models
+            .get_mut(name)
+            .ok_or_else(|| ResolveError::UnknownModel(name.to_string()))?;
+        let versions: Vec<u32> = if version == 0 {
+            mv.versions.keys().copied().collect()
+        } else if mv.versions.contains_key(&version) {
+            vec![version]
+        } else {
+            return Err(ResolveError::UnknownVersion(name.to_string(), version).into());
+        };
+        for v in &versions {
+            if let Some(l) = mv.versions.remove(v) {
+                let arch = l.model.manifest.architecture.to_string();
+                self.note_unloaded(name, *v, &arch, "admin");
+            }
+            // Unloaded by hand: the watch must not bring it straight back.
+            books.origins.remove(&(name.to_string(), *v));
+            books.held_out.insert((name.to_string(), *v));
+        }
+        mv.settle_default();
+        if mv.versions.is_empty() {
+            next.models.remove(name);
+        }
+        self.publish(next);
+        Ok(versions)
+    }
+
+    /// Makes `version` the default of `name` (0: back to the highest loaded).
+    pub fn set_default(&self, name: &str, version: u32) -> Result<ModelStatus, LifecycleError> {
+        let _books = lock(&self.books);
+        let mut next = (*self.snapshot()).clone();
+        let mv = next
+            .models
+            .get_mut(name)
+            .ok_or_else(|| ResolveError::UnknownModel(name.to_string()))?;
+        if version != 0 && !mv.versions.contains_key(&version) {
+            return Err(ResolveError::UnknownVersion(name.to_string(), version).into());
+        }
+        let before = mv.default;
+        mv.pinned_default = (version != 0).then_some(version);
+        mv.settle_default();
+        let after = mv.default;
+        let status = next.status(name);
+        self.publish(next);
+        tracing::info!(model = %name, before, after, "default version set");
+        self.event(json!({"kind": "model_default", "model": name, "from": before, "to": after}));
+        status.ok_or_else(|| LifecycleError::NotFound(name.to_string()))
+    }
+
+    /// Replaces the routing groups, after checking them against the loaded models.
+    pub fn set_groups(&self, groups: BTreeMap<String, Group>) -> Result<(), LifecycleError> {
+        let _books = lock(&self.books);
+        let mut next = (*self.snapshot()).clone();
+        next.check_groups(&groups)?;
+        next.groups = groups;
+        self.publish(next);
+        tracing::info!("routing groups replaced");
+        self.event(json!({"kind": "routing", "groups": crate::routing::groups_to_pb(&self.snapshot().groups).groups.iter().map(|g| g.name.clone()).collect::<Vec<_>>()}));
+        Ok(())
+    }
+
+    /// Re-reads the routing file (`--routing`): groups, version policies and default pins. A file
+    /// that does not parse or check changes nothing.
+    pub fn reload_routing(&self) -> Result<ScanReport, LifecycleError> {
+        let Some(path) = &self.routing_file else {
+            return Err(LifecycleError::Invalid(
+                "the server was started without --routing".into(),
+            ));
+        };
+        let cfg = RoutingConfig::from_file(path)?;
+        {
+            let _books = lock(&self.books);
+            let mut next = (*self.snapshot()).clone();
+            next.policies = cfg.models.clone();
+            for (name, mv) in next.models.iter_mut() {
+                mv.pinned_default = cfg.models.get(name).and_then(|p| p.default);
+                mv.settle_default();
+            }
+            self.publish(next);
+        }
+        // Apply the policies to the disk first, so that groups may name what they bring in.
+        let report = self
+            .scan()
+            .map_err(|e| LifecycleError::Refused(format!("cannot read the repository: {e}")))?;
+        self.set_groups(cfg.groups)?;
+        Ok(report)
+    }
+}
+
+fn check_name(name: &str) -> Result<(), LifecycleError> {
+    let ok = !name.is_empty()
+        && name != "."
+        && name != ".."
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+    if ok {
+        Ok(())
+    } else {
+        Err(LifecycleError::Invalid(format!(
+            "model name {name:?}: use letters, digits, '-', '_' and '.' only"
+        )))
     }
 }
 

@@ -12,11 +12,14 @@ use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
+use crate::admin::{AdminAuth, ModelsService};
 use crate::grpc::{GateService, StreamConfig};
 use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
 use crate::registry::{LoadOptions, Registry};
+use crate::routing::RoutingConfig;
 use crate::telemetry::{ServerFacts, TelemetryConfig};
+use crate::tls::TlsFiles;
 
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
@@ -31,6 +34,37 @@ pub struct ServerConfig {
     pub drain: Duration,
     /// Zenoh telemetry and the dashboard feed.
     pub telemetry: TelemetryConfig,
+    /// Routing groups, version policies and default pins (from `--routing`, or empty).
+    pub routing: RoutingConfig,
+    /// The routing file, for `POST /v1/routing/reload` and SIGHUP.
+    pub routing_file: Option<PathBuf>,
+    /// Who may use the admin surface.
+    pub admin: AdminAuth,
+    /// TLS for both ports (and mTLS for gRPC with a client CA).
+    pub tls: Option<TlsFiles>,
+    /// Period of the repository watch (`None`: no watch).
+    pub watch_interval: Option<Duration>,
+}
+
+impl ServerConfig {
+    /// A configuration with the defaults for everything but the repository and addresses.
+    pub fn new(repository: PathBuf, grpc_addr: SocketAddr, http_addr: SocketAddr) -> Self {
+        Self {
+            repository,
+            grpc_addr,
+            http_addr,
+            load: LoadOptions::default(),
+            stream: StreamConfig::default(),
+            max_message_bytes: 4 << 20,
+            drain: Duration::from_secs(5),
+            telemetry: TelemetryConfig::default(),
+            routing: RoutingConfig::default(),
+            routing_file: None,
+            admin: AdminAuth::default(),
+            tls: None,
+            watch_interval: None,
+        }
+    }
 }
 
 /// A started server: its bound addresses and the handle to stop it.
@@ -52,16 +86,19 @@ impl RunningServer {
         let repo = cfg.repository.clone();
         let load = cfg.load;
         let m2 = metrics.clone();
-        let registry = tokio::task::spawn_blocking(move || Registry::load(&repo, &load, &m2))
-            .await?
-            .with_context(|| {
-                format!(
-                    "cannot read the model repository {}",
-                    cfg.repository.display()
-                )
-            })?;
-        let registry = Arc::new(registry);
-        if registry.is_empty() {
+        let routing = cfg.routing.clone();
+        let routing_file = cfg.routing_file.clone();
+        let registry = tokio::task::spawn_blocking(move || {
+            Registry::open(&repo, &load, &m2, routing, routing_file)
+        })
+        .await?
+        .with_context(|| {
+            format!(
+                "cannot read the model repository {}",
+                cfg.repository.display()
+            )
+        })?;
+        if registry.snapshot().is_empty() {
             tracing::warn!(repository = %cfg.repository.display(), "no model loaded: not ready");
         }
         let shutdown = CancellationToken::new();
@@ -76,7 +113,7 @@ impl RunningServer {
         let http_addr = http_listener.local_addr()?;
 
         let (health_reporter, health_service) = tonic_health::server::health_reporter();
-        if registry.is_empty() {
+        if registry.snapshot().is_empty() {
             health_reporter
                 .set_not_serving::<pb::gate_server::GateServer<GateService>>()
                 .await;
@@ -93,28 +130,50 @@ impl RunningServer {
         let facts = ServerFacts {
             grpc_addr,
             http_addr,
-            models: registry.infos(),
-            refused: registry.refused.clone(),
+            registry: registry.clone(),
         };
         let telemetry =
             crate::telemetry::spawn(&cfg.telemetry, &metrics, facts, shutdown.clone()).await?;
+        registry.set_events(telemetry.telemetry.clone());
+        let mtls = cfg.tls.as_ref().is_some_and(|t| t.client_ca.is_some());
         let gate = GateService {
             registry: registry.clone(),
             metrics: metrics.clone(),
             config: cfg.stream,
             shutdown: shutdown.clone(),
             telemetry: telemetry.telemetry,
+            require_device_identity: mtls,
         };
         let gate = pb::gate_server::GateServer::new(gate)
             .max_decoding_message_size(cfg.max_message_bytes)
             .max_encoding_message_size(cfg.max_message_bytes);
+        let models = pb::models_server::ModelsServer::new(ModelsService {
+            registry: registry.clone(),
+            auth: cfg.admin.clone(),
+            metrics: metrics.clone(),
+        });
+        let mut builder = tonic::transport::Server::builder();
+        if let Some(tls) = &cfg.tls {
+            builder = builder
+                .tls_config(tls.grpc()?)
+                .context("the gRPC TLS configuration")?;
+        }
+        let http_tls = cfg.tls.as_ref().map(TlsFiles::http).transpose()?;
+        tracing::info!(
+            tls = cfg.tls.is_some(),
+            mtls,
+            admin_token = cfg.admin.has_token(),
+            protect_read = cfg.admin.protect_read,
+            "access control"
+        );
 
         let token = shutdown.clone();
         let grpc = tokio::spawn(async move {
-            tonic::transport::Server::builder()
+            builder
                 .add_service(health_service)
                 .add_service(reflection)
                 .add_service(gate)
+                .add_service(models)
                 .serve_with_incoming_shutdown(
                     // TCP_NODELAY: a decision is a small write that must leave at once; with
                     // Nagle it waits for the device's next frame to carry the ACK (one period).
@@ -130,21 +189,53 @@ impl RunningServer {
             registry: registry.clone(),
             metrics: metrics.clone(),
             feed: telemetry.feed,
+            admin: cfg.admin.clone(),
         });
-        let http = tokio::spawn(async move {
-            axum::serve(http_listener, app)
-                .with_graceful_shutdown(token.cancelled_owned())
-                .await
-                .context("HTTP server failed")
-        });
+        let drain = cfg.drain;
+        let http = match http_tls {
+            None => tokio::spawn(async move {
+                axum::serve(http_listener, app)
+                    .with_graceful_shutdown(token.cancelled_owned())
+                    .await
+                    .context("HTTP server failed")
+            }),
+            Some(tls) => {
+                let handle = axum_server::Handle::new();
+                let h2 = handle.clone();
+                tokio::spawn(async move {
+                    token.cancelled().await;
+                    h2.graceful_shutdown(Some(drain));
+                });
+                let std_listener = http_listener.into_std()?;
+                let server = axum_server::from_tcp_rustls(
+                    std_listener,
+                    axum_server::tls_rustls::RustlsConfig::from_config(tls),
+                );
+                tokio::spawn(async move {
+                    server
+                        .handle(handle)
+                        .serve(app.into_make_service())
+                        .await
+                        .context("HTTPS server failed")
+                })
+            }
+        };
+        let mut tasks = vec![grpc, http, telemetry.task];
+        if let Some(period) = cfg.watch_interval {
+            tasks.push(tokio::spawn(watch(
+                registry.clone(),
+                period,
+                shutdown.clone(),
+            )));
+        }
         Ok(Self {
             grpc_addr,
             http_addr,
             registry,
             metrics,
             shutdown,
-            tasks: vec![grpc, http, telemetry.task],
-            drain: cfg.drain,
+            tasks,
+            drain,
         })
     }
 
@@ -177,6 +268,32 @@ impl RunningServer {
     pub async fn stop(self) -> anyhow::Result<()> {
         self.shutdown.cancel();
         self.wait().await
+    }
+}
+
+/// The repository watch: every `period`, new version directories are validated and loaded and
+/// the version policies applied (see [`Registry::scan`]).
+async fn watch(
+    registry: Arc<Registry>,
+    period: Duration,
+    shutdown: CancellationToken,
+) -> anyhow::Result<()> {
+    let mut tick = tokio::time::interval(period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tick.tick().await;
+    loop {
+        tokio::select! {
+            () = shutdown.cancelled() => return Ok(()),
+            _ = tick.tick() => {}
+        }
+        let reg = registry.clone();
+        match tokio::task::spawn_blocking(move || reg.scan()).await? {
+            Ok(report) if !report.is_empty() => {
+                tracing::info!(loaded = ?report.loaded, unloaded = ?report.unloaded, refused = report.refused.len(), "repository watch")
+            }
+            Ok(_) => {}
+            Err(e) => tracing::warn!(%e, "repository watch cannot read the repository"),
+        }
     }
 }
 

@@ -33,7 +33,7 @@ use tokio_util::sync::CancellationToken;
 use zenoh::bytes::Encoding;
 
 use crate::metrics::{Metrics, OOD_WINDOW};
-use crate::registry::{ModelInfo, Refusal};
+use crate::registry::Registry;
 
 /// The default Zenoh configuration (peer mode, scouting off, listening on 127.0.0.1:7447), used
 /// when no `--zenoh-config` is given. The same text as `deploy/zenoh/exogate.json5`.
@@ -212,6 +212,8 @@ enum Event {
         model: String,
         version: u32,
     },
+    /// A model lifecycle event (load, unload, refusal, default, routing) as JSON.
+    Lifecycle(Value),
 }
 
 /// The gate side of telemetry: cheap to clone, never blocks.
@@ -228,6 +230,7 @@ impl std::fmt::Debug for Event {
             Event::Decision(d) => write!(f, "Decision({}, {})", d.device_id, d.seq),
             Event::StreamOpened { device, .. } => write!(f, "StreamOpened({device})"),
             Event::StreamClosed { device, .. } => write!(f, "StreamClosed({device})"),
+            Event::Lifecycle(v) => write!(f, "Lifecycle({})", v["kind"]),
         }
     }
 }
@@ -237,6 +240,11 @@ impl Telemetry {
         if self.tx.try_send(ev).is_err() {
             self.dropped.inc();
         }
+    }
+
+    /// A model lifecycle event for `exogate/<id>/event` and the dashboard.
+    pub fn event(&self, v: Value) {
+        self.push(Event::Lifecycle(v));
     }
 
     /// A decision was sent (or is about to be) on a gate stream.
@@ -424,13 +432,13 @@ impl Feed {
     }
 }
 
-/// Static facts for `status` and the events.
+/// The facts for `status` and the events.
 #[derive(Debug, Clone)]
 pub struct ServerFacts {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
-    pub models: Vec<ModelInfo>,
-    pub refused: Vec<Refusal>,
+    /// The live registry: `status` reports its current models.
+    pub registry: Arc<Registry>,
 }
 
 /// Everything [`spawn`] returns.
@@ -491,7 +499,7 @@ pub async fn spawn(
     let (tx, rx) = mpsc::channel(cfg.queue.max(1));
     let streams = Arc::new(Mutex::new(BTreeMap::new()));
     let mut models = BTreeMap::new();
-    for m in &facts.models {
+    for m in &facts.registry.snapshot().infos() {
         models.insert(
             (m.name.clone(), m.version),
             ModelState::new(m.architecture.clone()),
@@ -658,11 +666,12 @@ impl Worker {
     ) -> anyhow::Result<()> {
         self.event(json!({"kind": "server_start", "grpc_addr": self.facts.grpc_addr.to_string(), "http_addr": self.facts.http_addr.to_string()}))
             .await;
-        for m in self.facts.models.clone() {
+        let snapshot = self.facts.registry.snapshot();
+        for m in snapshot.infos() {
             self.event(json!({"kind": "model_load", "model": m.name, "version": m.version, "architecture": m.architecture, "default": m.default}))
                 .await;
         }
-        for r in self.facts.refused.clone() {
+        for r in snapshot.refused.clone() {
             self.event(json!({"kind": "model_refused", "path": r.path, "reason": r.reason}))
                 .await;
         }
@@ -683,7 +692,7 @@ impl Worker {
             }
         }
         self.push();
-        for m in self.facts.models.clone() {
+        for m in self.facts.registry.snapshot().infos() {
             self.event(json!({"kind": "model_unload", "model": m.name, "version": m.version}))
                 .await;
         }
@@ -779,6 +788,26 @@ impl Worker {
                 }
                 self.event(json!({"kind": "stream_close", "device": device, "model": model, "version": version}))
                     .await;
+            }
+            Event::Lifecycle(v) => {
+                let key = (v["model"].as_str(), v["version"].as_u64());
+                if let (Some(model), Some(version)) = key {
+                    let key = (model.to_string(), version as u32);
+                    if v["kind"] == "model_load" {
+                        let arch = v["architecture"].as_str().unwrap_or_default().to_string();
+                        lock(&self.board)
+                            .models
+                            .entry(key)
+                            .or_insert_with(|| ModelState::new(arch));
+                    } else if v["kind"] == "model_unload" {
+                        lock(&self.board).models.remove(&key);
+                        let _ = self
+                            .metrics
+                            .ood_ratio
+                            .remove_label_values(&[model, &version.to_string()]);
+                    }
+                }
+                self.event(v).await;
             }
         }
     }
@@ -955,6 +984,7 @@ impl Worker {
     }
 
     fn status_json(&self) -> Value {
+        let snapshot = self.facts.registry.snapshot();
         let b = lock(&self.board);
         let streams = lock(&self.streams);
         let devices: Vec<Value> = b
@@ -971,9 +1001,10 @@ impl Worker {
             "uptime_s": self.started.elapsed().as_secs_f64(),
             "grpc_addr": self.facts.grpc_addr.to_string(),
             "http_addr": self.facts.http_addr.to_string(),
-            "ready": !self.facts.models.is_empty(),
-            "models": self.facts.models,
-            "refused": self.facts.refused,
+            "ready": !snapshot.is_empty(),
+            "models": snapshot.infos(),
+            "refused": snapshot.refused,
+            "routing": snapshot.groups,
             "active_streams": active,
             "devices": devices,
             "stats": b.models.values().map(|m| m.last_stats.clone()).collect::<Vec<_>>(),

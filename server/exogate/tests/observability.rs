@@ -451,8 +451,7 @@ async fn every_published_decision_arrives_or_is_counted_as_dropped() {
     let facts = exogate::telemetry::ServerFacts {
         grpc_addr: "127.0.0.1:1".parse().unwrap(),
         http_addr: "127.0.0.1:2".parse().unwrap(),
-        models: vec![],
-        refused: vec![],
+        registry: exogate::registry::Registry::empty(&metrics),
     };
     let cfg = TelemetryConfig {
         zenoh: Some(server_zenoh(port)),
@@ -487,6 +486,8 @@ async fn every_published_decision_arrives_or_is_counted_as_dropped() {
         reason: pb::Reason::InDistribution as i32,
         server_latency_us: 300,
         detail: String::new(),
+        group: String::new(),
+        shadows: Vec::new(),
     };
     // Zenoh drops samples published before the subscriber's declaration has reached the
     // publisher's routing: probe until one arrives, so every counted decision had a route.
@@ -1116,8 +1117,7 @@ async fn the_ood_ratio_slides() {
     let facts = exogate::telemetry::ServerFacts {
         grpc_addr: "127.0.0.1:1".parse().unwrap(),
         http_addr: "127.0.0.1:2".parse().unwrap(),
-        models: vec![],
-        refused: vec![],
+        registry: exogate::registry::Registry::empty(&metrics),
     };
     let cfg = TelemetryConfig {
         stats_period: Duration::from_millis(10),

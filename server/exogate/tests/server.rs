@@ -340,10 +340,10 @@ fn repo_with_corrupted_version() -> tempfile::TempDir {
 async fn a_bundle_failing_its_golden_vectors_is_refused_and_the_rest_serve() {
     let repo = repo_with_corrupted_version();
     let server = start(config(repo.path())).await;
-    assert_eq!(server.registry.refused.len(), 1);
-    let why = &server.registry.refused[0].reason;
+    assert_eq!(server.registry.snapshot().refused.len(), 1);
+    let why = &server.registry.snapshot().refused[0].reason;
     assert!(why.contains("golden vector 0"), "{why}");
-    let infos = server.registry.infos();
+    let infos = server.registry.snapshot().infos();
     assert_eq!(infos.len(), 1);
     assert_eq!((infos[0].version, infos[0].default), (1, true));
     // Asking for the refused version explicitly is NOT_FOUND; the default serves.
@@ -390,12 +390,8 @@ async fn a_malformed_bundle_is_refused_with_a_message() {
     m["score"]["branches"] = 6.into();
     std::fs::write(v4.join("manifest.json"), serde_json::to_string(&m).unwrap()).unwrap();
     let server = start(config(repo.path())).await;
-    let reasons: Vec<&str> = server
-        .registry
-        .refused
-        .iter()
-        .map(|r| r.reason.as_str())
-        .collect();
+    let snapshot = server.registry.snapshot();
+    let reasons: Vec<&str> = snapshot.refused.iter().map(|r| r.reason.as_str()).collect();
     assert!(
         reasons
             .iter()
@@ -412,7 +408,7 @@ async fn a_malformed_bundle_is_refused_with_a_message() {
             .any(|r| r.contains("manifest.json is malformed")),
         "{reasons:?}"
     );
-    assert_eq!(server.registry.infos().len(), 1);
+    assert_eq!(server.registry.snapshot().infos().len(), 1);
     server.stop().await.unwrap();
 }
 

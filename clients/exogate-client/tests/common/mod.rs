@@ -81,6 +81,11 @@ pub async fn start_server(addr: SocketAddr) -> RunningServer {
         max_message_bytes: 1 << 20,
         drain: Duration::from_secs(5),
         telemetry: Default::default(),
+        routing: Default::default(),
+        routing_file: None,
+        admin: Default::default(),
+        tls: None,
+        watch_interval: None,
     };
     RunningServer::start(cfg).await.expect("server starts")
 }

@@ -79,6 +79,11 @@ pub fn config(repo: &Path) -> ServerConfig {
         max_message_bytes: 1 << 20,
         drain: Duration::from_secs(5),
         telemetry: Default::default(),
+        routing: Default::default(),
+        routing_file: None,
+        admin: Default::default(),
+        tls: None,
+        watch_interval: None,
     }
 }
 
