@@ -175,6 +175,45 @@ function renderModels() {
     ];
     cells.forEach((t, i) => { row.children[i].textContent = t; });
   }
+  renderCompare();
+}
+
+function pct(x) {
+  return x === null || x === undefined ? "–" : (100 * x).toFixed(1) + " %";
+}
+
+// Side by side: each primary with each of its shadows, on the same windows.
+function renderCompare() {
+  const body = $("#compare tbody");
+  let n = 0;
+  for (const [, s] of state.models) {
+    for (const c of s.shadows || []) {
+      n++;
+      const key = s.model + "@" + s.version + "|" + c.shadow;
+      let row = body.querySelector('tr[data-pair="' + CSS.escape(key) + '"]');
+      if (!row) {
+        row = el("tr");
+        row.dataset.pair = key;
+        for (let i = 0; i < 9; i++) row.append(el("td"));
+        body.append(row);
+      }
+      const lat = s.latency_ms || {};
+      const clat = c.latency_ms || {};
+      const cells = [
+        s.model + " v" + s.version,
+        c.shadow.replace("@", " v"),
+        pct(c.agreement),
+        pct(s.ood_rate),
+        pct(c.ood_rate),
+        fmt(lat.p99, 3),
+        fmt(clat.p99, 3),
+        String(c.results ?? 0),
+        String(c.skipped ?? 0),
+      ];
+      cells.forEach((t, i) => { row.children[i].textContent = t; });
+    }
+  }
+  $("#no-compare").hidden = n > 0;
 }
 
 // ---- events ----

@@ -22,7 +22,7 @@ use serde_json::json;
 use crate::batcher::{BatchConfig, Batcher};
 use crate::metrics::Metrics;
 use crate::routing::{Group, ModelPolicy, RoutingConfig, RoutingError, VersionPolicy};
-use crate::telemetry::Telemetry;
+use crate::telemetry::WeakTelemetry;
 #[derive(Debug)]
 pub struct LoadedModel {
     pub model: Arc<GateModel>,
@@ -281,7 +281,7 @@ pub struct Registry {
     generation: AtomicU64,
     /// Serialises changes (they are rare and may take seconds: golden vectors).
     books: Mutex<Books>,
-    events: OnceLock<Telemetry>,
+    events: OnceLock<WeakTelemetry>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -410,7 +410,7 @@ impl Registry {
     }
 
     /// Where lifecycle events go (set once the telemetry worker runs).
-    pub fn set_events(&self, t: Telemetry) {
+    pub fn set_events(&self, t: WeakTelemetry) {
         let _ = self.events.set(t);
     }
 
@@ -492,23 +492,32 @@ impl Registry {
         let mut books = lock(&self.books);
         let mut next = (*self.snapshot()).clone();
         let mut report = ScanReport::default();
+        // Candidates: on disk, not held out by an admin unload, not refused unchanged.
+        let candidates = |books: &Books, name: &str, on_disk: &BTreeSet<u32>| -> BTreeSet<u32> {
+            on_disk
+                .iter()
+                .copied()
+                .filter(|&v| !books.held_out.contains(&(name.to_string(), v)))
+                .filter(|&v| {
+                    let dir = self.bundle_dir(name, v);
+                    books
+                        .refused_at
+                        .get(&dir)
+                        .is_none_or(|at| *at != newest_mtime(&dir))
+                })
+                .collect()
+        };
         for (name, on_disk) in &disk {
-            let want = next.policy(name).select(on_disk);
+            let want = next.policy(name).select(&candidates(&books, name, on_disk));
             for &v in &want {
                 if next
                     .models
                     .get(name)
                     .is_some_and(|m| m.versions.contains_key(&v))
-                    || books.held_out.contains(&(name.clone(), v))
                 {
                     continue;
                 }
                 let dir = self.bundle_dir(name, v);
-                if let Some(at) = books.refused_at.get(&dir)
-                    && *at == newest_mtime(&dir)
-                {
-                    continue;
-                }
                 match self.open_bundle(name, v) {
                     Ok(loaded) => {
                         self.note_loaded(name, v, &loaded, "repository");
@@ -529,11 +538,14 @@ impl Registry {
                 }
             }
         }
-        // Versions the policy loaded that it no longer wants (or that left the disk).
+        // Versions the policy loaded that it no longer wants (or that left the disk). The wanted
+        // set leaves out refused versions: a broken new version never pushes out a serving one.
         let mut gone = Vec::new();
         for (name, mv) in &next.models {
             let on_disk = disk.get(name).cloned().unwrap_or_default();
-            let want = next.policy(name).select(&on_disk);
+            let want = next
+                .policy(name)
+                .select(&candidates(&books, name, &on_disk));
             for &v in mv.versions.keys() {
                 let by_policy = books.origins.get(&(name.clone(), v)) == Some(&Origin::Policy);
                 if by_policy && !want.contains(&v) {

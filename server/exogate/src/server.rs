@@ -134,7 +134,7 @@ impl RunningServer {
         };
         let telemetry =
             crate::telemetry::spawn(&cfg.telemetry, &metrics, facts, shutdown.clone()).await?;
-        registry.set_events(telemetry.telemetry.clone());
+        registry.set_events(telemetry.telemetry.downgrade());
         let mtls = cfg.tls.as_ref().is_some_and(|t| t.client_ca.is_some());
         let gate = GateService {
             registry: registry.clone(),

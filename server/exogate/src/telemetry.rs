@@ -235,16 +235,37 @@ impl std::fmt::Debug for Event {
     }
 }
 
+/// A handle that does not keep the telemetry worker alive (the registry holds one: the worker
+/// ends once the gRPC server and its streams are done, whatever outlives them).
+#[derive(Debug, Clone)]
+pub struct WeakTelemetry {
+    tx: mpsc::WeakSender<Event>,
+    dropped: prometheus::IntCounter,
+}
+
+impl WeakTelemetry {
+    /// A model lifecycle event, if the worker still runs.
+    pub fn event(&self, v: Value) {
+        if let Some(tx) = self.tx.upgrade()
+            && tx.try_send(Event::Lifecycle(v)).is_err()
+        {
+            self.dropped.inc();
+        }
+    }
+}
+
 impl Telemetry {
+    pub fn downgrade(&self) -> WeakTelemetry {
+        WeakTelemetry {
+            tx: self.tx.downgrade(),
+            dropped: self.dropped.clone(),
+        }
+    }
+
     fn push(&self, ev: Event) {
         if self.tx.try_send(ev).is_err() {
             self.dropped.inc();
         }
-    }
-
-    /// A model lifecycle event for `exogate/<id>/event` and the dashboard.
-    pub fn event(&self, v: Value) {
-        self.push(Event::Lifecycle(v));
     }
 
     /// A decision was sent (or is about to be) on a gate stream.
@@ -375,11 +396,33 @@ fn quantile(v: &[u64], q: f64) -> Option<u64> {
     Some(v[rank - 1])
 }
 
+/// One second of a primary/shadow pair.
+#[derive(Debug, Default, Clone)]
+struct PairBucket {
+    /// Shadow results compared with the primary.
+    results: u64,
+    agree: u64,
+    /// Shadow results judged against the threshold, and of those out of distribution.
+    judged: u64,
+    ood: u64,
+    latencies_us: Vec<u64>,
+}
+
+/// The live comparison of one shadow with one primary, over a sliding minute.
+#[derive(Debug, Default)]
+struct PairState {
+    buckets: VecDeque<PairBucket>,
+    current: PairBucket,
+    total: u64,
+}
+
 /// What the dashboard and the status queryable read; the worker writes it.
 #[derive(Debug)]
 pub struct Board {
     devices: BTreeMap<String, DeviceState>,
     models: BTreeMap<(String, u32), ModelState>,
+    /// Live comparisons, by (primary, shadow) as `model@version`.
+    pairs: BTreeMap<(String, String), PairState>,
     /// The latest events, oldest first (for the dashboard's snapshot).
     events: VecDeque<Value>,
 }
@@ -508,6 +551,7 @@ pub async fn spawn(
     let board = Arc::new(Mutex::new(Board {
         devices: BTreeMap::new(),
         models,
+        pairs: BTreeMap::new(),
         events: VecDeque::new(),
     }));
     let (updates, _) = broadcast::channel(64);
@@ -816,6 +860,31 @@ impl Worker {
     fn record(&mut self, d: &pb::Decision) {
         let reason = reason_name(d.reason);
         let mut b = lock(&self.board);
+        if !d.shadows.is_empty() {
+            let primary = format!("{}@{}", d.model, d.version);
+            for sh in &d.shadows {
+                let pair = b
+                    .pairs
+                    .entry((primary.clone(), format!("{}@{}", sh.model, sh.version)))
+                    .or_default();
+                let c = &mut pair.current;
+                c.results += 1;
+                pair.total += 1;
+                if sh.agrees_with_primary {
+                    c.agree += 1;
+                }
+                let r = reason_name(sh.reason);
+                if matches!(r, "in_distribution" | "out_of_distribution" | "hold") {
+                    c.judged += 1;
+                    if r == "out_of_distribution" {
+                        c.ood += 1;
+                    }
+                }
+                if c.latencies_us.len() < LATENCY_SAMPLES_PER_S {
+                    c.latencies_us.push(sh.latency_us);
+                }
+            }
+        }
         let m = b
             .models
             .entry((d.model.clone(), d.version))
@@ -883,6 +952,7 @@ impl Worker {
         {
             let mut b = lock(&self.board);
             let window = OOD_WINDOW.as_secs() as usize;
+            let comparisons = self.compare(&mut b, window);
             for ((name, version), m) in b.models.iter_mut() {
                 let done = std::mem::take(&mut m.current);
                 m.buckets.push_back(done);
@@ -930,6 +1000,7 @@ impl Worker {
                     "latency_ms": {"p50": ms(0.5), "p90": ms(0.9), "p99": ms(0.99), "max": lat.last().map(|&us| us as f64 / 1000.0)},
                     "active_streams": streams.get(&(name.clone(), *version)).copied().unwrap_or(0),
                     "decisions": {"assist": m.assist, "disengage": m.disengage, "by_reason": m.by_reason},
+                    "shadows": comparisons.get(&format!("{name}@{version}")).cloned().unwrap_or_default(),
                 });
                 out.push(m.last_stats.clone());
             }
@@ -947,6 +1018,63 @@ impl Worker {
             event: "stats",
             data: Value::Array(out).to_string(),
         }));
+    }
+
+    /// Rotates the comparison buckets and sets `exogate_shadow_agreement_ratio`; returns the
+    /// comparison figures of each primary (`model@version`) for its stats.
+    fn compare(&self, b: &mut Board, window: usize) -> BTreeMap<String, Vec<Value>> {
+        let mut out: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+        for ((primary, shadow), p) in b.pairs.iter_mut() {
+            let done = std::mem::take(&mut p.current);
+            p.buckets.push_back(done);
+            while p.buckets.len() > window {
+                p.buckets.pop_front();
+            }
+            let sum = |f: fn(&PairBucket) -> u64| p.buckets.iter().map(f).sum::<u64>();
+            let (results, agree, judged, ood) = (
+                sum(|k| k.results),
+                sum(|k| k.agree),
+                sum(|k| k.judged),
+                sum(|k| k.ood),
+            );
+            let agreement = (results > 0).then(|| agree as f64 / results as f64);
+            let labels = [primary.as_str(), shadow.as_str()];
+            match agreement {
+                Some(r) => self
+                    .metrics
+                    .shadow_agreement
+                    .with_label_values(&labels)
+                    .set(r),
+                None => {
+                    let _ = self.metrics.shadow_agreement.remove_label_values(&labels);
+                }
+            }
+            let mut lat: Vec<u64> = p
+                .buckets
+                .iter()
+                .rev()
+                .take(RATE_WINDOW_S)
+                .flat_map(|k| k.latencies_us.iter().copied())
+                .collect();
+            lat.sort_unstable();
+            let ms = |q: f64| quantile(&lat, q).map(|us| us as f64 / 1000.0);
+            let skipped = self
+                .metrics
+                .shadow_skipped
+                .get_metric_with_label_values(&labels)
+                .map(|c| c.get())
+                .unwrap_or(0);
+            out.entry(primary.clone()).or_default().push(json!({
+                "shadow": shadow,
+                "agreement": agreement,
+                "results": results,
+                "total": p.total,
+                "skipped": skipped,
+                "ood_rate": (judged > 0).then(|| ood as f64 / judged as f64),
+                "latency_ms": {"p50": ms(0.5), "p99": ms(0.99), "max": lat.last().map(|&us| us as f64 / 1000.0)},
+            }));
+        }
+        out
     }
 
     /// A few times a second: the devices that changed, with their new trace points.
