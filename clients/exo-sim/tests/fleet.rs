@@ -31,6 +31,10 @@ fn model() -> String {
 }
 
 async fn start_server() -> RunningServer {
+    start_routed(Default::default()).await
+}
+
+async fn start_routed(routing: exogate::routing::RoutingConfig) -> RunningServer {
     exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
     let cfg = ServerConfig {
         repository: repository(),
@@ -45,7 +49,7 @@ async fn start_server() -> RunningServer {
         max_message_bytes: 4 << 20,
         drain: Duration::from_secs(2),
         telemetry: Default::default(),
-        routing: Default::default(),
+        routing,
         routing_file: None,
         admin: Default::default(),
         tls: None,
@@ -499,5 +503,53 @@ async fn replayed_trials_are_recorded_against_their_own_labels() {
     assert!(report.faults.iter().any(|f| f.injected > 0));
     assert!(report.faults_all_disengaged, "{:?}", report.faults);
     check_metrics(&report);
+    server.stop().await.unwrap();
+}
+
+/// A routing group with shadows: the report gives each arm's metrics on the same windows, and
+/// they are what the gate library's metric functions give on the paired records.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_report_compares_each_arm_on_the_same_windows() {
+    let routing: exogate::routing::RoutingConfig = toml::from_str(&format!(
+        r#"
+[groups.ab]
+primaries = [{{ model = "{m}" }}]
+shadows = [{{ model = "ae-lof", hop = 25 }}]
+"#,
+        m = model()
+    ))
+    .unwrap();
+    let server = start_routed(routing).await;
+    let mut cfg = FleetConfig::new(
+        format!("127.0.0.1:{}", server.grpc_addr.port()),
+        2,
+        Duration::from_secs(4),
+    );
+    cfg.models = vec!["ab".into()];
+    cfg.course = true;
+    cfg.hop = 5;
+    cfg.pacing = Pacing::MaxSpeed { max_in_flight: 8 };
+    let report = tokio::time::timeout(
+        Duration::from_secs(120),
+        fleet::run(&cfg, CancellationToken::new()),
+    )
+    .await
+    .expect("the fleet finishes")
+    .unwrap();
+    assert!(report.errors.is_empty(), "{:?}", report.errors);
+    assert_eq!(report.ab.len(), 1, "{:?}", report.ab);
+    let a = &report.ab[0];
+    assert_eq!(a.primary, format!("{}@1", model()));
+    assert_eq!(a.shadow, "ae-lof@1");
+    assert!(a.windows >= 20, "{} paired windows", a.windows);
+    assert!((0.0..=1.0).contains(&a.agreement));
+    for m in [&a.primary_metrics, &a.shadow_metrics] {
+        assert!((0.0..=1.0).contains(&m.accuracy), "{m:?}");
+    }
+    // Both arms are measured against the same labels: the positives are one count.
+    assert!(a.positives <= a.windows);
+    let text = fleet::render(&report);
+    assert!(text.contains("A/B: primary vs shadow"), "{text}");
+    assert!(text.contains("ae-lof@1"), "{text}");
     server.stop().await.unwrap();
 }

@@ -48,4 +48,4 @@ mod worker;
 pub use client::{Connection, Decisions, GateClient};
 pub use config::{Backoff, ClientConfig};
 pub use error::{ClientError, PushError, is_permanent};
-pub use state::{Decision, GateState, Reason, Stats};
+pub use state::{Decision, GateState, Reason, ShadowResult, Stats};

@@ -191,6 +191,27 @@ pub struct Decision {
     pub received_at: Instant,
     /// Number of the stream it came on (1 = the first stream opened, +1 per reconnection).
     pub stream: u64,
+    /// The routing group the stream opened (empty when it named a model).
+    pub group: String,
+    /// Shadow models' verdicts on windows up to this one (they never gate).
+    pub shadows: Vec<ShadowResult>,
+}
+
+/// A shadow model's verdict on a window the primary also scored (see `exogate.v1.ShadowResult`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShadowResult {
+    pub model: String,
+    pub version: u32,
+    /// Last sample of the window the shadow scored.
+    pub seq: u64,
+    pub score: Option<f64>,
+    pub filtered_score: Option<f64>,
+    pub p_ood: Option<f64>,
+    pub threshold: f64,
+    pub would_assist: bool,
+    pub reason: Reason,
+    pub latency: Duration,
+    pub agrees_with_primary: bool,
 }
 
 impl Decision {
@@ -210,6 +231,24 @@ impl Decision {
             server_latency: Duration::from_micros(d.server_latency_us),
             received_at,
             stream,
+            group: d.group,
+            shadows: d
+                .shadows
+                .into_iter()
+                .map(|s| ShadowResult {
+                    model: s.model,
+                    version: s.version,
+                    seq: s.seq,
+                    score: s.score,
+                    filtered_score: s.filtered_score,
+                    p_ood: s.p_ood,
+                    threshold: s.threshold,
+                    would_assist: s.would_assist,
+                    reason: Reason::from_pb(s.reason),
+                    latency: Duration::from_micros(s.latency_us),
+                    agrees_with_primary: s.agrees_with_primary,
+                })
+                .collect(),
         }
     }
 
@@ -235,6 +274,8 @@ impl Decision {
             server_latency: Duration::ZERO,
             received_at,
             stream,
+            group: String::new(),
+            shadows: Vec::new(),
         }
     }
 }

@@ -34,8 +34,8 @@ use crate::faults::StreamFault;
 use crate::session::{CHANNELS, Sample};
 pub use groups::{ACTIVITY_GROUPS, Group, group_of};
 pub use report::{
-    FaultKindReport, FleetReport, GroupReport, LatencyReport, ModelReport, Record, SetReport,
-    Summary, Verdict, render, verdict,
+    AbReport, FaultKindReport, FleetReport, GroupReport, LatencyReport, ModelReport, Record,
+    SetReport, Summary, Verdict, render, verdict,
 };
 use source::{Source, TruthLog};
 

@@ -104,6 +104,26 @@ pub fn verdict(r: &Record) -> Option<Verdict> {
     }
 }
 
+/// One primary/shadow pair of a routing group, measured on the same windows against the ground
+/// truth (the windows where both gave a verdict).
+#[derive(Debug, Clone, Serialize)]
+pub struct AbReport {
+    /// `model@version`.
+    pub primary: String,
+    pub shadow: String,
+    pub windows: usize,
+    pub positives: usize,
+    /// Share of these windows where the shadow's would-assist equals the primary's assist.
+    pub agreement: f64,
+    pub primary_ood_rate: f64,
+    pub shadow_ood_rate: f64,
+    pub primary_metrics: BinaryMetrics,
+    pub shadow_metrics: BinaryMetrics,
+    /// Window complete to shadow result (server side), ms.
+    pub shadow_latency_p50_ms: f64,
+    pub shadow_latency_p99_ms: f64,
+}
+
 /// Mean +- std across devices of each metric.
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
@@ -250,6 +270,9 @@ pub struct FleetReport {
     pub decisions: usize,
     pub decisions_per_s: f64,
     pub models: Vec<ModelReport>,
+    /// Each primary against each of its shadows on the same windows (routing groups with
+    /// shadows; empty otherwise).
+    pub ab: Vec<AbReport>,
     /// Every model together.
     pub latency: LatencyReport,
     /// By fault kind (with `--faults`).
@@ -523,6 +546,84 @@ fn record(
     }
 }
 
+/// Pairs every shadow result with the primary's decision on the same window and the truth.
+fn ab_rows(i: usize, run: &DeviceRun, rate: f64) -> Vec<((String, String), Record, Record)> {
+    let half = TRANSITION_HALF_S * rate;
+    let by_seq: BTreeMap<u64, &Decision> = run
+        .decisions
+        .iter()
+        .filter(|d| !d.reason.is_local())
+        .map(|d| (d.seq, d))
+        .collect();
+    let mut out = Vec::new();
+    for d in &run.decisions {
+        for sh in &d.shadows {
+            let (Some(pd), Some(t)) = (by_seq.get(&sh.seq), run.truth.get(sh.seq)) else {
+                continue;
+            };
+            let primary = record(i, run, pd, t, half, None, false);
+            let mut shadow = primary.clone();
+            shadow.model = sh.model.clone();
+            shadow.version = sh.version;
+            shadow.reason = sh.reason;
+            shadow.assist = sh.would_assist;
+            shadow.score = sh.score;
+            shadow.filtered_score = sh.filtered_score;
+            shadow.p_ood = sh.p_ood;
+            shadow.threshold = sh.threshold;
+            shadow.latency = None;
+            shadow.server_latency = sh.latency;
+            let key = (
+                format!("{}@{}", pd.model, pd.version),
+                format!("{}@{}", sh.model, sh.version),
+            );
+            out.push((key, primary, shadow));
+        }
+    }
+    out
+}
+
+/// A record with its verdict.
+type Judged<'a> = (&'a Record, Verdict);
+
+fn ab_reports(rows: &[((String, String), Record, Record)]) -> Vec<AbReport> {
+    let mut pairs: BTreeMap<&(String, String), Vec<(&Record, &Record)>> = BTreeMap::new();
+    for (k, p, s) in rows {
+        pairs.entry(k).or_default().push((p, s));
+    }
+    pairs
+        .into_iter()
+        .map(|((primary, shadow), rs)| {
+            let both: Vec<(Judged, Judged)> = rs
+                .iter()
+                .filter_map(|(p, s)| Some(((*p, verdict(p)?), (*s, verdict(s)?))))
+                .collect();
+            let prim: Vec<(&Record, Verdict)> = both.iter().map(|x| x.0).collect();
+            let shad: Vec<(&Record, Verdict)> = both.iter().map(|x| x.1).collect();
+            let n = both.len().max(1) as f64;
+            let agree = both
+                .iter()
+                .filter(|(p, s)| p.0.assist == s.0.assist)
+                .count();
+            let mut lat: Vec<f64> = rs.iter().map(|(_, s)| ms(s.server_latency)).collect();
+            lat.sort_by(f64::total_cmp);
+            AbReport {
+                primary: primary.clone(),
+                shadow: shadow.clone(),
+                windows: both.len(),
+                positives: both.iter().filter(|(p, _)| p.0.label).count(),
+                agreement: agree as f64 / n,
+                primary_ood_rate: prim.iter().filter(|(_, v)| v.pred).count() as f64 / n,
+                shadow_ood_rate: shad.iter().filter(|(_, v)| v.pred).count() as f64 / n,
+                primary_metrics: metrics_of(&prim),
+                shadow_metrics: metrics_of(&shad),
+                shadow_latency_p50_ms: quantile(&lat, 0.5),
+                shadow_latency_p99_ms: quantile(&lat, 0.99),
+            }
+        })
+        .collect()
+}
+
 /// Builds the report of a finished run.
 pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) -> FleetReport {
     let deadline = cfg
@@ -534,8 +635,10 @@ pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) 
     let mut faults: BTreeMap<FaultKind, FaultKindReport> = BTreeMap::new();
     let mut samples_pushed = 0;
     let mut watchdog_by_model: BTreeMap<String, u64> = BTreeMap::new();
+    let mut ab_all = Vec::new();
     for (i, run) in runs.iter().enumerate() {
         let recs = records_of(i, run, cfg.rate_hz);
+        ab_all.extend(ab_rows(i, run, cfg.rate_hz));
         let pushed_end = run.pushes.last().map_or(0, |&(s, n, _)| s + u64::from(n));
         for f in &run.faults {
             let e = faults.entry(f.kind).or_default();
@@ -630,6 +733,7 @@ pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) 
         decisions: records.len(),
         decisions_per_s: records.len() as f64 / secs,
         models,
+        ab: ab_reports(&ab_all),
         latency,
         faults,
         faults_all_disengaged,
@@ -682,6 +786,37 @@ pub fn render(r: &FleetReport) -> String {
         "{} samples sent ({:.0}/s), {} decisions ({:.1}/s)",
         r.samples_pushed, r.samples_per_s, r.decisions, r.decisions_per_s
     );
+    if !r.ab.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n## A/B: primary vs shadow on the same windows (pooled over devices, OOD positive)\n"
+        );
+        let _ = writeln!(
+            s,
+            "| primary | shadow | windows | agreement (%) | OOD rate p/s (%) | accuracy p/s (%) | F1 p/s (%) | AUROC p/s | shadow p99 ms |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+        for a in &r.ab {
+            let (p, q) = (&a.primary_metrics, &a.shadow_metrics);
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {} / {} | {:.2} |",
+                a.primary,
+                a.shadow,
+                a.windows,
+                100.0 * a.agreement,
+                100.0 * a.primary_ood_rate,
+                100.0 * a.shadow_ood_rate,
+                100.0 * p.accuracy,
+                100.0 * q.accuracy,
+                100.0 * p.f1,
+                100.0 * q.f1,
+                f2(p.auroc),
+                f2(q.auroc),
+                a.shadow_latency_p99_ms
+            );
+        }
+    }
     for m in &r.models {
         let _ = writeln!(
             s,
