@@ -26,12 +26,13 @@ deps=(
     "grpcio"
     "grpcio-tools"
     "eclipse-zenoh>=1.0,<2"
+    "pyyaml>=6"
 )
 if ! "$venv/bin/python" - <<'PY' 2>/dev/null
 import importlib, sys
 import onnxruntime
 assert onnxruntime.__version__ == "1.31.1", onnxruntime.__version__
-for m in ("torch", "onnx", "onnxscript", "numpy", "scipy", "sklearn", "torchmetrics", "tqdm", "pytest", "grpc", "grpc_tools", "exogate_train", "zenoh"):
+for m in ("torch", "onnx", "onnxscript", "numpy", "scipy", "sklearn", "torchmetrics", "tqdm", "pytest", "grpc", "grpc_tools", "exogate_train", "zenoh", "yaml"):
     importlib.import_module(m)
 PY
 then

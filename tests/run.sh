@@ -42,5 +42,8 @@ step "python client (clients/python: stubs generated from proto/ by its build)"
 .venv/bin/python -m pip install --disable-pip-version-check --no-cache-dir -q --no-build-isolation -e clients/python
 .venv/bin/python -m pytest -q clients/python/tests
 
+step "deployment files (systemd-analyze, promtool, manifests; tests/test_deploy.py)"
+.venv/bin/python -m pytest -q tests/test_deploy.py
+
 step "cross-language: exogate eval (Rust) and exogate-train evaluate (Python) agree"
 .venv/bin/python -m pytest -q tests/test_eval_agreement.py
