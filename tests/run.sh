@@ -7,7 +7,7 @@ set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
 
-step() { printf '\n==> %s\n' "$*"; }
+step() { printf '\n==> %s (%s)\n' "$*" "$(date +%T)"; }
 
 # A clean run builds every crate once: incremental caches would only add gigabytes to the disk.
 export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"

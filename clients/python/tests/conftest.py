@@ -45,7 +45,7 @@ def exogate_bin() -> pathlib.Path:
 class Server:
     """``exogate serve`` on 127.0.0.1; ``addr`` once it listens."""
 
-    def __init__(self, binary: pathlib.Path, port: int = 0):
+    def __init__(self, binary: pathlib.Path, port: int = 0, extra_args: tuple = ()):
         self.proc = subprocess.Popen(
             [
                 str(binary),
@@ -57,6 +57,7 @@ class Server:
                 "--http-addr",
                 "127.0.0.1:0",
                 "--no-zenoh",
+                *extra_args,
             ],
             cwd=REPO,
             stdout=subprocess.PIPE,

@@ -377,7 +377,14 @@ struct VersionBody {
     version: u32,
 }
 
-fn version_of(body: &axum::body::Bytes) -> Result<u32, Response> {
+/// A version write: the token, then the body's version.
+fn authorized_version(
+    s: &HttpState,
+    op: &str,
+    headers: &HeaderMap,
+    body: &axum::body::Bytes,
+) -> Result<u32, Response> {
+    http_authorize(s, op, headers, true)?;
     if body.iter().all(u8::is_ascii_whitespace) {
         return Ok(0);
     }
@@ -438,10 +445,7 @@ async fn load(
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> Response {
-    if let Err(r) = http_authorize(&s, "load", &headers, true) {
-        return r;
-    }
-    let version = match version_of(&body) {
+    let version = match authorized_version(&s, "load", &headers, &body) {
         Ok(v) => v,
         Err(r) => return r,
     };
@@ -460,10 +464,7 @@ async fn unload(
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> Response {
-    if let Err(r) = http_authorize(&s, "unload", &headers, true) {
-        return r;
-    }
-    let version = match version_of(&body) {
+    let version = match authorized_version(&s, "unload", &headers, &body) {
         Ok(v) => v,
         Err(r) => return r,
     };
@@ -483,10 +484,7 @@ async fn set_default(
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> Response {
-    if let Err(r) = http_authorize(&s, "set_default", &headers, true) {
-        return r;
-    }
-    let version = match version_of(&body) {
+    let version = match authorized_version(&s, "set_default", &headers, &body) {
         Ok(v) => v,
         Err(r) => return r,
     };

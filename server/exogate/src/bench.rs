@@ -103,6 +103,22 @@ pub struct Report {
     pub sweeps: Vec<Sweep>,
     pub ratios: BTreeMap<String, f64>,
     pub memory: Option<MemoryCheck>,
+    /// Server windows/s against the raw ceiling at the same batch size.
+    pub overhead: Vec<Overhead>,
+}
+
+/// The server's throughput at a fixed batch size (full-window, `streams` streams each keeping
+/// whole windows in flight) against the in-process ceiling at that batch.
+#[derive(Debug, Clone, Serialize)]
+pub struct Overhead {
+    pub max_batch: usize,
+    pub streams: usize,
+    pub windows_per_s: f64,
+    /// Mean windows per inference call the server formed (from `exogate_batch_size`).
+    pub mean_batch: f64,
+    pub ceiling_per_s: f64,
+    pub ratio: f64,
+    pub cpu_percent: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -180,10 +196,24 @@ pub fn ceilings(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
     Ok(out)
 }
 
+/// The routing of the shadowed sweep: the gait ensemble gates (incremental), the other three
+/// architectures shadow it full-window at coarser hops.
+const BENCH_ROUTING: &str = r#"
+[groups.bench-shadows]
+primaries = [{ model = "ensemble-gait-phase" }]
+shadows = [
+    { model = "ensemble-synthetic", hop = 175 },
+    { model = "ae-lof", hop = 25 },
+    { model = "gan", hop = 25 },
+]
+"#;
+
 /// A server under test: a child process that printed `grpc listening on ADDR`.
 struct ServerProc {
     child: Child,
     addr: String,
+    /// The HTTP address, for servers that print one (exogate; not the peer).
+    http: Option<String>,
 }
 
 impl Drop for ServerProc {
@@ -215,8 +245,15 @@ impl ServerProc {
                 bail!("the server under test did not start within 120 s");
             }
         };
+        // exogate prints its HTTP address on the next line.
+        let mut http = None;
+        if let Some(Ok(line)) = lines.next() {
+            http = line
+                .strip_prefix("http listening on ")
+                .map(|a| a.trim().to_string());
+        }
         std::thread::spawn(move || for _ in lines {});
-        Ok(Self { child, addr })
+        Ok(Self { child, addr, http })
     }
 
     /// (user+system CPU seconds, RSS MB) from /proc.
@@ -568,10 +605,162 @@ async fn memory_check(
     })
 }
 
-fn exogate_proc(exe: &Path, cfg: &BenchConfig, incremental: bool) -> anyhow::Result<ServerProc> {
+/// `(sum, count)` of the gait ensemble's `exogate_batch_size` histogram, scraped over HTTP.
+async fn batch_histogram(http: &str) -> anyhow::Result<(f64, f64)> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(http).await?;
+    s.write_all(
+        format!("GET /metrics HTTP/1.1\r\nHost: {http}\r\nConnection: close\r\n\r\n").as_bytes(),
+    )
+    .await?;
+    let mut buf = String::new();
+    s.read_to_string(&mut buf).await?;
+    let value = |name: &str| -> f64 {
+        buf.lines()
+            .find(|l| l.starts_with(name) && l.contains("model=\"ensemble-gait-phase\""))
+            .and_then(|l| l.rsplit(' ').next()?.parse().ok())
+            .unwrap_or(0.0)
+    };
+    Ok((
+        value("exogate_batch_size_sum"),
+        value("exogate_batch_size_count"),
+    ))
+}
+
+/// Throughput of the full-window server at `--max-batch batch`: `batch` streams, each keeping
+/// two whole windows in flight, for `seconds` after a second of warm-up.
+async fn overhead_at(
+    exe: &Path,
+    cfg: &BenchConfig,
+    batch: usize,
+    ceiling_per_s: f64,
+    data: &[Arc<Vec<f32>>],
+) -> anyhow::Result<Overhead> {
     let mut cmd = Command::new(exe);
     cmd.args([
         "serve",
+        "--grpc-addr",
+        "127.0.0.1:0",
+        "--http-addr",
+        "127.0.0.1:0",
+    ])
+    .args(["--full-window", "--no-zenoh", "--deadline-ms", "2000"])
+    .args(["--max-batch", &batch.to_string(), "--max-wait-us", "5000"])
+    .arg("--repository")
+    .arg(&cfg.repository)
+    .arg("--intra-threads")
+    .arg(cfg.intra_threads.to_string())
+    .env("RUST_LOG", "warn");
+    let proc = ServerProc::spawn(cmd)?;
+    let http = proc
+        .http
+        .clone()
+        .context("the server printed no HTTP address")?;
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", proc.addr))?
+        .connect()
+        .await?;
+    let counted = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let stop = tokio_util::sync::CancellationToken::new();
+    let window = 175usize;
+    let mut tasks = Vec::new();
+    for d in 0..batch {
+        let (tx, rx) = mpsc::channel::<pb::StreamRequest>(8);
+        tx.send(pb::StreamRequest {
+            msg: Some(pb::stream_request::Msg::Open(pb::Open {
+                device_id: format!("tput-{d}"),
+                model: "ensemble-gait-phase".into(),
+                version: 0,
+                channels: channel_names(),
+                sample_rate_hz: SAMPLE_RATE,
+                hop: 1,
+            })),
+        })
+        .await?;
+        let mut inbound = pb::gate_client::GateClient::new(channel.clone())
+            .stream(ReceiverStream::new(rx))
+            .await?
+            .into_inner();
+        let src = data[d % data.len()].clone();
+        let (counted, stop) = (counted.clone(), stop.clone());
+        tasks.push(tokio::spawn(async move {
+            let rows = src.len() / 16 - window;
+            let mut seq = window as u64 - 1;
+            let msg = |seq: u64| {
+                let from = (seq as usize + 1 - window) % rows;
+                pb::StreamRequest {
+                    msg: Some(pb::stream_request::Msg::Window(pb::Window {
+                        seq,
+                        data: src[from * 16..(from + window) * 16].to_vec(),
+                    })),
+                }
+            };
+            for _ in 0..2 {
+                if tx.send(msg(seq)).await.is_err() {
+                    return;
+                }
+                seq += 1;
+            }
+            while !stop.is_cancelled() {
+                match inbound.message().await {
+                    Ok(Some(_)) => {
+                        counted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if tx.send(msg(seq)).await.is_err() {
+                            return;
+                        }
+                        seq += 1;
+                    }
+                    _ => return,
+                }
+            }
+        }));
+    }
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let (sum0, n0) = batch_histogram(&http).await?;
+    let (cpu0, _) = proc.usage();
+    let c0 = counted.load(std::sync::atomic::Ordering::Relaxed);
+    let t0 = Instant::now();
+    tokio::time::sleep(Duration::from_secs_f64(cfg.seconds.min(5.0))).await;
+    let c1 = counted.load(std::sync::atomic::Ordering::Relaxed);
+    let wall = t0.elapsed().as_secs_f64();
+    let (cpu1, _) = proc.usage();
+    let (sum1, n1) = batch_histogram(&http).await?;
+    stop.cancel();
+    drop(proc);
+    for t in tasks {
+        t.abort();
+    }
+    let windows_per_s = (c1 - c0) as f64 / wall;
+    Ok(Overhead {
+        max_batch: batch,
+        streams: batch,
+        windows_per_s,
+        mean_batch: if n1 > n0 {
+            (sum1 - sum0) / (n1 - n0)
+        } else {
+            f64::NAN
+        },
+        ceiling_per_s,
+        ratio: windows_per_s / ceiling_per_s,
+        cpu_percent: 100.0 * (cpu1 - cpu0) / wall,
+    })
+}
+
+fn exogate_proc(exe: &Path, cfg: &BenchConfig, incremental: bool) -> anyhow::Result<ServerProc> {
+    exogate_proc_with(exe, cfg, incremental, None)
+}
+
+fn exogate_proc_with(
+    exe: &Path,
+    cfg: &BenchConfig,
+    incremental: bool,
+    routing: Option<&Path>,
+) -> anyhow::Result<ServerProc> {
+    let mut cmd = Command::new(exe);
+    cmd.arg("serve");
+    if let Some(r) = routing {
+        cmd.arg("--routing").arg(r);
+    }
+    cmd.args([
         "--grpc-addr",
         "127.0.0.1:0",
         "--http-addr",
@@ -660,6 +849,45 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
             )
             .await?,
         );
+    }
+    // The same incremental load with the other three architectures as shadows (issue 7's A/B),
+    // at coarser hops: full-window shadows score one window per `hop` samples.
+    std::fs::create_dir_all(&cfg.out)?;
+    let routing = cfg.out.join("bench-routing.toml");
+    std::fs::write(&routing, BENCH_ROUTING)?;
+    let shadowed = || exogate_proc_with(&exe, &cfg, true, Some(&routing));
+    sweeps.push(
+        sweep(
+            "exogate",
+            "incremental+shadows",
+            &shadowed,
+            "bench-shadows",
+            175.0,
+            1,
+            inc_counts,
+            s,
+            &data,
+        )
+        .await?,
+    );
+    let mut overhead = Vec::new();
+    for batch in [8usize, 32, 64] {
+        let Some(c) = ceiling
+            .iter()
+            .find(|c| c.model == model && c.mode == "full-window" && c.batch == batch)
+        else {
+            continue;
+        };
+        match overhead_at(&exe, &cfg, batch, c.per_second, &data).await {
+            Ok(o) => {
+                eprintln!(
+                    "overhead batch {batch}: {:.0} windows/s (mean batch {:.1}) vs ceiling {:.0}: {:.2}",
+                    o.windows_per_s, o.mean_batch, o.ceiling_per_s, o.ratio
+                );
+                overhead.push(o);
+            }
+            Err(e) => eprintln!("overhead at batch {batch} failed: {e:#}"),
+        }
     }
     if !cfg.skip_peer {
         let peer = || {
@@ -757,6 +985,24 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
             }
         }
     }
+    for o in &overhead {
+        ratios.insert(
+            format!(
+                "server windows/s / raw ONNX Runtime at batch {} (full-window)",
+                o.max_batch
+            ),
+            o.ratio,
+        );
+    }
+    if let (Some(with), Some(without)) = (
+        best("exogate", "incremental+shadows", 175.0, 1, false),
+        best("exogate", "incremental", 175.0, 1, false),
+    ) {
+        ratios.insert(
+            "devices incremental with 3 shadows / without, 175 Hz hop 1 (end to end)".into(),
+            with as f64 / without.max(1) as f64,
+        );
+    }
     Ok(Report {
         date: chrono_now(),
         machine: machine(),
@@ -765,6 +1011,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
         sweeps,
         ratios,
         memory,
+        overhead,
     })
 }
 
@@ -837,6 +1084,25 @@ pub fn markdown(r: &Report) -> String {
     let _ = writeln!(s, "\n### Ratios\n\n| ratio | value |\n|---|---|");
     for (k, v) in &r.ratios {
         let _ = writeln!(s, "| {k} | {v:.2} |");
+    }
+    if !r.overhead.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n### Server overhead (full-window, streams keeping whole windows in flight)\n\n| max batch | streams | server windows/s | mean batch formed | ceiling windows/s | ratio | server CPU % |\n|---|---|---|---|---|---|---|"
+        );
+        for o in &r.overhead {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {:.0} | {:.1} | {:.0} | {:.2} | {:.0} |",
+                o.max_batch,
+                o.streams,
+                o.windows_per_s,
+                o.mean_batch,
+                o.ceiling_per_s,
+                o.ratio,
+                o.cpu_percent
+            );
+        }
     }
     if let Some(m) = &r.memory {
         let _ = writeln!(

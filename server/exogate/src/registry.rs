@@ -706,7 +706,8 @@ impl Registry {
     }
 
     /// Re-reads the routing file (`--routing`): groups, version policies and default pins. A file
-    /// that does not parse or check changes nothing.
+    /// that does not parse, or whose groups name models that are not loaded, changes nothing.
+    /// Otherwise the policies apply first (a scan), then the groups.
     pub fn reload_routing(&self) -> Result<ScanReport, LifecycleError> {
         let Some(path) = &self.routing_file else {
             return Err(LifecycleError::Invalid(
@@ -714,6 +715,8 @@ impl Registry {
             ));
         };
         let cfg = RoutingConfig::from_file(path)?;
+        // The groups must name loaded models before anything changes.
+        self.snapshot().check_groups(&cfg.groups)?;
         {
             let _books = lock(&self.books);
             let mut next = (*self.snapshot()).clone();

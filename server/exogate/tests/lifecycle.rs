@@ -511,3 +511,44 @@ async fn the_repository_watch_loads_new_versions_under_the_version_policy() {
     );
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_routing_file_reloads_and_a_bad_one_changes_nothing() {
+    let repo = tempfile::tempdir().unwrap();
+    copy_bundle(&repository(), repo.path(), MODEL, 1, 1);
+    let file = repo.path().join("routing.toml");
+    let group = |name: &str| format!("[groups.{name}]\nprimaries = [{{ model = \"{MODEL}\" }}]\n");
+    std::fs::write(&file, group("first")).unwrap();
+    let mut cfg = admin_config(repo.path(), false);
+    cfg.routing = RoutingConfig::from_file(&file).unwrap();
+    cfg.routing_file = Some(file.clone());
+    let server = start(cfg).await;
+    let a = server.http_addr;
+    let groups = || {
+        server
+            .registry
+            .snapshot()
+            .groups
+            .keys()
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(groups(), vec!["first"]);
+
+    std::fs::write(&file, group("second")).unwrap();
+    let (code, body) = http_request(a, "POST", "/v1/routing/reload", Some(TOKEN), "").await;
+    assert_eq!(code, 200, "{body}");
+    assert_eq!(groups(), vec!["second"]);
+
+    // A file that does not parse, or names a model that is not loaded: 400, nothing changes.
+    for bad in [
+        "[groups.third\n".to_string(),
+        "[groups.third]\nprimaries = [{ model = \"no-such-model\" }]\n".to_string(),
+    ] {
+        std::fs::write(&file, &bad).unwrap();
+        let (code, body) = http_request(a, "POST", "/v1/routing/reload", Some(TOKEN), "").await;
+        assert_eq!(code, 400, "{bad}: {body}");
+        assert_eq!(groups(), vec!["second"], "{bad}");
+    }
+    server.stop().await.unwrap();
+}

@@ -976,7 +976,24 @@ async fn keep_streaming(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_dashboard_shows_live_devices_in_headless_chromium() {
-    let server = start(obs_config(None, DecisionEncoding::Json)).await;
+    // The streams open MODEL, routed to a group of that name with a shadow: the A/B table fills.
+    let mut cfg = obs_config(None, DecisionEncoding::Json);
+    cfg.routing.groups.insert(
+        MODEL.into(),
+        exogate::routing::Group {
+            primaries: vec![exogate::routing::Arm {
+                model: MODEL.into(),
+                version: 0,
+                weight: 1,
+            }],
+            shadows: vec![exogate::routing::Shadow {
+                model: "ae-lof".into(),
+                version: 0,
+                hop: 25,
+            }],
+        },
+    );
+    let server = start(cfg).await;
     let stop = tokio_util::sync::CancellationToken::new();
     let streams: Vec<_> = [("exo-alpha", 0), ("exo-beta", 9)]
         .into_iter()
@@ -1021,6 +1038,8 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
                         torque: e.querySelector('.torque').textContent,
                     })),
                     models: [...document.querySelectorAll('#models tbody tr')].map(r => [...r.children].map(c => c.textContent)),
+                    compare: [...document.querySelectorAll('#compare tbody tr')].map(r => [...r.children].map(c => c.textContent)),
+                    no_compare_hidden: document.querySelector('#no-compare').hidden,
                 })"#,
                 "returnByValue": true,
             }));
@@ -1031,7 +1050,8 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
             let v = read(&mut cdp);
             let ids: Vec<&str> = v["devices"].as_array().map(|a| a.iter().filter_map(|d| d["id"].as_str()).collect()).unwrap_or_default();
             let seqs_ok = v["devices"].as_array().is_some_and(|a| a.iter().all(|d| d["seq"].as_u64().unwrap_or(0) > 0));
-            if ids.contains(&"exo-alpha") && ids.contains(&"exo-beta") && seqs_ok && v["models"].as_array().is_some_and(|m| !m.is_empty()) {
+            let compared = v["compare"].as_array().is_some_and(|c| !c.is_empty());
+            if ids.contains(&"exo-alpha") && ids.contains(&"exo-beta") && seqs_ok && compared && v["models"].as_array().is_some_and(|m| !m.is_empty()) {
                 break v;
             }
             assert!(t0.elapsed() < Duration::from_secs(60), "the page never showed both devices: {v}");
@@ -1084,6 +1104,16 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
             .any(|row| row[0].as_str().unwrap().starts_with(MODEL)),
         "{second}"
     );
+    // The side-by-side view: the primary against its shadow, agreement as a percentage.
+    let row = &second["compare"][0];
+    assert_eq!(row[0], format!("{MODEL} v1"), "{second}");
+    assert_eq!(row[1], "ae-lof v1", "{second}");
+    assert!(row[2].as_str().unwrap().ends_with('%'), "agreement: {row}");
+    assert!(
+        row[7].as_str().unwrap().parse::<u64>().unwrap() > 0,
+        "compared: {row}"
+    );
+    assert_eq!(second["no_compare_hidden"], true);
     let png = std::fs::read(&screenshot).unwrap();
     assert!(
         png.starts_with(b"\x89PNG") && png.len() > 10_000,

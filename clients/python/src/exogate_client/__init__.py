@@ -11,8 +11,10 @@ from .client import (
     GateState,
     GaveUp,
     Reason,
+    ShadowResult,
     Stats,
     StreamRefused,
+    Tls,
 )
 
 __all__ = [
@@ -26,6 +28,8 @@ __all__ = [
     "GateState",
     "GaveUp",
     "Reason",
+    "ShadowResult",
     "Stats",
     "StreamRefused",
+    "Tls",
 ]

@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import enum
 import logging
+import pathlib
 import queue
 import random
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Iterator, List, Optional, Sequence
+from typing import Iterator, List, Optional, Sequence, Tuple
 
 import grpc
 
@@ -191,6 +192,54 @@ class Decision:
     received_at: float
     #: Number of the stream it came on (1 = the first).
     stream: int
+    #: The routing group the stream opened ("" when it named a model).
+    group: str = ""
+    #: Shadow models' verdicts on windows up to this one (they never gate).
+    shadows: Tuple["ShadowResult", ...] = ()
+
+
+@dataclass(frozen=True)
+class ShadowResult:
+    """A shadow model's verdict on a window the primary also scored."""
+
+    model: str
+    version: int
+    #: Last sample of the window the shadow scored.
+    seq: int
+    score: Optional[float]
+    filtered_score: Optional[float]
+    p_ood: Optional[float]
+    threshold: float
+    would_assist: bool
+    reason: Reason
+    latency_s: float
+    agrees_with_primary: bool
+
+
+@dataclass(frozen=True)
+class Tls:
+    """TLS to the server: the CA that signed its certificate, and for mTLS this device's
+    certificate chain and key (PEM bytes). The server checks that the certificate names the
+    client's ``device_id``. ``server_name`` overrides the name checked in the server's
+    certificate (e.g. ``localhost`` when connecting to 127.0.0.1)."""
+
+    root_certificates: bytes
+    certificate_chain: Optional[bytes] = None
+    private_key: Optional[bytes] = None
+    server_name: Optional[str] = None
+
+    @classmethod
+    def from_files(cls, ca: str, cert: Optional[str] = None, key: Optional[str] = None,
+                   server_name: Optional[str] = None) -> "Tls":
+        read = lambda p: None if p is None else pathlib.Path(p).read_bytes()  # noqa: E731
+        return cls(read(ca), read(cert), read(key), server_name)
+
+    def credentials(self) -> grpc.ChannelCredentials:
+        return grpc.ssl_channel_credentials(
+            root_certificates=self.root_certificates,
+            private_key=self.private_key,
+            certificate_chain=self.certificate_chain,
+        )
 
 
 @dataclass(frozen=True)
@@ -282,6 +331,7 @@ class GateClient:
         connect_timeout: float = 3.0,
         backoff: Optional[Backoff] = None,
         decision_buffer: int = 1024,
+        tls: Optional["Tls"] = None,
     ):
         if not device_id.strip():
             raise ValueError("device_id is empty")
@@ -294,6 +344,7 @@ class GateClient:
         if queue_capacity < 1 or max_frame_samples < 1 or decision_buffer < 1:
             raise ValueError("queue_capacity, max_frame_samples and decision_buffer must be >= 1")
         self.target = target
+        self.tls = tls
         self.device_id = device_id
         self.model = model
         self.version = int(version)
@@ -539,13 +590,16 @@ class GateClient:
             self._stats.discarded_samples += len(vals) // self._c
 
     def _open(self):
-        channel = grpc.insecure_channel(
-            self.target,
-            options=[
-                ("grpc.keepalive_time_ms", 10_000),
-                ("grpc.keepalive_timeout_ms", 5_000),
-            ],
-        )
+        options = [
+            ("grpc.keepalive_time_ms", 10_000),
+            ("grpc.keepalive_timeout_ms", 5_000),
+        ]
+        if self.tls is None:
+            channel = grpc.insecure_channel(self.target, options=options)
+        else:
+            if self.tls.server_name:
+                options.append(("grpc.ssl_target_name_override", self.tls.server_name))
+            channel = grpc.secure_channel(self.target, self.tls.credentials(), options=options)
         try:
             self._wait_connected(channel)
             conn = _Conn(quiet_since=time.monotonic())
@@ -693,6 +747,23 @@ class GateClient:
                 server_latency_s=d.server_latency_us / 1e6,
                 received_at=now,
                 stream=stream,
+                group=d.group,
+                shadows=tuple(
+                    ShadowResult(
+                        model=x.model,
+                        version=x.version,
+                        seq=x.seq,
+                        score=x.score if x.HasField("score") else None,
+                        filtered_score=x.filtered_score if x.HasField("filtered_score") else None,
+                        p_ood=x.p_ood if x.HasField("p_ood") else None,
+                        threshold=x.threshold,
+                        would_assist=x.would_assist,
+                        reason=_FROM_PB.get(x.reason, Reason.UNSPECIFIED),
+                        latency_s=x.latency_us / 1e6,
+                        agrees_with_primary=x.agrees_with_primary,
+                    )
+                    for x in d.shadows
+                ),
             )
         )
 
