@@ -100,13 +100,38 @@ impl Batcher {
         cfg: BatchConfig,
         metrics: Metrics,
     ) -> std::io::Result<Self> {
+        Self::spawn_with(model, backend, cfg, metrics, false)
+    }
+
+    /// A batcher whose thread runs at background priority (nice +10): shadow work, which must
+    /// not take the CPU from the primaries' inference and the streams' I/O when they contend.
+    pub fn spawn_background(
+        model: Arc<GateModel>,
+        backend: Box<dyn Backend>,
+        cfg: BatchConfig,
+        metrics: Metrics,
+    ) -> std::io::Result<Self> {
+        Self::spawn_with(model, backend, cfg, metrics, true)
+    }
+
+    fn spawn_with(
+        model: Arc<GateModel>,
+        backend: Box<dyn Backend>,
+        cfg: BatchConfig,
+        metrics: Metrics,
+        background: bool,
+    ) -> std::io::Result<Self> {
         let (tx, rx) = sync_channel(cfg.queue.max(1));
-        let name = format!("infer-{}-v{}", model.manifest.name, model.manifest.version);
+        let role = if background { "shadow" } else { "infer" };
+        let name = format!("{role}-{}-v{}", model.manifest.name, model.manifest.version);
         let tcn = model.incremental.model().cloned();
         let thread_tcn = tcn.clone();
-        std::thread::Builder::new()
-            .name(name)
-            .spawn(move || run(model, backend, thread_tcn, cfg, metrics, rx))?;
+        std::thread::Builder::new().name(name).spawn(move || {
+            if background && let Err(e) = crate::niceness::lower_current_thread() {
+                tracing::warn!(%e, "cannot lower the shadow inference thread's priority");
+            }
+            run(model, backend, thread_tcn, cfg, metrics, rx)
+        })?;
         Ok(Self { tx, tcn })
     }
 

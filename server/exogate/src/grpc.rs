@@ -308,7 +308,7 @@ type StepFuture =
 /// Submits one step of a gate to its model: a scoring job, an incremental advance, or (for a
 /// problem) nothing.
 fn submit_step(
-    loaded: &LoadedModel,
+    batcher: &crate::batcher::Batcher,
     tcn_state: Option<&crate::batcher::SharedState>,
     step: Step,
     deadline: Instant,
@@ -316,7 +316,7 @@ fn submit_step(
     let stopped = || Err(ScoreFailure::Model("inference thread stopped".into()));
     match step {
         Step::Score { seq, input } => {
-            let rx = loaded.batcher.submit(input, deadline);
+            let rx = batcher.submit(input, deadline);
             Box::pin(rx.map(move |r| {
                 (
                     Step::Score {
@@ -339,9 +339,7 @@ fn submit_step(
             };
             match tcn_state {
                 Some(state) => {
-                    let rx = loaded
-                        .batcher
-                        .submit_advance(state.clone(), reset, samples, deadline);
+                    let rx = batcher.submit_advance(state.clone(), reset, samples, deadline);
                     Box::pin(rx.map(move |r| (done, Some(r.unwrap_or_else(|_| stopped())))))
                 }
                 None => Box::pin(futures::future::ready((
@@ -704,7 +702,7 @@ impl GateService {
                                             shadow_steps.clear();
                                             l.gate.push_frames(f.seq, &f.samples, &mut shadow_steps);
                                             for step in shadow_steps.drain(..) {
-                                                let fut = submit_step(&l.loaded, None, step, received + l.budget);
+                                                let fut = submit_step(l.loaded.shadow_batcher(), None, step, received + l.budget);
                                                 shadow_pending.push_back(Box::pin(fut.map(move |(s, r)| (i, s, r, received))));
                                             }
                                         }
@@ -724,7 +722,7 @@ impl GateService {
                             }
                             for step in steps.drain(..) {
                                 last_seq = last_seq.max(step.seq());
-                                let fut = submit_step(&p.loaded, p.tcn_state.as_ref(), step, received + p.deadline);
+                                let fut = submit_step(&p.loaded.batcher, p.tcn_state.as_ref(), step, received + p.deadline);
                                 pending.push_back(Box::pin(fut.map(move |(s, r)| (s, r, received))));
                             }
                         }

@@ -12,6 +12,7 @@ pub mod eval;
 pub mod grpc;
 pub mod http;
 pub mod metrics;
+pub mod niceness;
 pub mod registry;
 pub mod routing;
 pub mod server;

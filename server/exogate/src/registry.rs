@@ -29,6 +29,35 @@ pub struct LoadedModel {
     pub batcher: Batcher,
     /// Largest deviation of the golden scores seen on load.
     pub golden_max_deviation: f64,
+    /// The model's second inference thread, at background priority, for its shadow work (made on
+    /// first use: its own ONNX Runtime session).
+    shadow: OnceLock<Result<Batcher, String>>,
+    opts: LoadOptions,
+    metrics: Metrics,
+}
+
+impl LoadedModel {
+    /// The batcher for this model's shadow windows (background priority). Falls back to the
+    /// primary batcher, with a warning, if its session cannot be opened.
+    pub fn shadow_batcher(&self) -> &Batcher {
+        let made = self.shadow.get_or_init(|| {
+            let backend = open_backend(&self.model, self.opts.session)?;
+            Batcher::spawn_background(
+                self.model.clone(),
+                Box::new(backend),
+                self.opts.batch,
+                self.metrics.clone(),
+            )
+            .map_err(|e| format!("cannot start the shadow inference thread: {e}"))
+        });
+        match made {
+            Ok(b) => b,
+            Err(e) => {
+                tracing::warn!(model = %self.model.manifest.name, %e, "shadow windows share the primary's inference thread");
+                &self.batcher
+            }
+        }
+    }
 }
 
 #[derive(Debug, Default, Clone)]
@@ -795,5 +824,8 @@ fn load_one(
         model,
         batcher,
         golden_max_deviation,
+        shadow: OnceLock::new(),
+        opts: *opts,
+        metrics: metrics.clone(),
     })
 }

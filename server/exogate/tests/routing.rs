@@ -134,6 +134,30 @@ async fn shadows_run_on_the_same_windows_and_ride_along_without_gating() {
             "{model}: in order, {hop_want} samples apart: {seqs:?}"
         );
     }
+    // Shadow windows ran on background-priority threads (nice 10), not the primaries' ones.
+    let mut shadow_threads = Vec::new();
+    for t in std::fs::read_dir("/proc/self/task").unwrap() {
+        let dir = t.unwrap().path();
+        let comm = std::fs::read_to_string(dir.join("comm")).unwrap_or_default();
+        let stat = std::fs::read_to_string(dir.join("stat")).unwrap_or_default();
+        let Some((_, rest)) = stat.rsplit_once(')') else {
+            continue;
+        };
+        let nice: i32 = rest.split_whitespace().nth(16).unwrap().parse().unwrap();
+        if comm.starts_with("shadow-") {
+            assert_eq!(nice, 10, "{comm}");
+            shadow_threads.push(comm.trim().to_string());
+        } else if comm.starts_with("infer-") {
+            assert_eq!(nice, 0, "{comm}");
+        }
+    }
+    // (Other tests of this binary may run their own servers' threads beside these.)
+    for want in ["shadow-ae-lof", "shadow-gan"] {
+        assert!(
+            shadow_threads.iter().any(|t| t.starts_with(want)),
+            "{want} in {shadow_threads:?}"
+        );
+    }
     // Shadows are counted with their role, and compared.
     tokio::time::sleep(Duration::from_millis(600)).await;
     let (_, metrics) = http_get(server.http_addr, "/metrics").await;
