@@ -44,6 +44,16 @@ pub struct BenchConfig {
     pub quick: bool,
     /// Threads for the ceiling runs and the server's ONNX Runtime sessions.
     pub intra_threads: usize,
+    /// Parts to run (empty: all): incremental, full-window, shadows, overhead, peer, memory.
+    pub only: Vec<String>,
+    /// Extra arguments for every `exogate serve` under test.
+    pub server_args: Vec<String>,
+}
+
+impl BenchConfig {
+    fn runs(&self, part: &str) -> bool {
+        self.only.is_empty() || self.only.iter().any(|p| p == part)
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -78,6 +88,8 @@ pub struct Level {
     pub cpu_percent: f64,
     pub rss_mb: f64,
     pub within_period: bool,
+    /// Runs of this level (a failed level is run once more; the second run is kept).
+    pub attempts: usize,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -483,53 +495,64 @@ async fn sweep(
     let mut levels = Vec::new();
     let (mut best, mut best_server) = (0, 0);
     for &n in counts {
-        let proc = start_server()?;
-        let (cpu0, _) = proc.usage();
-        let t0 = Instant::now();
-        let mut rec = run_level(&proc.addr, model, n, rate, hop, seconds, data).await?;
-        let wall = t0.elapsed().as_secs_f64();
-        let (cpu1, rss) = proc.usage();
-        drop(proc);
-        rec.latency_ms.sort_by(f64::total_cmp);
-        rec.server_ms.sort_by(f64::total_cmp);
-        let lat = &rec.latency_ms;
-        let p99 = percentile(lat, 0.99);
-        let server_p99 = percentile(&rec.server_ms, 0.99);
-        let complete = !lat.is_empty() && rec.lost * 100 <= rec.got.max(1);
-        let within = complete && p99 <= period_ms;
-        let server_within = complete && server_p99 <= period_ms;
-        let level = Level {
-            server: server.into(),
-            mode: mode.into(),
-            rate_hz: rate,
-            hop,
-            devices: n,
-            decisions: rec.got,
-            decisions_per_s: rec.got as f64 / seconds,
-            p50_ms: percentile(lat, 0.5),
-            p90_ms: percentile(lat, 0.9),
-            p99_ms: p99,
-            max_ms: lat.last().copied().unwrap_or(f64::NAN),
-            server_p50_ms: percentile(&rec.server_ms, 0.5),
-            server_p99_ms: server_p99,
-            missed: rec.missed,
-            lost: rec.lost,
-            cpu_percent: 100.0 * (cpu1 - cpu0) / wall,
-            rss_mb: rss,
-            within_period: within,
+        // A level that fails is run once more on a fresh server: one stall of this shared machine
+        // (tens of ms, seen at light load) must not end a sweep. The second run is kept.
+        let mut attempt = 0;
+        let (level, within, server_within) = loop {
+            attempt += 1;
+            let proc = start_server()?;
+            let (cpu0, _) = proc.usage();
+            let t0 = Instant::now();
+            let mut rec = run_level(&proc.addr, model, n, rate, hop, seconds, data).await?;
+            let wall = t0.elapsed().as_secs_f64();
+            let (cpu1, rss) = proc.usage();
+            drop(proc);
+            rec.latency_ms.sort_by(f64::total_cmp);
+            rec.server_ms.sort_by(f64::total_cmp);
+            let lat = &rec.latency_ms;
+            let p99 = percentile(lat, 0.99);
+            let server_p99 = percentile(&rec.server_ms, 0.99);
+            let complete = !lat.is_empty() && rec.lost * 100 <= rec.got.max(1);
+            let within = complete && p99 <= period_ms;
+            let server_within = complete && server_p99 <= period_ms;
+            let level = Level {
+                server: server.into(),
+                mode: mode.into(),
+                rate_hz: rate,
+                hop,
+                devices: n,
+                decisions: rec.got,
+                decisions_per_s: rec.got as f64 / seconds,
+                p50_ms: percentile(lat, 0.5),
+                p90_ms: percentile(lat, 0.9),
+                p99_ms: p99,
+                max_ms: lat.last().copied().unwrap_or(f64::NAN),
+                server_p50_ms: percentile(&rec.server_ms, 0.5),
+                server_p99_ms: server_p99,
+                missed: rec.missed,
+                lost: rec.lost,
+                cpu_percent: 100.0 * (cpu1 - cpu0) / wall,
+                rss_mb: rss,
+                within_period: within,
+                attempts: attempt,
+            };
+            eprintln!(
+                "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  server p99 {:.2} ms  {:.0} decisions/s  missed {}  lost {}  cpu {:.0}%  rss {:.0} MB",
+                level.p50_ms,
+                level.p99_ms,
+                level.max_ms,
+                level.server_p99_ms,
+                level.decisions_per_s,
+                level.missed,
+                level.lost,
+                level.cpu_percent,
+                level.rss_mb
+            );
+            if within || attempt == 2 {
+                break (level, within, server_within);
+            }
+            eprintln!("  (level failed; running it once more)");
         };
-        eprintln!(
-            "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  server p99 {:.2} ms  {:.0} decisions/s  missed {}  lost {}  cpu {:.0}%  rss {:.0} MB",
-            level.p50_ms,
-            level.p99_ms,
-            level.max_ms,
-            level.server_p99_ms,
-            level.decisions_per_s,
-            level.missed,
-            level.lost,
-            level.cpu_percent,
-            level.rss_mb
-        );
         levels.push(level);
         if within {
             best = n;
@@ -776,6 +799,7 @@ fn exogate_proc_with(
     if !incremental {
         cmd.arg("--full-window");
     }
+    cmd.args(&cfg.server_args);
     // No Zenoh session: the bench measures the gate path (telemetry publishing is measured by the
     // observability tests).
     cmd.arg("--no-zenoh");
@@ -807,20 +831,25 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     let peer1 = counts(&[1, 2, 3, 4, 6], &[1, 2]);
     let peer5 = counts(&[2, 4, 6, 8, 12, 16], &[2, 4]);
     for rate in [175.0, 105.0] {
-        sweeps.push(
-            sweep(
-                "exogate",
-                "incremental",
-                &inc,
-                model,
-                rate,
-                1,
-                inc_counts,
-                s,
-                &data,
-            )
-            .await?,
-        );
+        if cfg.runs("incremental") {
+            sweeps.push(
+                sweep(
+                    "exogate",
+                    "incremental",
+                    &inc,
+                    model,
+                    rate,
+                    1,
+                    inc_counts,
+                    s,
+                    &data,
+                )
+                .await?,
+            );
+        }
+        if !cfg.runs("full-window") {
+            continue;
+        }
         sweeps.push(
             sweep(
                 "exogate",
@@ -856,22 +885,29 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     let routing = cfg.out.join("bench-routing.toml");
     std::fs::write(&routing, BENCH_ROUTING)?;
     let shadowed = || exogate_proc_with(&exe, &cfg, true, Some(&routing));
-    sweeps.push(
-        sweep(
-            "exogate",
-            "incremental+shadows",
-            &shadowed,
-            "bench-shadows",
-            175.0,
-            1,
-            inc_counts,
-            s,
-            &data,
-        )
-        .await?,
-    );
+    if cfg.runs("shadows") {
+        sweeps.push(
+            sweep(
+                "exogate",
+                "incremental+shadows",
+                &shadowed,
+                "bench-shadows",
+                175.0,
+                1,
+                inc_counts,
+                s,
+                &data,
+            )
+            .await?,
+        );
+    }
     let mut overhead = Vec::new();
-    for batch in [8usize, 32, 64] {
+    let batches: &[usize] = if cfg.runs("overhead") {
+        &[8, 32, 64]
+    } else {
+        &[]
+    };
+    for &batch in batches {
         let Some(c) = ceiling
             .iter()
             .find(|c| c.model == model && c.mode == "full-window" && c.batch == batch)
@@ -889,7 +925,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
             Err(e) => eprintln!("overhead at batch {batch} failed: {e:#}"),
         }
     }
-    if !cfg.skip_peer {
+    if !cfg.skip_peer && cfg.runs("peer") {
         let peer = || {
             let mut cmd = Command::new(&cfg.python);
             cmd.arg(&cfg.peer_script)
@@ -929,12 +965,16 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
             );
         }
     }
-    let memory = match memory_check(&exe, &cfg, if cfg.quick { 100 } else { 1000 }).await {
-        Ok(m) => Some(m),
-        Err(e) => {
-            eprintln!("memory check failed: {e:#}");
-            None
+    let memory = if cfg.runs("memory") {
+        match memory_check(&exe, &cfg, if cfg.quick { 100 } else { 1000 }).await {
+            Ok(m) => Some(m),
+            Err(e) => {
+                eprintln!("memory check failed: {e:#}");
+                None
+            }
         }
+    } else {
+        None
     };
     let mut ratios = BTreeMap::new();
     let best = |server: &str, mode: &str, rate: f64, hop: usize, by_server: bool| {

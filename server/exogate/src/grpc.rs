@@ -363,6 +363,26 @@ struct Primary {
     version: String,
     latency: prometheus::Histogram,
     deadline: Duration,
+    /// `exogate_decisions_total` children by (disengage?, reason), looked up once each: a label
+    /// lookup per decision is measurable at tens of thousands of decisions per second.
+    counters: [[Option<prometheus::IntCounter>; 10]; 2],
+}
+
+impl Primary {
+    fn count(&mut self, metrics: &Metrics, assist: bool, reason: Reason) {
+        let slot = &mut self.counters[usize::from(!assist)][reason_to_pb(reason) as usize % 10];
+        let c = slot.get_or_insert_with(|| {
+            let outcome = if assist { "assist" } else { "disengage" };
+            metrics.decisions.with_label_values(&[
+                self.name.as_str(),
+                &self.version,
+                "primary",
+                outcome,
+                reason.as_str(),
+            ])
+        });
+        c.inc();
+    }
 }
 
 impl Primary {
@@ -395,6 +415,7 @@ impl Primary {
             gate,
             tcn_state,
             loaded,
+            counters: Default::default(),
         }
     }
 }
@@ -624,11 +645,7 @@ impl GateService {
                         self.metrics.gate_transitions.with_label_values(&[p.name.as_str(), &p.version, dir]).inc();
                         was_assisting = d.assist;
                     }
-                    let outcome = if d.assist { "assist" } else { "disengage" };
-                    self.metrics
-                        .decisions
-                        .with_label_values(&[p.name.as_str(), &p.version, "primary", outcome, d.reason.as_str()])
-                        .inc();
+                    p.count(&self.metrics, d.assist, d.reason);
                     let elapsed = received.elapsed();
                     p.latency.observe(elapsed.as_secs_f64());
                     verdicts.push(d.seq, d.assist);

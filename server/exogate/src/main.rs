@@ -65,6 +65,13 @@ struct BenchArgs {
     /// ONNX Runtime intra-op threads (ceiling and server).
     #[arg(long, default_value_t = 1)]
     intra_threads: usize,
+    /// Run only these parts (comma-separated): ceiling is always measured; then incremental,
+    /// full-window, shadows, overhead, peer, memory. Default: all.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+    /// Extra arguments for every `exogate serve` under test (e.g. `--server-arg=--max-wait-us=1500`).
+    #[arg(long = "server-arg", allow_hyphen_values = true)]
+    server_args: Vec<String>,
 }
 
 #[derive(Debug, Args)]
@@ -396,6 +403,8 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         skip_peer: a.skip_peer,
         quick: a.quick,
         intra_threads: a.intra_threads,
+        only: a.only,
+        server_args: a.server_args,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -318,7 +318,8 @@ struct DeviceState {
     open: i64,
     closed_at: Option<Instant>,
     decisions: u64,
-    last: Option<Value>,
+    /// The latest decision (JSON is made only when the dashboard is sent it).
+    last: Option<pb::Decision>,
     trace: VecDeque<TracePoint>,
     fresh: Vec<TracePoint>,
     dirty: bool,
@@ -346,7 +347,7 @@ impl DeviceState {
             "version": self.version,
             "streaming": self.open > 0,
             "decisions": self.decisions,
-            "last": self.last,
+            "last": self.last.as_ref().map(decision_json),
             "trace": points,
             "full": full,
         })
@@ -783,8 +784,8 @@ impl Worker {
     async fn handle(&mut self, ev: Event) {
         match ev {
             Event::Decision(d) => {
-                self.record(&d);
                 self.publish_decision(&d);
+                self.record(d);
             }
             Event::StreamOpened {
                 device,
@@ -857,7 +858,7 @@ impl Worker {
     }
 
     /// Folds one decision into the board.
-    fn record(&mut self, d: &pb::Decision) {
+    fn record(&mut self, d: pb::Decision) {
         let reason = reason_name(d.reason);
         let mut b = lock(&self.board);
         if !d.shadows.is_empty() {
@@ -885,10 +886,23 @@ impl Worker {
                 }
             }
         }
-        let m = b
+        // Per decision: look up without allocating keys (a handful of models, many devices).
+        if !b
             .models
-            .entry((d.model.clone(), d.version))
-            .or_insert_with(|| ModelState::new(String::new()));
+            .keys()
+            .any(|(n, v)| *n == d.model && *v == d.version)
+        {
+            b.models
+                .insert((d.model.clone(), d.version), ModelState::new(String::new()));
+        }
+        let Some(m) = b
+            .models
+            .iter_mut()
+            .find(|((n, v), _)| *n == d.model && *v == d.version)
+            .map(|(_, m)| m)
+        else {
+            return;
+        };
         m.current.decisions += 1;
         if matches!(reason, "in_distribution" | "out_of_distribution" | "hold") {
             m.current.judged += 1;
@@ -905,13 +919,15 @@ impl Worker {
         } else {
             m.disengage += 1;
         }
-        let dev = b
-            .devices
-            .entry(d.device_id.clone())
-            .or_insert_with(|| DeviceState::new(&d.model, d.version));
+        if !b.devices.contains_key(d.device_id.as_str()) {
+            b.devices
+                .insert(d.device_id.clone(), DeviceState::new(&d.model, d.version));
+        }
+        let Some(dev) = b.devices.get_mut(d.device_id.as_str()) else {
+            return;
+        };
         dev.decisions += 1;
         dev.dirty = true;
-        dev.last = Some(decision_json(d));
         let p = TracePoint {
             seq: d.seq,
             score: d.score.filter(|x| x.is_finite()),
@@ -928,6 +944,7 @@ impl Worker {
             dev.fresh.remove(0);
         }
         dev.fresh.push(p);
+        dev.last = Some(d);
     }
 
     fn publish_decision(&mut self, d: &pb::Decision) {
