@@ -236,7 +236,17 @@ impl Drop for ServerProc {
 }
 
 impl ServerProc {
-    fn spawn(mut cmd: Command) -> anyhow::Result<Self> {
+    /// Starts `cmd` and waits for its `grpc listening on ADDR` line (and, with `http`, the
+    /// `http listening on ADDR` line exogate prints next; the peer prints none).
+    fn spawn(cmd: Command) -> anyhow::Result<Self> {
+        Self::spawn_with(cmd, false)
+    }
+
+    fn spawn_exogate(cmd: Command) -> anyhow::Result<Self> {
+        Self::spawn_with(cmd, true)
+    }
+
+    fn spawn_with(mut cmd: Command, http: bool) -> anyhow::Result<Self> {
         let mut child = cmd
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
@@ -257,13 +267,16 @@ impl ServerProc {
                 bail!("the server under test did not start within 120 s");
             }
         };
-        // exogate prints its HTTP address on the next line.
-        let mut http = None;
-        if let Some(Ok(line)) = lines.next() {
-            http = line
-                .strip_prefix("http listening on ")
-                .map(|a| a.trim().to_string());
-        }
+        let http = if http {
+            match lines.next() {
+                Some(Ok(line)) => line
+                    .strip_prefix("http listening on ")
+                    .map(|a| a.trim().to_string()),
+                _ => None,
+            }
+        } else {
+            None
+        };
         std::thread::spawn(move || for _ in lines {});
         Ok(Self { child, addr, http })
     }
@@ -674,7 +687,7 @@ async fn overhead_at(
     .arg("--intra-threads")
     .arg(cfg.intra_threads.to_string())
     .env("RUST_LOG", "warn");
-    let proc = ServerProc::spawn(cmd)?;
+    let proc = ServerProc::spawn_exogate(cmd)?;
     let http = proc
         .http
         .clone()
@@ -803,7 +816,7 @@ fn exogate_proc_with(
     // No Zenoh session: the bench measures the gate path (telemetry publishing is measured by the
     // observability tests).
     cmd.arg("--no-zenoh");
-    ServerProc::spawn(cmd)
+    ServerProc::spawn_exogate(cmd)
 }
 
 pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {

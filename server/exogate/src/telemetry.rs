@@ -190,6 +190,20 @@ pub fn decision_json(d: &pb::Decision) -> Value {
         "reason": reason_name(d.reason),
         "latency_us": d.server_latency_us,
         "detail": d.detail,
+        "group": d.group,
+        "shadows": d.shadows.iter().map(|s| json!({
+            "model": s.model,
+            "version": s.version,
+            "seq": s.seq,
+            "score": s.score.filter(|x| x.is_finite()),
+            "filtered_score": s.filtered_score.filter(|x| x.is_finite()),
+            "threshold": s.threshold,
+            "p_ood": s.p_ood.filter(|x| x.is_finite()),
+            "would_assist": s.would_assist,
+            "reason": reason_name(s.reason),
+            "latency_us": s.latency_us,
+            "agrees_with_primary": s.agrees_with_primary,
+        })).collect::<Vec<_>>(),
     })
 }
 

@@ -156,6 +156,22 @@ async fn stream_all(
     stream_paced(server, device, hop, mixed(0, samples), Duration::ZERO).await
 }
 
+/// A routing group: MODEL gates, `shadow` runs beside it at hop 25.
+fn shadowed_group(shadow: &str) -> exogate::routing::Group {
+    exogate::routing::Group {
+        primaries: vec![exogate::routing::Arm {
+            model: MODEL.into(),
+            version: 0,
+            weight: 1,
+        }],
+        shadows: vec![exogate::routing::Shadow {
+            model: shadow.into(),
+            version: 0,
+            hop: 25,
+        }],
+    }
+}
+
 /// The JSON form the server publishes, rebuilt from a decision the client received.
 fn expected_json(d: &pb::Decision) -> Value {
     exogate::telemetry::decision_json(d)
@@ -193,7 +209,12 @@ async fn wait_subscribed(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn zenoh_subscribers_receive_exactly_the_streamed_decisions() {
     let port = free_port();
-    let server = start(obs_config(Some(server_zenoh(port)), DecisionEncoding::Json)).await;
+    // MODEL is routed to a group of its name with a shadow: the decisions carry shadow results.
+    let mut cfg = obs_config(Some(server_zenoh(port)), DecisionEncoding::Json);
+    cfg.routing
+        .groups
+        .insert(MODEL.into(), shadowed_group("ae-lof"));
+    let server = start(cfg).await;
     let session = zenoh::open(client_zenoh(port)).await.unwrap();
     let sub = session
         .declare_subscriber(format!("exogate/{SERVER_ID}/**"))
@@ -271,6 +292,24 @@ async fn zenoh_subscribers_receive_exactly_the_streamed_decisions() {
     assert_eq!(got["exo-left"], a_json);
     // '/' and ' ' cannot sit in a key chunk: they become '_'.
     assert_eq!(got["exo_right_2"], b_json);
+    // The shadow results went out with their decisions, as the client got them.
+    let mut shadows = 0;
+    for (d, v) in a.iter().zip(&got["exo-left"]) {
+        assert_eq!(v["group"], MODEL);
+        let on_wire = v["shadows"].as_array().unwrap();
+        assert_eq!(on_wire.len(), d.shadows.len());
+        for (sh, w) in d.shadows.iter().zip(on_wire) {
+            assert_eq!(w["model"], "ae-lof");
+            assert_eq!(w["seq"], sh.seq);
+            assert_eq!(w["would_assist"], sh.would_assist);
+            assert_eq!(w["agrees_with_primary"], sh.agrees_with_primary);
+            shadows += 1;
+        }
+    }
+    assert!(
+        shadows >= 10,
+        "{shadows} shadow results on exo-left's decisions"
+    );
     for (kind, device) in [
         ("stream_open", "exo-left"),
         ("stream_close", "exo-left"),
@@ -978,21 +1017,9 @@ async fn keep_streaming(
 async fn the_dashboard_shows_live_devices_in_headless_chromium() {
     // The streams open MODEL, routed to a group of that name with a shadow: the A/B table fills.
     let mut cfg = obs_config(None, DecisionEncoding::Json);
-    cfg.routing.groups.insert(
-        MODEL.into(),
-        exogate::routing::Group {
-            primaries: vec![exogate::routing::Arm {
-                model: MODEL.into(),
-                version: 0,
-                weight: 1,
-            }],
-            shadows: vec![exogate::routing::Shadow {
-                model: "ae-lof".into(),
-                version: 0,
-                hop: 25,
-            }],
-        },
-    );
+    cfg.routing
+        .groups
+        .insert(MODEL.into(), shadowed_group("ae-lof"));
     let server = start(cfg).await;
     let stop = tokio_util::sync::CancellationToken::new();
     let streams: Vec<_> = [("exo-alpha", 0), ("exo-beta", 9)]
