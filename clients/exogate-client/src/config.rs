@@ -37,6 +37,44 @@ pub struct ClientConfig {
     pub backoff: Backoff,
     /// Decisions buffered per [`crate::Decisions`] subscriber before the slowest loses the oldest.
     pub decision_buffer: usize,
+    /// TLS to the server (an `https://` endpoint); with a device certificate, mTLS: the server
+    /// then checks that the certificate names `device_id`.
+    pub tls: Option<ClientTls>,
+}
+
+/// TLS settings of a device: PEM bytes, never logged.
+#[derive(Clone, PartialEq, Eq)]
+pub struct ClientTls {
+    /// CA bundle that signed the server's certificate.
+    pub ca_pem: Vec<u8>,
+    /// This device's certificate chain and private key (mTLS).
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    /// Name to check in the server's certificate (default: the endpoint's host).
+    pub domain: Option<String>,
+}
+
+impl std::fmt::Debug for ClientTls {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ClientTls")
+            .field("ca_pem", &format_args!("{} bytes", self.ca_pem.len()))
+            .field("identity", &self.identity.as_ref().map(|_| "<set>"))
+            .field("domain", &self.domain)
+            .finish()
+    }
+}
+
+impl ClientTls {
+    pub(crate) fn tonic(&self) -> tonic::transport::ClientTlsConfig {
+        let mut t = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(&self.ca_pem));
+        if let Some((cert, key)) = &self.identity {
+            t = t.identity(tonic::transport::Identity::from_pem(cert, key));
+        }
+        if let Some(d) = &self.domain {
+            t = t.domain_name(d.clone());
+        }
+        t
+    }
 }
 
 impl ClientConfig {
@@ -63,6 +101,7 @@ impl ClientConfig {
             connect_timeout: Duration::from_secs(3),
             backoff: Backoff::default(),
             decision_buffer: 1024,
+            tls: None,
         }
     }
 
@@ -106,6 +145,12 @@ impl ClientConfig {
         }
         if let Err(e) = tonic::transport::Endpoint::from_shared(self.endpoint.clone()) {
             return bad(format!("endpoint {:?}: {e}", self.endpoint));
+        }
+        if self.tls.is_some() && !self.endpoint.starts_with("https://") {
+            return bad(format!(
+                "TLS is configured but the endpoint {:?} is not https://",
+                self.endpoint
+            ));
         }
         self.backoff.validate()
     }

@@ -38,6 +38,11 @@
 //!
 //! The watchdog is evaluated inside `current()` from the samples' push times, so it holds even if
 //! the client's task is starved.
+//!
+//! TLS: set [`ClientConfig::tls`] (a [`ClientTls`] with the CA that signed the server's
+//! certificate, and for mTLS this device's certificate and key) and use an `https://` endpoint.
+//! A server started with `--tls-client-ca` refuses a stream whose device id the certificate does
+//! not name (PERMISSION_DENIED: permanent, not retried).
 
 mod client;
 mod config;
@@ -46,6 +51,6 @@ mod state;
 mod worker;
 
 pub use client::{Connection, Decisions, GateClient};
-pub use config::{Backoff, ClientConfig};
+pub use config::{Backoff, ClientConfig, ClientTls};
 pub use error::{ClientError, PushError, is_permanent};
 pub use state::{Decision, GateState, Reason, ShadowResult, Stats};

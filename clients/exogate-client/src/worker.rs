@@ -352,8 +352,14 @@ async fn open(
     ),
     OpenError,
 > {
-    let endpoint = Endpoint::from_shared(cfg.endpoint.clone())
-        .map_err(|e| OpenError::Transient(format!("endpoint {}: {e}", cfg.endpoint)))?
+    let mut endpoint = Endpoint::from_shared(cfg.endpoint.clone())
+        .map_err(|e| OpenError::Transient(format!("endpoint {}: {e}", cfg.endpoint)))?;
+    if let Some(tls) = &cfg.tls {
+        endpoint = endpoint
+            .tls_config(tls.tonic())
+            .map_err(|e| OpenError::Transient(format!("TLS configuration: {e}")))?;
+    }
+    let endpoint = endpoint
         .connect_timeout(cfg.connect_timeout)
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(1))

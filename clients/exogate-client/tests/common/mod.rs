@@ -67,6 +67,14 @@ pub fn synthetic_sample(t: u64) -> Vec<f32> {
 
 /// The real server on `addr` (port 0 = any free port).
 pub async fn start_server(addr: SocketAddr) -> RunningServer {
+    start_server_with(addr, None).await
+}
+
+/// The real server on `addr`, with TLS when given.
+pub async fn start_server_with(
+    addr: SocketAddr,
+    tls: Option<exogate::tls::TlsFiles>,
+) -> RunningServer {
     exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
     let cfg = ServerConfig {
         repository: repository(),
@@ -84,7 +92,7 @@ pub async fn start_server(addr: SocketAddr) -> RunningServer {
         routing: Default::default(),
         routing_file: None,
         admin: Default::default(),
-        tls: None,
+        tls,
         watch_interval: None,
     };
     RunningServer::start(cfg).await.expect("server starts")
