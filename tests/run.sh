@@ -14,11 +14,17 @@ export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
 df -h . | tail -1 | awk '{print "disk before: " $4 " free"}'
 trap 'df -h . | tail -1 | awk "{print \"disk after: \" \$4 \" free\"}"' EXIT
 
-step "system tools for the observability tests (prometheus, promtool, chromium)"
-command -v prometheus >/dev/null && command -v promtool >/dev/null \
-    || (apt-get update && apt-get install -y --no-install-recommends prometheus)
-command -v chromium >/dev/null \
-    || (apt-get update && apt-get install -y --no-install-recommends chromium)
+step "system tools for the observability and deployment tests (prometheus, chromium, systemd, strace)"
+missing=()
+command -v prometheus >/dev/null && command -v promtool >/dev/null || missing+=(prometheus)
+command -v chromium >/dev/null || missing+=(chromium)
+command -v systemd-analyze >/dev/null && command -v systemd-sysusers >/dev/null || missing+=(systemd)
+command -v strace >/dev/null || missing+=(strace)
+if ((${#missing[@]})); then
+    apt-get update && apt-get install -y --no-install-recommends "${missing[@]}"
+fi
+# Every test whose tool is installed above must run: a missing one fails instead of skipping.
+export EXOGATE_STRICT_TESTS=1
 
 step "python venv (models/setup-venv.sh)"
 bash models/setup-venv.sh
@@ -42,8 +48,12 @@ step "python client (clients/python: stubs generated from proto/ by its build)"
 .venv/bin/python -m pip install --disable-pip-version-check --no-cache-dir -q --no-build-isolation -e clients/python
 .venv/bin/python -m pytest -q clients/python/tests
 
-step "deployment files (systemd-analyze, promtool, manifests; tests/test_deploy.py)"
-.venv/bin/python -m pytest -q tests/test_deploy.py
+step "deployment files (systemd-analyze, promtool, strace, manifests; tests/test_deploy.py)"
+# The unit's seccomp and system-call rules are tried on the server that cargo test built.
+target_dir="$(cargo metadata --format-version 1 --no-deps --locked |
+    .venv/bin/python -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')"
+cargo build -q --locked -p exogate --bin exogate
+EXOGATE_BIN="$target_dir/debug/exogate" .venv/bin/python -m pytest -q -rs tests/test_deploy.py
 
 step "cross-language: exogate eval (Rust) and exogate-train evaluate (Python) agree"
 .venv/bin/python -m pytest -q tests/test_eval_agreement.py

@@ -5,9 +5,14 @@ from server/exogate/src, the ONNX Runtime library name, the models in models/rep
 Zenoh version in Cargo.lock). Where this machine has the tool, the real one runs as well:
 `systemd-analyze verify` and `security`, `systemd-sysusers`, `promtool check config`,
 `kubectl kustomize`. The unit's MemoryDenyWriteExecute= and SystemCallFilter= are tried on the
-real server (target/release/exogate with the venv's libonnxruntime, skipped without them): under a
-seccomp filter with systemd's MemoryDenyWriteExecute rule, and under strace against the unit's
-system-call sets. No container engine and no cluster are needed; everything binds 127.0.0.1 only.
+real server (`$EXOGATE_BIN`, else target/release/exogate, else target/debug/exogate, with the venv's
+libonnxruntime): under a seccomp filter with systemd's MemoryDenyWriteExecute rule, and under
+strace against the unit's system-call sets. No container engine and no cluster are needed;
+everything binds 127.0.0.1 only.
+
+A missing tool skips its test, except under `make test` (EXOGATE_STRICT_TESTS=1, which installs
+them): there a missing systemd-analyze, systemd-sysusers, promtool, strace or server binary fails.
+kubectl, which no Debian repository ships, only ever skips.
 
 Run: .venv/bin/python -m pytest -q tests/test_deploy.py   (needs PyYAML)
 """
@@ -38,6 +43,14 @@ import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def need(ok: bool, why: str) -> None:
+    """Skips the test when `ok` is false; under `make test` (EXOGATE_STRICT_TESTS=1) fails."""
+    if not ok:
+        if os.environ.get("EXOGATE_STRICT_TESTS") == "1":
+            pytest.fail(f"{why} (make test installs it)")
+        pytest.skip(why)
 DEPLOY = REPO / "deploy"
 SYSTEMD = DEPLOY / "systemd"
 CONTAINER = DEPLOY / "container"
@@ -283,8 +296,7 @@ def test_unit_is_hardened_as_specified():
 
 def _systemd_analyze() -> str:
     exe = shutil.which("systemd-analyze")
-    if not exe:
-        pytest.skip("systemd-analyze not installed")
+    need(exe is not None, "systemd-analyze not installed")
     return exe
 
 
@@ -330,8 +342,8 @@ def test_unit_passes_systemd_analyze_verify(tmp_path):
 
 def test_unit_security_exposure_is_low(tmp_path):
     exe = _systemd_analyze()
-    if "--offline" not in subprocess.run([exe, "--help"], capture_output=True, text=True).stdout:
-        pytest.skip("systemd-analyze security --offline needs systemd >= 250")
+    need("--offline" in subprocess.run([exe, "--help"], capture_output=True, text=True).stdout,
+         "systemd-analyze security --offline needs systemd >= 250")
     path = _unit_copy(tmp_path)
     r = subprocess.run(
         [exe, "security", "--offline=yes", "--threshold=20", "--no-pager", str(path)],
@@ -344,8 +356,7 @@ def test_unit_security_exposure_is_low(tmp_path):
 
 def test_sysusers_file_creates_the_user(tmp_path):
     exe = shutil.which("systemd-sysusers")
-    if not exe:
-        pytest.skip("systemd-sysusers not installed")
+    need(exe is not None, "systemd-sysusers not installed")
     (tmp_path / "etc").mkdir()
     r = subprocess.run([exe, f"--root={tmp_path}", str(SYSUSERS_PATH)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
@@ -724,8 +735,7 @@ def test_compose_file_wires_the_four_services():
 
 def test_compose_prometheus_config_passes_promtool(tmp_path):
     promtool = shutil.which("promtool")
-    if not promtool:
-        pytest.skip("promtool not installed")
+    need(promtool is not None, "promtool not installed")
     prom = compose()["services"]["prometheus"]
     # The container's /etc/prometheus, rebuilt from the compose mounts.
     for dst, (src, _) in bind_mounts(prom).items():
@@ -911,8 +921,6 @@ def test_k8s_configmap_routing_toml():
 def test_routing_check_accepts_the_shipped_routing_file():
     # The schema above against the project's own example (deploy/routing/default.toml).
     shipped = REPO / "deploy" / "routing" / "default.toml"
-    if not shipped.is_file():
-        pytest.skip("no deploy/routing/default.toml")
     check_routing(tomllib.loads(shipped.read_text()), repository_bundles())
 
 
@@ -939,7 +947,14 @@ def test_k8s_kustomize_build():
 # ------------------------------------------------------------------------------------------------
 # The real server under the unit's MemoryDenyWriteExecute= and SystemCallFilter=.
 
-SERVER_BIN = REPO / "target" / "release" / "exogate"
+def _server_bin() -> Path:
+    if os.environ.get("EXOGATE_BIN"):
+        return Path(os.environ["EXOGATE_BIN"])
+    release, debug = REPO / "target" / "release" / "exogate", REPO / "target" / "debug" / "exogate"
+    return release if release.is_file() or not debug.is_file() else debug
+
+
+SERVER_BIN = _server_bin()
 
 
 def _ort_lib() -> Path | None:
@@ -975,8 +990,7 @@ def _elf_mdwe_problems(path: Path) -> list[str]:
 
 def test_onnxruntime_library_needs_no_writable_executable_memory():
     lib = _ort_lib()
-    if lib is None:
-        pytest.skip(f"no {dylib_name()} in .venv (models/setup-venv.sh)")
+    need(lib is not None, f"no {dylib_name()} in .venv (models/setup-venv.sh)")
     assert _elf_mdwe_problems(lib) == []
 
 
@@ -1046,8 +1060,8 @@ class Server:
 
     def __init__(self, workdir: Path, wrapper: list[str] | None = None, preexec=None):
         lib = _ort_lib()
-        if not SERVER_BIN.is_file() or lib is None:
-            pytest.skip("needs target/release/exogate and the venv's ONNX Runtime")
+        need(SERVER_BIN.is_file() and lib is not None,
+             f"needs {SERVER_BIN} (cargo build -p exogate) and the venv's ONNX Runtime")
         zenoh = workdir / "zenoh.json5"
         zenoh.write_text(
             '{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:0"] }, connect: { endpoints: [] },'
@@ -1169,10 +1183,9 @@ def expand(items: list[str], groups: dict[str, list[str]]) -> set[str]:
 
 def test_server_syscalls_stay_inside_the_unit_filter(tmp_path):
     strace = shutil.which("strace")
-    if not strace:
-        pytest.skip("strace not installed")
-    if subprocess.run([strace, "-f", "-qq", "-o", os.devnull, "true"], capture_output=True).returncode != 0:
-        pytest.skip("strace cannot trace here")
+    need(strace is not None, "strace not installed")
+    traced = subprocess.run([strace, "-f", "-qq", "-o", os.devnull, "true"], capture_output=True)
+    need(traced.returncode == 0, f"strace cannot trace here: {traced.stderr.decode(errors='replace')}")
     groups = syscall_groups()
     allowed: set[str] = set()
     for value in unit()["Service"]["SystemCallFilter"]:
