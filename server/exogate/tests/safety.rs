@@ -15,6 +15,8 @@
 //!   filter of windows and the hold time have followed it.
 //!
 //! And every corruption is reported: some decision in its reach says invalid input or sensor fault.
+//! Over gRPC, the real server answers the same corrupted streams with exactly the library's
+//! decisions, in order, none lost and none added.
 //! The stream is walking, so the gate does assist between corruptions (checked: the property is
 //! not vacuous).
 
@@ -170,22 +172,18 @@ fn frame_sizes(seed: u64, max: usize) -> impl FnMut() -> usize {
     }
 }
 
-/// Streams the corrupted stream through `gate`, scoring as the server does; returns the
-/// decisions and where each corruption was.
-fn drive(
-    lane: &Lane,
-    incremental: bool,
-    c: &Case,
-) -> Result<(Vec<GateDecision>, Vec<Mark>), TestCaseError> {
-    let model = &lane.model;
+/// A corrupted stream: the frames a device sends (first sample's seq, row-major values) and
+/// where each corruption is.
+struct Plan {
+    msgs: Vec<(u64, Vec<f32>)>,
+    marks: Vec<Mark>,
+}
+
+/// The case's corrupted stream of the walking data, for `model`.
+fn plan(model: &GateModel, c: &Case) -> Plan {
     let ch = model.channels();
     let w = model.window() as u64;
-    let mut gate = if incremental {
-        StreamGate::with_incremental(model.clone(), c.hop, GateConfig::default())
-    } else {
-        StreamGate::new(model.clone(), c.hop, GateConfig::default())
-    };
-    prop_assert_eq!(gate.is_incremental(), incremental);
+    let mut msgs = Vec::new();
     let mut data = walking().clone();
     let n = (data.len() / ch) as u64;
     let mut at: Vec<(u64, Corruption)> = c
@@ -194,32 +192,6 @@ fn drive(
         .map(|&(f, k)| ((f * n as f64) as u64, k))
         .collect();
     at.sort_by_key(|a| a.0);
-
-    let tcn = model.incremental.model();
-    let mut state = tcn.map(|t| t.new_state());
-    let mut scratch = TcnScratch::default();
-    let mut decisions = Vec::new();
-    let mut steps = Vec::new();
-    let mut resolve = |gate: &mut StreamGate, steps: &mut Vec<Step>| {
-        for step in steps.drain(..) {
-            let score = match &step {
-                Step::Score { input, .. } => {
-                    let out = lane.backend.lock().unwrap().run(input, 1).unwrap();
-                    Some(Ok(model.scorer.scores(&out, 1).unwrap()[0]))
-                }
-                Step::Advance { reset, samples, .. } => {
-                    let (t, st) = (tcn.unwrap(), state.as_mut().unwrap());
-                    if *reset {
-                        st.reset();
-                    }
-                    let out = t.advance(st, samples, &mut scratch);
-                    Some(Ok(ensemble_variance(&out, t.spec.branches, t.spec.heads)))
-                }
-                Step::Problem { .. } => None,
-            };
-            decisions.push(gate.resolve(step, score));
-        }
-    };
 
     let mut marks = Vec::new();
     let mut next_size = frame_sizes(c.frame_seed, c.max_frame);
@@ -251,7 +223,7 @@ fn drive(
             quiet_until = reach(k) + spacing;
         }
         match what {
-            None => gate.push_frames(pos, &frame, &mut steps),
+            None => msgs.push(split_push(pos, &frame)),
             Some(
                 k @ Corruption::Value {
                     kind,
@@ -268,7 +240,7 @@ fn drive(
                     3 => (spec.max + 1.0 + spec.max.abs()) as f32,
                     _ => (spec.min - 1.0 - spec.min.abs()) as f32,
                 };
-                gate.push_frames(pos, &frame, &mut steps);
+                msgs.push(split_push(pos, &frame));
                 marks.push(Mark {
                     at: last,
                     taint: Taint::Sample,
@@ -281,7 +253,7 @@ fn drive(
                 frame[row * ch + chan] = model.manifest.channels[chan].max as f32;
                 let s = pos + row as u64;
                 data[(s as usize) * ch + chan] = frame[row * ch + chan];
-                gate.push_frames(pos, &frame, &mut steps);
+                msgs.push(split_push(pos, &frame));
                 marks.push(Mark {
                     at: s,
                     taint: Taint::Sample,
@@ -295,7 +267,7 @@ fn drive(
                 } else {
                     frame.pop();
                 }
-                gate.push_frames(pos, &frame, &mut steps);
+                msgs.push(split_push(pos, &frame));
                 // Its samples are lost: the next frame starts after a gap.
                 marks.push(Mark {
                     at: last,
@@ -305,14 +277,13 @@ fn drive(
                 });
             }
             Some(k @ Corruption::Empty) => {
-                gate.push_frames(pos, &[], &mut steps);
+                msgs.push(split_push(pos, &[]));
                 marks.push(Mark {
                     at: pos.saturating_sub(1),
                     taint: Taint::Filter,
                     report: pos..=pos,
                     what: k,
                 });
-                resolve(&mut gate, &mut steps);
                 continue; // the samples are sent next
             }
             Some(k @ Corruption::Gap { n: skip }) => {
@@ -327,9 +298,9 @@ fn drive(
                 continue;
             }
             Some(k @ Corruption::Duplicate) => {
-                gate.push_frames(pos, &frame, &mut steps);
+                msgs.push(split_push(pos, &frame));
                 if let Some((pseq, pframe)) = &prev {
-                    gate.push_frames(*pseq, pframe, &mut steps);
+                    msgs.push(split_push(*pseq, pframe));
                     marks.push(Mark {
                         at: last,
                         taint: Taint::Filter,
@@ -341,12 +312,12 @@ fn drive(
             Some(k @ Corruption::Reorder) => {
                 let size2 = (next_size() as u64).min(n - pos - size);
                 if size2 == 0 {
-                    gate.push_frames(pos, &frame, &mut steps);
+                    msgs.push(split_push(pos, &frame));
                 } else {
                     let second = &data[((pos + size) * ch as u64) as usize
                         ..((pos + size + size2) * ch as u64) as usize];
-                    gate.push_frames(pos + size, second, &mut steps); // a gap: restart
-                    gate.push_frames(pos, &frame, &mut steps); // late: dropped
+                    msgs.push(split_push(pos + size, second)); // a gap: restart
+                    msgs.push(split_push(pos, &frame)); // late: dropped
                     let end = pos + size + size2 - 1;
                     marks.push(Mark {
                         at: pos + size - 1,
@@ -362,7 +333,6 @@ fn drive(
                     });
                     prev = Some((pos + size, second.to_vec()));
                     pos = end + 1;
-                    resolve(&mut gate, &mut steps);
                     continue;
                 }
             }
@@ -374,7 +344,7 @@ fn drive(
                 }
                 let frame =
                     data[(pos * ch as u64) as usize..((pos + size) * ch as u64) as usize].to_vec();
-                gate.push_frames(pos, &frame, &mut steps);
+                msgs.push(split_push(pos, &frame));
                 if end - pos >= w + c.hop as u64 {
                     marks.push(Mark {
                         at: end - 1,
@@ -385,12 +355,63 @@ fn drive(
                 }
             }
         }
-        resolve(&mut gate, &mut steps);
         prev = Some((pos, frame));
         pos += size;
     }
-    resolve(&mut gate, &mut steps);
-    Ok((decisions, marks))
+    Plan { msgs, marks }
+}
+
+/// `(seq, values)` of one frame.
+fn split_push(seq: u64, values: &[f32]) -> (u64, Vec<f32>) {
+    (seq, values.to_vec())
+}
+
+/// The gate library's decisions on `msgs`, scored as the server scores them: whole windows by
+/// ONNX Runtime, incremental steps by the native TCN.
+fn gate_decisions(
+    lane: &Lane,
+    incremental: bool,
+    hop: usize,
+    msgs: &[(u64, Vec<f32>)],
+) -> Vec<GateDecision> {
+    let model = &lane.model;
+    let mut gate = if incremental {
+        StreamGate::with_incremental(model.clone(), hop, GateConfig::default())
+    } else {
+        StreamGate::new(model.clone(), hop, GateConfig::default())
+    };
+    assert_eq!(gate.is_incremental(), incremental);
+    let tcn = model.incremental.model();
+    let mut state = tcn.map(|t| t.new_state());
+    let mut scratch = TcnScratch::default();
+    let mut decisions = Vec::new();
+    let mut steps = Vec::new();
+    let mut resolve = |gate: &mut StreamGate, steps: &mut Vec<Step>| {
+        for step in steps.drain(..) {
+            let score = match &step {
+                Step::Score { input, .. } => {
+                    let out = lane.backend.lock().unwrap().run(input, 1).unwrap();
+                    Some(Ok(model.scorer.scores(&out, 1).unwrap()[0]))
+                }
+                Step::Advance { reset, samples, .. } => {
+                    let (t, st) = (tcn.unwrap(), state.as_mut().unwrap());
+                    if *reset {
+                        st.reset();
+                    }
+                    let out = t.advance(st, samples, &mut scratch);
+                    Some(Ok(ensemble_variance(&out, t.spec.branches, t.spec.heads)))
+                }
+                Step::Problem { .. } => None,
+            };
+            decisions.push(gate.resolve(step, score));
+        }
+    };
+
+    for (seq, values) in msgs {
+        gate.push_frames(*seq, values, &mut steps);
+        resolve(&mut gate, &mut steps);
+    }
+    decisions
 }
 
 /// Index of a corruption's kind (for counting which kinds a run exercised).
@@ -421,7 +442,8 @@ fn check(
     c: &Case,
     totals: &Mutex<Totals>,
 ) -> Result<(), TestCaseError> {
-    let (decisions, marks) = drive(lane, incremental, c)?;
+    let Plan { msgs, marks } = plan(&lane.model, c);
+    let decisions = gate_decisions(lane, incremental, c.hop, &msgs);
     let model = &lane.model;
     let w = model.window() as u64;
     let filter = model.manifest.median_filter.length_at(c.hop) as u64;
@@ -544,4 +566,121 @@ fn ae_lof_never_assists_on_untrusted_input() {
 #[test]
 fn gan_never_assists_on_untrusted_input() {
     run(lane("gan"), false, 3..=12);
+}
+
+/// Every corruption kind, in two streams (they must stand apart, see [`plan`]).
+fn fixed_cases(window: usize) -> Vec<Case> {
+    let at = [0.08, 0.3, 0.55, 0.8];
+    let a = [
+        Corruption::Value {
+            kind: 0,
+            row: 2,
+            ch: 3,
+        },
+        Corruption::Rail { row: 1, ch: 6 },
+        Corruption::BadLength { extra: false },
+        Corruption::Gap { n: 60 },
+    ];
+    let b = [
+        Corruption::Duplicate,
+        Corruption::Reorder,
+        Corruption::Frozen {
+            ch: 9,
+            len: window + 30,
+        },
+        Corruption::Empty,
+    ];
+    [a, b]
+        .into_iter()
+        .enumerate()
+        .map(|(i, ks)| Case {
+            hop: 5,
+            max_frame: 7,
+            frame_seed: 99 + i as u64,
+            corruptions: at.iter().copied().zip(ks).collect(),
+        })
+        .collect()
+}
+
+/// The real server answers a corrupted stream exactly as the gate library does: the same
+/// decisions, in order, none lost, none added (gait-phase ensemble incremental, AE-LOF and GAN
+/// whole windows, as the server picks them for frame streams).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_server_answers_corrupted_streams_like_the_gate_library() {
+    let server = start(config(&repository())).await;
+    for (name, incremental) in [
+        ("ensemble-gait-phase", true),
+        ("ae-lof", false),
+        ("gan", false),
+    ] {
+        let lane = lane(name);
+        for c in fixed_cases(lane.model.window()) {
+            let Plan { msgs, marks } = plan(&lane.model, &c);
+            assert_eq!(
+                marks.len(),
+                c.corruptions.len()
+                    + usize::from(c.corruptions.iter().any(|(_, k)| *k == Corruption::Reorder),),
+                "every corruption applied: {marks:?}"
+            );
+            let want = gate_decisions(lane, incremental, c.hop, &msgs);
+            let mut client = client(&server).await;
+            let s = open(&mut client, open_msg(name, channels(), 175.0, c.hop as u32))
+                .await
+                .unwrap();
+            let GateStream { tx, mut rx } = s;
+            tokio::spawn(async move {
+                for (seq, values) in msgs {
+                    if tx.send(frames(seq, values)).await.is_err() {
+                        break;
+                    }
+                }
+            });
+            let mut got = Vec::new();
+            while let Ok(Ok(Some(d))) =
+                tokio::time::timeout(std::time::Duration::from_secs(60), rx.message()).await
+            {
+                got.push(d);
+            }
+            assert_eq!(
+                got.len(),
+                want.len(),
+                "{name}: decisions received vs the library's"
+            );
+            let close = |a: Option<f64>, b: Option<f64>| match (a, b) {
+                (Some(a), Some(b)) => (a - b).abs() <= 1e-6 * b.abs().max(1e-9),
+                (None, None) => true,
+                _ => false,
+            };
+            for (on, off) in got.iter().zip(&want) {
+                let ctx = format!("{name}\nserver  {on:?}\nlibrary {off:?}");
+                assert_eq!(on.seq, off.seq, "{ctx}");
+                assert_eq!(
+                    on.reason,
+                    exogate::grpc::reason_to_pb(off.reason) as i32,
+                    "{ctx}"
+                );
+                assert_eq!(on.assist, off.assist, "{ctx}");
+                assert!((on.torque_scale - off.torque_scale).abs() < 1e-12, "{ctx}");
+                assert!(close(on.score, off.score), "{ctx}");
+                assert!(close(on.filtered_score, off.filtered_score), "{ctx}");
+            }
+            let faults = got
+                .iter()
+                .filter(|d| {
+                    d.reason == exogate_proto::v1::Reason::InvalidInput as i32
+                        || d.reason == exogate_proto::v1::Reason::SensorFault as i32
+                })
+                .count();
+            assert!(
+                faults >= marks.len(),
+                "{name}: {faults} fault decisions for {} corruptions",
+                marks.len()
+            );
+            assert!(
+                got.iter().any(|d| d.assist),
+                "{name}: the walking stream assists between corruptions"
+            );
+        }
+    }
+    server.stop().await.unwrap();
 }
