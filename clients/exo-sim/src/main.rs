@@ -48,7 +48,7 @@ enum Cmd {
         gzip: bool,
     },
     /// Stream a fleet of virtual exoskeletons to a gate server and report the online evaluation.
-    Fleet(exo_sim::fleet::FleetArgs),
+    Fleet(Box<exo_sim::fleet::FleetArgs>),
 }
 
 fn main() -> Result<()> {

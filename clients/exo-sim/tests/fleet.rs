@@ -1,7 +1,8 @@
 //! `exo-sim fleet` against the real server in-process on 127.0.0.1:0 (real bundles, ONNX Runtime):
 //! the report is complete, its metrics are what the gate library's metric functions give on the
 //! recorded decisions, fault windows are all disengaged, the JSON has every figure, realtime
-//! pacing follows the device rate, and an unknown model fails clearly.
+//! pacing follows the device rate, an unknown model fails clearly, and the fleet streams over
+//! mTLS with a certificate per device.
 //!
 //! `EXOGATE_TEST_REPOSITORY` points the tests at another model repository (default
 //! `models/repository`), `EXOGATE_TEST_MODEL` at another model (default `ensemble-gait-phase`).
@@ -35,6 +36,13 @@ async fn start_server() -> RunningServer {
 }
 
 async fn start_routed(routing: exogate::routing::RoutingConfig) -> RunningServer {
+    start_with(routing, None).await
+}
+
+async fn start_with(
+    routing: exogate::routing::RoutingConfig,
+    tls: Option<exogate::tls::TlsFiles>,
+) -> RunningServer {
     exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
     let cfg = ServerConfig {
         repository: repository(),
@@ -52,7 +60,7 @@ async fn start_routed(routing: exogate::routing::RoutingConfig) -> RunningServer
         routing,
         routing_file: None,
         admin: Default::default(),
-        tls: None,
+        tls,
         watch_interval: None,
     };
     let s = RunningServer::start(cfg).await.expect("server starts");
@@ -551,5 +559,124 @@ shadows = [{{ model = "ae-lof", hop = 25 }}]
     let text = fleet::render(&report);
     assert!(text.contains("A/B: primary vs shadow"), "{text}");
     assert!(text.contains("ae-lof@1"), "{text}");
+    server.stop().await.unwrap();
+}
+
+/// A CA made at test time (rcgen) and certificates it signs, written as PEM files into `dir`.
+struct Pki {
+    issuer: rcgen::Issuer<'static, rcgen::KeyPair>,
+}
+
+impl Pki {
+    fn new(dir: &Path) -> Self {
+        use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, KeyPair, KeyUsagePurpose};
+        let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
+        params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
+        params
+            .distinguished_name
+            .push(DnType::CommonName, "fleet test CA");
+        let key = KeyPair::generate().unwrap();
+        let cert = params.self_signed(&key).unwrap();
+        std::fs::write(dir.join("ca.pem"), cert.pem()).unwrap();
+        Self {
+            issuer: rcgen::Issuer::new(params, key),
+        }
+    }
+
+    /// `<stem>.pem` and `<stem>.key` in `dir` for `names` (common name: the first).
+    fn issue(&self, dir: &Path, stem: &str, names: &[&str]) -> (PathBuf, PathBuf) {
+        let mut params =
+            rcgen::CertificateParams::new(names.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+                .unwrap();
+        params
+            .distinguished_name
+            .push(rcgen::DnType::CommonName, names[0]);
+        let key = rcgen::KeyPair::generate().unwrap();
+        let cert = params.signed_by(&key, &self.issuer).unwrap();
+        let (c, k) = (
+            dir.join(format!("{stem}.pem")),
+            dir.join(format!("{stem}.key")),
+        );
+        std::fs::write(&c, cert.pem()).unwrap();
+        std::fs::write(&k, key.serialize_pem()).unwrap();
+        (c, k)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_fleet_streams_over_mtls_with_a_certificate_per_device() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pki = Pki::new(tmp.path());
+    let (cert, key) = pki.issue(tmp.path(), "server", &["localhost", "127.0.0.1"]);
+    let devices = tmp.path().join("devices");
+    std::fs::create_dir(&devices).unwrap();
+    for id in ["exo-001", "exo-002"] {
+        pki.issue(&devices, id, &[id]);
+    }
+    let server = start_with(
+        Default::default(),
+        Some(exogate::tls::TlsFiles {
+            cert,
+            key,
+            client_ca: Some(tmp.path().join("ca.pem")),
+        }),
+    )
+    .await;
+    let mut cfg = FleetConfig::new(
+        format!("127.0.0.1:{}", server.grpc_addr.port()),
+        2,
+        Duration::from_secs(3),
+    );
+    cfg.models = vec![model()];
+    cfg.tls = Some(fleet::FleetTls {
+        ca: tmp.path().join("ca.pem"),
+        domain: Some("localhost".into()),
+        identity: fleet::FleetIdentity::PerDevice(devices.clone()),
+    });
+    let report = tokio::time::timeout(
+        Duration::from_secs(60),
+        fleet::run(&cfg, CancellationToken::new()),
+    )
+    .await
+    .expect("finishes in time")
+    .expect("runs over mTLS");
+    assert!(report.errors.is_empty(), "{:?}", report.errors);
+    assert_eq!(report.per_device.len(), 2);
+    for d in &report.per_device {
+        assert!(d.decisions > 0, "{d:?}");
+    }
+
+    // A device without its certificate: the run fails before any device connects, naming the file.
+    cfg.devices = 3;
+    let err = fleet::run(&cfg, CancellationToken::new())
+        .await
+        .expect_err("exo-003 has no certificate");
+    let msg = format!("{err:#}");
+    assert!(msg.contains("exo-003.pem"), "{msg}");
+
+    // One certificate for every device that names only exo-001: exo-002 is refused by the
+    // server (its id is not in the certificate); the report says so.
+    let (shared_cert, shared_key) = pki.issue(tmp.path(), "shared", &["exo-001"]);
+    cfg.devices = 2;
+    cfg.tls = Some(fleet::FleetTls {
+        ca: tmp.path().join("ca.pem"),
+        domain: Some("localhost".into()),
+        identity: fleet::FleetIdentity::Shared {
+            cert: shared_cert,
+            key: shared_key,
+        },
+    });
+    let report = fleet::run(&cfg, CancellationToken::new())
+        .await
+        .expect("one device streams");
+    let refused = report.errors.join("\n");
+    assert!(refused.contains("exo-002"), "{refused}");
+    let ok = report
+        .per_device
+        .iter()
+        .find(|d| d.id == "exo-001")
+        .unwrap();
+    assert!(ok.decisions > 0, "{ok:?}");
     server.stop().await.unwrap();
 }

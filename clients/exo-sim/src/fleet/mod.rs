@@ -95,6 +95,51 @@ pub struct FleetConfig {
     /// The client's watchdog deadline (None: one control period, the client's default).
     pub deadline: Option<Duration>,
     pub view: View,
+    /// TLS to the server (the endpoint becomes `https://`), with each device's identity for mTLS.
+    pub tls: Option<FleetTls>,
+}
+
+/// TLS of a fleet: the CA that signed the server's certificate, and where each device's
+/// certificate comes from (a server with `--tls-client-ca` checks that it names the device id).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetTls {
+    pub ca: PathBuf,
+    /// Name to check in the server's certificate (default: the host of `server`).
+    pub domain: Option<String>,
+    pub identity: FleetIdentity,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum FleetIdentity {
+    /// Server authentication only.
+    None,
+    /// One certificate and key for every device (its names must cover every device id).
+    Shared { cert: PathBuf, key: PathBuf },
+    /// `DIR/<device-id>.pem` and `DIR/<device-id>.key` per device.
+    PerDevice(PathBuf),
+}
+
+impl FleetTls {
+    /// The client TLS settings of device `id` (files read now, so a missing one fails the run
+    /// before any device connects).
+    fn client(&self, id: &str) -> anyhow::Result<exogate_client::ClientTls> {
+        let read = |p: &std::path::Path| {
+            std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))
+        };
+        let identity = match &self.identity {
+            FleetIdentity::None => None,
+            FleetIdentity::Shared { cert, key } => Some((read(cert)?, read(key)?)),
+            FleetIdentity::PerDevice(dir) => Some((
+                read(&dir.join(format!("{id}.pem")))?,
+                read(&dir.join(format!("{id}.key")))?,
+            )),
+        };
+        Ok(exogate_client::ClientTls {
+            ca_pem: read(&self.ca)?,
+            identity,
+            domain: self.domain.clone(),
+        })
+    }
 }
 
 impl FleetConfig {
@@ -115,12 +160,16 @@ impl FleetConfig {
             frame_samples: 5,
             deadline: None,
             view: View::Off,
+            tls: None,
         }
     }
 
+    /// `server` with its scheme: `https://` with TLS, else `http://` (a bare `host:port` gets it).
     fn endpoint(&self) -> String {
         if self.server.contains("://") {
             self.server.clone()
+        } else if self.tls.is_some() {
+            format!("https://{}", self.server)
         } else {
             format!("http://{}", self.server)
         }
@@ -245,6 +294,11 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
         }
         sources.push((id, src));
     }
+    // Every device's TLS material is read before any device connects.
+    let tls: Vec<Option<exogate_client::ClientTls>> = sources
+        .iter()
+        .map(|(id, _)| cfg.tls.as_ref().map(|t| t.client(id)).transpose())
+        .collect::<anyhow::Result<_>>()?;
     let shared: Arc<Vec<Arc<DeviceShared>>> = Arc::new(
         sources
             .iter()
@@ -274,13 +328,13 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
         View::Off => None,
     };
     let mut tasks = Vec::with_capacity(cfg.devices);
-    for (i, (id, src)) in sources.into_iter().enumerate() {
+    for (i, ((id, src), tls)) in sources.into_iter().zip(tls).enumerate() {
         let model = cfg.models[i % cfg.models.len()].clone();
         let cfg = cfg.clone();
         let sh = shared[i].clone();
         let stop = stop.clone();
         tasks.push(tokio::spawn(async move {
-            device(id, model, src, cfg, sh, stop, t0).await
+            device(id, model, src, tls, cfg, sh, stop, t0).await
         }));
     }
     let mut runs = Vec::with_capacity(tasks.len());
@@ -303,10 +357,12 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
 }
 
 /// Connects, streams, records; returns what happened.
+#[allow(clippy::too_many_arguments)]
 async fn device(
     id: String,
     model: String,
     src: Source,
+    tls: Option<exogate_client::ClientTls>,
     cfg: FleetConfig,
     shared: Arc<DeviceShared>,
     stop: CancellationToken,
@@ -328,6 +384,7 @@ async fn device(
     ccfg.decision_buffer = 1 << 14;
     ccfg.queue_capacity = 4096;
     ccfg.max_frame_samples = MAX_MESSAGE_SAMPLES;
+    ccfg.tls = tls;
     let Source {
         samples,
         truth,
@@ -640,6 +697,21 @@ pub struct FleetArgs {
     /// No live view.
     #[arg(long)]
     pub quiet: bool,
+    /// TLS: the CA (PEM) that signed the server's certificate; the server address gets https://.
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// TLS: the name to check in the server's certificate (default: the host of --server).
+    #[arg(long, requires = "tls_ca")]
+    pub tls_domain: Option<String>,
+    /// mTLS: one client certificate (PEM) for every device; its names must cover every device id.
+    #[arg(long, requires_all = ["tls_ca", "tls_key"], conflicts_with = "tls_identity_dir")]
+    pub tls_cert: Option<PathBuf>,
+    /// mTLS: the key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// mTLS: a directory with `<device-id>.pem` and `<device-id>.key` per device (exo-001, ...).
+    #[arg(long, requires = "tls_ca")]
+    pub tls_identity_dir: Option<PathBuf>,
 }
 
 impl FleetArgs {
@@ -672,6 +744,18 @@ impl FleetArgs {
             Some(_) => bail!("--deadline-ms must be positive"),
             None => None,
         };
+        cfg.tls = self.tls_ca.as_ref().map(|ca| FleetTls {
+            ca: ca.clone(),
+            domain: self.tls_domain.clone(),
+            identity: match (&self.tls_cert, &self.tls_key, &self.tls_identity_dir) {
+                (Some(cert), Some(key), _) => FleetIdentity::Shared {
+                    cert: cert.clone(),
+                    key: key.clone(),
+                },
+                (_, _, Some(dir)) => FleetIdentity::PerDevice(dir.clone()),
+                _ => FleetIdentity::None,
+            },
+        });
         use std::io::IsTerminal;
         cfg.view = if self.quiet || !std::io::stdout().is_terminal() {
             View::Off
