@@ -223,7 +223,7 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
             quiet_until = reach(k) + spacing;
         }
         match what {
-            None => msgs.push(split_push(pos, &frame)),
+            None => msgs.push(frame_msg(pos, &frame)),
             Some(
                 k @ Corruption::Value {
                     kind,
@@ -240,7 +240,7 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
                     3 => (spec.max + 1.0 + spec.max.abs()) as f32,
                     _ => (spec.min - 1.0 - spec.min.abs()) as f32,
                 };
-                msgs.push(split_push(pos, &frame));
+                msgs.push(frame_msg(pos, &frame));
                 marks.push(Mark {
                     at: last,
                     taint: Taint::Sample,
@@ -253,7 +253,7 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
                 frame[row * ch + chan] = model.manifest.channels[chan].max as f32;
                 let s = pos + row as u64;
                 data[(s as usize) * ch + chan] = frame[row * ch + chan];
-                msgs.push(split_push(pos, &frame));
+                msgs.push(frame_msg(pos, &frame));
                 marks.push(Mark {
                     at: s,
                     taint: Taint::Sample,
@@ -267,7 +267,7 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
                 } else {
                     frame.pop();
                 }
-                msgs.push(split_push(pos, &frame));
+                msgs.push(frame_msg(pos, &frame));
                 // Its samples are lost: the next frame starts after a gap.
                 marks.push(Mark {
                     at: last,
@@ -277,7 +277,7 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
                 });
             }
             Some(k @ Corruption::Empty) => {
-                msgs.push(split_push(pos, &[]));
+                msgs.push(frame_msg(pos, &[]));
                 marks.push(Mark {
                     at: pos.saturating_sub(1),
                     taint: Taint::Filter,
@@ -298,9 +298,9 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
                 continue;
             }
             Some(k @ Corruption::Duplicate) => {
-                msgs.push(split_push(pos, &frame));
+                msgs.push(frame_msg(pos, &frame));
                 if let Some((pseq, pframe)) = &prev {
-                    msgs.push(split_push(*pseq, pframe));
+                    msgs.push(frame_msg(*pseq, pframe));
                     marks.push(Mark {
                         at: last,
                         taint: Taint::Filter,
@@ -312,12 +312,12 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
             Some(k @ Corruption::Reorder) => {
                 let size2 = (next_size() as u64).min(n - pos - size);
                 if size2 == 0 {
-                    msgs.push(split_push(pos, &frame));
+                    msgs.push(frame_msg(pos, &frame));
                 } else {
                     let second = &data[((pos + size) * ch as u64) as usize
                         ..((pos + size + size2) * ch as u64) as usize];
-                    msgs.push(split_push(pos + size, second)); // a gap: restart
-                    msgs.push(split_push(pos, &frame)); // late: dropped
+                    msgs.push(frame_msg(pos + size, second)); // a gap: restart
+                    msgs.push(frame_msg(pos, &frame)); // late: dropped
                     let end = pos + size + size2 - 1;
                     marks.push(Mark {
                         at: pos + size - 1,
@@ -344,7 +344,7 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
                 }
                 let frame =
                     data[(pos * ch as u64) as usize..((pos + size) * ch as u64) as usize].to_vec();
-                msgs.push(split_push(pos, &frame));
+                msgs.push(frame_msg(pos, &frame));
                 if end - pos >= w + c.hop as u64 {
                     marks.push(Mark {
                         at: end - 1,
@@ -362,7 +362,7 @@ fn plan(model: &GateModel, c: &Case) -> Plan {
 }
 
 /// `(seq, values)` of one frame.
-fn split_push(seq: u64, values: &[f32]) -> (u64, Vec<f32>) {
+fn frame_msg(seq: u64, values: &[f32]) -> (u64, Vec<f32>) {
     (seq, values.to_vec())
 }
 
