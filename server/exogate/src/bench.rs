@@ -336,8 +336,22 @@ fn walking_data(subjects: usize) -> Vec<Arc<Vec<f32>>> {
         .collect()
 }
 
+/// Mode name of the incremental sweep whose devices share one connection.
+const SHARED_CONNECTION: &str = "incremental, one shared connection";
+
+/// How the simulated devices reach the server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Connections {
+    /// One TCP connection (HTTP/2) per device, as a fleet of exoskeletons connects.
+    PerDevice,
+    /// Every device's stream multiplexed on one HTTP/2 connection (a gateway): HTTP/2 coalesces
+    /// their frames into fewer writes, which is cheaper than a fleet.
+    Shared,
+}
+
 /// N devices streaming one sample per frame at `rate` to `addr` for `seconds`; latency from the
 /// send of each window's last sample to its decision.
+#[allow(clippy::too_many_arguments)]
 async fn run_level(
     addr: &str,
     model: &str,
@@ -346,13 +360,18 @@ async fn run_level(
     hop: usize,
     seconds: f64,
     data: &[Arc<Vec<f32>>],
+    connections: Connections,
 ) -> anyhow::Result<LevelSamples> {
     let period = Duration::from_secs_f64(1.0 / rate);
     let warmup = Duration::from_secs_f64(1.5);
     let total = Duration::from_secs_f64(seconds) + warmup;
-    let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))?
-        .connect()
-        .await?;
+    let endpoint = tonic::transport::Channel::from_shared(format!("http://{addr}"))?
+        .tcp_nodelay(true)
+        .connect_timeout(Duration::from_secs(5));
+    let shared = match connections {
+        Connections::Shared => Some(endpoint.connect().await?),
+        Connections::PerDevice => None,
+    };
     let mut senders = Vec::with_capacity(devices);
     let mut receivers = Vec::with_capacity(devices);
     let start = Instant::now();
@@ -376,7 +395,14 @@ async fn run_level(
             })),
         })
         .await?;
-        let mut client = pb::gate_client::GateClient::new(channel.clone());
+        let channel = match &shared {
+            Some(c) => c.clone(),
+            None => endpoint
+                .connect()
+                .await
+                .with_context(|| format!("connecting device {d}"))?,
+        };
+        let mut client = pb::gate_client::GateClient::new(channel);
         let resp = client
             .stream(ReceiverStream::new(rx))
             .await
@@ -503,6 +529,7 @@ async fn sweep(
     counts: &[usize],
     seconds: f64,
     data: &[Arc<Vec<f32>>],
+    connections: Connections,
 ) -> anyhow::Result<Sweep> {
     let period_ms = 1000.0 / rate;
     let mut levels = Vec::new();
@@ -516,7 +543,8 @@ async fn sweep(
             let proc = start_server()?;
             let (cpu0, _) = proc.usage();
             let t0 = Instant::now();
-            let mut rec = run_level(&proc.addr, model, n, rate, hop, seconds, data).await?;
+            let mut rec =
+                run_level(&proc.addr, model, n, rate, hop, seconds, data, connections).await?;
             let wall = t0.elapsed().as_secs_f64();
             let (cpu1, rss) = proc.usage();
             drop(proc);
@@ -598,9 +626,8 @@ async fn memory_check(
     let proc = exogate_proc(exe, cfg, true)?;
     tokio::time::sleep(Duration::from_millis(500)).await;
     let (_, idle) = proc.usage();
-    let channel = tonic::transport::Channel::from_shared(format!("http://{}", proc.addr))?
-        .connect()
-        .await?;
+    // A connection per stream, as a fleet connects (HTTP/2 buffers per connection included).
+    let endpoint = tonic::transport::Channel::from_shared(format!("http://{}", proc.addr))?;
     let mut keep = Vec::new();
     for d in 0..streams {
         let (tx, rx) = mpsc::channel::<pb::StreamRequest>(4);
@@ -623,10 +650,11 @@ async fn memory_check(
             })),
         })
         .await?;
+        let channel = endpoint.connect().await?;
         let resp = pb::gate_client::GateClient::new(channel.clone())
             .stream(ReceiverStream::new(rx))
             .await?;
-        keep.push((tx, resp.into_inner()));
+        keep.push((tx, resp.into_inner(), channel));
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
     let (_, open) = proc.usage();
@@ -856,6 +884,25 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                     inc_counts,
                     s,
                     &data,
+                    Connections::PerDevice,
+                )
+                .await?,
+            );
+        }
+        if cfg.runs("incremental") && rate == 175.0 {
+            // The same load over one shared HTTP/2 connection: what per-connection costs.
+            sweeps.push(
+                sweep(
+                    "exogate",
+                    SHARED_CONNECTION,
+                    &inc,
+                    model,
+                    rate,
+                    1,
+                    inc_counts,
+                    s,
+                    &data,
+                    Connections::Shared,
                 )
                 .await?,
             );
@@ -874,6 +921,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 full1,
                 s,
                 &data,
+                Connections::PerDevice,
             )
             .await?,
         );
@@ -888,6 +936,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 full5,
                 s,
                 &data,
+                Connections::PerDevice,
             )
             .await?,
         );
@@ -910,6 +959,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 inc_counts,
                 s,
                 &data,
+                Connections::PerDevice,
             )
             .await?,
         );
@@ -959,6 +1009,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                     peer1,
                     s,
                     &data,
+                    Connections::PerDevice,
                 )
                 .await?,
             );
@@ -973,6 +1024,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                     peer5,
                     s,
                     &data,
+                    Connections::PerDevice,
                 )
                 .await?,
             );
@@ -1045,6 +1097,15 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 o.max_batch
             ),
             o.ratio,
+        );
+    }
+    if let (Some(per_device), Some(one)) = (
+        best("exogate", "incremental", 175.0, 1, false),
+        best("exogate", SHARED_CONNECTION, 175.0, 1, false),
+    ) {
+        ratios.insert(
+            "devices incremental, a connection per device / one shared connection, 175 Hz hop 1 (end to end)".into(),
+            per_device as f64 / one.max(1) as f64,
         );
     }
     if let (Some(with), Some(without)) = (
