@@ -249,15 +249,36 @@ impl ServerProc {
     fn spawn_with(mut cmd: Command, http: bool) -> anyhow::Result<Self> {
         let mut child = cmd
             .stdout(Stdio::piped())
-            .stderr(Stdio::null())
+            .stderr(Stdio::piped())
             .spawn()
             .context("cannot start the server under test")?;
         let stdout = child.stdout.take().context("no stdout")?;
+        // The child's stderr is drained (a full pipe would stall it); its last lines explain a
+        // failed start.
+        let stderr = child.stderr.take().context("no stderr")?;
+        let tail = Arc::new(std::sync::Mutex::new(std::collections::VecDeque::new()));
+        let t = tail.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if let Ok(mut t) = t.lock() {
+                    if t.len() == 20 {
+                        t.pop_front();
+                    }
+                    t.push_back(line);
+                }
+            }
+        });
         let mut lines = BufReader::new(stdout).lines();
         let deadline = Instant::now() + Duration::from_secs(120);
         let addr = loop {
             let Some(line) = lines.next() else {
-                bail!("the server under test exited before listening");
+                let _ = child.wait();
+                std::thread::sleep(Duration::from_millis(100));
+                let said = tail
+                    .lock()
+                    .map(|t| t.iter().cloned().collect::<Vec<_>>().join("\n"))
+                    .unwrap_or_default();
+                bail!("the server under test exited before listening: {cmd:?}\n{said}");
             };
             let line = line?;
             if let Some(a) = line.strip_prefix("grpc listening on ") {
@@ -847,8 +868,33 @@ fn exogate_proc_with(
     ServerProc::spawn_exogate(cmd)
 }
 
+/// The peer needs the venv's grpcio and the Python client's generated stubs: checked before
+/// the run, not found after the exogate sweeps.
+fn check_peer(cfg: &BenchConfig) -> anyhow::Result<()> {
+    let out = Command::new(&cfg.python)
+        .args([
+            "-c",
+            "import grpc, onnxruntime, numpy; from exogate_client._pb.exogate.v1 import gate_pb2",
+        ])
+        .output()
+        .with_context(|| format!("cannot run {}", cfg.python.display()))?;
+    if !out.status.success() {
+        bail!(
+            "the Python peer cannot start with {}: {}\ninstall the Python client (its stubs) into \
+             the venv: {} -m pip install --no-build-isolation -e clients/python, or pass --skip-peer",
+            cfg.python.display(),
+            String::from_utf8_lossy(&out.stderr).trim(),
+            cfg.python.display()
+        );
+    }
+    Ok(())
+}
+
 pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     let exe = std::env::current_exe()?;
+    if !cfg.skip_peer && cfg.runs("peer") {
+        check_peer(&cfg)?;
+    }
     eprintln!("ceiling: raw ONNX Runtime and incremental step throughput");
     let ceiling = tokio::task::block_in_place(|| ceilings(&cfg))?;
     for c in &ceiling {
@@ -997,37 +1043,30 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 .args(["--port", "0"]);
             ServerProc::spawn(cmd)
         };
-        for rate in [175.0, 105.0] {
-            sweeps.push(
-                sweep(
+        // A failing peer loses its own figures, not the run's.
+        'peer: for rate in [175.0, 105.0] {
+            for (hop, counts) in [(1, peer1), (5, peer5)] {
+                match sweep(
                     "peer",
                     "full-window",
                     &peer,
                     model,
                     rate,
-                    1,
-                    peer1,
+                    hop,
+                    counts,
                     s,
                     &data,
                     Connections::PerDevice,
                 )
-                .await?,
-            );
-            sweeps.push(
-                sweep(
-                    "peer",
-                    "full-window",
-                    &peer,
-                    model,
-                    rate,
-                    5,
-                    peer5,
-                    s,
-                    &data,
-                    Connections::PerDevice,
-                )
-                .await?,
-            );
+                .await
+                {
+                    Ok(w) => sweeps.push(w),
+                    Err(e) => {
+                        eprintln!("the peer failed: {e:#}");
+                        break 'peer;
+                    }
+                }
+            }
         }
     }
     let memory = if cfg.runs("memory") {
