@@ -42,30 +42,7 @@ fn offline(samples: &[f32]) -> Vec<GateDecision> {
 }
 
 fn assert_same(online: &[pb::Decision], offline: &[GateDecision]) {
-    assert_eq!(online.len(), offline.len());
-    let close = |a: Option<f64>, b: Option<f64>| match (a, b) {
-        (Some(a), Some(b)) => (a - b).abs() <= 1e-5 * b.abs().max(1e-6),
-        (None, None) => true,
-        _ => false,
-    };
-    for (on, off) in online.iter().zip(offline) {
-        let ctx = format!("online {on:?}\noffline {off:?}");
-        assert_eq!(on.seq, off.seq, "{ctx}");
-        assert_eq!(
-            on.reason,
-            exogate::grpc::reason_to_pb(off.reason) as i32,
-            "{ctx}"
-        );
-        assert_eq!(on.assist, off.assist, "{ctx}");
-        assert!((on.torque_scale - off.torque_scale).abs() < 1e-12, "{ctx}");
-        assert!(close(on.score, off.score), "{ctx}");
-        assert!(close(on.filtered_score, off.filtered_score), "{ctx}");
-        assert!(
-            close(on.p_ood, off.p_ood)
-                || (on.p_ood.unwrap_or(0.0) - off.p_ood.unwrap_or(0.0)).abs() < 1e-6,
-            "{ctx}"
-        );
-    }
+    assert_same_decisions(online, offline, 1e-5, "online vs offline eval");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -641,29 +641,7 @@ async fn the_server_answers_corrupted_streams_like_the_gate_library() {
             {
                 got.push(d);
             }
-            assert_eq!(
-                got.len(),
-                want.len(),
-                "{name}: decisions received vs the library's"
-            );
-            let close = |a: Option<f64>, b: Option<f64>| match (a, b) {
-                (Some(a), Some(b)) => (a - b).abs() <= 1e-6 * b.abs().max(1e-9),
-                (None, None) => true,
-                _ => false,
-            };
-            for (on, off) in got.iter().zip(&want) {
-                let ctx = format!("{name}\nserver  {on:?}\nlibrary {off:?}");
-                assert_eq!(on.seq, off.seq, "{ctx}");
-                assert_eq!(
-                    on.reason,
-                    exogate::grpc::reason_to_pb(off.reason) as i32,
-                    "{ctx}"
-                );
-                assert_eq!(on.assist, off.assist, "{ctx}");
-                assert!((on.torque_scale - off.torque_scale).abs() < 1e-12, "{ctx}");
-                assert!(close(on.score, off.score), "{ctx}");
-                assert!(close(on.filtered_score, off.filtered_score), "{ctx}");
-            }
+            assert_same_decisions(&got, &want, 1e-6, name);
             let faults = got
                 .iter()
                 .filter(|d| {

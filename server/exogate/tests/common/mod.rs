@@ -209,3 +209,37 @@ pub fn copy_bundle(from: &Path, to: &Path, model: &str, v: u32, as_version: u32)
     std::fs::write(&mpath, serde_json::to_string(&m).unwrap()).unwrap();
     dst
 }
+
+/// Asserts that the server's decisions are the gate library's, one for one: the same sample,
+/// reason, assist and torque scale, and scores and p(OOD) within `rel` (relative, with a floor).
+pub fn assert_same_decisions(
+    online: &[pb::Decision],
+    offline: &[exogate_gate::gate::GateDecision],
+    rel: f64,
+    what: &str,
+) {
+    assert_eq!(online.len(), offline.len(), "{what}: decisions");
+    let close = |a: Option<f64>, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) => (a - b).abs() <= rel * b.abs().max(1e-6),
+        (None, None) => true,
+        _ => false,
+    };
+    for (on, off) in online.iter().zip(offline) {
+        let ctx = format!("{what}\nserver  {on:?}\nlibrary {off:?}");
+        assert_eq!(on.seq, off.seq, "{ctx}");
+        assert_eq!(
+            on.reason,
+            exogate::grpc::reason_to_pb(off.reason) as i32,
+            "{ctx}"
+        );
+        assert_eq!(on.assist, off.assist, "{ctx}");
+        assert!((on.torque_scale - off.torque_scale).abs() < 1e-12, "{ctx}");
+        assert!(close(on.score, off.score), "{ctx}");
+        assert!(close(on.filtered_score, off.filtered_score), "{ctx}");
+        assert!(
+            close(on.p_ood, off.p_ood)
+                || (on.p_ood.unwrap_or(0.0) - off.p_ood.unwrap_or(0.0)).abs() < 1e-6,
+            "{ctx}"
+        );
+    }
+}
