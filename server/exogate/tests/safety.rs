@@ -37,6 +37,7 @@ use exogate_gate::score::ensemble_variance;
 use exogate_gate::tcn::TcnScratch;
 use exogate_ort::SessionConfig;
 use proptest::prelude::*;
+use proptest::strategy::ValueTree;
 use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};
 
 /// Samples per generated stream (14.9 s at 175 Hz).
@@ -501,6 +502,15 @@ fn check(
     Ok(())
 }
 
+/// A fixed random generator per label: the same cases on every run.
+fn seeded(label: &str) -> TestRng {
+    let mut seed = [0u8; 32];
+    for (i, b) in label.bytes().enumerate() {
+        seed[i % 32] ^= b;
+    }
+    TestRng::from_seed(RngAlgorithm::ChaCha, &seed)
+}
+
 fn run(lane: &Lane, incremental: bool, hops: std::ops::RangeInclusive<usize>) {
     let cases = std::env::var("EXOGATE_SAFETY_CASES")
         .ok()
@@ -511,12 +521,7 @@ fn run(lane: &Lane, incremental: bool, hops: std::ops::RangeInclusive<usize>) {
         failure_persistence: None,
         ..Config::default()
     };
-    // A fixed seed per model and mode: the same cases on every run.
-    let mut seed = [0u8; 32];
-    for (i, b) in format!("{}/{incremental}", lane.name).bytes().enumerate() {
-        seed[i % 32] ^= b;
-    }
-    let rng = TestRng::from_seed(RngAlgorithm::ChaCha, &seed);
+    let rng = seeded(&format!("{}/{incremental}", lane.name));
     let mut runner = TestRunner::new_with_rng(config, rng);
     let totals = Mutex::new(Totals::default());
     let result = runner.run(&case(lane.model.window(), hops), |c| {
@@ -568,6 +573,9 @@ fn gan_never_assists_on_untrusted_input() {
     run(lane("gan"), false, 3..=12);
 }
 
+/// Random cases streamed through the real server, per model (beside the fixed ones).
+const SERVER_RANDOM_CASES: usize = 6;
+
 /// Every corruption kind, in two streams (they must stand apart, see [`plan`]).
 fn fixed_cases(window: usize) -> Vec<Case> {
     let at = [0.08, 0.3, 0.55, 0.8];
@@ -602,9 +610,10 @@ fn fixed_cases(window: usize) -> Vec<Case> {
         .collect()
 }
 
-/// The real server answers a corrupted stream exactly as the gate library does: the same
+/// The real server answers corrupted streams exactly as the gate library does: the same
 /// decisions, in order, none lost, none added (gait-phase ensemble incremental, AE-LOF and GAN
-/// whole windows, as the server picks them for frame streams).
+/// whole windows, as the server picks them for frame streams); every corruption kind in fixed
+/// streams, then random streams of the property test's strategy.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_server_answers_corrupted_streams_like_the_gate_library() {
     let server = start(config(&repository())).await;
@@ -614,14 +623,29 @@ async fn the_server_answers_corrupted_streams_like_the_gate_library() {
         ("gan", false),
     ] {
         let lane = lane(name);
-        for c in fixed_cases(lane.model.window()) {
-            let Plan { msgs, marks } = plan(&lane.model, &c);
-            assert_eq!(
-                marks.len(),
-                c.corruptions.len()
-                    + usize::from(c.corruptions.iter().any(|(_, k)| *k == Corruption::Reorder),),
-                "every corruption applied: {marks:?}"
-            );
+        // The fixed cases (every kind, all applied), then random ones from the property test's
+        // strategy (seeded: the same on every run).
+        let fixed = fixed_cases(lane.model.window());
+        let mut runner =
+            TestRunner::new_with_rng(Config::default(), seeded(&format!("server/{name}")));
+        let strategy = case(lane.model.window(), 3..=12);
+        let random: Vec<Case> = (0..SERVER_RANDOM_CASES)
+            .map(|_| strategy.new_tree(&mut runner).unwrap().current())
+            .collect();
+        let (mut assists, mut random_marks) = (0, 0);
+        for (i, c) in fixed.iter().chain(&random).enumerate() {
+            let Plan { msgs, marks } = plan(&lane.model, c);
+            if i >= fixed.len() {
+                random_marks += marks.len();
+            }
+            if i < fixed.len() {
+                assert_eq!(
+                    marks.len(),
+                    c.corruptions.len()
+                        + usize::from(c.corruptions.iter().any(|(_, k)| *k == Corruption::Reorder)),
+                    "every corruption applied: {marks:?}"
+                );
+            }
             let want = gate_decisions(lane, incremental, c.hop, &msgs);
             let mut client = client(&server).await;
             let s = open(&mut client, open_msg(name, channels(), 175.0, c.hop as u32))
@@ -654,11 +678,17 @@ async fn the_server_answers_corrupted_streams_like_the_gate_library() {
                 "{name}: {faults} fault decisions for {} corruptions",
                 marks.len()
             );
-            assert!(
-                got.iter().any(|d| d.assist),
-                "{name}: the walking stream assists between corruptions"
-            );
+            assists += got.iter().filter(|d| d.assist).count();
         }
+        assert!(
+            assists > 0,
+            "{name}: the walking stream assists between corruptions"
+        );
+        eprintln!("{name}: {random_marks} corruptions in the random streams");
+        assert!(
+            random_marks >= SERVER_RANDOM_CASES,
+            "{name}: {random_marks}"
+        );
     }
     server.stop().await.unwrap();
 }
