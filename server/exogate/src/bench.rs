@@ -256,28 +256,23 @@ impl ServerProc {
         // The child's stderr is drained (a full pipe would stall it); its last lines explain a
         // failed start.
         let stderr = child.stderr.take().context("no stderr")?;
-        let tail = Arc::new(std::sync::Mutex::new(std::collections::VecDeque::new()));
-        let t = tail.clone();
-        std::thread::spawn(move || {
+        let drain = std::thread::spawn(move || {
+            let mut tail = std::collections::VecDeque::new();
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                if let Ok(mut t) = t.lock() {
-                    if t.len() == 20 {
-                        t.pop_front();
-                    }
-                    t.push_back(line);
+                if tail.len() == 20 {
+                    tail.pop_front();
                 }
+                tail.push_back(line);
             }
+            Vec::from(tail).join("\n")
         });
         let mut lines = BufReader::new(stdout).lines();
         let deadline = Instant::now() + Duration::from_secs(120);
         let addr = loop {
             let Some(line) = lines.next() else {
+                // Exited: its stderr is at end of file, so the drain returns what it said.
                 let _ = child.wait();
-                std::thread::sleep(Duration::from_millis(100));
-                let said = tail
-                    .lock()
-                    .map(|t| t.iter().cloned().collect::<Vec<_>>().join("\n"))
-                    .unwrap_or_default();
+                let said = drain.join().unwrap_or_default();
                 bail!("the server under test exited before listening: {cmd:?}\n{said}");
             };
             let line = line?;
