@@ -120,25 +120,36 @@ pub enum FleetIdentity {
 }
 
 impl FleetTls {
-    /// The client TLS settings of device `id` (files read now, so a missing one fails the run
-    /// before any device connects).
-    fn client(&self, id: &str) -> anyhow::Result<exogate_client::ClientTls> {
+    /// The client TLS settings of each device in `ids`, in order. Every file is read now (the CA
+    /// and a shared identity once), so a missing one fails the run before any device connects.
+    fn clients<'a>(
+        &self,
+        ids: impl Iterator<Item = &'a str>,
+    ) -> anyhow::Result<Vec<exogate_client::ClientTls>> {
         let read = |p: &std::path::Path| {
             std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))
         };
-        let identity = match &self.identity {
-            FleetIdentity::None => None,
+        let ca_pem = read(&self.ca)?;
+        let shared = match &self.identity {
             FleetIdentity::Shared { cert, key } => Some((read(cert)?, read(key)?)),
-            FleetIdentity::PerDevice(dir) => Some((
-                read(&dir.join(format!("{id}.pem")))?,
-                read(&dir.join(format!("{id}.key")))?,
-            )),
+            FleetIdentity::None | FleetIdentity::PerDevice(_) => None,
         };
-        Ok(exogate_client::ClientTls {
-            ca_pem: read(&self.ca)?,
-            identity,
-            domain: self.domain.clone(),
+        ids.map(|id| {
+            let identity = match &self.identity {
+                FleetIdentity::None => None,
+                FleetIdentity::Shared { .. } => shared.clone(),
+                FleetIdentity::PerDevice(dir) => Some((
+                    read(&dir.join(format!("{id}.pem")))?,
+                    read(&dir.join(format!("{id}.key")))?,
+                )),
+            };
+            Ok(exogate_client::ClientTls {
+                ca_pem: ca_pem.clone(),
+                identity,
+                domain: self.domain.clone(),
+            })
         })
+        .collect()
     }
 }
 
@@ -295,10 +306,14 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
         sources.push((id, src));
     }
     // Every device's TLS material is read before any device connects.
-    let tls: Vec<Option<exogate_client::ClientTls>> = sources
-        .iter()
-        .map(|(id, _)| cfg.tls.as_ref().map(|t| t.client(id)).transpose())
-        .collect::<anyhow::Result<_>>()?;
+    let tls: Vec<Option<exogate_client::ClientTls>> = match &cfg.tls {
+        Some(t) => t
+            .clients(sources.iter().map(|(id, _)| id.as_str()))?
+            .into_iter()
+            .map(Some)
+            .collect(),
+        None => vec![None; sources.len()],
+    };
     let shared: Arc<Vec<Arc<DeviceShared>>> = Arc::new(
         sources
             .iter()
