@@ -43,14 +43,6 @@ import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def need(ok: bool, why: str) -> None:
-    """Skips the test when `ok` is false; under `make test` (EXOGATE_STRICT_TESTS=1) fails."""
-    if not ok:
-        if os.environ.get("EXOGATE_STRICT_TESTS") == "1":
-            pytest.fail(f"{why} (make test installs it)")
-        pytest.skip(why)
 DEPLOY = REPO / "deploy"
 SYSTEMD = DEPLOY / "systemd"
 CONTAINER = DEPLOY / "container"
@@ -71,6 +63,14 @@ NEW_SERVE_FLAGS = {
 }
 NEW_SERVE_ENV = set(NEW_SERVE_FLAGS.values()) | {"EXOGATE_ADMIN_TOKEN"}
 OTHER_ENV = {"ORT_DYLIB_PATH", "RUST_LOG"}
+
+
+def need(ok: bool, why: str) -> None:
+    """Skips the test when `ok` is false; under `make test` (EXOGATE_STRICT_TESTS=1) fails."""
+    if not ok:
+        if os.environ.get("EXOGATE_STRICT_TESTS") == "1":
+            pytest.fail(f"{why} (make test installs it)")
+        pytest.skip(why)
 
 
 # ------------------------------------------------------------------------------------------------

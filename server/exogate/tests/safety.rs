@@ -387,7 +387,8 @@ fn gate_decisions(
     let mut scratch = TcnScratch::default();
     let mut decisions = Vec::new();
     let mut steps = Vec::new();
-    let mut resolve = |gate: &mut StreamGate, steps: &mut Vec<Step>| {
+    for (seq, values) in msgs {
+        gate.push_frames(*seq, values, &mut steps);
         for step in steps.drain(..) {
             let score = match &step {
                 Step::Score { input, .. } => {
@@ -406,11 +407,6 @@ fn gate_decisions(
             };
             decisions.push(gate.resolve(step, score));
         }
-    };
-
-    for (seq, values) in msgs {
-        gate.push_frames(*seq, values, &mut steps);
-        resolve(&mut gate, &mut steps);
     }
     decisions
 }
