@@ -1055,13 +1055,28 @@ def _mdwe_preexec():
     return install
 
 
+def _place(src: Path, dst: Path) -> Path:
+    """`src` at `dst`: a hard link where the file system allows, else a copy."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+    return dst
+
+
 class Server:
     """`exogate serve` on 127.0.0.1:0 with the bundled models and a loopback Zenoh peer."""
 
-    def __init__(self, workdir: Path, wrapper: list[str] | None = None, preexec=None):
+    def __init__(self, workdir: Path, wrapper: list[str] | None = None, preexec=None, stage=False):
+        """`stage`: run from copies in `workdir` (for a server run as another user, who may not
+        be able to enter the checkout's directories, e.g. a clone in a mode-700 temp dir)."""
         lib = _ort_lib()
         need(SERVER_BIN.is_file() and lib is not None,
              f"needs {SERVER_BIN} (cargo build -p exogate) and the venv's ONNX Runtime")
+        server_bin, models = SERVER_BIN, MODELS
+        if stage:
+            server_bin, lib = _place(SERVER_BIN, workdir / "exogate"), _place(lib, workdir / lib.name)
+            models = Path(shutil.copytree(MODELS, workdir / "repository"))
         zenoh = workdir / "zenoh.json5"
         zenoh.write_text(
             '{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:0"] }, connect: { endpoints: [] },'
@@ -1072,7 +1087,7 @@ class Server:
         # ONNX Runtime keeps a device-id file under the cache directory: a scratch one.
         env.update(ORT_DYLIB_PATH=str(lib), HOME=str(workdir), XDG_CACHE_HOME=str(workdir / "cache"),
                    RUST_LOG="warn")
-        cmd = [*(wrapper or []), str(SERVER_BIN), "serve", "--repository", str(MODELS),
+        cmd = [*(wrapper or []), str(server_bin), "serve", "--repository", str(models),
                "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--zenoh-config", str(zenoh)]
         self.stderr = open(workdir / "stderr.log", "w+")
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.stderr, text=True, env=env,
@@ -1090,8 +1105,9 @@ class Server:
             if m:
                 self.http = m.group(1)
             elif time.monotonic() > deadline or self.proc.poll() is not None:
+                said = self.log()
                 self.stop()
-                pytest.fail(f"the server did not start: {self.log()}")
+                pytest.fail(f"the server did not start: {said}")
 
     def get(self, path: str) -> tuple[int, bytes]:
         host, port = self.http.rsplit(":", 1)
@@ -1203,7 +1219,7 @@ def test_server_syscalls_stay_inside_the_unit_filter(tmp_path):
         if os.geteuid() == 0:
             os.chown(workdir, 65534, 65534)
             wrapper += ["-u", "nobody"]
-        server = Server(workdir, wrapper=wrapper)
+        server = Server(workdir, wrapper=wrapper, stage=True)
         try:
             server.wait_ready()
             assert server.get("/metrics")[0] == 200 and server.get("/v1/models")[0] == 200
