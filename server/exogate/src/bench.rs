@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use exogate_gate::bundle::GateModel;
 use exogate_gate::infer::Backend;
-use exogate_gate::tcn::TcnScratch;
+use exogate_gate::tcn::{Kernel, TcnScratch};
 use exogate_ort::SessionConfig;
 use exogate_proto::v1 as pb;
 use serde::Serialize;
@@ -182,26 +182,43 @@ pub fn ceilings(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
             });
         }
         if let Some(tcn) = model.incremental.model() {
+            // The kernel the server runs (detected) first, then the slower ones side by side.
+            let detected = tcn.kernel();
+            let mut kernels = vec![detected];
+            kernels.extend(
+                [Kernel::Avx512, Kernel::Avx2, Kernel::Scalar]
+                    .into_iter()
+                    .filter(|k| *k != detected && k.available()),
+            );
             let c = model.channels();
-            for batch in [1usize, 64, 256] {
-                let mut states: Vec<_> = (0..batch).map(|_| tcn.new_state()).collect();
-                let mut scratch = TcnScratch::default();
-                let mut outv = Vec::new();
-                let input = vec![0.1f32; batch * c];
-                let started = Instant::now();
-                let mut samples = 0usize;
-                while started.elapsed() < budget || samples < 3 * batch {
-                    let mut refs: Vec<_> = states.iter_mut().collect();
-                    tcn.step(&mut refs, &input, &mut outv, &mut scratch);
-                    samples += batch;
+            for kernel in kernels {
+                let mut tcn = (**tcn).clone();
+                tcn.set_kernel(kernel)?;
+                let mode = if kernel == detected {
+                    "incremental".to_string()
+                } else {
+                    format!("incremental, {} kernel", kernel.name())
+                };
+                for batch in [1usize, 16, 64, 256] {
+                    let mut states: Vec<_> = (0..batch).map(|_| tcn.new_state()).collect();
+                    let mut scratch = TcnScratch::default();
+                    let mut outv = Vec::new();
+                    let input = vec![0.1f32; batch * c];
+                    let started = Instant::now();
+                    let mut samples = 0usize;
+                    while started.elapsed() < budget || samples < 3 * batch {
+                        let mut refs: Vec<_> = states.iter_mut().collect();
+                        tcn.step(&mut refs, &input, &mut outv, &mut scratch);
+                        samples += batch;
+                    }
+                    out.push(Ceiling {
+                        model: name.clone(),
+                        mode: mode.clone(),
+                        batch,
+                        threads: 1,
+                        per_second: samples as f64 / started.elapsed().as_secs_f64(),
+                    });
                 }
-                out.push(Ceiling {
-                    model: name.clone(),
-                    mode: "incremental".into(),
-                    batch,
-                    threads: 1,
-                    per_second: samples as f64 / started.elapsed().as_secs_f64(),
-                });
             }
         }
     }
@@ -1202,7 +1219,7 @@ pub fn markdown(r: &Report) -> String {
         "### Ceiling (in-process, no server)\n\n| model | mode | batch | per second |\n|---|---|---|---|"
     );
     for c in &r.ceiling {
-        let unit = if c.mode == "incremental" {
+        let unit = if c.mode.starts_with("incremental") {
             "samples"
         } else {
             "windows"

@@ -5,7 +5,11 @@
 //! out of ONNX Runtime (7 branches x (16x19 + 30x38 + 30x76) floats). Here the state stays in
 //! place, in per-layer ring buffers, and one new sample costs one output column per layer
 //! (~0.32 M multiply-adds for the paper's 7 x 3 x 30 x 20 ensemble, against ~56 M for a full
-//! window). Steps of many streams are batched into one matrix product per layer (and branch).
+//! window). Steps of many streams are batched: each weight panel (32 outputs of a layer) is loaded
+//! once per block of streams and applied to every stream's taps where they lie in its ring, so a
+//! step copies nothing but its new sample and each layer's new output column (see [`kernel`]).
+//! The kernel is chosen at load from the CPU (AVX-512, AVX2+FMA, or portable) and can be forced
+//! with [`TcnModel::set_kernel`]; `exogate bench` measures them side by side.
 //!
 //! Exactness: a branch's prediction at a window's last sample depends on the last
 //! `1 + (K-1) sum(d)` samples only (134 for K=20, d=1,2,4), fewer than the window (175), so it needs
@@ -55,18 +59,91 @@ impl TcnSpec {
     }
 }
 
+/// Output lanes of one weight panel: a step computes its outputs 32 at a time (two AVX-512
+/// vectors, four AVX2 vectors), zero-padded past the group's last output.
+pub const LANES: usize = 32;
+
+/// The implementation of the step kernel, chosen once per model from what the CPU has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernel {
+    Scalar,
+    Avx2,
+    Avx512,
+}
+
+impl Kernel {
+    /// The fastest kernel this CPU runs.
+    pub fn detect() -> Self {
+        [Self::Avx512, Self::Avx2]
+            .into_iter()
+            .find(|k| k.available())
+            .unwrap_or(Self::Scalar)
+    }
+
+    pub fn available(self) -> bool {
+        match self {
+            Self::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Scalar => "scalar",
+            Self::Avx2 => "avx2",
+            Self::Avx512 => "avx512",
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Layer {
     cin: usize,
     dilation: usize,
     /// Ring length of this layer's input: (K-1) d + 1.
     span: usize,
-    /// Layer 0: [B*F, C*K] (the input is shared by the branches); later layers: B blocks of
-    /// [F, F*K].
-    weight: Vec<f32>,
+    /// Layer 0 is one group of B*F outputs over the C inputs (the branches share the input);
+    /// later layers are B groups (one per branch) of F outputs over the group's own F inputs.
+    groups: usize,
+    gout: usize,
+    /// Panels of `LANES` outputs per group: ceil(gout / LANES).
+    blocks: usize,
+    /// `[groups][blocks][K][cin][LANES]`: for each tap and input channel the weights of 32
+    /// outputs side by side, so a step broadcasts one input value against them (no im2col copy:
+    /// the kernel reads the taps in place in the ring).
+    panels: Vec<f32>,
+    /// `[groups][blocks][LANES]` each, zero past the group's outputs.
     bias: Vec<f32>,
     scale: Vec<f32>,
     shift: Vec<f32>,
+}
+
+impl Layer {
+    fn panel(&self, g: usize, ob: usize) -> kernel::Panel<'_> {
+        let p = g * self.blocks + ob;
+        let len = self.panel_len();
+        kernel::Panel {
+            w: &self.panels[p * len..(p + 1) * len],
+            bias: &self.bias[p * LANES..(p + 1) * LANES],
+            scale: &self.scale[p * LANES..(p + 1) * LANES],
+            shift: &self.shift[p * LANES..(p + 1) * LANES],
+            cin: self.cin,
+        }
+    }
+
+    /// Floats in one panel.
+    fn panel_len(&self) -> usize {
+        self.panels.len() / (self.groups * self.blocks)
+    }
 }
 
 /// The weights of one ensemble, ready for batched steps.
@@ -78,6 +155,7 @@ pub struct TcnModel {
     head_w: Vec<f32>,
     /// [B, H]
     head_b: Vec<f32>,
+    kernel: Kernel,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -86,6 +164,8 @@ pub enum TcnError {
     Spec(String),
     #[error("{path}: {message}")]
     Weights { path: String, message: String },
+    #[error("the {0} kernel needs CPU features this machine lacks")]
+    Unsupported(&'static str),
 }
 
 /// Per-stream state: the input ring of every layer and the stream's sample counter.
@@ -119,7 +199,9 @@ impl TcnState {
 /// Scratch buffers for batched steps (reused across calls; no allocation in steady state).
 #[derive(Debug, Default)]
 pub struct TcnScratch {
-    cols: Vec<f32>,
+    /// Per stream and tap: the offset of the tap's column in the stream's ring.
+    taps: Vec<usize>,
+    /// [n, B*F] outputs of the current layer.
     out: Vec<f32>,
 }
 
@@ -163,6 +245,9 @@ impl TcnModel {
                 spec.expected_len()
             )));
         }
+        if w.iter().any(|v| !v.is_finite()) {
+            return Err(TcnError::Spec("non-finite weight".into()));
+        }
         let (b, f, k, h, c) = (
             spec.branches,
             spec.filters,
@@ -171,23 +256,10 @@ impl TcnModel {
             spec.channels,
         );
         let n_layers = spec.dilations.len();
-        let mut layers: Vec<Layer> = spec
-            .dilations
-            .iter()
-            .enumerate()
-            .map(|(l, &d)| {
-                let cin = if l == 0 { c } else { f };
-                Layer {
-                    cin,
-                    dilation: d,
-                    span: (k - 1) * d + 1,
-                    weight: Vec::with_capacity(b * f * cin * k),
-                    bias: Vec::with_capacity(b * f),
-                    scale: Vec::with_capacity(b * f),
-                    shift: Vec::with_capacity(b * f),
-                }
-            })
-            .collect();
+        // The flat array, branch by branch: per layer conv weight [F, cin, K], bias, BN scale,
+        // BN shift ([F] each); then the head [H, F] and its bias [H].
+        let mut conv: Vec<Vec<&[f32]>> = vec![Vec::with_capacity(b); n_layers];
+        let mut affine: Vec<[Vec<f32>; 3]> = vec![Default::default(); n_layers];
         let mut head_w = Vec::with_capacity(b * h * f);
         let mut head_b = Vec::with_capacity(b * h);
         let mut pos = 0;
@@ -197,34 +269,85 @@ impl TcnModel {
             s
         };
         for _ in 0..b {
-            for layer in layers.iter_mut().take(n_layers) {
-                let cin = layer.cin;
-                // Stored [F, cin, K]; kept tap-major [F, K, cin] so a step's im2col row is a
-                // run of contiguous copies out of the ring.
-                let w = take(f * cin * k);
-                for o in 0..f {
-                    for j in 0..k {
-                        for ci in 0..cin {
-                            layer.weight.push(w[(o * cin + ci) * k + j]);
-                        }
-                    }
+            for l in 0..n_layers {
+                let cin = if l == 0 { c } else { f };
+                conv[l].push(take(f * cin * k));
+                for a in &mut affine[l] {
+                    a.extend_from_slice(take(f));
                 }
-                layer.bias.extend_from_slice(take(f));
-                layer.scale.extend_from_slice(take(f));
-                layer.shift.extend_from_slice(take(f));
             }
             head_w.extend_from_slice(take(h * f));
             head_b.extend_from_slice(take(h));
         }
-        if w.iter().any(|v| !v.is_finite()) {
-            return Err(TcnError::Spec("non-finite weight".into()));
-        }
+        let layers = spec
+            .dilations
+            .iter()
+            .enumerate()
+            .map(|(l, &d)| {
+                let cin = if l == 0 { c } else { f };
+                let (groups, gout) = if l == 0 { (1, b * f) } else { (b, f) };
+                let blocks = gout.div_ceil(LANES);
+                let per_panel = k * cin * LANES;
+                let mut panels = vec![0.0; groups * blocks * per_panel];
+                let mut epi = [
+                    vec![0.0; groups * blocks * LANES],
+                    vec![0.0; groups * blocks * LANES],
+                    vec![0.0; groups * blocks * LANES],
+                ];
+                for g in 0..groups {
+                    for o_local in 0..gout {
+                        // The output's branch and filter.
+                        let global = g * gout + o_local;
+                        let (br, o) = (global / f, global % f);
+                        let (ob, lane) = (o_local / LANES, o_local % LANES);
+                        let panel = &mut panels[(g * blocks + ob) * per_panel..][..per_panel];
+                        for j in 0..k {
+                            for ci in 0..cin {
+                                panel[(j * cin + ci) * LANES + lane] =
+                                    conv[l][br][(o * cin + ci) * k + j];
+                            }
+                        }
+                        for (dst, src) in epi.iter_mut().zip(&affine[l]) {
+                            dst[(g * blocks + ob) * LANES + lane] = src[global];
+                        }
+                    }
+                }
+                let [bias, scale, shift] = epi;
+                Layer {
+                    cin,
+                    dilation: d,
+                    span: (k - 1) * d + 1,
+                    groups,
+                    gout,
+                    blocks,
+                    panels,
+                    bias,
+                    scale,
+                    shift,
+                }
+            })
+            .collect();
         Ok(Self {
             spec,
             layers,
             head_w,
             head_b,
+            kernel: Kernel::detect(),
         })
+    }
+
+    /// The kernel the steps run on.
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Runs the steps on `kernel` instead of the detected one (tests and benchmarks compare them).
+    pub fn set_kernel(&mut self, kernel: Kernel) -> Result<(), TcnError> {
+        if !kernel.available() {
+            return Err(TcnError::Unsupported(kernel.name()));
+        }
+        self.kernel = kernel;
+        Ok(())
     }
 
     /// Bytes of one stream's state ([`TcnState::bytes`] of a new state), without allocating one.
@@ -270,65 +393,66 @@ impl TcnModel {
             self.spec.heads,
             self.spec.channels,
         );
-        debug_assert_eq!(inputs.len(), n * c);
+        let bf = b * f;
+        assert_eq!(inputs.len(), n * c, "one {c}-channel sample per state");
         // Write the new sample into every stream's layer-0 ring.
         for (s, st) in states.iter_mut().enumerate() {
             let span = self.layers[0].span;
             let slot = (st.t % span as u64) as usize;
             st.rings[0][slot * c..(slot + 1) * c].copy_from_slice(&inputs[s * c..(s + 1) * c]);
         }
+        scratch.out.clear();
+        scratch.out.resize(n * bf, 0.0);
         let n_layers = self.layers.len();
         for (l, layer) in self.layers.iter().enumerate() {
-            let width = if l == 0 { c } else { b * f };
-            // Groups: layer 0 is one group of B*F outputs over C inputs; later layers are B groups
-            // of F outputs over the group's own F inputs.
-            let (groups, gout) = if l == 0 { (1, b * f) } else { (b, f) };
-            let kk = layer.cin * k;
-            scratch.out.resize(b * f * n, 0.0);
-            for g in 0..groups {
-                // im2col: [n, K*cin], row s = stream s's taps, tap-major like the weights.
-                scratch.cols.resize(n * kk, 0.0);
-                for (s, st) in states.iter().enumerate() {
-                    let ring = &st.rings[l];
-                    let row = &mut scratch.cols[s * kk..(s + 1) * kk];
-                    let span = layer.span as u64;
-                    for j in 0..k {
-                        let back = ((k - 1 - j) * layer.dilation) as u64;
-                        let slot = ((st.t + span - back) % span) as usize;
-                        let base = slot * width + g * layer.cin;
-                        row[j * layer.cin..(j + 1) * layer.cin]
-                            .copy_from_slice(&ring[base..base + layer.cin]);
+            let width = if l == 0 { c } else { bf };
+            // Where each stream's taps sit in its ring: tap j is the column (K-1-j) d samples
+            // back.
+            scratch.taps.clear();
+            for st in states.iter() {
+                let span = layer.span as u64;
+                for j in 0..k {
+                    let back = ((k - 1 - j) * layer.dilation) as u64;
+                    scratch
+                        .taps
+                        .push(((st.t + span - back) % span) as usize * width);
+                }
+            }
+            {
+                let rings: Vec<&[f32]> = states.iter().map(|st| &st.rings[l][..]).collect();
+                for g in 0..layer.groups {
+                    for ob in 0..layer.blocks {
+                        let o0 = g * layer.gout + ob * LANES;
+                        kernel::run(
+                            self.kernel,
+                            &layer.panel(g, ob),
+                            kernel::Io {
+                                rings: &rings,
+                                taps: &scratch.taps,
+                                k,
+                                in_off: g * layer.cin,
+                                out: &mut scratch.out,
+                                ldo: bf,
+                                o0,
+                                valid: LANES.min(layer.gout - ob * LANES),
+                            },
+                        );
                     }
                 }
-                let w = &layer.weight[g * gout * kk..(g + 1) * gout * kk];
-                // out[s, g*gout + o] (stream-major [n, B*F]) = sum_q w[o, q] * cols[s, q]
-                gemm(
-                    gout,
-                    kk,
-                    n,
-                    w,
-                    &scratch.cols,
-                    &mut scratch.out[g * gout..],
-                    b * f,
-                );
             }
-            // Bias, ReLU, BN affine; write into the next ring (or keep for the head).
-            let is_last = l + 1 == n_layers;
-            for (s, st) in states.iter_mut().enumerate() {
-                let y = &mut scratch.out[s * b * f..(s + 1) * b * f];
-                for (o, v) in y.iter_mut().enumerate() {
-                    *v = layer.scale[o] * (*v + layer.bias[o]).max(0.0) + layer.shift[o];
-                }
-                if !is_last {
-                    let next_slot = (st.t % self.layers[l + 1].span as u64) as usize;
-                    st.rings[l + 1][next_slot * b * f..(next_slot + 1) * b * f].copy_from_slice(y);
+            if l + 1 < n_layers {
+                let span = self.layers[l + 1].span as u64;
+                for (s, st) in states.iter_mut().enumerate() {
+                    let slot = (st.t % span) as usize;
+                    st.rings[l + 1][slot * bf..(slot + 1) * bf]
+                        .copy_from_slice(&scratch.out[s * bf..(s + 1) * bf]);
                 }
             }
         }
         out.clear();
         out.reserve(n * b * h);
         for s in 0..n {
-            let y = &scratch.out[s * b * f..(s + 1) * b * f];
+            let y = &scratch.out[s * bf..(s + 1) * bf];
             for br in 0..b {
                 for hh in 0..h {
                     let w = &self.head_w[(br * h + hh) * f..(br * h + hh + 1) * f];
@@ -426,150 +550,273 @@ impl TcnModel {
     }
 }
 
-/// `c[j * ldc + i] = sum_q a[i, q] * b[j, q]` for `i < m`, `j < n`: weights `a` row-major
-/// `[m, kk]`, one im2col row per stream in `b` (`[n, kk]`), the result stream-major with row
-/// stride `ldc`.
-fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
-    assert!(a.len() >= m * kk && b.len() >= n * kk && m <= ldc);
-    assert!(n == 0 || c.len() >= (n - 1) * ldc + m);
+/// The step kernel: one panel of [`LANES`] outputs of a causal convolution for a batch of
+/// streams, reading each stream's taps in place in its ring, fused with the layer's bias, ReLU and
+/// BatchNorm affine. The SIMD kernels broadcast one input value against a row of 32 weights and
+/// accumulate into registers held per stream (12 streams x 2 vectors with AVX-512, 2 x 4 with
+/// AVX2): no horizontal sums, and each weight row is loaded once per block of streams.
+#[allow(unsafe_code, clippy::needless_range_loop)] // register arrays are indexed by stream
+mod kernel {
+    use super::{Kernel, LANES};
+
+    pub struct Panel<'a> {
+        /// `[K][cin][LANES]`
+        pub w: &'a [f32],
+        pub bias: &'a [f32],
+        pub scale: &'a [f32],
+        pub shift: &'a [f32],
+        pub cin: usize,
+    }
+
+    /// Where a panel's inputs and outputs are: stream `s` reads tap `j` at
+    /// `rings[s][taps[s * k + j] + in_off..][..cin]` and writes its outputs to
+    /// `out[s * ldo + o0..][..valid]`.
+    pub struct Io<'a, 'r> {
+        pub rings: &'a [&'r [f32]],
+        pub taps: &'a [usize],
+        pub k: usize,
+        pub in_off: usize,
+        pub out: &'a mut [f32],
+        pub ldo: usize,
+        pub o0: usize,
+        pub valid: usize,
+    }
+
+    pub fn run(kernel: Kernel, p: &Panel<'_>, io: Io<'_, '_>) {
+        let (n, k, cin) = (io.rings.len(), io.k, p.cin);
+        assert_eq!(io.taps.len(), n * k);
+        assert_eq!(p.w.len(), k * cin * LANES);
+        assert!(p.bias.len() == LANES && p.scale.len() == LANES && p.shift.len() == LANES);
+        assert!(io.valid >= 1 && io.valid <= LANES && io.o0 + io.valid <= io.ldo);
+        assert!(n == 0 || io.out.len() >= (n - 1) * io.ldo + io.o0 + io.valid);
+        for (s, ring) in io.rings.iter().enumerate() {
+            for &t in &io.taps[s * k..(s + 1) * k] {
+                assert!(t + io.in_off + cin <= ring.len(), "tap outside the ring");
+            }
+        }
+        debug_assert!(kernel.available());
+        match kernel {
+            Kernel::Scalar => scalar(p, io),
+            // SAFETY: a model's kernel is `Kernel::detect()` or one `set_kernel` checked with
+            // `available()`: the CPU has the features. Every read and write the kernels make is
+            // inside the bounds asserted above.
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => unsafe { avx512::run(p, io) },
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => unsafe { avx2::run(p, io) },
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => scalar(p, io),
+        }
+    }
+
+    fn scalar(p: &Panel<'_>, io: Io<'_, '_>) {
+        let (k, cin) = (io.k, p.cin);
+        for (s, ring) in io.rings.iter().enumerate() {
+            let mut acc = [0.0f32; LANES];
+            for j in 0..k {
+                let x = &ring[io.taps[s * k + j] + io.in_off..][..cin];
+                let wj = &p.w[j * cin * LANES..(j + 1) * cin * LANES];
+                for (&xv, wrow) in x.iter().zip(wj.chunks_exact(LANES)) {
+                    // A fixed-length row, so the compiler vectorises the 32 lanes.
+                    let wrow: &[f32; LANES] = wrow.try_into().unwrap_or(&[0.0; LANES]);
+                    for l in 0..LANES {
+                        acc[l] += wrow[l] * xv;
+                    }
+                }
+            }
+            let dst = &mut io.out[s * io.ldo + io.o0..][..io.valid];
+            for (i, d) in dst.iter_mut().enumerate() {
+                *d = p.scale[i] * (acc[i] + p.bias[i]).max(0.0) + p.shift[i];
+            }
+        }
+    }
+
+    /// Dispatches blocks of up to `$max` streams to `$block::<N>` (registers are sized at
+    /// compile time).
+    macro_rules! blocks {
+        ($block:ident, $max:expr, $p:expr, $io:expr, $($extra:expr),*) => {{
+            let n = $io.rings.len();
+            let out = $io.out.as_mut_ptr();
+            let mut s = 0;
+            while s < n {
+                let nb = (n - s).min($max);
+                let rings = &$io.rings[s..s + nb];
+                let taps = &$io.taps[s * $io.k..(s + nb) * $io.k];
+                let dst = out.add(s * $io.ldo + $io.o0);
+                let a = ($p, rings, taps, $io.k, $io.in_off, dst, $io.ldo $(, $extra)*);
+                match nb {
+                    1 => $block::<1>(a),
+                    2 => $block::<2>(a),
+                    3 => $block::<3>(a),
+                    4 => $block::<4>(a),
+                    5 => $block::<5>(a),
+                    6 => $block::<6>(a),
+                    7 => $block::<7>(a),
+                    8 => $block::<8>(a),
+                    9 => $block::<9>(a),
+                    10 => $block::<10>(a),
+                    11 => $block::<11>(a),
+                    _ => $block::<12>(a),
+                }
+                s += nb;
+            }
+        }};
+    }
+
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        avx2::gemm(m, kk, n, a, b, c, ldc);
-        return;
-    }
-    for j in 0..n {
-        let col = &b[j * kk..(j + 1) * kk];
-        for i in 0..m {
-            c[j * ldc + i] = dot(&a[i * kk..(i + 1) * kk], col);
+    mod avx512 {
+        use super::{Io, LANES, Panel};
+        use std::arch::x86_64::*;
+
+        type Args<'a> = (
+            &'a Panel<'a>,
+            &'a [&'a [f32]],
+            &'a [usize],
+            usize,
+            usize,
+            *mut f32,
+            usize,
+            __mmask16,
+            __mmask16,
+        );
+
+        /// # Safety
+        /// AVX-512F present; `io` checked by `kernel::run`.
+        #[target_feature(enable = "avx512f")]
+        pub unsafe fn run(p: &Panel<'_>, io: Io<'_, '_>) {
+            let lanes = |v: usize| -> __mmask16 {
+                if v >= 16 {
+                    0xffff
+                } else {
+                    ((1u32 << v) - 1) as u16
+                }
+            };
+            let m0 = lanes(io.valid);
+            let m1 = lanes(io.valid.saturating_sub(16));
+            // SAFETY: see `kernel::run`.
+            unsafe { blocks!(block, 12, p, io, m0, m1) }
         }
-    }
-}
 
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ca, ra) = a.split_at(a.len() - a.len() % 8);
-    let (cb, rb) = b.split_at(ca.len());
-    for (x, y) in ca.chunks_exact(8).zip(cb.chunks_exact(8)) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    let mut sum = acc.iter().sum::<f32>();
-    for (x, y) in ra.iter().zip(rb) {
-        sum += x * y;
-    }
-    sum
-}
-
-/// A register-blocked kernel with AVX2 and FMA: two weight rows against four streams at a time,
-/// eight lanes along `kk`.
-#[cfg(target_arch = "x86_64")]
-#[allow(unsafe_code)]
-mod avx2 {
-    use std::arch::x86_64::*;
-
-    pub fn gemm(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
-        assert!(a.len() >= m * kk && b.len() >= n * kk && m <= ldc);
-        assert!(n == 0 || c.len() >= (n - 1) * ldc + m);
-        // SAFETY: the caller checked at run time that the CPU has AVX2 and FMA; the loads below
-        // read a[i * kk + q .. + 8] with i < m, q + 8 <= kk and b[j * kk + q .. + 8] with j < n,
-        // inside the slices by the asserts above; c is written through safe indexing.
-        unsafe { gemm_inner(m, kk, n, a, b, c, ldc) }
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    fn hsum(v: __m256) -> f32 {
-        let hi = _mm256_extractf128_ps(v, 1);
-        let lo = _mm256_castps256_ps128(v);
-        let s = _mm_add_ps(hi, lo);
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
-        _mm_cvtss_f32(s)
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn gemm_inner(
-        m: usize,
-        kk: usize,
-        n: usize,
-        a: &[f32],
-        b: &[f32],
-        c: &mut [f32],
-        ldc: usize,
-    ) {
-        let k8 = kk - kk % 8;
-        let ap = a.as_ptr();
-        let bp = b.as_ptr();
-        let tail = |i: usize, j: usize| -> f32 {
-            let mut t = 0.0;
-            for q in k8..kk {
-                t += a[i * kk + q] * b[j * kk + q];
-            }
-            t
-        };
-        // SAFETY: see `gemm`.
-        unsafe {
-            let mut j = 0;
-            while j + 4 <= n {
-                let mut i = 0;
-                while i + 2 <= m {
-                    let mut acc = [_mm256_setzero_ps(); 8];
-                    let mut q = 0;
-                    while q < k8 {
-                        let a0 = _mm256_loadu_ps(ap.add(i * kk + q));
-                        let a1 = _mm256_loadu_ps(ap.add((i + 1) * kk + q));
-                        for s in 0..4 {
-                            let bv = _mm256_loadu_ps(bp.add((j + s) * kk + q));
-                            acc[s] = _mm256_fmadd_ps(a0, bv, acc[s]);
-                            acc[4 + s] = _mm256_fmadd_ps(a1, bv, acc[4 + s]);
+        #[target_feature(enable = "avx512f")]
+        #[inline]
+        unsafe fn block<const B: usize>(a: Args<'_>) {
+            let (p, rings, taps, k, in_off, dst, ldo, m0, m1) = a;
+            let cin = p.cin;
+            // SAFETY: reads of w inside [K][cin][LANES], of the rings inside the asserted taps,
+            // masked stores inside the asserted output rows.
+            unsafe {
+                let w = p.w.as_ptr();
+                let mut acc0 = [_mm512_setzero_ps(); B];
+                let mut acc1 = [_mm512_setzero_ps(); B];
+                for j in 0..k {
+                    let mut x = [std::ptr::null::<f32>(); B];
+                    for s in 0..B {
+                        x[s] = rings[s].as_ptr().add(taps[s * k + j] + in_off);
+                    }
+                    let wj = w.add(j * cin * LANES);
+                    for ci in 0..cin {
+                        let w0 = _mm512_loadu_ps(wj.add(ci * LANES));
+                        let w1 = _mm512_loadu_ps(wj.add(ci * LANES + 16));
+                        for s in 0..B {
+                            let v = _mm512_set1_ps(*x[s].add(ci));
+                            acc0[s] = _mm512_fmadd_ps(w0, v, acc0[s]);
+                            acc1[s] = _mm512_fmadd_ps(w1, v, acc1[s]);
                         }
-                        q += 8;
                     }
-                    for s in 0..4 {
-                        c[(j + s) * ldc + i] = hsum(acc[s]) + tail(i, j + s);
-                        c[(j + s) * ldc + i + 1] = hsum(acc[4 + s]) + tail(i + 1, j + s);
-                    }
-                    i += 2;
                 }
-                while i < m {
-                    for s in 0..4 {
-                        c[(j + s) * ldc + i] = row_dot(ap, bp, i, j + s, kk, k8) + tail(i, j + s);
-                    }
-                    i += 1;
+                let zero = _mm512_setzero_ps();
+                let ld = |v: &[f32], h: usize| _mm512_loadu_ps(v.as_ptr().add(16 * h));
+                let (b0, b1) = (ld(p.bias, 0), ld(p.bias, 1));
+                let (c0, c1) = (ld(p.scale, 0), ld(p.scale, 1));
+                let (h0, h1) = (ld(p.shift, 0), ld(p.shift, 1));
+                for s in 0..B {
+                    let y0 =
+                        _mm512_fmadd_ps(c0, _mm512_max_ps(_mm512_add_ps(acc0[s], b0), zero), h0);
+                    let y1 =
+                        _mm512_fmadd_ps(c1, _mm512_max_ps(_mm512_add_ps(acc1[s], b1), zero), h1);
+                    let d = dst.add(s * ldo);
+                    _mm512_mask_storeu_ps(d, m0, y0);
+                    _mm512_mask_storeu_ps(d.add(16), m1, y1);
                 }
-                j += 4;
-            }
-            while j < n {
-                for i in 0..m {
-                    c[j * ldc + i] = row_dot(ap, bp, i, j, kk, k8) + tail(i, j);
-                }
-                j += 1;
             }
         }
     }
 
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn row_dot(
-        ap: *const f32,
-        bp: *const f32,
-        i: usize,
-        j: usize,
-        kk: usize,
-        k8: usize,
-    ) -> f32 {
-        // SAFETY: see `gemm`: i < m, j < n, q + 8 <= k8 <= kk.
-        unsafe {
-            let mut acc = _mm256_setzero_ps();
-            let mut q = 0;
-            while q < k8 {
-                acc = _mm256_fmadd_ps(
-                    _mm256_loadu_ps(ap.add(i * kk + q)),
-                    _mm256_loadu_ps(bp.add(j * kk + q)),
-                    acc,
-                );
-                q += 8;
+    #[cfg(target_arch = "x86_64")]
+    mod avx2 {
+        use super::{Io, LANES, Panel};
+        use std::arch::x86_64::*;
+
+        type Args<'a> = (
+            &'a Panel<'a>,
+            &'a [&'a [f32]],
+            &'a [usize],
+            usize,
+            usize,
+            *mut f32,
+            usize,
+            [__m256i; 4],
+        );
+
+        /// # Safety
+        /// AVX2 and FMA present; `io` checked by `kernel::run`.
+        #[target_feature(enable = "avx2,fma")]
+        pub unsafe fn run(p: &Panel<'_>, io: Io<'_, '_>) {
+            let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let mask = |v: usize| {
+                let left = io.valid.saturating_sub(8 * v) as i32;
+                _mm256_cmpgt_epi32(_mm256_set1_epi32(left), idx)
+            };
+            let masks = [mask(0), mask(1), mask(2), mask(3)];
+            // SAFETY: see `kernel::run`.
+            unsafe { blocks!(block, 2, p, io, masks) }
+        }
+
+        #[target_feature(enable = "avx2,fma")]
+        #[inline]
+        unsafe fn block<const B: usize>(a: Args<'_>) {
+            let (p, rings, taps, k, in_off, dst, ldo, masks) = a;
+            let cin = p.cin;
+            // SAFETY: as in the AVX-512 kernel.
+            unsafe {
+                let w = p.w.as_ptr();
+                let mut acc = [[_mm256_setzero_ps(); 4]; B];
+                for j in 0..k {
+                    let mut x = [std::ptr::null::<f32>(); B];
+                    for s in 0..B {
+                        x[s] = rings[s].as_ptr().add(taps[s * k + j] + in_off);
+                    }
+                    let wj = w.add(j * cin * LANES);
+                    for ci in 0..cin {
+                        let wv = [
+                            _mm256_loadu_ps(wj.add(ci * LANES)),
+                            _mm256_loadu_ps(wj.add(ci * LANES + 8)),
+                            _mm256_loadu_ps(wj.add(ci * LANES + 16)),
+                            _mm256_loadu_ps(wj.add(ci * LANES + 24)),
+                        ];
+                        for s in 0..B {
+                            let v = _mm256_set1_ps(*x[s].add(ci));
+                            for q in 0..4 {
+                                acc[s][q] = _mm256_fmadd_ps(wv[q], v, acc[s][q]);
+                            }
+                        }
+                    }
+                }
+                let zero = _mm256_setzero_ps();
+                for q in 0..4 {
+                    let bq = _mm256_loadu_ps(p.bias.as_ptr().add(8 * q));
+                    let cq = _mm256_loadu_ps(p.scale.as_ptr().add(8 * q));
+                    let hq = _mm256_loadu_ps(p.shift.as_ptr().add(8 * q));
+                    for s in 0..B {
+                        let y = _mm256_fmadd_ps(
+                            cq,
+                            _mm256_max_ps(_mm256_add_ps(acc[s][q], bq), zero),
+                            hq,
+                        );
+                        _mm256_maskstore_ps(dst.add(s * ldo + 8 * q), masks[q], y);
+                    }
+                }
             }
-            hsum(acc)
         }
     }
 }
@@ -578,80 +825,171 @@ mod avx2 {
 mod kernel_tests {
     use super::*;
 
-    fn reference(m: usize, kk: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
-        let mut c = vec![0.0; n * m];
-        for j in 0..n {
-            for i in 0..m {
-                let mut s = 0.0f64;
-                for q in 0..kk {
-                    s += f64::from(a[i * kk + q]) * f64::from(b[j * kk + q]);
+    /// A small generator of repeatable values in [-0.5, 0.5).
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self) -> f32 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((self.0 >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        }
+    }
+
+    fn spec(
+        branches: usize,
+        channels: usize,
+        filters: usize,
+        kernel: usize,
+        d: &[usize],
+    ) -> TcnSpec {
+        TcnSpec {
+            kind: "tcn".into(),
+            weights: String::new(),
+            branches,
+            heads: 2,
+            channels,
+            filters,
+            kernel,
+            dilations: d.to_vec(),
+            order: "conv_relu_bn".into(),
+            tanh: true,
+        }
+    }
+
+    /// The ensemble's outputs `[B, H]` at the last sample of `x` (`[T, C]`), straight from the
+    /// flat weights in f64: causal convolutions with zero left padding, as PyTorch computes them.
+    fn reference(spec: &TcnSpec, w: &[f32], x: &[f32]) -> Vec<f32> {
+        let (b, f, k, h, c) = (
+            spec.branches,
+            spec.filters,
+            spec.kernel,
+            spec.heads,
+            spec.channels,
+        );
+        let t_len = x.len() / c;
+        let mut pos = 0;
+        let mut take = |n: usize| {
+            let s: Vec<f64> = w[pos..pos + n].iter().map(|&v| f64::from(v)).collect();
+            pos += n;
+            s
+        };
+        let mut out = Vec::new();
+        for _ in 0..b {
+            let mut cur: Vec<f64> = x.iter().map(|&v| f64::from(v)).collect();
+            let mut cin = c;
+            for &d in &spec.dilations {
+                let (cw, bias, scale, shift) = (take(f * cin * k), take(f), take(f), take(f));
+                let mut next = vec![0.0; t_len * f];
+                for t in 0..t_len {
+                    for o in 0..f {
+                        let mut acc = bias[o];
+                        for j in 0..k {
+                            let back = (k - 1 - j) * d;
+                            if back > t {
+                                continue;
+                            }
+                            for ci in 0..cin {
+                                acc += cw[(o * cin + ci) * k + j] * cur[(t - back) * cin + ci];
+                            }
+                        }
+                        next[t * f + o] = scale[o] * acc.max(0.0) + shift[o];
+                    }
                 }
-                c[j * m + i] = s as f32;
+                cur = next;
+                cin = f;
+            }
+            let (hw, hb) = (take(h * f), take(h));
+            for hh in 0..h {
+                let mut acc = hb[hh];
+                for o in 0..f {
+                    acc += hw[hh * f + o] * cur[(t_len - 1) * f + o];
+                }
+                out.push(acc.tanh() as f32);
             }
         }
-        c
+        out
+    }
+
+    fn kernels() -> Vec<Kernel> {
+        [Kernel::Scalar, Kernel::Avx2, Kernel::Avx512]
+            .into_iter()
+            .filter(|k| k.available())
+            .collect()
     }
 
     #[test]
     fn state_bytes_is_the_size_of_a_new_state() {
-        let spec = TcnSpec {
-            kind: "tcn".into(),
-            weights: String::new(),
-            branches: 3,
-            heads: 2,
-            channels: 4,
-            filters: 5,
-            kernel: 3,
-            dilations: vec![1, 2],
-            order: "conv_relu_bn".into(),
-            tanh: true,
-        };
+        let spec = spec(3, 4, 5, 3, &[1, 2]);
         let n = spec.expected_len();
         let m = TcnModel::from_flat(spec, &vec![0.01; n]).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(m.state_bytes(), m.new_state().bytes());
     }
 
+    /// Every kernel, on shapes whose outputs are not a multiple of the panel width (5, 37, 30
+    /// filters; 210 outputs in layer 0 of the paper's shape), with batches of 1 to 15 streams at
+    /// different positions in their rings, equals the f64 reference convolution.
     #[test]
-    fn gemm_matches_a_plain_triple_loop_on_odd_shapes() {
-        for (m, kk, n) in [
-            (1, 1, 1),
-            (3, 13, 5),
-            (30, 600, 9),
-            (210, 320, 4),
-            (7, 24, 3),
+    fn steps_match_the_reference_convolution_on_every_kernel() {
+        for (sp, steps) in [
+            (spec(3, 4, 5, 3, &[1, 2, 3]), 23),
+            (spec(2, 3, 37, 2, &[1, 4]), 12),
+            (spec(7, 16, 30, 20, &[1, 2, 4]), 140),
         ] {
-            let a: Vec<f32> = (0..m * kk)
-                .map(|i| ((i * 7919) % 97) as f32 / 97.0 - 0.5)
-                .collect();
-            let b: Vec<f32> = (0..n * kk)
-                .map(|i| ((i * 104729) % 89) as f32 / 89.0 - 0.5)
-                .collect();
-            let mut c = vec![f32::NAN; n * m];
-            gemm(m, kk, n, &a, &b, &mut c, m);
-            let want = reference(m, kk, n, &a, &b);
-            for (x, y) in c.iter().zip(&want) {
-                assert!(
-                    (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
-                    "{m}x{kk}x{n}: {x} vs {y}"
-                );
+            let mut rng = Lcg(sp.filters as u64);
+            let flat: Vec<f32> = (0..sp.expected_len()).map(|_| rng.next()).collect();
+            let c = sp.channels;
+            let per = sp.branches * sp.heads;
+            let batches: &[usize] = if sp.kernel == 20 {
+                &[13]
+            } else {
+                &[1, 2, 5, 12, 15]
+            };
+            for &n in batches {
+                // Stream s starts s samples early, so the batch's rings sit at different slots.
+                let history: Vec<Vec<f32>> = (0..n)
+                    .map(|s| (0..(s + steps) * c).map(|_| rng.next()).collect())
+                    .collect();
+                let want: Vec<Vec<f32>> =
+                    history.iter().map(|x| reference(&sp, &flat, x)).collect();
+                for kernel in kernels() {
+                    let mut model =
+                        TcnModel::from_flat(sp.clone(), &flat).unwrap_or_else(|e| panic!("{e}"));
+                    model.set_kernel(kernel).unwrap_or_else(|e| panic!("{e}"));
+                    let mut states: Vec<_> = (0..n).map(|_| model.new_state()).collect();
+                    let (mut scratch, mut out) = (TcnScratch::default(), Vec::new());
+                    for (s, st) in states.iter_mut().enumerate() {
+                        model.advance(st, &history[s][..s * c], &mut scratch);
+                    }
+                    for t in 0..steps {
+                        let x: Vec<f32> = (0..n)
+                            .flat_map(|s| history[s][(s + t) * c..(s + t + 1) * c].iter().copied())
+                            .collect();
+                        let mut refs: Vec<_> = states.iter_mut().collect();
+                        model.step(&mut refs, &x, &mut out, &mut scratch);
+                    }
+                    for (s, want) in want.iter().enumerate() {
+                        for (got, want) in out[s * per..(s + 1) * per].iter().zip(want) {
+                            assert!(
+                                (got - want).abs() <= 2e-5 * (1.0 + want.abs()),
+                                "{kernel:?} {sp:?} stream {s} of {n}: {got} vs {want}"
+                            );
+                        }
+                    }
+                }
             }
         }
     }
 
-    /// `cargo test -p exogate-gate --release -- --ignored --nocapture kernel_speed`
     #[test]
-    #[ignore = "a measurement, not a test"]
-    fn kernel_speed() {
-        let (m, kk, n) = (30, 600, 256);
-        let a = vec![0.01f32; m * kk];
-        let b = vec![0.02f32; n * kk];
-        let mut c = vec![0.0; n * m];
-        let t = std::time::Instant::now();
-        let reps = 200;
-        for _ in 0..reps {
-            gemm(m, kk, n, &a, &b, &mut c, m);
+    fn an_unavailable_kernel_is_refused() {
+        let sp = spec(1, 1, 1, 1, &[1]);
+        let n = sp.expected_len();
+        let mut m = TcnModel::from_flat(sp, &vec![0.1; n]).unwrap_or_else(|e| panic!("{e}"));
+        for k in [Kernel::Scalar, Kernel::Avx2, Kernel::Avx512] {
+            assert_eq!(m.set_kernel(k).is_ok(), k.available(), "{k:?}");
         }
-        let macs = (m * kk * n * reps) as f64;
-        eprintln!("{:.1} GMAC/s", macs / t.elapsed().as_secs_f64() / 1e9);
+        assert!(Kernel::detect().available());
     }
 }
