@@ -16,7 +16,7 @@
 //!   state must not lose samples) but answered with a deadline failure.
 
 use std::collections::VecDeque;
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -215,6 +215,9 @@ struct Lane {
     pos: usize,
 }
 
+/// Longest sleep of the inference thread while it gathers a batch.
+const SLICE: Duration = Duration::from_micros(200);
+
 fn run(
     model: Arc<GateModel>,
     mut backend: Box<dyn Backend>,
@@ -242,24 +245,31 @@ fn run(
         let opened = Instant::now();
         let mut earliest = first.deadline();
         batch.push(first);
-        while batch.len() < max_batch {
+        // Gather more jobs until the batch is full or its window closes. The thread sleeps
+        // through the window and drains the queue when it wakes, instead of blocking on the
+        // queue: a job queued while the thread sleeps wakes no one, so a batch costs the thread
+        // one wake-up per slice instead of one per job (each a cross-CPU interrupt, a VM exit on
+        // a virtual machine). A slice is at most `SLICE`, so a full batch or a job with an
+        // earlier deadline closes the window within a slice.
+        'gather: while batch.len() < max_batch {
+            while batch.len() < max_batch {
+                match rx.try_recv() {
+                    Ok(j) => {
+                        earliest = earliest.min(j.deadline());
+                        batch.push(j);
+                    }
+                    Err(_) => break,
+                }
+            }
+            if batch.len() >= max_batch {
+                break;
+            }
             let until = (opened + cfg.max_wait).min(earliest.checked_sub(recent).unwrap_or(opened));
             let now = Instant::now();
-            let next = if until > now {
-                rx.recv_timeout(until - now)
-            } else {
-                rx.try_recv().map_err(|e| match e {
-                    std::sync::mpsc::TryRecvError::Empty => RecvTimeoutError::Timeout,
-                    std::sync::mpsc::TryRecvError::Disconnected => RecvTimeoutError::Disconnected,
-                })
-            };
-            match next {
-                Ok(j) => {
-                    earliest = earliest.min(j.deadline());
-                    batch.push(j);
-                }
-                Err(_) => break,
+            if until <= now {
+                break 'gather;
             }
+            std::thread::sleep((until - now).min(SLICE));
         }
         let now = Instant::now();
         let started = Instant::now();

@@ -85,7 +85,10 @@ pub struct Level {
     pub missed: usize,
     /// Decisions expected but never received within the run.
     pub lost: usize,
+    /// The server's CPU (100 = one core).
     pub cpu_percent: f64,
+    /// The load generator's CPU (this bench process, sharing the machine's cores).
+    pub load_cpu_percent: f64,
     pub rss_mb: f64,
     pub within_period: bool,
     /// Runs of this level (a failed level is run once more; the second run is kept).
@@ -317,17 +320,7 @@ impl ServerProc {
     /// (user+system CPU seconds, RSS MB) from /proc.
     fn usage(&self) -> (f64, f64) {
         let pid = self.child.id();
-        let ticks = 100.0; // USER_HZ on Linux
-        let cpu = std::fs::read_to_string(format!("/proc/{pid}/stat"))
-            .ok()
-            .and_then(|s| {
-                let rest = s.rsplit_once(')')?.1.to_string();
-                let f: Vec<&str> = rest.split_whitespace().collect();
-                let u: f64 = f.get(11)?.parse().ok()?;
-                let k: f64 = f.get(12)?.parse().ok()?;
-                Some((u + k) / ticks)
-            })
-            .unwrap_or(f64::NAN);
+        let cpu = cpu_seconds(&format!("/proc/{pid}/stat"));
         let rss = std::fs::read_to_string(format!("/proc/{pid}/status"))
             .ok()
             .and_then(|s| {
@@ -338,6 +331,21 @@ impl ServerProc {
             .unwrap_or(f64::NAN);
         (cpu, rss)
     }
+}
+
+/// User + system CPU seconds of a process, from its `/proc/<pid>/stat` (NaN if unreadable).
+fn cpu_seconds(stat: &str) -> f64 {
+    let ticks = 100.0; // USER_HZ on Linux
+    std::fs::read_to_string(stat)
+        .ok()
+        .and_then(|s| {
+            let rest = s.rsplit_once(')')?.1.to_string();
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            let u: f64 = f.get(11)?.parse().ok()?;
+            let k: f64 = f.get(12)?.parse().ok()?;
+            Some((u + k) / ticks)
+        })
+        .unwrap_or(f64::NAN)
 }
 
 /// The boots' sample rate (the default models are trained at it); the load's `rate` is the
@@ -371,6 +379,7 @@ fn walking_data(subjects: usize) -> Vec<Arc<Vec<f32>>> {
 
 /// Mode name of the incremental sweep whose devices share one connection.
 const SHARED_CONNECTION: &str = "incremental, one shared connection";
+const PHASE_LOCKED: &str = "incremental, phase-locked";
 
 /// How the simulated devices reach the server.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -381,6 +390,33 @@ enum Connections {
     /// their frames into fewer writes, which is cheaper than a fleet.
     Shared,
 }
+
+/// When the simulated devices send within a control period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pacing {
+    /// Device d's control loop runs d/N of a period after device 0's (in up to 32 phase slots),
+    /// as independently booted exoskeletons do: their loops are not synchronised.
+    Staggered,
+    /// Every device sends on the same tick: the worst case for tail latency (the last device of
+    /// the burst waits for the whole burst).
+    Locked,
+}
+
+/// The shape of a load: how devices connect and when they send.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Load {
+    connections: Connections,
+    pacing: Pacing,
+}
+
+/// A fleet: a connection per device, control loops out of phase.
+const FLEET: Load = Load {
+    connections: Connections::PerDevice,
+    pacing: Pacing::Staggered,
+};
+
+/// Phase slots of a staggered load.
+const PHASE_SLOTS: usize = 32;
 
 /// N devices streaming one sample per frame at `rate` to `addr` for `seconds`; latency from the
 /// send of each window's last sample to its decision.
@@ -393,7 +429,7 @@ async fn run_level(
     hop: usize,
     seconds: f64,
     data: &[Arc<Vec<f32>>],
-    connections: Connections,
+    load: Load,
 ) -> anyhow::Result<LevelSamples> {
     let period = Duration::from_secs_f64(1.0 / rate);
     let warmup = Duration::from_secs_f64(1.5);
@@ -401,7 +437,7 @@ async fn run_level(
     let endpoint = tonic::transport::Channel::from_shared(format!("http://{addr}"))?
         .tcp_nodelay(true)
         .connect_timeout(Duration::from_secs(5));
-    let shared = match connections {
+    let shared = match load.connections {
         Connections::Shared => Some(endpoint.connect().await?),
         Connections::PerDevice => None,
     };
@@ -474,59 +510,77 @@ async fn run_level(
             (lat, server, missed, got)
         }));
     }
-    // One pacing loop for all devices. Each tick (the device's control period) sends, per device,
-    // the sensor samples that arrived since the previous tick: one at a 175 Hz loop, one or two at
-    // 105 Hz (5 samples per 3 frames), like a controller reading a 175 Hz boot.
-    let mut ticker = tokio::time::interval(period);
-    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
-    let mut expected = 0usize;
-    let mut sent = 0usize;
-    for tick in 0.. {
-        ticker.tick().await;
-        let now = Instant::now();
-        if now.duration_since(start) > total {
-            break;
-        }
-        let due = (((tick + 1) as f64) * SAMPLE_RATE / rate).floor() as usize;
-        let due = due.min(steps - 2 - hop);
-        if due <= sent {
-            continue;
-        }
-        for (d, tx) in senders.iter().enumerate() {
-            // Devices are not phase-locked: device d's sample counter runs `d % hop` samples
-            // ahead, so with hop > 1 their decisions fall on different ticks, as in a real fleet.
-            let lead = d % hop;
-            let (from, to) = (if sent == 0 { 0 } else { sent + lead }, due + lead);
-            let src = &data[d % data.len()];
-            let rows = src.len() / 16;
-            let mut samples = Vec::with_capacity((to - from) * 16);
-            for seq in from..to {
-                let row = (seq + d * 37) % rows;
-                samples.extend_from_slice(&src[row * 16..(row + 1) * 16]);
+    // One pacing thread for all devices (a thread, not a tokio timer: tokio's timer wheel has 1 ms
+    // granularity, and the phase slots are 0.18 ms apart at 175 Hz). Each tick (the device's
+    // control period) sends, per device, the sensor samples that arrived since the previous tick:
+    // one at a 175 Hz loop, one or two at 105 Hz (5 samples per 3 frames), like a controller
+    // reading a 175 Hz boot. Staggered devices send in their phase slot of the period.
+    let slots = match load.pacing {
+        Pacing::Staggered => devices.clamp(1, PHASE_SLOTS),
+        Pacing::Locked => 1,
+    };
+    let data: Vec<Arc<Vec<f32>>> = data.to_vec();
+    let pace_times = times.clone();
+    let expected = tokio::task::spawn_blocking(move || {
+        let times = pace_times;
+        let mut expected = 0usize;
+        let mut sent = 0usize;
+        'ticks: for tick in 0u32.. {
+            let due = (((tick + 1) as f64) * SAMPLE_RATE / rate).floor() as usize;
+            let due = due.min(steps - 2 - hop);
+            if due <= sent {
+                continue;
             }
-            if let Ok(mut t) = times[d].lock() {
-                for slot in &mut t[from..to] {
-                    *slot = Some(now);
+            for slot in 0..slots {
+                let at = start + period * tick + period * slot as u32 / slots as u32;
+                let now = Instant::now();
+                if at > now {
+                    std::thread::sleep(at - now);
+                }
+                let now = Instant::now();
+                if now.duration_since(start) > total {
+                    break 'ticks;
+                }
+                for (d, tx) in senders.iter().enumerate().skip(slot).step_by(slots) {
+                    // Devices are not phase-locked: device d's sample counter runs `d % hop`
+                    // samples ahead, so with hop > 1 their decisions fall on different ticks.
+                    let lead = d % hop;
+                    let (from, to) = (if sent == 0 { 0 } else { sent + lead }, due + lead);
+                    let src = &data[d % data.len()];
+                    let rows = src.len() / 16;
+                    let mut samples = Vec::with_capacity((to - from) * 16);
+                    for seq in from..to {
+                        let row = (seq + d * 37) % rows;
+                        samples.extend_from_slice(&src[row * 16..(row + 1) * 16]);
+                    }
+                    if let Ok(mut t) = times[d].lock() {
+                        for slot in &mut t[from..to] {
+                            *slot = Some(now);
+                        }
+                    }
+                    let _ = tx.try_send(pb::StreamRequest {
+                        msg: Some(pb::stream_request::Msg::Frames(pb::Frames {
+                            seq: from as u64,
+                            samples,
+                        })),
+                    });
+                    if now.duration_since(start) >= warmup {
+                        expected += (from..to)
+                            .filter(|&q| q >= 174 && (q - 174).is_multiple_of(hop))
+                            .count();
+                    }
                 }
             }
-            let _ = tx.try_send(pb::StreamRequest {
-                msg: Some(pb::stream_request::Msg::Frames(pb::Frames {
-                    seq: from as u64,
-                    samples,
-                })),
-            });
-            if now.duration_since(start) >= warmup {
-                expected += (from..to)
-                    .filter(|&q| q >= 174 && (q - 174).is_multiple_of(hop))
-                    .count();
+            sent = due;
+            if sent >= steps - 2 - hop {
+                break;
             }
         }
-        sent = due;
-        if sent >= steps - 2 - hop {
-            break;
-        }
-    }
-    drop(senders);
+        // Dropping the senders ends the streams.
+        drop(senders);
+        expected
+    })
+    .await?;
     let mut out = LevelSamples::default();
     for h in handles {
         let (l, sv, m, g) = h.await?;
@@ -562,7 +616,7 @@ async fn sweep(
     counts: &[usize],
     seconds: f64,
     data: &[Arc<Vec<f32>>],
-    connections: Connections,
+    load: Load,
 ) -> anyhow::Result<Sweep> {
     let period_ms = 1000.0 / rate;
     let mut levels = Vec::new();
@@ -575,11 +629,12 @@ async fn sweep(
             attempt += 1;
             let proc = start_server()?;
             let (cpu0, _) = proc.usage();
+            let gen0 = cpu_seconds("/proc/self/stat");
             let t0 = Instant::now();
-            let mut rec =
-                run_level(&proc.addr, model, n, rate, hop, seconds, data, connections).await?;
+            let mut rec = run_level(&proc.addr, model, n, rate, hop, seconds, data, load).await?;
             let wall = t0.elapsed().as_secs_f64();
             let (cpu1, rss) = proc.usage();
+            let gen1 = cpu_seconds("/proc/self/stat");
             drop(proc);
             rec.latency_ms.sort_by(f64::total_cmp);
             rec.server_ms.sort_by(f64::total_cmp);
@@ -606,12 +661,13 @@ async fn sweep(
                 missed: rec.missed,
                 lost: rec.lost,
                 cpu_percent: 100.0 * (cpu1 - cpu0) / wall,
+                load_cpu_percent: 100.0 * (gen1 - gen0) / wall,
                 rss_mb: rss,
                 within_period: within,
                 attempts: attempt,
             };
             eprintln!(
-                "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  server p99 {:.2} ms  {:.0} decisions/s  missed {}  lost {}  cpu {:.0}%  rss {:.0} MB",
+                "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  server p99 {:.2} ms  {:.0} decisions/s  missed {}  lost {}  cpu {:.0}% (load generator {:.0}%)  rss {:.0} MB",
                 level.p50_ms,
                 level.p99_ms,
                 level.max_ms,
@@ -620,6 +676,7 @@ async fn sweep(
                 level.missed,
                 level.lost,
                 level.cpu_percent,
+                level.load_cpu_percent,
                 level.rss_mb
             );
             if within || attempt == 2 {
@@ -925,8 +982,8 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     let quick = cfg.quick;
     let counts = |full: &'static [usize], short: &'static [usize]| if quick { short } else { full };
     let inc_counts = counts(&[16, 32, 64, 128, 192, 256, 320, 384, 512], &[8, 32]);
-    let full1 = counts(&[1, 2, 3, 4, 6, 8], &[2, 4]);
-    let full5 = counts(&[2, 4, 8, 12, 16, 24, 32, 48], &[4, 16]);
+    let full1 = counts(&[1, 2, 4, 6, 8, 10, 11, 12, 14], &[2, 4]);
+    let full5 = counts(&[4, 8, 16, 24, 32, 40, 48, 54, 60, 64], &[4, 16]);
     let peer1 = counts(&[1, 2, 3, 4, 6], &[1, 2]);
     let peer5 = counts(&[2, 4, 6, 8, 12, 16], &[2, 4]);
     for rate in [175.0, 105.0] {
@@ -942,7 +999,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                     inc_counts,
                     s,
                     &data,
-                    Connections::PerDevice,
+                    FLEET,
                 )
                 .await?,
             );
@@ -960,7 +1017,29 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                     inc_counts,
                     s,
                     &data,
-                    Connections::Shared,
+                    Load {
+                        connections: Connections::Shared,
+                        pacing: Pacing::Staggered,
+                    },
+                )
+                .await?,
+            );
+            // Every device sending on the same tick: the worst case of tail latency.
+            sweeps.push(
+                sweep(
+                    "exogate",
+                    PHASE_LOCKED,
+                    &inc,
+                    model,
+                    rate,
+                    1,
+                    inc_counts,
+                    s,
+                    &data,
+                    Load {
+                        connections: Connections::PerDevice,
+                        pacing: Pacing::Locked,
+                    },
                 )
                 .await?,
             );
@@ -979,7 +1058,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 full1,
                 s,
                 &data,
-                Connections::PerDevice,
+                FLEET,
             )
             .await?,
         );
@@ -994,7 +1073,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 full5,
                 s,
                 &data,
-                Connections::PerDevice,
+                FLEET,
             )
             .await?,
         );
@@ -1017,7 +1096,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                 inc_counts,
                 s,
                 &data,
-                Connections::PerDevice,
+                FLEET,
             )
             .await?,
         );
@@ -1068,7 +1147,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
                     counts,
                     s,
                     &data,
-                    Connections::PerDevice,
+                    FLEET,
                 )
                 .await
                 {
@@ -1278,13 +1357,13 @@ pub fn markdown(r: &Report) -> String {
     }
     let _ = writeln!(
         s,
-        "\n### Every load level\n\n| server | mode | rate | hop | devices | decisions/s | p50 ms | p90 ms | p99 ms | max ms | server p99 ms | missed | lost | CPU % | RSS MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "\n### Every load level\n\n| server | mode | rate | hop | devices | decisions/s | p50 ms | p90 ms | p99 ms | max ms | server p99 ms | missed | lost | server CPU % | load generator CPU % | RSS MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for w in &r.sweeps {
         for l in &w.levels {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {} | {} | {:.0} | {:.0} |",
+                "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {} | {} | {:.0} | {:.0} | {:.0} |",
                 l.server,
                 l.mode,
                 l.rate_hz,
@@ -1299,6 +1378,7 @@ pub fn markdown(r: &Report) -> String {
                 l.missed,
                 l.lost,
                 l.cpu_percent,
+                l.load_cpu_percent,
                 l.rss_mb
             );
         }

@@ -92,6 +92,10 @@ struct ServeArgs {
     /// Longest wait for more windows before an inference call, in microseconds.
     #[arg(long, env = "EXOGATE_MAX_WAIT_US", default_value_t = 500)]
     max_wait_us: u64,
+    /// Threads of the async runtime (gRPC, HTTP, stream gates); inference runs on threads of its
+    /// own, one per model version. Default: one per core.
+    #[arg(long, env = "EXOGATE_WORKER_THREADS")]
+    worker_threads: Option<usize>,
     /// ONNX Runtime intra-op threads per model.
     #[arg(long, env = "EXOGATE_INTRA_THREADS", default_value_t = 1)]
     intra_threads: usize,
@@ -293,7 +297,12 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         tls,
         watch_interval,
     };
-    let rt = tokio::runtime::Builder::new_multi_thread()
+    let mut rt = tokio::runtime::Builder::new_multi_thread();
+    if let Some(n) = a.worker_threads {
+        anyhow::ensure!(n >= 1, "--worker-threads must be at least 1");
+        rt.worker_threads(n);
+    }
+    let rt = rt
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
