@@ -1,9 +1,18 @@
 //! Cross-stream batching in front of one model version.
 //!
 //! The model lives on its own OS thread, fed by a bounded channel. The thread takes the first
-//! waiting job, then gathers more until `max_batch` jobs or `max_wait` have passed, but never
-//! waits past the earliest deadline in the batch minus the recent inference time: batching never
-//! holds a window past its deadline. Submitting never blocks: a full queue is answered at once (the
+//! waiting job and whatever else is queued; it waits for more only while the batch window is
+//! open (`max_wait` for incremental advances, `window_max_wait` for whole windows) and never past
+//! the earliest deadline in the batch minus the recent inference time: batching never holds a
+//! window past its deadline.
+//!
+//! Why two waits: waiting pays only where a bigger batch is cheaper per item. An incremental step
+//! is (batch 16 costs about a third per stream of batch 1), so advances wait up to 500 us for
+//! company. A full-window ONNX Runtime call is compute-bound (the gait ensemble runs ~2,000
+//! windows/s on a core at batch 1 or 64), so a window is run at once with whatever is queued: an
+//! idle wait there only lowers throughput (a 0.5 ms wait before each 0.55 ms call halves it when
+//! windows arrive one at a time), and under load the windows that queue during a call form the
+//! next batch by themselves. Submitting never blocks: a full queue is answered at once (the
 //! stream disengages with reason deadline) instead of stalling the gate.
 //!
 //! Two kinds of job:
@@ -32,7 +41,10 @@ use crate::metrics::Metrics;
 #[derive(Debug, Clone, Copy)]
 pub struct BatchConfig {
     pub max_batch: usize,
+    /// Longest wait for more jobs when the batch holds incremental advances.
     pub max_wait: Duration,
+    /// Longest wait for more jobs when the batch holds only whole windows.
+    pub window_max_wait: Duration,
     pub queue: usize,
 }
 
@@ -41,6 +53,7 @@ impl Default for BatchConfig {
         Self {
             max_batch: 64,
             max_wait: Duration::from_micros(500),
+            window_max_wait: Duration::ZERO,
             queue: 4096,
         }
     }
@@ -264,7 +277,12 @@ fn run(
             if batch.len() >= max_batch {
                 break;
             }
-            let until = (opened + cfg.max_wait).min(earliest.checked_sub(recent).unwrap_or(opened));
+            let wait = if batch.iter().any(|j| matches!(j, Job::Advance { .. })) {
+                cfg.max_wait
+            } else {
+                cfg.window_max_wait
+            };
+            let until = (opened + wait).min(earliest.checked_sub(recent).unwrap_or(opened));
             let now = Instant::now();
             if until <= now {
                 break 'gather;

@@ -799,7 +799,12 @@ async fn overhead_at(
         "127.0.0.1:0",
     ])
     .args(["--full-window", "--no-zenoh", "--deadline-ms", "2000"])
-    .args(["--max-batch", &batch.to_string(), "--max-wait-us", "5000"])
+    .args([
+        "--max-batch",
+        &batch.to_string(),
+        "--window-max-wait-us",
+        "5000",
+    ])
     .arg("--repository")
     .arg(&cfg.repository)
     .arg("--intra-threads")

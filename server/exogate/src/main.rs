@@ -89,9 +89,13 @@ struct ServeArgs {
     /// Most windows in one inference call.
     #[arg(long, env = "EXOGATE_MAX_BATCH", default_value_t = 64)]
     max_batch: usize,
-    /// Longest wait for more windows before an inference call, in microseconds.
+    /// Longest wait for more incremental advances before a batched step, in microseconds.
     #[arg(long, env = "EXOGATE_MAX_WAIT_US", default_value_t = 500)]
     max_wait_us: u64,
+    /// Longest wait for more whole windows before a full-window inference call, in microseconds
+    /// (0: run at once with what is queued; windows that queue during a call form the next batch).
+    #[arg(long, env = "EXOGATE_WINDOW_MAX_WAIT_US", default_value_t = 0)]
+    window_max_wait_us: u64,
     /// Threads of the async runtime (gRPC, HTTP, stream gates); inference runs on threads of its
     /// own, one per model version. Default: one per core.
     #[arg(long, env = "EXOGATE_WORKER_THREADS")]
@@ -272,6 +276,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
             batch: BatchConfig {
                 max_batch: a.max_batch,
                 max_wait: Duration::from_micros(a.max_wait_us),
+                window_max_wait: Duration::from_micros(a.window_max_wait_us),
                 ..BatchConfig::default()
             },
         },

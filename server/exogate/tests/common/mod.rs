@@ -236,9 +236,12 @@ pub fn assert_same_decisions(
         assert!((on.torque_scale - off.torque_scale).abs() < 1e-12, "{ctx}");
         assert!(close(on.score, off.score), "{ctx}");
         assert!(close(on.filtered_score, off.filtered_score), "{ctx}");
+        // p(OOD) is a steep sigmoid of the filtered score (slope s/4 at the threshold, s in the
+        // thousands): a filtered score within `rel` moves it by more than `rel`, so it is held to
+        // an absolute 1e-5 (a probability; the decision itself is compared exactly above).
         assert!(
             close(on.p_ood, off.p_ood)
-                || (on.p_ood.unwrap_or(0.0) - off.p_ood.unwrap_or(0.0)).abs() < 1e-6,
+                || (on.p_ood.unwrap_or(0.0) - off.p_ood.unwrap_or(0.0)).abs() < 1e-5,
             "{ctx}"
         );
     }
