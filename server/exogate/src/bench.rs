@@ -48,6 +48,9 @@ pub struct BenchConfig {
     pub only: Vec<String>,
     /// Extra arguments for every `exogate serve` under test.
     pub server_args: Vec<String>,
+    /// The `exogate` binary whose `serve` is under test (default: this one), e.g. an earlier
+    /// build, to compare servers under the same load side by side.
+    pub server_exe: Option<PathBuf>,
 }
 
 impl BenchConfig {
@@ -114,6 +117,8 @@ pub struct Report {
     pub date: String,
     pub machine: String,
     pub seconds_per_level: f64,
+    /// The binary whose `serve` was under test.
+    pub server_exe: String,
     pub ceiling: Vec<Ceiling>,
     pub sweeps: Vec<Sweep>,
     pub ratios: BTreeMap<String, f64>,
@@ -965,7 +970,10 @@ fn check_peer(cfg: &BenchConfig) -> anyhow::Result<()> {
 }
 
 pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
-    let exe = std::env::current_exe()?;
+    let exe = match &cfg.server_exe {
+        Some(p) => p.clone(),
+        None => std::env::current_exe()?,
+    };
     if !cfg.skip_peer && cfg.runs("peer") {
         check_peer(&cfg)?;
     }
@@ -1256,6 +1264,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
         date: chrono_now(),
         machine: machine(),
         seconds_per_level: s,
+        server_exe: exe.display().to_string(),
         ceiling,
         sweeps,
         ratios,
@@ -1295,8 +1304,8 @@ pub fn markdown(r: &Report) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "Machine: {}. Date: {}. {} s per load level.\n",
-        r.machine, r.date, r.seconds_per_level
+        "Machine: {}. Date: {}. {} s per load level. Server under test: `{}`.\n",
+        r.machine, r.date, r.seconds_per_level, r.server_exe
     );
     let _ = writeln!(
         s,

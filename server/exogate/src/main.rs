@@ -29,7 +29,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Serve the gate over gRPC, with health, metrics and the model list over HTTP.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Evaluate models offline on a labelled dataset (the paper's Table I).
     Eval(EvalArgs),
     /// Measure throughput and fleet capacity on this machine (writes JSON, markdown and SVG).
@@ -72,6 +72,10 @@ struct BenchArgs {
     /// Extra arguments for every `exogate serve` under test (e.g. `--server-arg=--max-wait-us=1500`).
     #[arg(long = "server-arg", allow_hyphen_values = true)]
     server_args: Vec<String>,
+    /// The `exogate` binary whose `serve` is under test (default: this one): an earlier build, to
+    /// compare two servers under the same load side by side.
+    #[arg(long)]
+    server_exe: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -226,7 +230,7 @@ fn main() -> anyhow::Result<()> {
     let lib = exogate_ort::init_default(cli.ort_dylib.as_deref())?;
     tracing::info!(path = %lib.display(), "ONNX Runtime loaded");
     match cli.command {
-        Command::Serve(a) => serve(a),
+        Command::Serve(a) => serve(*a),
         Command::Eval(a) => eval(a),
         Command::Bench(a) => bench(a),
         Command::Demo(a) => exogate::demo::main(a),
@@ -419,6 +423,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         intra_threads: a.intra_threads,
         only: a.only,
         server_args: a.server_args,
+        server_exe: a.server_exe,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
