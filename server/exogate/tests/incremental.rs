@@ -135,3 +135,56 @@ fn corrupted_incremental_weights_fall_back_to_full_window_with_a_reason() {
     };
     assert!(why.contains("10 weights"), "{why}");
 }
+
+/// The batcher's two waits: incremental advances queued together step in one batch (they wait for
+/// company), whole windows run with what is queued and never wait for more (`window_max_wait` 0)
+/// even when the advance window is long.
+#[test]
+fn advances_wait_for_company_and_windows_do_not() {
+    use exogate::batcher::{BatchConfig, Batcher};
+    use std::time::{Duration, Instant};
+    init_ort();
+    let model = Arc::new(GateModel::load(repository().join(MODEL).join("1")).unwrap());
+    let backend = open_backend(&model, SessionConfig::default()).unwrap();
+    let metrics = exogate::metrics::Metrics::new();
+    let cfg = BatchConfig {
+        max_batch: 64,
+        max_wait: Duration::from_secs(2),
+        window_max_wait: Duration::ZERO,
+        queue: 64,
+    };
+    let batcher = Batcher::spawn(model.clone(), Box::new(backend), cfg, metrics.clone()).unwrap();
+    let sizes = || {
+        let h = metrics.batch_size.with_label_values(&[MODEL, "1"]);
+        (h.get_sample_count(), h.get_sample_sum())
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    let far = Instant::now() + Duration::from_secs(60);
+
+    // Three streams' advances submitted back to back: one batch of three, after the window.
+    let c = model.channels();
+    let replies: Vec<_> = (0..3)
+        .map(|_| {
+            let state = batcher.new_state().unwrap();
+            batcher.submit_advance(state, true, vec![0.1; 4 * c], far)
+        })
+        .collect();
+    for r in replies {
+        assert!(rt.block_on(r).unwrap().unwrap().is_finite());
+    }
+    assert_eq!(sizes(), (1, 3.0), "three advances in one batch");
+
+    // A whole window alone: answered without waiting out the (2 s) advance window. The bound is
+    // the configured wait, not a speed: a window that waited for company would take >= 2 s.
+    let t = Instant::now();
+    let r = batcher.submit(vec![0.1; model.window_len()], far);
+    assert!(rt.block_on(r).unwrap().unwrap().is_finite());
+    assert!(
+        t.elapsed() < Duration::from_secs(2),
+        "a window waited {:?} for company",
+        t.elapsed()
+    );
+    assert_eq!(sizes(), (2, 4.0));
+}
