@@ -1018,44 +1018,32 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
             );
         }
         if cfg.runs("incremental") && rate == 175.0 {
-            // The same load over one shared HTTP/2 connection: what per-connection costs.
-            sweeps.push(
-                sweep(
-                    "exogate",
+            // The same load over one shared HTTP/2 connection (what per-connection costs), and
+            // with every device sending on the same tick (the worst case of tail latency).
+            let variants = [
+                (
                     SHARED_CONNECTION,
-                    &inc,
-                    model,
-                    rate,
-                    1,
-                    inc_counts,
-                    s,
-                    &data,
                     Load {
                         connections: Connections::Shared,
                         pacing: Pacing::Staggered,
                     },
-                )
-                .await?,
-            );
-            // Every device sending on the same tick: the worst case of tail latency.
-            sweeps.push(
-                sweep(
-                    "exogate",
+                ),
+                (
                     PHASE_LOCKED,
-                    &inc,
-                    model,
-                    rate,
-                    1,
-                    inc_counts,
-                    s,
-                    &data,
                     Load {
                         connections: Connections::PerDevice,
                         pacing: Pacing::Locked,
                     },
-                )
-                .await?,
-            );
+                ),
+            ];
+            for (mode, load) in variants {
+                sweeps.push(
+                    sweep(
+                        "exogate", mode, &inc, model, rate, 1, inc_counts, s, &data, load,
+                    )
+                    .await?,
+                );
+            }
         }
         if !cfg.runs("full-window") {
             continue;

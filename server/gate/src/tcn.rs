@@ -631,10 +631,45 @@ mod kernel {
         }
     }
 
+    /// Where tap `j` of each of the block's `B` streams starts.
+    ///
+    /// # Safety
+    /// `taps[s * k + j] + in_off` is inside `rings[s]` (checked by `run`).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn tap_ptrs<const B: usize>(
+        rings: &[&[f32]],
+        taps: &[usize],
+        k: usize,
+        j: usize,
+        in_off: usize,
+    ) -> [*const f32; B] {
+        let mut x = [std::ptr::null::<f32>(); B];
+        for s in 0..B {
+            // SAFETY: see above.
+            x[s] = unsafe { rings[s].as_ptr().add(taps[s * k + j] + in_off) };
+        }
+        x
+    }
+
+    /// One block of streams for a SIMD kernel: the panel, the block's rings and taps, K, the input
+    /// offset, the block's first output row and the row stride, and the kernel's store masks.
+    #[cfg(target_arch = "x86_64")]
+    type BlockArgs<'a, M> = (
+        &'a Panel<'a>,
+        &'a [&'a [f32]],
+        &'a [usize],
+        usize,
+        usize,
+        *mut f32,
+        usize,
+        M,
+    );
+
     /// Dispatches blocks of up to `$max` streams to `$block::<N>` (registers are sized at
     /// compile time).
     macro_rules! blocks {
-        ($block:ident, $max:expr, $p:expr, $io:expr, $($extra:expr),*) => {{
+        ($block:ident, $max:expr, $p:expr, $io:expr, $masks:expr) => {{
             let n = $io.rings.len();
             let out = $io.out.as_mut_ptr();
             let mut s = 0;
@@ -643,7 +678,7 @@ mod kernel {
                 let rings = &$io.rings[s..s + nb];
                 let taps = &$io.taps[s * $io.k..(s + nb) * $io.k];
                 let dst = out.add(s * $io.ldo + $io.o0);
-                let a = ($p, rings, taps, $io.k, $io.in_off, dst, $io.ldo $(, $extra)*);
+                let a = ($p, rings, taps, $io.k, $io.in_off, dst, $io.ldo, $masks);
                 match nb {
                     1 => $block::<1>(a),
                     2 => $block::<2>(a),
@@ -665,20 +700,10 @@ mod kernel {
 
     #[cfg(target_arch = "x86_64")]
     mod avx512 {
-        use super::{Io, LANES, Panel};
+        use super::{BlockArgs, Io, LANES, Panel};
         use std::arch::x86_64::*;
 
-        type Args<'a> = (
-            &'a Panel<'a>,
-            &'a [&'a [f32]],
-            &'a [usize],
-            usize,
-            usize,
-            *mut f32,
-            usize,
-            __mmask16,
-            __mmask16,
-        );
+        type Args<'a> = BlockArgs<'a, (__mmask16, __mmask16)>;
 
         /// # Safety
         /// AVX-512F present; `io` checked by `kernel::run`.
@@ -694,13 +719,13 @@ mod kernel {
             let m0 = lanes(io.valid);
             let m1 = lanes(io.valid.saturating_sub(16));
             // SAFETY: see `kernel::run`.
-            unsafe { blocks!(block, 12, p, io, m0, m1) }
+            unsafe { blocks!(block, 12, p, io, (m0, m1)) }
         }
 
         #[target_feature(enable = "avx512f")]
         #[inline]
         unsafe fn block<const B: usize>(a: Args<'_>) {
-            let (p, rings, taps, k, in_off, dst, ldo, m0, m1) = a;
+            let (p, rings, taps, k, in_off, dst, ldo, (m0, m1)) = a;
             let cin = p.cin;
             // SAFETY: reads of w inside [K][cin][LANES], of the rings inside the asserted taps,
             // masked stores inside the asserted output rows.
@@ -709,10 +734,7 @@ mod kernel {
                 let mut acc0 = [_mm512_setzero_ps(); B];
                 let mut acc1 = [_mm512_setzero_ps(); B];
                 for j in 0..k {
-                    let mut x = [std::ptr::null::<f32>(); B];
-                    for s in 0..B {
-                        x[s] = rings[s].as_ptr().add(taps[s * k + j] + in_off);
-                    }
+                    let x = super::tap_ptrs::<B>(rings, taps, k, j, in_off);
                     let wj = w.add(j * cin * LANES);
                     for ci in 0..cin {
                         let w0 = _mm512_loadu_ps(wj.add(ci * LANES));
@@ -744,19 +766,10 @@ mod kernel {
 
     #[cfg(target_arch = "x86_64")]
     mod avx2 {
-        use super::{Io, LANES, Panel};
+        use super::{BlockArgs, Io, LANES, Panel};
         use std::arch::x86_64::*;
 
-        type Args<'a> = (
-            &'a Panel<'a>,
-            &'a [&'a [f32]],
-            &'a [usize],
-            usize,
-            usize,
-            *mut f32,
-            usize,
-            [__m256i; 4],
-        );
+        type Args<'a> = BlockArgs<'a, [__m256i; 4]>;
 
         /// # Safety
         /// AVX2 and FMA present; `io` checked by `kernel::run`.
@@ -782,10 +795,7 @@ mod kernel {
                 let w = p.w.as_ptr();
                 let mut acc = [[_mm256_setzero_ps(); 4]; B];
                 for j in 0..k {
-                    let mut x = [std::ptr::null::<f32>(); B];
-                    for s in 0..B {
-                        x[s] = rings[s].as_ptr().add(taps[s * k + j] + in_off);
-                    }
+                    let x = super::tap_ptrs::<B>(rings, taps, k, j, in_off);
                     let wj = w.add(j * cin * LANES);
                     for ci in 0..cin {
                         let wv = [
