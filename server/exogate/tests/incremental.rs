@@ -154,9 +154,17 @@ fn advances_wait_for_company_and_windows_do_not() {
         queue: 64,
     };
     let batcher = Batcher::spawn(model.clone(), Box::new(backend), cfg, metrics.clone()).unwrap();
-    let sizes = || {
+    // The batch-size histogram is recorded just after the replies are sent: poll it (bounded).
+    let sizes = |want: (u64, f64)| {
         let h = metrics.batch_size.with_label_values(&[MODEL, "1"]);
-        (h.get_sample_count(), h.get_sample_sum())
+        let until = Instant::now() + Duration::from_secs(10);
+        loop {
+            let got = (h.get_sample_count(), h.get_sample_sum());
+            if got == want || Instant::now() > until {
+                return got;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
     };
     let rt = tokio::runtime::Builder::new_current_thread()
         .build()
@@ -174,7 +182,7 @@ fn advances_wait_for_company_and_windows_do_not() {
     for r in replies {
         assert!(rt.block_on(r).unwrap().unwrap().is_finite());
     }
-    assert_eq!(sizes(), (1, 3.0), "three advances in one batch");
+    assert_eq!(sizes((1, 3.0)), (1, 3.0), "three advances in one batch");
 
     // A whole window alone: answered without waiting out the (2 s) advance window. The bound is
     // the configured wait, not a speed: a window that waited for company would take >= 2 s.
@@ -186,5 +194,9 @@ fn advances_wait_for_company_and_windows_do_not() {
         "a window waited {:?} for company",
         t.elapsed()
     );
-    assert_eq!(sizes(), (2, 4.0));
+    assert_eq!(
+        sizes((2, 4.0)),
+        (2, 4.0),
+        "the window in a batch of its own"
+    );
 }
