@@ -264,7 +264,7 @@ fn run(
         // one wake-up per slice instead of one per job (each a cross-CPU interrupt, a VM exit on
         // a virtual machine). A slice is at most `SLICE`, so a full batch or a job with an
         // earlier deadline closes the window within a slice.
-        'gather: while batch.len() < max_batch {
+        loop {
             while batch.len() < max_batch {
                 match rx.try_recv() {
                     Ok(j) => {
@@ -285,7 +285,7 @@ fn run(
             let until = (opened + wait).min(earliest.checked_sub(recent).unwrap_or(opened));
             let now = Instant::now();
             if until <= now {
-                break 'gather;
+                break;
             }
             std::thread::sleep((until - now).min(SLICE));
         }

@@ -525,9 +525,7 @@ async fn run_level(
         Pacing::Locked => 1,
     };
     let data: Vec<Arc<Vec<f32>>> = data.to_vec();
-    let pace_times = times.clone();
     let expected = tokio::task::spawn_blocking(move || {
-        let times = pace_times;
         let mut expected = 0usize;
         let mut sent = 0usize;
         'ticks: for tick in 0u32.. {
@@ -559,8 +557,8 @@ async fn run_level(
                         samples.extend_from_slice(&src[row * 16..(row + 1) * 16]);
                     }
                     if let Ok(mut t) = times[d].lock() {
-                        for slot in &mut t[from..to] {
-                            *slot = Some(now);
+                        for sent_at in &mut t[from..to] {
+                            *sent_at = Some(now);
                         }
                     }
                     let _ = tx.try_send(pb::StreamRequest {

@@ -615,10 +615,9 @@ mod kernel {
             let mut acc = [0.0f32; LANES];
             for j in 0..k {
                 let x = &ring[io.taps[s * k + j] + io.in_off..][..cin];
-                let wj = &p.w[j * cin * LANES..(j + 1) * cin * LANES];
-                for (&xv, wrow) in x.iter().zip(wj.chunks_exact(LANES)) {
-                    // A fixed-length row, so the compiler vectorises the 32 lanes.
-                    let wrow: &[f32; LANES] = wrow.try_into().unwrap_or(&[0.0; LANES]);
+                // Rows of a fixed length, so the compiler vectorises the 32 lanes.
+                let (wj, _) = p.w[j * cin * LANES..(j + 1) * cin * LANES].as_chunks::<LANES>();
+                for (&xv, wrow) in x.iter().zip(wj) {
                     for l in 0..LANES {
                         acc[l] += wrow[l] * xv;
                     }
