@@ -7,8 +7,10 @@ Zenoh version in Cargo.lock). Where this machine has the tool, the real one runs
 `kubectl kustomize`. The unit's MemoryDenyWriteExecute= and SystemCallFilter= are tried on the
 real server (`$EXOGATE_BIN`, else target/release/exogate, else target/debug/exogate, with the venv's
 libonnxruntime): under a seccomp filter with systemd's MemoryDenyWriteExecute rule, and under
-strace against the unit's system-call sets. No container engine and no cluster are needed;
-everything binds 127.0.0.1 only.
+strace against the unit's system-call sets. The secure defaults of compose and Kubernetes (TLS,
+mTLS, the admin token from files, protected reads, loopback ports) are checked on the files, the
+compose file's lab PKI commands are run (openssl), and the server is started with what they make.
+No container engine and no cluster are needed; everything binds 127.0.0.1 only.
 
 A missing tool skips its test, except under `make test` (EXOGATE_STRICT_TESTS=1, which installs
 them): there a missing systemd-analyze, systemd-sysusers, promtool, strace or server binary fails.
@@ -573,7 +575,9 @@ def test_dockerignore_keeps_what_the_build_needs_and_nothing_else():
     assert not left_out, f"the build needs these, the ignore file drops them: {left_out[:10]}"
     for p in ["target/release/exogate", ".venv/bin/python", ".git/HEAD", "data/index.json",
               "models/.cache/x", "tests/output/x", "server/gate/target/x", "clients/python/build/x",
-              "models/exogate_train/__pycache__/x.pyc", "deploy/compose/admin-token"]:
+              "models/exogate_train/__pycache__/x.pyc", "deploy/compose/admin-token",
+              "deploy/compose/secrets/admin-token", "deploy/compose/secrets/server.key",
+              "deploy/compose/secrets/ca.key", "deploy/compose/secrets/devices/exo-001.key"]:
         assert ignored(p, rules), f"{p} would be sent to the build"
 
 
@@ -654,6 +658,33 @@ def compose_default(value: str) -> str:
     return re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", value)
 
 
+def git_ignored(path: Path) -> bool:
+    """Whether git ignores `path` (git check-ignore; without git or a checkout, the .gitignore
+    next to it, by name or by its first directory)."""
+    git = shutil.which("git")
+    if git and (REPO / ".git").exists():
+        r = subprocess.run([git, "-C", str(REPO), "check-ignore", "-q", "--no-index", str(path)],
+                           capture_output=True, timeout=30)
+        assert r.returncode in (0, 1), r.stderr
+        return r.returncode == 0
+    rel = path.resolve().relative_to(COMPOSE)
+    rules = (COMPOSE / ".gitignore").read_text().split()
+    return rel.name in rules or f"{rel.parts[0]}/" in rules
+
+
+def _rooted(text: str, root: Path, prefixes: list[str]) -> str:
+    """`text` with the absolute container paths under `prefixes` moved under `root`."""
+    for prefix in prefixes:
+        text = text.replace(prefix, f"{root}{prefix}")
+    return text
+
+
+def _promtool_check(promtool: str, cfg: Path) -> None:
+    r = subprocess.run([promtool, "check", "config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "SUCCESS" in r.stdout + r.stderr and "rules found" in r.stdout + r.stderr
+
+
 def test_compose_file_wires_the_four_services():
     c = compose()
     services = c["services"]
@@ -691,8 +722,7 @@ def test_compose_file_wires_the_four_services():
     assert zc["connect"]["endpoints"] == [f"tcp/zenohd:{p}" for p in router_port]
     secret = ex["secrets"][0]
     assert effective["EXOGATE_ADMIN_TOKEN_FILE"] == f"/run/secrets/{secret}"
-    secret_file = c["secrets"][secret]["file"]
-    assert Path(secret_file).name in (COMPOSE / ".gitignore").read_text().split()
+    assert git_ignored(COMPOSE / c["secrets"][secret]["file"])
     http_port = port_of(effective["EXOGATE_HTTP_ADDR"])
     assert any(compose_default(p).endswith(f":{http_port}:{http_port}") for p in ex["ports"])
 
@@ -736,17 +766,27 @@ def test_compose_file_wires_the_four_services():
 def test_compose_prometheus_config_passes_promtool(tmp_path):
     promtool = shutil.which("promtool")
     need(promtool is not None, "promtool not installed")
-    prom = compose()["services"]["prometheus"]
-    # The container's /etc/prometheus, rebuilt from the compose mounts.
+    c = compose()
+    prom = c["services"]["prometheus"]
+    # The container's /etc/prometheus, rebuilt from the compose mounts, and its /run/secrets
+    # (placeholder files: promtool checks that the credentials file exists).
     for dst, (src, _) in bind_mounts(prom).items():
         target = tmp_path / dst.lstrip("/")
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(src, target)
+    for name in prom.get("secrets", []):
+        target = tmp_path / "run" / "secrets" / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text("placeholder\n")
     cfg_path = [a.split("=", 1)[1] for a in prom["command"] if a.startswith("--config.file=")][0]
-    r = subprocess.run([promtool, "check", "config", str(tmp_path / cfg_path.lstrip("/"))],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "SUCCESS" in r.stdout + r.stderr and "rules found" in r.stdout + r.stderr
+    cfg = tmp_path / cfg_path.lstrip("/")
+    cfg.write_text(_rooted(cfg.read_text(), tmp_path, ["/etc/prometheus/", "/run/secrets/"]))
+    _promtool_check(promtool, cfg)
+    # The token file is really looked for: without it promtool fails.
+    for name in prom.get("secrets", []):
+        (tmp_path / "run" / "secrets" / name).unlink()
+    r = subprocess.run([promtool, "check", "config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0, "promtool did not look for the scrape's credentials file"
 
 
 def test_zenoh_configs_parse():
@@ -799,6 +839,13 @@ def _container(pod: dict, name: str) -> dict:
     return [c for c in pod["containers"] if c["name"] == name][0]
 
 
+def example_secrets() -> dict[str, dict]:
+    """The Secrets of secret.example.yaml by name."""
+    docs = [d for d in yaml.safe_load_all((K8S / "secret.example.yaml").read_text()) if d]
+    assert all(d["kind"] == "Secret" for d in docs)
+    return {d["metadata"]["name"]: d for d in docs}
+
+
 def test_k8s_deployment():
     objs = k8s_objects()
     dep = objs[("Deployment", "exogate")]
@@ -847,10 +894,10 @@ def test_k8s_deployment():
 
     token = Path(env["EXOGATE_ADMIN_TOKEN_FILE"])
     secret_vol = volumes[mounts[str(token.parent)]["name"]]["secret"]
-    example = yaml.safe_load((K8S / "secret.example.yaml").read_text())
-    assert secret_vol["secretName"] == example["metadata"]["name"]
-    assert token.name in example["stringData"]
-    assert example["metadata"]["namespace"] == yaml.safe_load((K8S / "kustomization.yaml").read_text())["namespace"]
+    examples = example_secrets()
+    assert token.name in examples[secret_vol["secretName"]]["stringData"]
+    namespace = yaml.safe_load((K8S / "kustomization.yaml").read_text())["namespace"]
+    assert {s["metadata"]["namespace"] for s in examples.values()} == {namespace}
 
     # The model volume gets the image's models before the server starts.
     init = pod["initContainers"][0]
@@ -942,6 +989,528 @@ def test_k8s_kustomize_build():
     want = f"{image['newName']}:{image['newTag']}"
     pod = dep["spec"]["template"]["spec"]
     assert {c["image"] for c in [*pod["containers"], *pod["initContainers"]]} == {want}
+
+
+# ------------------------------------------------------------------------------------------------
+# Secure defaults (docs/DEPLOY.md, "Secure defaults"): compose and Kubernetes serve TLS with mTLS
+# for the devices, take the admin token and the TLS files from secret files, protect the reads,
+# and compose publishes on 127.0.0.1 only. Each check fails when its default is undone.
+
+TLS_FILE_VARS = ("EXOGATE_TLS_CERT", "EXOGATE_TLS_KEY", "EXOGATE_TLS_CLIENT_CA")
+SECRET_FILE_VARS = ("EXOGATE_ADMIN_TOKEN_FILE", *TLS_FILE_VARS)
+# An `openssl rand -hex 32` token, or a bearer token written out (not `$(cat ...)` or `<token>`).
+TOKEN_LITERAL = re.compile(r"\b[0-9a-fA-F]{32,}\b|\bBearer[ \t]+(?![$<{])[A-Za-z0-9._~+/=-]{16,}")
+
+
+def serve_settings(args: list[str], env: dict[str, str]) -> dict[str, str]:
+    """The server's settings by variable name: `env`, then the `serve` flags in `args` over it
+    (a flag wins over its twin; a flag without a value is a boolean set to true)."""
+    out = dict(env)
+    assert args and args[0] == "serve", args
+    i = 1
+    while i < len(args):
+        arg = args[i]
+        assert arg.startswith("--"), f"unexpected argument {arg!r}"
+        name, eq, value = arg[2:].partition("=")
+        if not eq:
+            if i + 1 < len(args) and not args[i + 1].startswith("--"):
+                i += 1
+                value = args[i]
+            else:
+                value = "true"
+        out["EXOGATE_" + name.upper().replace("-", "_")] = value
+        i += 1
+    return out
+
+
+def _flag(var: str) -> str:
+    return "--" + var.removeprefix("EXOGATE_").lower().replace("_", "-")
+
+
+def _k8s_pod() -> tuple[dict, dict, dict]:
+    """(the pod template, its spec, the exogate container)."""
+    template = k8s_objects()[("Deployment", "exogate")]["spec"]["template"]
+    return template, template["spec"], _container(template["spec"], "exogate")
+
+
+def _k8s_settings(c: dict) -> dict[str, str]:
+    assert "command" not in c, "the image's entrypoint runs the server"
+    env = {e["name"]: e["value"] for e in c.get("env", []) if "value" in e}
+    return serve_settings(c.get("args", ["serve"]), env)
+
+
+def test_k8s_serves_tls_mtls_and_protected_reads():
+    template, pod, c = _k8s_pod()
+    settings = _k8s_settings(c)
+    assert settings.get("EXOGATE_PROTECT_READ", "").lower() == "true", "EXOGATE_PROTECT_READ is not on"
+    for var in SECRET_FILE_VARS:
+        assert settings.get(var), f"{var} ({_flag(var)}) is not set"
+    assert not set(settings) & {"EXOGATE_ADMIN_TOKEN"}, "the token itself in the environment"
+    # The probes follow the HTTP port into TLS (plain HTTP probes keep the pod unready forever)
+    # and only ask what protect-read leaves open.
+    for probe in ("readinessProbe", "livenessProbe"):
+        get = c[probe]["httpGet"]
+        assert get.get("scheme") == "HTTPS", f"{probe}: scheme {get.get('scheme', 'HTTP')}"
+        assert get["path"] in ("/live", "/ready"), probe
+    assert template["metadata"]["annotations"].get("prometheus.io/scheme") == "https"
+
+
+def test_k8s_token_and_tls_come_from_read_only_secret_volumes():
+    _, pod, c = _k8s_pod()
+    settings = _k8s_settings(c)
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    mounts = {m["mountPath"]: m for m in c["volumeMounts"]}
+    examples = example_secrets()
+    secret_of = {}
+    for var in SECRET_FILE_VARS:
+        f = Path(settings[var])
+        m = mounts.get(str(f.parent))
+        assert m, f"{var}={f}: its directory is not a volume mount"
+        assert m.get("readOnly") is True, f"{var}: {m['mountPath']} is not mounted readOnly"
+        assert "subPath" not in m, f"{var}: a subPath mount never sees a rotated Secret"
+        vol = volumes[m["name"]]
+        assert set(vol) == {"name", "secret"}, f"{var}: volume {m['name']} is not a Secret volume"
+        s = vol["secret"]
+        assert s.get("optional", False) is False, f"{var}: an optional Secret lets the pod start without it"
+        assert not s.get("items"), f"{var}: the Secret's keys are the file names"
+        assert s.get("defaultMode", 0o644) & 0o007 == 0 or var == "EXOGATE_TLS_CLIENT_CA", (
+            f"{var}: readable by others in the pod (defaultMode {oct(s.get('defaultMode', 0o644))})")
+        assert s["secretName"] in examples, f"{var}: Secret {s['secretName']} not in secret.example.yaml"
+        assert f.name in examples[s["secretName"]]["stringData"], f"{var}: no key {f.name}"
+        secret_of[var] = s["secretName"]
+    # The server certificate and key: one kubernetes.io/tls Secret (kubectl create secret tls).
+    tls = examples[secret_of["EXOGATE_TLS_CERT"]]
+    assert secret_of["EXOGATE_TLS_KEY"] == secret_of["EXOGATE_TLS_CERT"] and tls["type"] == "kubernetes.io/tls"
+    assert (Path(settings["EXOGATE_TLS_CERT"]).name, Path(settings["EXOGATE_TLS_KEY"]).name) == ("tls.crt", "tls.key")
+    assert secret_of["EXOGATE_ADMIN_TOKEN_FILE"] != secret_of["EXOGATE_TLS_CERT"]
+    # No Secret reaches the container as a variable.
+    for e in c.get("env", []):
+        assert "secretKeyRef" not in e.get("valueFrom", {}), f"{e['name']}: a Secret as a variable"
+    assert not c.get("envFrom"), "envFrom puts whole ConfigMaps / Secrets in the environment"
+    # Only what the Service serves takes connections (the Zenoh peer's 7447 stays closed).
+    objs = k8s_objects()
+    policies = [o for (kind, _), o in objs.items() if kind == "NetworkPolicy"]
+    assert len(policies) == 1
+    np = policies[0]["spec"]
+    assert np["podSelector"]["matchLabels"].items() <= pod_labels().items() and np["policyTypes"] == ["Ingress"]
+    allowed = {p["port"] for rule in np["ingress"] for p in rule["ports"]}
+    assert allowed == {p["targetPort"] for p in objs[("Service", "exogate")]["spec"]["ports"]}
+
+
+def pod_labels() -> dict:
+    return k8s_objects()[("Deployment", "exogate")]["spec"]["template"]["metadata"]["labels"]
+
+
+def _env_entries(doc) -> list[tuple[str, object]]:
+    """Every (name, value) of a Kubernetes `env:` list or a compose `environment:` anywhere."""
+    out = []
+    if isinstance(doc, dict):
+        for key, value in doc.items():
+            if key == "env" and isinstance(value, list):
+                out += [(e["name"], e.get("value", e.get("valueFrom"))) for e in value if isinstance(e, dict)]
+            elif key == "environment" and isinstance(value, dict):
+                out += list(value.items())
+            elif key == "environment" and isinstance(value, list):
+                out += [tuple(str(v).partition("=")[::2]) for v in value]
+            else:
+                out += _env_entries(value)
+    elif isinstance(doc, list):
+        for item in doc:
+            out += _env_entries(item)
+    return out
+
+
+def test_no_admin_token_literal_in_manifests_or_compose():
+    files = [*sorted(K8S.glob("*.yaml")), *sorted(COMPOSE.glob("*.y*ml")), *sorted((DEPLOY / "prometheus").glob("*.yml"))]
+    assert K8S / "deployment.yaml" in files and COMPOSE / "compose.yaml" in files
+    for f in files:
+        text = f.read_text()
+        m = TOKEN_LITERAL.search(text)
+        assert not m, f"{f.name}: looks like a token: {m.group(0)[:10]}..."
+        for doc in yaml.safe_load_all(text):
+            for name, value in _env_entries(doc):
+                assert name != "EXOGATE_ADMIN_TOKEN", f"{f.name}: the admin token as a variable"
+                if isinstance(value, dict):
+                    assert "secretKeyRef" not in value, f"{f.name}: {name} from a Secret as a variable"
+                if "TOKEN" in name:  # EXOGATE_ADMIN_TOKEN_FILE, EXOGATE_DEVICE_TOKENS: file paths only
+                    assert isinstance(value, str) and value.startswith("/"), f"{f.name}: {name}={value!r}"
+            if isinstance(doc, dict) and doc.get("kind") == "ConfigMap":
+                for key, value in {**doc.get("data", {}), **doc.get("binaryData", {})}.items():
+                    assert "token" not in key.lower() and "token" not in str(value).lower(), (
+                        f"{f.name}: a token in ConfigMap {doc['metadata']['name']}")
+            for sc in (doc.get("scrape_configs") or []) if isinstance(doc, dict) else []:
+                assert "bearer_token" not in sc and "basic_auth" not in sc, f"{f.name}: {sc['job_name']}"
+                auth = sc.get("authorization")
+                if auth is not None:
+                    assert "credentials" not in auth and auth.get("credentials_file"), (
+                        f"{f.name}: {sc['job_name']}: the token inline instead of credentials_file")
+    # The example Secrets hold placeholders only; compose secrets are files (not environment).
+    for name, s in example_secrets().items():
+        assert "data" not in s, f"{name}: data in the example"
+        for key, value in s["stringData"].items():
+            assert value.startswith("REPLACE-"), f"secret.example.yaml {name}/{key} is not a placeholder"
+    for name, spec in compose()["secrets"].items():
+        assert set(spec) == {"file"}, f"compose secret {name}: {spec}"
+
+
+def _compose_settings(svc: dict) -> dict[str, str]:
+    _, stages = containerfile()
+    env = {**image_env(stages[-1]), **{k: str(v) for k, v in (svc.get("environment") or {}).items()}}
+    command = svc.get("command", ["serve"])
+    return serve_settings(shlex.split(command) if isinstance(command, str) else command, env)
+
+
+def test_compose_serves_tls_mtls_and_protected_reads_from_secret_files():
+    c = compose()
+    ex = c["services"]["exogate"]
+    settings = _compose_settings(ex)
+    assert settings.get("EXOGATE_PROTECT_READ", "").lower() == "true", "EXOGATE_PROTECT_READ is not on"
+    rules = dockerignore()
+    for var in SECRET_FILE_VARS:
+        path = settings.get(var)
+        assert path, f"{var} ({_flag(var)}) is not set"
+        m = re.fullmatch(r"/run/secrets/([A-Za-z0-9_.-]+)", path)
+        assert m, f"{var}={path}: not a compose secret"
+        assert m.group(1) in ex["secrets"], f"{var}: secret {m.group(1)} not given to the service"
+        src = COMPOSE / c["secrets"][m.group(1)]["file"]
+        assert git_ignored(src), f"{src} is not git-ignored"
+        assert ignored(src.resolve().relative_to(REPO).as_posix(), rules), f"{src} would go into a build"
+    # The secrets directory is not also bind-mounted somewhere.
+    for name, svc in c["services"].items():
+        for dst, (src, _) in bind_mounts(svc).items():
+            assert not git_ignored(src), f"{name}: {dst} mounts an ignored (secret) file"
+    # The image's HEALTHCHECK knows about TLS only through the variable.
+    assert ex.get("environment", {}).get("EXOGATE_TLS_CERT"), "set TLS through variables (HEALTHCHECK)"
+
+
+def _published_host_ips(svc: dict) -> list[tuple[object, str]]:
+    out = []
+    for p in svc.get("ports", []):
+        if isinstance(p, dict):
+            out.append((p, compose_default(str(p.get("host_ip", "")))))
+        else:
+            parts = compose_default(str(p)).rsplit(":", 2)
+            out.append((p, parts[0] if len(parts) == 3 else ""))
+    return out
+
+
+def test_compose_publishes_ports_on_loopback_only():
+    services = compose()["services"]
+    published = 0
+    for name, svc in services.items():
+        assert svc.get("network_mode") != "host", f"{name}: host networking publishes everything"
+        for p, host_ip in _published_host_ips(svc):
+            published += 1
+            assert host_ip == "127.0.0.1", f"{name}: {p} is published on every interface by default"
+    assert published >= 5
+    assert {str(p) for p in services["exogate"]["ports"]} == {
+        "${EXOGATE_PUBLISH_ADDR:-127.0.0.1}:50051:50051", "${EXOGATE_PUBLISH_ADDR:-127.0.0.1}:8080:8080"}
+
+
+def _compose_header() -> list[str]:
+    """The comment block at the top of compose.yaml, one line each, without `#` and indentation."""
+    out = []
+    for raw in (COMPOSE / "compose.yaml").read_text().splitlines():
+        if not raw.startswith("#"):
+            break
+        out.append(raw[1:].strip())
+    return out
+
+
+def _header_commands(first: str, last: str) -> str:
+    """The header's commands from the line starting with `first` to the one containing `last`."""
+    lines = _compose_header()
+    start = [i for i, line in enumerate(lines) if line.startswith(first)]
+    assert len(start) == 1, f"{first!r} in compose.yaml's header: {len(start)} times"
+    out = []
+    for line in lines[start[0]:]:
+        out.append(line)
+        if last in line:
+            return "\n".join(out) + "\n"
+    raise AssertionError(f"no end {last!r} after {first!r}")
+
+
+def _self_signed_command() -> str:
+    """The header's self-signed server certificate (no PKI): the second `openssl req -x509`
+    (the first makes the lab CA), with its continuation lines."""
+    lines = _compose_header()
+    firsts = [i for i, line in enumerate(lines) if line.startswith("openssl req -x509")]
+    assert len(firsts) == 2, firsts
+    block = []
+    for line in lines[firsts[1]:]:
+        block.append(line)
+        if not line.endswith("\\"):
+            break
+    return "\n".join(block) + "\n"
+
+
+def _openssl_text(openssl: str, cert: Path) -> str:
+    return subprocess.run([openssl, "x509", "-in", str(cert), "-noout", "-text"], capture_output=True,
+                          text=True, check=True, timeout=30).stdout
+
+
+@pytest.fixture(scope="module")
+def lab_pki(tmp_path_factory) -> Path:
+    """compose.yaml's lab PKI commands, run as written in a scratch directory: its secrets/."""
+    openssl, bash = shutil.which("openssl"), shutil.which("bash")
+    need(openssl is not None and bash is not None, "openssl and bash are needed")
+    d = tmp_path_factory.mktemp("compose")
+    script = _header_commands("mkdir -m 0700 secrets", "chmod ")
+    r = subprocess.run([bash, "-euo", "pipefail", "-c", script], cwd=d, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, f"the lab PKI commands fail:\n{script}\n{r.stderr[-2000:]}"
+    return d / "secrets"
+
+
+def test_compose_lab_pki_commands_make_what_the_stack_mounts(lab_pki):
+    openssl = shutil.which("openssl")
+    assert lab_pki.stat().st_mode & 0o077 == 0, "the secrets directory must be private (0700)"
+    c = compose()
+    for name, spec in c["secrets"].items():
+        made = lab_pki.parent / spec["file"]
+        assert made.is_file(), f"compose secret {name}: the commands do not make {spec['file']}"
+    token = (lab_pki / "admin-token").read_text().strip()
+    assert re.fullmatch(r"[0-9a-f]{64}", token)
+    # Readable by the containers' users (uid 10001, Prometheus' 65534) through the bind mount.
+    for name in ("admin-token", "server.key", "server.crt", "ca.crt"):
+        assert (lab_pki / name).stat().st_mode & 0o004, f"{name} is not readable in the containers"
+
+    def verify(purpose, cert):
+        r = subprocess.run([openssl, "verify", "-CAfile", str(lab_pki / "ca.crt"), "-purpose", purpose, str(cert)],
+                           capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0 and ": OK" in r.stdout, r.stdout + r.stderr
+
+    verify("sslserver", lab_pki / "server.crt")
+    server = _openssl_text(openssl, lab_pki / "server.crt")
+    # The names clients check: the compose service (Prometheus' target host), the published address.
+    for name in ("DNS:exogate", "IP Address:127.0.0.1"):
+        assert name in server, f"the server certificate lacks {name}"
+    prom_cfg = yaml.safe_load((COMPOSE / "prometheus.yml").read_text())
+    for sc in prom_cfg["scrape_configs"]:
+        for st in sc["static_configs"]:
+            for target in st["targets"]:
+                host = sc.get("tls_config", {}).get("server_name") or target.rsplit(":", 1)[0]
+                assert f"DNS:{host}" in server, f"Prometheus checks {host}, the certificate does not name it"
+    # One certificate per device in exo-sim fleet's --tls-identity-dir layout; CN and SAN = its id.
+    devices = sorted((lab_pki / "devices").glob("*.pem"))
+    assert [p.stem for p in devices][:2] == ["exo-001", "exo-002"], devices
+    for pem in devices:
+        verify("sslclient", pem)
+        assert (pem.parent / f"{pem.stem}.key").is_file()
+        text = _openssl_text(openssl, pem)
+        assert f"CN = {pem.stem}" in text and f"DNS:{pem.stem}" in text, pem.name
+    assert not (lab_pki / "ca.key").stat().st_mode & 0o077, "the CA key is readable by others"
+
+
+def test_compose_self_signed_lab_certificate_can_be_pinned(tmp_path):
+    openssl, bash = shutil.which("openssl"), shutil.which("bash")
+    need(openssl is not None and bash is not None, "openssl and bash are needed")
+    r = subprocess.run([bash, "-euo", "pipefail", "-c", _self_signed_command()], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    text = _openssl_text(openssl, tmp_path / "server.crt")
+    # Its own CA file (pinned); CA:FALSE, or the Rust client (webpki) refuses it as a server's own.
+    r = subprocess.run([openssl, "verify", "-CAfile", str(tmp_path / "server.crt"), "-purpose", "sslserver",
+                        str(tmp_path / "server.crt")], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "CA:FALSE" in text and "DNS:exogate" in text and "IP Address:127.0.0.1" in text
+    assert "TLS Web Server Authentication" in text
+
+
+def _prometheus_job(cfg: dict, job: str = "exogate") -> dict:
+    jobs = [sc for sc in cfg["scrape_configs"] if sc["job_name"] == job]
+    assert len(jobs) == 1
+    return jobs[0]
+
+
+def test_compose_prometheus_scrapes_with_the_token_over_tls():
+    c = compose()
+    prom, ex = c["services"]["prometheus"], c["services"]["exogate"]
+    cfg_path = [a.split("=", 1)[1] for a in prom["command"] if a.startswith("--config.file=")][0]
+    job = _prometheus_job(yaml.safe_load(bind_mounts(prom)[cfg_path][0].read_text()))
+    assert job.get("scheme") == "https"
+    auth = job.get("authorization") or {}
+    assert auth.get("type", "Bearer") == "Bearer" and auth.get("credentials_file")
+
+    def secret_file(svc, path):
+        m = re.fullmatch(r"/run/secrets/([A-Za-z0-9_.-]+)", path)
+        assert m and m.group(1) in svc.get("secrets", []), f"{path}: not a secret of the service"
+        return (COMPOSE / c["secrets"][m.group(1)]["file"]).resolve()
+
+    settings = _compose_settings(ex)
+    assert secret_file(prom, auth["credentials_file"]) == secret_file(ex, settings["EXOGATE_ADMIN_TOKEN_FILE"])
+    tls = job.get("tls_config") or {}
+    assert tls.get("ca_file") and not tls.get("insecure_skip_verify")
+    secret_file(prom, tls["ca_file"])
+
+
+KUBE_PROM = DEPLOY / "prometheus" / "kubernetes.yml"
+
+
+def test_k8s_prometheus_scrape_config_matches_the_deployment():
+    job = _prometheus_job(yaml.safe_load(KUBE_PROM.read_text()))
+    template, pod, c = _k8s_pod()
+    ann = template["metadata"]["annotations"]
+    kust = yaml.safe_load((K8S / "kustomization.yaml").read_text())
+    svc = k8s_objects()[("Service", "exogate")]["metadata"]["name"]
+    assert job["scheme"] == ann["prometheus.io/scheme"] == "https"
+    assert job["metrics_path"] == ann["prometheus.io/path"]
+    auth = job["authorization"]
+    assert auth.get("type", "Bearer") == "Bearer" and auth["credentials_file"] and "credentials" not in auth
+    tls = job["tls_config"]
+    assert tls["ca_file"] and not tls.get("insecure_skip_verify")
+    ns = kust["namespace"]
+    # Pods are scraped by IP: the name checked is the Service's, which the certificate must list.
+    assert tls["server_name"] in {f"{svc}.{ns}.svc", f"{svc}.{ns}.svc.cluster.local"}
+    assert tls["server_name"] in (K8S / "secret.example.yaml").read_text()
+    sd = job["kubernetes_sd_configs"]
+    assert [s["role"] for s in sd] == ["pod"] and sd[0]["namespaces"]["names"] == [ns]
+    keep = {tuple(r["source_labels"]): r["regex"] for r in job["relabel_configs"] if r.get("action") == "keep"}
+    assert re.fullmatch(keep[("__meta_kubernetes_pod_annotation_prometheus_io_scrape",)], ann["prometheus.io/scrape"])
+    port_names = [p["name"] for p in c["ports"]
+                  if re.fullmatch(keep[("__meta_kubernetes_pod_container_port_name",)], p["name"])]
+    assert [p["containerPort"] for p in c["ports"] if p["name"] in port_names] == [
+        port_of(_k8s_settings(c)["EXOGATE_HTTP_ADDR"])]
+
+
+def test_k8s_prometheus_config_passes_promtool(tmp_path):
+    promtool = shutil.which("promtool")
+    need(promtool is not None, "promtool not installed")
+    etc = tmp_path / "etc" / "prometheus"
+    etc.mkdir(parents=True)
+    shutil.copy(DEPLOY / "prometheus" / "rules.yml", etc / "rules.yml")
+    text = _rooted(KUBE_PROM.read_text(), tmp_path, ["/etc/prometheus/"])
+    cfg = yaml.safe_load(text)
+    for sc in cfg["scrape_configs"]:
+        for f in (sc["authorization"]["credentials_file"], sc["tls_config"]["ca_file"]):
+            Path(f).parent.mkdir(parents=True, exist_ok=True)
+            Path(f).write_text("placeholder\n")
+    path = etc / "prometheus.yml"
+    path.write_text(text)
+    r = subprocess.run([promtool, "check", "config", str(path)], capture_output=True, text=True, timeout=60)
+    if r.returncode != 0 and "kubernetes_sd_configs not found" in r.stdout + r.stderr:
+        # Debian's promtool is built without Kubernetes discovery: check the rest (scheme, token
+        # file, TLS, relabelling) with the discovery swapped for a static target.
+        for sc in cfg["scrape_configs"]:
+            sc.pop("kubernetes_sd_configs")
+            sc["static_configs"] = [{"targets": ["10.0.0.1:8080"]}]
+        path.write_text(yaml.safe_dump(cfg))
+    _promtool_check(promtool, path)
+
+
+def _grpc():
+    try:
+        import grpc
+    except ImportError:
+        return None
+    return grpc
+
+
+def _varint(n: int) -> bytes:
+    out = b""
+    while True:
+        b, n = n & 0x7F, n >> 7
+        out += bytes([b | (0x80 if n else 0)])
+        if not n:
+            return out
+
+
+def _open_request(device_id: str, model: str, sample_rate_hz: float = 175.0) -> bytes:
+    """exogate.v1.StreamRequest{open: Open{device_id, model, sample_rate_hz}}, protobuf wire format."""
+    def field(num, data):
+        return _varint(num << 3 | 2) + _varint(len(data)) + data
+    rate = _varint(5 << 3 | 1) + struct.pack("<d", sample_rate_hz)
+    return field(1, field(1, device_id.encode()) + field(2, model.encode()) + rate)
+
+
+def _grpc_call(grpc, target, creds, name, method, request, streaming=False):
+    """One raw call; returns the response bytes or the grpc.StatusCode it failed with."""
+    ident = lambda b: b  # noqa: E731
+    with grpc.secure_channel(target, creds, options=[("grpc.ssl_target_name_override", name)]) as ch:
+        try:
+            if streaming:
+                call = ch.stream_stream(method, request_serializer=ident, response_deserializer=ident)
+                return list(call(iter([request]), timeout=15))
+            return ch.unary_unary(method, request_serializer=ident, response_deserializer=ident)(request, timeout=15)
+        except grpc.RpcError as e:
+            return e.code()
+
+
+def test_server_with_the_compose_defaults(lab_pki, tmp_path):
+    """The server started with compose's settings on the files its header's commands make."""
+    import ssl
+
+    grpc = _grpc()
+    need(grpc is not None, "grpcio not in the venv")
+    c = compose()
+    settings = _compose_settings(c["services"]["exogate"])
+    args = []
+    for var in SECRET_FILE_VARS:
+        name = re.fullmatch(r"/run/secrets/(.+)", settings[var]).group(1)
+        args += [_flag(var), str(lab_pki.parent / c["secrets"][name]["file"])]
+    assert settings["EXOGATE_PROTECT_READ"] == "true"
+    args.append("--protect-read")
+    ctx = ssl.create_default_context(cafile=str(lab_pki / "ca.crt"))
+    server = Server(tmp_path, extra_args=args, ssl_context=ctx)
+    try:
+        server.wait_ready()
+        token = (lab_pki / "admin-token").read_text().strip()
+        auth = {"authorization": f"Bearer {token}"}
+        # Probes open; reads only with the token.
+        assert server.get("/live")[0] == 200
+        for path in ("/metrics", "/v1/models", "/"):
+            assert server.get(path)[0] == 401, path
+            assert server.get(path, auth)[0] == 200, path
+        assert server.get("/metrics", {"authorization": "Bearer " + "0" * 64})[0] == 401
+        # No plaintext on the HTTP port.
+        host, port = server.http.rsplit(":", 1)
+        plain = http.client.HTTPConnection(host, int(port), timeout=5)
+        try:
+            plain.request("GET", "/live")
+            assert plain.getresponse().status != 200
+        except (http.client.HTTPException, OSError):
+            pass
+        finally:
+            plain.close()
+        # gRPC: a device needs its certificate, and may only stream under the id it names.
+        ca = (lab_pki / "ca.crt").read_bytes()
+        dev = lab_pki / "devices"
+        with_cert = grpc.ssl_channel_credentials(ca, (dev / "exo-001.key").read_bytes(),
+                                                 (dev / "exo-001.pem").read_bytes())
+        health = "/grpc.health.v1.Health/Check"
+        assert isinstance(_grpc_call(grpc, server.grpc, with_cert, "exogate", health, b""), bytes)
+        assert _grpc_call(grpc, server.grpc, grpc.ssl_channel_credentials(ca), "exogate", health, b"") == \
+            grpc.StatusCode.UNAVAILABLE, "a client without a certificate got through"
+        stream = "/exogate.v1.Gate/Stream"
+        assert _grpc_call(grpc, server.grpc, with_cert, "exogate", stream,
+                          _open_request("exo-002", "no-such-model"), streaming=True) == grpc.StatusCode.PERMISSION_DENIED
+        # Its own id passes the identity check (and then fails on the model, as it should).
+        assert _grpc_call(grpc, server.grpc, with_cert, "exogate", stream,
+                          _open_request("exo-001", "no-such-model"), streaming=True) == grpc.StatusCode.NOT_FOUND
+    finally:
+        server.stop()
+
+
+def test_server_with_a_pinned_self_signed_certificate(tmp_path):
+    """The lab without a PKI: a self-signed server certificate pinned in the clients."""
+    import ssl
+
+    grpc = _grpc()
+    need(grpc is not None, "grpcio not in the venv")
+    need(shutil.which("openssl") is not None and shutil.which("bash") is not None, "openssl and bash are needed")
+    pki = tmp_path / "pki"
+    pki.mkdir()
+    subprocess.run(["bash", "-euo", "pipefail", "-c", _self_signed_command()], cwd=pki, check=True,
+                   capture_output=True, timeout=60)
+    ctx = ssl.create_default_context(cafile=str(pki / "server.crt"))
+    server = Server(tmp_path, extra_args=["--tls-cert", str(pki / "server.crt"), "--tls-key", str(pki / "server.key")],
+                    ssl_context=ctx)
+    try:
+        server.wait_ready()
+        assert server.get("/live")[0] == 200
+        creds = grpc.ssl_channel_credentials((pki / "server.crt").read_bytes())
+        assert isinstance(_grpc_call(grpc, server.grpc, creds, "exogate", "/grpc.health.v1.Health/Check", b""), bytes)
+    finally:
+        server.stop()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1067,9 +1636,12 @@ def _place(src: Path, dst: Path) -> Path:
 class Server:
     """`exogate serve` on 127.0.0.1:0 with the bundled models and a loopback Zenoh peer."""
 
-    def __init__(self, workdir: Path, wrapper: list[str] | None = None, preexec=None, stage=False):
+    def __init__(self, workdir: Path, wrapper: list[str] | None = None, preexec=None, stage=False,
+                 extra_args: list[str] | None = None, ssl_context=None):
         """`stage`: run from copies in `workdir` (for a server run as another user, who may not
-        be able to enter the checkout's directories, e.g. a clone in a mode-700 temp dir)."""
+        be able to enter the checkout's directories, e.g. a clone in a mode-700 temp dir).
+        `extra_args` go after the serve flags; with `ssl_context`, `get` speaks HTTPS."""
+        self.ssl_context = ssl_context
         lib = _ort_lib()
         need(SERVER_BIN.is_file() and lib is not None,
              f"needs {SERVER_BIN} (cargo build -p exogate) and the venv's ONNX Runtime")
@@ -1088,32 +1660,36 @@ class Server:
         env.update(ORT_DYLIB_PATH=str(lib), HOME=str(workdir), XDG_CACHE_HOME=str(workdir / "cache"),
                    RUST_LOG="warn")
         cmd = [*(wrapper or []), str(server_bin), "serve", "--repository", str(models),
-               "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--zenoh-config", str(zenoh)]
+               "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--zenoh-config", str(zenoh),
+               *(extra_args or [])]
         self.stderr = open(workdir / "stderr.log", "w+")
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.stderr, text=True, env=env,
                                      preexec_fn=preexec)
         lines: queue.Queue = queue.Queue()
         threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
         deadline = time.monotonic() + 60
-        self.http = None
+        self.http = self.grpc = None
         while self.http is None:
             try:
                 line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
             except queue.Empty:
                 line = ""
-            m = re.search(r"http listening on (\S+)", line)
+            m = re.search(r"(grpc|http) listening on (\S+)", line)
             if m:
-                self.http = m.group(1)
+                setattr(self, m.group(1), m.group(2))
             elif time.monotonic() > deadline or self.proc.poll() is not None:
                 said = self.log()
                 self.stop()
                 pytest.fail(f"the server did not start: {said}")
 
-    def get(self, path: str) -> tuple[int, bytes]:
+    def get(self, path: str, headers: dict[str, str] | None = None) -> tuple[int, bytes]:
         host, port = self.http.rsplit(":", 1)
-        conn = http.client.HTTPConnection(host, int(port), timeout=5)
+        if self.ssl_context is None:
+            conn = http.client.HTTPConnection(host, int(port), timeout=5)
+        else:
+            conn = http.client.HTTPSConnection(host, int(port), timeout=5, context=self.ssl_context)
         try:
-            conn.request("GET", path)
+            conn.request("GET", path, headers=headers or {})
             r = conn.getresponse()
             return r.status, r.read()
         finally:

@@ -11,6 +11,15 @@ rule_files:
 scrape_configs:
   - job_name: exogate
     metrics_path: /metrics
+    # exogate serves /metrics over TLS and only with the admin token (EXOGATE_PROTECT_READ); both
+    # files are compose secrets of the prometheus service. The server has one token for reads
+    # and writes: this container holds it too.
+    scheme: https
+    authorization:
+      type: Bearer
+      credentials_file: /run/secrets/admin-token
+    tls_config:
+      ca_file: /run/secrets/server-ca
     static_configs:
       # `server_id` matches the service's EXOGATE_SERVER_ID (Zenoh keys exogate/compose/...).
       - targets: ["exogate:8080"]

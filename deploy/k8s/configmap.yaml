@@ -1,6 +1,7 @@
 # The routing config (--routing / EXOGATE_ROUTING), mounted as /etc/exogate/routing/routing.toml.
 # The mount is a directory (no subPath), so an edited ConfigMap reaches the pod (within the
-# kubelet's sync period); then reload it: POST /v1/routing/reload with the admin token.
+# kubelet's sync period); then reload it: POST /v1/routing/reload (HTTPS) with the admin token
+# (docs/DEPLOY.md, "Kubernetes").
 apiVersion: v1
 kind: ConfigMap
 metadata:

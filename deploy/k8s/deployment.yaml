@@ -14,7 +14,10 @@ spec:
       labels:
         app.kubernetes.io/name: exogate
       annotations:
+        # /metrics is behind TLS and the admin token (EXOGATE_PROTECT_READ): a scrape job needs
+        # the token and the CA, see deploy/prometheus/kubernetes.yml.
         prometheus.io/scrape: "true"
+        prometheus.io/scheme: https
         prometheus.io/port: "8080"
         prometheus.io/path: /metrics
     spec:
@@ -69,8 +72,25 @@ spec:
                   fieldPath: metadata.name
             - name: EXOGATE_ROUTING
               value: /etc/exogate/routing/routing.toml
+            # Secure defaults (docs/DEPLOY.md, "Secure defaults"): every secret is a file from a
+            # Secret volume, never a value here. The admin token guards the writes and, with
+            # EXOGATE_PROTECT_READ, the reads too (/metrics, /v1/ reads, the dashboard; /live and
+            # /ready stay open for the probes).
             - name: EXOGATE_ADMIN_TOKEN_FILE
-              value: /run/secrets/exogate/admin-token
+              value: /run/secrets/exogate/admin/admin-token
+            - name: EXOGATE_PROTECT_READ
+              value: "true"
+            # TLS on both ports from the kubernetes.io/tls Secret exogate-tls.
+            - name: EXOGATE_TLS_CERT
+              value: /run/secrets/exogate/tls/tls.crt
+            - name: EXOGATE_TLS_KEY
+              value: /run/secrets/exogate/tls/tls.key
+            # mTLS for the devices: a stream's Open.device_id must be named by its client
+            # certificate (CN or SAN), signed by this CA. For a fleet without device certificates,
+            # drop this variable and the devices-ca volume: then any client can stream under any
+            # device id (docs/DEPLOY.md).
+            - name: EXOGATE_TLS_CLIENT_CA
+              value: /run/secrets/exogate/devices-ca/ca.crt
             - name: EXOGATE_WATCH_INTERVAL_S
               value: "30"
           ports:
@@ -83,16 +103,20 @@ spec:
             - name: zenoh
               containerPort: 7447
               protocol: TCP
+          # The HTTP port speaks TLS (the kubelet does not verify the certificate); /live and /ready
+          # need no token.
           readinessProbe:
             httpGet:
               path: /ready
               port: http
+              scheme: HTTPS
             periodSeconds: 5
             failureThreshold: 2
           livenessProbe:
             httpGet:
               path: /live
               port: http
+              scheme: HTTPS
             initialDelaySeconds: 5
             periodSeconds: 10
             failureThreshold: 3
@@ -119,7 +143,13 @@ spec:
               mountPath: /etc/exogate/routing
               readOnly: true
             - name: admin-token
-              mountPath: /run/secrets/exogate
+              mountPath: /run/secrets/exogate/admin
+              readOnly: true
+            - name: tls
+              mountPath: /run/secrets/exogate/tls
+              readOnly: true
+            - name: devices-ca
+              mountPath: /run/secrets/exogate/devices-ca
               readOnly: true
             - name: tmp
               mountPath: /tmp
@@ -130,12 +160,25 @@ spec:
         - name: routing
           configMap:
             name: exogate-routing
-        # Create it first (docs/DEPLOY.md):
+        # The Secrets are not part of the kustomization: create them first (docs/DEPLOY.md,
+        # secret.example.yaml). Without one the pod does not start (no optional: true): the server
+        # never comes up in plaintext or without its token by accident. The server reads the
+        # files at start: after rotating one, `kubectl -n exogate rollout restart deploy/exogate`.
         #   kubectl -n exogate create secret generic exogate-admin-token --from-file=admin-token=./admin-token
         - name: admin-token
           secret:
             secretName: exogate-admin-token
             defaultMode: 0440
+        #   kubectl -n exogate create secret tls exogate-tls --cert=server.crt --key=server.key
+        - name: tls
+          secret:
+            secretName: exogate-tls
+            defaultMode: 0440
+        #   kubectl -n exogate create secret generic exogate-devices-ca --from-file=ca.crt=./devices-ca.crt
+        - name: devices-ca
+          secret:
+            secretName: exogate-devices-ca
+            defaultMode: 0444
         - name: tmp
           emptyDir:
             medium: Memory
