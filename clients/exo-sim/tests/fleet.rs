@@ -52,6 +52,11 @@ async fn start_with(
         stream: StreamConfig {
             // Generous: these tests check decisions, not timing, on a loaded 2-core machine.
             deadline: Some(Duration::from_secs(30)),
+            // Streams here replay recordings faster than real time: no real-time budget.
+            intake: exogate_gate::intake::IntakeLimits {
+                burst_s: None,
+                ..Default::default()
+            },
             ..StreamConfig::default()
         },
         max_message_bytes: 4 << 20,
@@ -62,6 +67,8 @@ async fn start_with(
         admin: Default::default(),
         tls,
         watch_interval: None,
+        device_tokens: None,
+        limits: Default::default(),
     };
     let s = RunningServer::start(cfg).await.expect("server starts");
     assert!(

@@ -33,6 +33,8 @@ pub enum Reason {
     Draining,
     /// Server: in distribution again, not yet for the hold time.
     Hold,
+    /// Server: samples refused (sent faster than real time, or the server shed load).
+    Overload,
     /// Server: a reason this client does not know.
     Unspecified,
     /// Local: no stream yet, or the stream has not answered its first window yet.
@@ -49,7 +51,7 @@ pub enum Reason {
     Closed,
 }
 
-const ALL_REASONS: [Reason; 16] = [
+const ALL_REASONS: [Reason; 17] = [
     Reason::InDistribution,
     Reason::OutOfDistribution,
     Reason::WarmUp,
@@ -59,6 +61,7 @@ const ALL_REASONS: [Reason; 16] = [
     Reason::ModelError,
     Reason::Draining,
     Reason::Hold,
+    Reason::Overload,
     Reason::Unspecified,
     Reason::Connecting,
     Reason::Disconnected,
@@ -81,6 +84,7 @@ impl Reason {
             Ok(pb::Reason::ModelError) => Self::ModelError,
             Ok(pb::Reason::Draining) => Self::Draining,
             Ok(pb::Reason::Hold) => Self::Hold,
+            Ok(pb::Reason::Overload) => Self::Overload,
             Ok(pb::Reason::Unspecified) | Err(_) => Self::Unspecified,
         }
     }
@@ -109,6 +113,7 @@ impl Reason {
             Self::ModelError => "model_error",
             Self::Draining => "draining",
             Self::Hold => "hold",
+            Self::Overload => "overload",
             Self::Unspecified => "unspecified",
             Self::Connecting => "connecting",
             Self::Disconnected => "disconnected",

@@ -13,18 +13,29 @@
 //! idle wait there only lowers throughput (a 0.5 ms wait before each 0.55 ms call halves it when
 //! windows arrive one at a time), and under load the windows that queue during a call form the
 //! next batch by themselves. Submitting never blocks: a full queue is answered at once (the
-//! stream disengages with reason deadline) instead of stalling the gate.
+//! stream disengages with reason overload) instead of stalling the gate.
+//!
+//! A panic in inference (the backend or the score head) costs the batch it happened in, not the
+//! thread: its jobs are answered `model_error` (their reply channels close) and the thread takes
+//! the next batch, which is the restart. Batches that keep panicking mark the batcher unhealthy
+//! ([`Batcher::healthy`]), which turns the server's health NOT_SERVING and `/ready` 503 until a
+//! batch succeeds again.
 //!
 //! Two kinds of job:
 //! - a whole standardised window, scored by the [`Backend`] (ONNX Runtime): windows of all
 //!   streams in the batch go into one call; a window already past its deadline is answered with
-//!   [`ScoreFailure::Deadline`] without running;
+//!   [`ScoreFailure::Deadline`] without running (expired work is dropped before it costs
+//!   anything);
 //! - an incremental advance (ensembles with verified TCN weights): a stream's new samples are
 //!   pushed through its [`TcnState`]; the streams in the batch step together, one matrix product
-//!   per layer and sample round. An advance past its deadline is still computed (the stream's
-//!   state must not lose samples) but answered with a deadline failure.
+//!   per layer and sample round. An advance past its deadline is still computed, because the
+//!   stream's state must not lose samples: one sample's step at the batch's size costs far less
+//!   than the whole-window resynchronisation that dropping it would force on the stream. It is
+//!   answered [`ScoreFailure::Late`] (a deadline decision; the state stays trusted).
 
 use std::collections::VecDeque;
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -95,7 +106,13 @@ impl Job {
 pub struct Batcher {
     tx: SyncSender<Job>,
     tcn: Option<Arc<TcnModel>>,
+    /// Batches in a row whose inference panicked (0 after any batch that did not).
+    panics_in_a_row: Arc<AtomicU32>,
+    metrics: Metrics,
 }
+
+/// Batches in a row that must panic before a batcher counts as unhealthy.
+pub const UNHEALTHY_AFTER_PANICS: u32 = 3;
 
 impl std::fmt::Debug for Job {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -139,13 +156,34 @@ impl Batcher {
         let name = format!("{role}-{}-v{}", model.manifest.name, model.manifest.version);
         let tcn = model.incremental.model().cloned();
         let thread_tcn = tcn.clone();
+        let panics_in_a_row = Arc::new(AtomicU32::new(0));
+        let thread_panics = panics_in_a_row.clone();
+        let thread_metrics = metrics.clone();
         std::thread::Builder::new().name(name).spawn(move || {
             if background && let Err(e) = crate::niceness::lower_current_thread() {
                 tracing::warn!(%e, "cannot lower the shadow inference thread's priority");
             }
-            run(model, backend, thread_tcn, cfg, metrics, rx)
+            run(
+                model,
+                backend,
+                thread_tcn,
+                cfg,
+                thread_metrics,
+                rx,
+                thread_panics,
+            )
         })?;
-        Ok(Self { tx, tcn })
+        Ok(Self {
+            tx,
+            tcn,
+            panics_in_a_row,
+            metrics,
+        })
+    }
+
+    /// False once [`UNHEALTHY_AFTER_PANICS`] batches in a row panicked, until one succeeds.
+    pub fn healthy(&self) -> bool {
+        self.panics_in_a_row.load(Ordering::Relaxed) < UNHEALTHY_AFTER_PANICS
     }
 
     /// A fresh incremental state for a new stream, when the model runs incrementally.
@@ -164,8 +202,12 @@ impl Batcher {
         match self.tx.try_send(job) {
             Ok(()) => {}
             Err(TrySendError::Full(job)) => {
-                let _ = reply_of(job).send(Err(ScoreFailure::Deadline(
-                    "inference queue is full (server overloaded)".into(),
+                self.metrics
+                    .overload
+                    .with_label_values(&["queue_full"])
+                    .inc();
+                let _ = reply_of(job).send(Err(ScoreFailure::Overload(
+                    "the model's inference queue is full (server overloaded)".into(),
                 )));
             }
             Err(TrySendError::Disconnected(job)) => {
@@ -238,12 +280,15 @@ fn run(
     cfg: BatchConfig,
     metrics: Metrics,
     rx: Receiver<Job>,
+    panics_in_a_row: Arc<AtomicU32>,
 ) {
     let labels = [
         model.manifest.name.clone(),
         model.manifest.version.to_string(),
     ];
     let duration = metrics.inference_duration.with_label_values(&labels);
+    let panics = metrics.inference_panics.with_label_values(&labels);
+    let expired_windows = metrics.overload.with_label_values(&["expired"]);
     let sizes = metrics.batch_size.with_label_values(&labels);
     let per_window = model.window_len();
     let max_batch = cfg.max_batch.max(1);
@@ -291,82 +336,108 @@ fn run(
         }
         let now = Instant::now();
         let started = Instant::now();
-        input.clear();
-        let mut windows = Vec::new();
-        let mut lanes: Vec<Lane> = Vec::new();
-        for job in batch.drain(..) {
-            match job {
-                Job::Window {
-                    input: w,
-                    deadline,
-                    reply,
-                } => {
-                    if deadline <= now {
-                        let _ = reply.send(Err(ScoreFailure::Deadline(
-                            "window expired in the inference queue".into(),
-                        )));
-                    } else {
-                        input.extend_from_slice(&w);
-                        windows.push(reply);
-                    }
-                }
-                Job::Advance {
-                    state,
-                    reset,
-                    samples,
-                    deadline,
-                    reply,
-                } => {
-                    let expired = deadline <= now;
-                    match lanes.iter_mut().find(|l| Arc::ptr_eq(&l.state, &state)) {
-                        Some(lane) => lane.jobs.push_back((reset, samples, expired, reply)),
-                        None => lanes.push(Lane {
-                            state,
-                            jobs: VecDeque::from([(reset, samples, expired, reply)]),
-                            pos: 0,
-                        }),
-                    }
-                }
-            }
-        }
-        let mut items = 0;
-        if !windows.is_empty() {
-            let n = windows.len();
-            items += n;
-            let result = backend
-                .run(&input, n)
-                .and_then(|outputs| model.scorer.scores(&outputs, n));
-            match result {
-                Ok(scores) => {
-                    for (reply, s) in windows.into_iter().zip(scores) {
-                        let _ = reply.send(Ok(s));
-                    }
-                }
-                Err(e) => {
-                    let msg = e.to_string();
-                    for reply in windows {
-                        let _ = reply.send(Err(ScoreFailure::Model(msg.clone())));
-                    }
-                }
-            }
-        }
-        if !lanes.is_empty() {
-            items += lanes.len();
-            match &tcn {
-                Some(tcn) => {
-                    advance_lanes(tcn, &mut lanes, &mut scratch, &mut step_in, &mut step_out)
-                }
-                None => {
-                    for lane in lanes {
-                        for (_, _, _, reply) in lane.jobs {
-                            let _ = reply.send(Err(ScoreFailure::Model(
-                                "this model has no incremental mode".into(),
+        // One batch, with a panic contained to it: the jobs' reply senders are dropped while
+        // unwinding, so their streams hear "inference thread stopped" (model_error), and the
+        // thread goes on with the next batch.
+        let ran = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            input.clear();
+            let mut windows = Vec::new();
+            let mut lanes: Vec<Lane> = Vec::new();
+            for job in batch.drain(..) {
+                match job {
+                    Job::Window {
+                        input: w,
+                        deadline,
+                        reply,
+                    } => {
+                        if deadline <= now {
+                            expired_windows.inc();
+                            let _ = reply.send(Err(ScoreFailure::Deadline(
+                                "window expired in the inference queue".into(),
                             )));
+                        } else {
+                            input.extend_from_slice(&w);
+                            windows.push(reply);
+                        }
+                    }
+                    Job::Advance {
+                        state,
+                        reset,
+                        samples,
+                        deadline,
+                        reply,
+                    } => {
+                        let expired = deadline <= now;
+                        match lanes.iter_mut().find(|l| Arc::ptr_eq(&l.state, &state)) {
+                            Some(lane) => lane.jobs.push_back((reset, samples, expired, reply)),
+                            None => lanes.push(Lane {
+                                state,
+                                jobs: VecDeque::from([(reset, samples, expired, reply)]),
+                                pos: 0,
+                            }),
                         }
                     }
                 }
             }
-        }
+            let mut items = 0;
+            if !windows.is_empty() {
+                let n = windows.len();
+                items += n;
+                let result = backend
+                    .run(&input, n)
+                    .and_then(|outputs| model.scorer.scores(&outputs, n));
+                match result {
+                    Ok(scores) => {
+                        for (reply, s) in windows.into_iter().zip(scores) {
+                            let _ = reply.send(Ok(s));
+                        }
+                    }
+                    Err(e) => {
+                        let msg = e.to_string();
+                        for reply in windows {
+                            let _ = reply.send(Err(ScoreFailure::Model(msg.clone())));
+                        }
+                    }
+                }
+            }
+            if !lanes.is_empty() {
+                items += lanes.len();
+                match &tcn {
+                    Some(tcn) => {
+                        advance_lanes(tcn, &mut lanes, &mut scratch, &mut step_in, &mut step_out)
+                    }
+                    None => {
+                        for lane in lanes {
+                            for (_, _, _, reply) in lane.jobs {
+                                let _ = reply.send(Err(ScoreFailure::Model(
+                                    "this model has no incremental mode".into(),
+                                )));
+                            }
+                        }
+                    }
+                }
+            }
+            items
+        }));
+        // A panic may leave jobs behind in the batch buffer: drop them (closing their replies).
+        batch.clear();
+        let items = match ran {
+            Ok(items) => {
+                panics_in_a_row.store(0, Ordering::Relaxed);
+                items
+            }
+            Err(panic) => {
+                panics.inc();
+                let n = panics_in_a_row.fetch_add(1, Ordering::Relaxed) + 1;
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                tracing::error!(model = %labels[0], version = %labels[1], panic = %what, in_a_row = n, "inference panicked; its batch is answered model_error");
+                0
+            }
+        };
         let took = started.elapsed();
         recent = (recent * 3 + took) / 4;
         duration.observe(took.as_secs_f64());
@@ -440,8 +511,9 @@ fn advance_lanes(
                         tcn.spec.heads,
                     );
                     let _ = reply.send(if expired {
-                        Err(ScoreFailure::Deadline(
-                            "advance expired in the inference queue".into(),
+                        Err(ScoreFailure::Late(
+                            "advance expired in the inference queue (computed, result not used)"
+                                .into(),
                         ))
                     } else {
                         Ok(score)

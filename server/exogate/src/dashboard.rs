@@ -85,6 +85,41 @@ pub fn event_stream(feed: Feed) -> impl Stream<Item = Result<Event, Infallible>>
     .take_until(stop)
 }
 
-async fn events(State(s): State<HttpState>) -> impl IntoResponse {
-    Sse::new(event_stream(s.feed.clone())).keep_alive(KeepAlive::default())
+/// At most `--max-sse-clients` event streams at once: each holds a slot until it ends; past
+/// the cap a new one gets 503 (and is counted), so viewers cannot pile up fan-out work.
+async fn events(State(s): State<HttpState>) -> Response {
+    let Ok(slot) = s.sse_slots.clone().try_acquire_owned() else {
+        s.metrics
+            .limit_refusals
+            .with_label_values(&["sse_clients"])
+            .inc();
+        tracing::warn!("dashboard event stream refused: too many open");
+        return (
+            axum::http::StatusCode::SERVICE_UNAVAILABLE,
+            "too many dashboard event streams are open; close one or retry later\n",
+        )
+            .into_response();
+    };
+    let gauge = s.metrics.sse_clients.clone();
+    gauge.inc();
+    let held = SlotGuard { _slot: slot, gauge };
+    let stream = event_stream(s.feed.clone()).map(move |e| {
+        let _ = &held;
+        e
+    });
+    Sse::new(stream)
+        .keep_alive(KeepAlive::default())
+        .into_response()
+}
+
+/// An open event stream's slot; the gauge follows it.
+struct SlotGuard {
+    _slot: tokio::sync::OwnedSemaphorePermit,
+    gauge: prometheus::IntGauge,
+}
+
+impl Drop for SlotGuard {
+    fn drop(&mut self) {
+        self.gauge.dec();
+    }
 }

@@ -123,6 +123,8 @@ pub async fn run(
         admin: crate::admin::AdminAuth::default(),
         tls: None,
         watch_interval: None,
+        device_tokens: None,
+        limits: Default::default(),
     };
     let server = RunningServer::start(cfg).await?;
     let infos = server.registry.snapshot().infos();

@@ -7,47 +7,115 @@
 //! window runs under a budget (past it the batcher skips it, counted) and its result is attached
 //! to the first primary decision sent after it is ready.
 //!
-//! A stream that did not pin a version follows its model's default: when the registry changes,
-//! it moves to the new default at its next window boundary (no window in flight), with a fresh
-//! gate (filter empty: warm-up, disengaged). Windows in flight finish on the version they began on.
+//! # Life of a frame
+//! 1. tonic decodes a `StreamRequest` from the stream's HTTP/2 buffer; the stream task takes it
+//!    ([`StreamTask::on_message`]) and reads the clock: **the decision's deadline counts from
+//!    here** (bytes that waited in the socket or in hyper's buffers while the task was busy are
+//!    not seen; the real-time budget below bounds how much a device can make wait).
+//! 2. The [`Intake`] admits it or refuses it (second `Open`, oversized, faster than real time:
+//!    a disengaging decision, never queued).
+//! 3. The primary's [`StreamGate`] turns it into steps (window checks, standardisation); each
+//!    step goes to the model's batcher ([`submit_step`]) with its deadline, and the shadows'
+//!    gates take the same samples.
+//! 4. The batcher's thread runs the step with other streams' (ONNX Runtime, or the native
+//!    incremental TCN) and answers on the step's oneshot.
+//! 5. [`StreamTask::on_result`]: a result past its deadline becomes a `deadline` decision (the
+//!    filter empties); otherwise the gate filters, thresholds and decides; shadow results ride
+//!    along; the decision goes to the stream's outbound queue and to telemetry.
+//!
+//! # Model changes
+//! A stream that did not pin a version follows its model's default. When the registry changes it
+//! moves to the new default at its next window boundary (nothing in flight), **only if** the new
+//! version takes the same input (channels with their ranges, rate, window); otherwise it stays on
+//! its version and a `stream_stays` event says why. A move keeps the buffered samples, so windows
+//! keep coming at every hop, each a disengaging decision (warm-up, then hold) until the new
+//! version's filter is full. A stream whose version is unloaded moves the same way if it may;
+//! otherwise (pinned, or no compatible default) it gets a final disengaging decision and
+//! `FAILED_PRECONDITION`. Windows in flight finish on the version they began on.
+//!
+//! # Faults
+//! A panic in a stream task is caught: the device gets a final disengaging decision and
+//! `INTERNAL`, and the server goes on.
 
 use std::collections::VecDeque;
+use std::panic::AssertUnwindSafe;
 use std::pin::Pin;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use exogate_gate::gate::{GateConfig, GateDecision, Reason};
+use exogate_gate::intake::{Admitted, Intake, IntakeLimits, Message};
 use exogate_gate::pipeline::{ScoreFailure, Step, StreamGate};
 use exogate_proto::v1 as pb;
 use futures::stream::FuturesOrdered;
 use futures::{FutureExt, StreamExt};
-use tokio::sync::mpsc;
+use serde_json::json;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::admin::AdminAuth;
+use crate::device_tokens::{self, DeviceTokens, TokenDenied};
 use crate::metrics::Metrics;
 use crate::registry::{LoadedModel, Registry, ResolveError};
 use crate::telemetry::Telemetry;
 use crate::tls::PeerIdentity;
 
+/// Longest `Open.device_id`, in bytes.
+pub const MAX_DEVICE_ID_BYTES: usize = 128;
+
+/// Limits of `Gate/Score`, the unary batch-scoring call. It runs below streaming priority: on
+/// each model's own background inference thread and bounded queue.
+#[derive(Debug, Clone, Copy)]
+pub struct ScoreLimits {
+    /// Calls served at once; past it a call is refused with RESOURCE_EXHAUSTED.
+    pub concurrency: usize,
+    /// Most windows in one call (RESOURCE_EXHAUSTED past it: split the call).
+    pub max_windows: usize,
+    /// Windows of one call in the inference queue at once.
+    pub in_flight: usize,
+    /// Time one window may take, queue included, before it is answered `deadline`.
+    pub window_deadline: Duration,
+}
+
+impl Default for ScoreLimits {
+    fn default() -> Self {
+        Self {
+            concurrency: 2,
+            max_windows: 4096,
+            in_flight: 32,
+            window_deadline: Duration::from_secs(10),
+        }
+    }
+}
+
 /// Limits and timing of the gate streams.
 #[derive(Debug, Clone, Copy)]
 pub struct StreamConfig {
     pub gate: GateConfig,
-    /// Deadline from window complete to decision; `None` = one control period of the stream
-    /// (`hop / sample_rate`).
+    /// Deadline from message received to decision; `None` = one control period of the stream
+    /// (`hop / sample_rate`). A result later than this is sent as a `deadline` decision.
     pub deadline: Option<Duration>,
-    /// Windows of one stream in flight at once; past this the stream stops reading (backpressure).
+    /// Windows of one stream in flight at once (its share of the inference queue); past this
+    /// the stream stops reading (backpressure).
     pub max_in_flight: usize,
-    /// Most samples in one `Frames` message.
-    pub max_frame_samples: usize,
+    /// Frame size and real-time budget of each stream.
+    pub intake: IntakeLimits,
     /// Score frames incrementally (sample by sample) for models with verified incremental
     /// weights; otherwise, and for whole-window messages, every window runs through ONNX Runtime.
     pub incremental: bool,
     /// Time a shadow window may take before it is skipped; `None` = the shadow's own period
     /// (its hop / sample rate).
     pub shadow_budget: Option<Duration>,
+    /// Time from the stream's start to its `Open` message; past it the stream is refused with
+    /// DEADLINE_EXCEEDED.
+    pub open_timeout: Duration,
+    /// Open gate streams at once, over all connections; past it a new stream is refused with
+    /// RESOURCE_EXHAUSTED.
+    pub max_streams: usize,
+    pub score: ScoreLimits,
 }
 
 impl Default for StreamConfig {
@@ -55,10 +123,13 @@ impl Default for StreamConfig {
         Self {
             gate: GateConfig::default(),
             deadline: None,
-            max_in_flight: 256,
-            max_frame_samples: 4096,
+            max_in_flight: 16,
+            intake: IntakeLimits::default(),
             incremental: true,
             shadow_budget: None,
+            open_timeout: Duration::from_secs(5),
+            max_streams: 2048,
+            score: ScoreLimits::default(),
         }
     }
 }
@@ -72,6 +143,47 @@ pub struct GateService {
     pub telemetry: Telemetry,
     /// With mTLS: a stream's `Open.device_id` must match its client certificate.
     pub require_device_identity: bool,
+    /// With `--device-tokens`: a stream must carry its device's token.
+    pub device_tokens: Option<Arc<DeviceTokens>>,
+    /// `Gate/Score` needs the admin token when reads are protected.
+    pub admin: AdminAuth,
+    streams: Arc<Semaphore>,
+    score_calls: Arc<Semaphore>,
+}
+
+impl GateService {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        registry: Arc<Registry>,
+        metrics: Metrics,
+        config: StreamConfig,
+        shutdown: CancellationToken,
+        telemetry: Telemetry,
+        require_device_identity: bool,
+        device_tokens: Option<Arc<DeviceTokens>>,
+        admin: AdminAuth,
+    ) -> Self {
+        Self {
+            streams: Arc::new(Semaphore::new(config.max_streams)),
+            score_calls: Arc::new(Semaphore::new(config.score.concurrency)),
+            registry,
+            metrics,
+            config,
+            shutdown,
+            telemetry,
+            require_device_identity,
+            device_tokens,
+            admin,
+        }
+    }
+
+    fn refuse(&self, limit: &str, status: Status) -> Status {
+        self.metrics
+            .limit_refusals
+            .with_label_values(&[limit])
+            .inc();
+        status
+    }
 }
 
 /// The wire form of a gate reason.
@@ -86,6 +198,7 @@ pub fn reason_to_pb(r: Reason) -> pb::Reason {
         Reason::ModelError => pb::Reason::ModelError,
         Reason::Draining => pb::Reason::Draining,
         Reason::Hold => pb::Reason::Hold,
+        Reason::Overload => pb::Reason::Overload,
     }
 }
 
@@ -122,14 +235,63 @@ impl StreamCtx {
             shadows: Vec::new(),
         }
     }
+
+    /// A disengaging decision that ends the stream.
+    fn last_word(&self, seq: u64, reason: Reason, detail: String) -> pb::Decision {
+        pb::Decision {
+            seq,
+            device_id: self.device_id.clone(),
+            model: self.model.clone(),
+            version: self.version,
+            assist: false,
+            torque_scale: 0.0,
+            reason: reason_to_pb(reason) as i32,
+            detail,
+            group: self.group.clone(),
+            ..Default::default()
+        }
+    }
+}
+
+/// Checks the parts of an `Open` that need no model: the device id and every float.
+fn check_open_fields(open: &pb::Open) -> Result<(), Status> {
+    let id = &open.device_id;
+    if id.trim().is_empty() {
+        return Err(Status::invalid_argument("open.device_id is empty"));
+    }
+    if id.len() > MAX_DEVICE_ID_BYTES {
+        return Err(Status::invalid_argument(format!(
+            "open.device_id is {} bytes, at most {MAX_DEVICE_ID_BYTES} are allowed",
+            id.len()
+        )));
+    }
+    if let Some(c) = id
+        .chars()
+        .find(|c| c.is_control() || c.is_whitespace() && *c != ' ')
+    {
+        return Err(Status::invalid_argument(format!(
+            "open.device_id holds the non-printable character {:?}; use printable characters",
+            c
+        )));
+    }
+    if id.trim() != id {
+        return Err(Status::invalid_argument(
+            "open.device_id has leading or trailing spaces",
+        ));
+    }
+    if !open.sample_rate_hz.is_finite() || open.sample_rate_hz <= 0.0 {
+        return Err(Status::invalid_argument(format!(
+            "open.sample_rate_hz must be a finite positive number, not {}",
+            open.sample_rate_hz
+        )));
+    }
+    Ok(())
 }
 
 /// Checks an `Open` against the model it names.
 fn check_open(open: &pb::Open, loaded: &LoadedModel, max_hop: usize) -> Result<usize, Status> {
     let m = &loaded.model.manifest;
-    if open.device_id.trim().is_empty() {
-        return Err(Status::invalid_argument("open.device_id is empty"));
-    }
+    check_open_fields(open)?;
     let want = m.channel_names();
     if open.channels.len() != want.len() {
         return Err(Status::failed_precondition(format!(
@@ -148,6 +310,7 @@ fn check_open(open: &pb::Open, loaded: &LoadedModel, max_hop: usize) -> Result<u
         .enumerate()
         .find(|(_, (g, w))| g != w)
     {
+        let got: String = got.chars().take(64).collect();
         return Err(Status::failed_precondition(format!(
             "channel {i} is {got:?}, model {} v{} expects {w:?} (order: {want:?})",
             m.name, m.version
@@ -184,7 +347,22 @@ struct OpenPlan {
     shadows: Vec<ShadowPlan>,
 }
 
+/// What a stream task has done so far, readable from outside it (for its last word after a
+/// panic).
+#[derive(Debug, Default)]
+struct Progress {
+    last_seq: AtomicU64,
+    version: AtomicU32,
+}
+
 type DecisionStream = Pin<Box<dyn futures::Stream<Item = Result<pb::Decision, Status>> + Send>>;
+
+fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
+}
 
 #[tonic::async_trait]
 impl pb::gate_server::Gate for GateService {
@@ -194,10 +372,41 @@ impl pb::gate_server::Gate for GateService {
         &self,
         request: Request<Streaming<pb::StreamRequest>>,
     ) -> Result<Response<Self::StreamStream>, Status> {
+        let peer = request
+            .remote_addr()
+            .map_or_else(|| "unknown".to_string(), |a| a.to_string());
+        let Ok(permit) = self.streams.clone().try_acquire_owned() else {
+            tracing::warn!(%peer, limit = self.config.max_streams, "stream refused: the server holds its maximum of open streams");
+            return Err(self.refuse(
+                "streams",
+                Status::resource_exhausted(format!(
+                    "the server holds its maximum of {} open streams; retry later or another server",
+                    self.config.max_streams
+                )),
+            ));
+        };
         let identity = PeerIdentity::of(&request);
+        let token = request
+            .metadata()
+            .get(device_tokens::METADATA_KEY)
+            .map(|v| v.as_bytes().to_vec());
         let mut inbound = request.into_inner();
-        let result = self.open_stream(&mut inbound, identity.as_ref()).await;
-        let plan = match result {
+        let opened = tokio::time::timeout(
+            self.config.open_timeout,
+            self.open_stream(&mut inbound, identity.as_ref(), token.as_deref()),
+        )
+        .await
+        .unwrap_or_else(|_| {
+            tracing::warn!(%peer, timeout = ?self.config.open_timeout, "stream refused: no open message in time");
+            Err(self.refuse(
+                "open_timeout",
+                Status::deadline_exceeded(format!(
+                    "no open message within {:?} of the stream's start",
+                    self.config.open_timeout
+                )),
+            ))
+        });
+        let plan = match opened {
             Ok(x) => x,
             Err(status) => {
                 self.metrics
@@ -210,16 +419,7 @@ impl pb::gate_server::Gate for GateService {
         let (tx, rx) = mpsc::channel(64);
         let svc = self.clone();
         tokio::spawn(async move {
-            let device = plan.ctx.device_id.clone();
-            svc.metrics.active_streams.inc();
-            tracing::info!(
-                device = %device, group = %plan.ctx.group, model = %plan.ctx.model,
-                version = plan.ctx.version, hop = plan.hop, shadows = plan.shadows.len(),
-                "stream opened"
-            );
-            svc.run_stream(plan, inbound, tx).await;
-            svc.metrics.active_streams.dec();
-            tracing::info!(device = %device, "stream closed");
+            svc.supervise(plan, inbound, tx, peer, permit).await;
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
@@ -228,7 +428,47 @@ impl pb::gate_server::Gate for GateService {
         &self,
         request: Request<pb::ScoreRequest>,
     ) -> Result<Response<pb::ScoreResponse>, Status> {
+        let peer = request
+            .remote_addr()
+            .map_or_else(|| "unknown".to_string(), |a| a.to_string());
+        if self.admin.protect_read {
+            let header = request
+                .metadata()
+                .get("authorization")
+                .and_then(|v| v.to_str().ok());
+            if self.admin.check(header, false).is_err() {
+                tracing::warn!(%peer, "score refused: reads are protected and the call has no valid admin token");
+                return Err(self.refuse(
+                    "score_auth",
+                    Status::unauthenticated(
+                        "reads are protected (--protect-read): Gate/Score needs authorization: Bearer <admin token>",
+                    ),
+                ));
+            }
+        }
         let req = request.into_inner();
+        let limits = self.config.score;
+        if req.windows.len() > limits.max_windows {
+            tracing::warn!(%peer, windows = req.windows.len(), limit = limits.max_windows, "score refused: too many windows in one call");
+            return Err(self.refuse(
+                "score_windows",
+                Status::resource_exhausted(format!(
+                    "{} windows in one call; at most {} are allowed: split the call",
+                    req.windows.len(),
+                    limits.max_windows
+                )),
+            ));
+        }
+        let Ok(_slot) = self.score_calls.clone().try_acquire_owned() else {
+            tracing::warn!(%peer, concurrency = limits.concurrency, "score refused: too many calls at once");
+            return Err(self.refuse(
+                "score_concurrency",
+                Status::resource_exhausted(format!(
+                    "{} score calls are running (the limit); retry later",
+                    limits.concurrency
+                )),
+            ));
+        };
         let loaded = self
             .registry
             .snapshot()
@@ -257,29 +497,30 @@ impl pb::gate_server::Gate for GateService {
             let seq = (m.window - 1 + i * hop) as u64;
             gate.push_window(seq, &w.data, &mut steps);
         }
-        let deadline = Instant::now() + Duration::from_secs(60);
+        drop(req);
         let started = Instant::now();
-        let replies: Vec<_> = steps
-            .iter_mut()
-            .map(|s| match s {
-                Step::Score { input, .. } => {
-                    Some(loaded.batcher.submit(std::mem::take(input), deadline))
-                }
-                Step::Advance { .. } | Step::Problem { .. } => None,
-            })
-            .collect();
+        let batcher = loaded.score_batcher();
         let mut resp = pb::ScoreResponse {
             model: m.name.clone(),
             version: m.version,
             scores: Vec::with_capacity(steps.len()),
             decisions: Vec::with_capacity(steps.len()),
         };
-        for (step, reply) in steps.into_iter().zip(replies) {
-            let score = match reply {
-                Some(rx) => Some(rx.await.unwrap_or_else(|_| {
-                    Err(ScoreFailure::Model("inference thread stopped".into()))
-                })),
-                None => None,
+        // At most `in_flight` windows of this call queued at once, resolved in order.
+        let mut queued: FuturesOrdered<StepFuture> = FuturesOrdered::new();
+        let mut steps = steps.into_iter();
+        loop {
+            while queued.len() < limits.in_flight.max(1) {
+                let Some(step) = steps.next() else { break };
+                queued.push_back(submit_step(
+                    batcher,
+                    None,
+                    step,
+                    Instant::now() + limits.window_deadline,
+                ));
+            }
+            let Some((step, score)) = queued.next().await else {
+                break;
             };
             let d = gate.resolve(step, score);
             resp.scores.push(d.score.unwrap_or(f64::NAN));
@@ -289,21 +530,14 @@ impl pb::gate_server::Gate for GateService {
     }
 }
 
-type Pending = Pin<
-    Box<
-        dyn std::future::Future<Output = (Step, Option<Result<f64, ScoreFailure>>, Instant)> + Send,
-    >,
->;
+type StepOutcome = (Step, Option<Result<f64, ScoreFailure>>);
 
-type ShadowPending = Pin<
-    Box<
-        dyn std::future::Future<Output = (usize, Step, Option<Result<f64, ScoreFailure>>, Instant)>
-            + Send,
-    >,
->;
+type StepFuture = Pin<Box<dyn std::future::Future<Output = StepOutcome> + Send>>;
 
-type StepFuture =
-    Pin<Box<dyn std::future::Future<Output = (Step, Option<Result<f64, ScoreFailure>>)> + Send>>;
+type Pending = Pin<Box<dyn std::future::Future<Output = (StepOutcome, Instant)> + Send>>;
+
+type ShadowPending =
+    Pin<Box<dyn std::future::Future<Output = (usize, StepOutcome, Instant)> + Send>>;
 
 /// Submits one step of a gate to its model: a scoring job, an incremental advance, or (for a
 /// problem) nothing.
@@ -365,12 +599,12 @@ struct Primary {
     deadline: Duration,
     /// `exogate_decisions_total` children by (disengage?, reason), looked up once each: a label
     /// lookup per decision is measurable at tens of thousands of decisions per second.
-    counters: [[Option<prometheus::IntCounter>; 10]; 2],
+    counters: [[Option<prometheus::IntCounter>; 11]; 2],
 }
 
 impl Primary {
     fn count(&mut self, metrics: &Metrics, assist: bool, reason: Reason) {
-        let slot = &mut self.counters[usize::from(!assist)][reason_to_pb(reason) as usize % 10];
+        let slot = &mut self.counters[usize::from(!assist)][reason_to_pb(reason) as usize % 11];
         let c = slot.get_or_insert_with(|| {
             let outcome = if assist { "assist" } else { "disengage" };
             metrics.decisions.with_label_values(&[
@@ -383,10 +617,15 @@ impl Primary {
         });
         c.inc();
     }
-}
 
-impl Primary {
-    fn bind(svc: &GateService, loaded: Arc<LoadedModel>, hop: usize) -> Self {
+    /// Binds a stream to `loaded`: a fresh gate, or `gate` moved over to it (see
+    /// [`StreamGate::rebind`]).
+    fn bind(
+        svc: &GateService,
+        loaded: Arc<LoadedModel>,
+        hop: usize,
+        gate: Option<StreamGate>,
+    ) -> Result<Self, String> {
         let m = &loaded.model.manifest;
         let version = m.version.to_string();
         let latency = svc
@@ -397,17 +636,22 @@ impl Primary {
             .config
             .deadline
             .unwrap_or_else(|| Duration::from_secs_f64(hop as f64 / m.sample_rate_hz));
-        let gate = if svc.config.incremental {
-            StreamGate::with_incremental(loaded.model.clone(), hop, svc.config.gate)
-        } else {
-            StreamGate::new(loaded.model.clone(), hop, svc.config.gate)
+        let gate = match gate {
+            Some(mut g) => {
+                g.rebind(loaded.model.clone(), svc.config.incremental)?;
+                g
+            }
+            None if svc.config.incremental => {
+                StreamGate::with_incremental(loaded.model.clone(), hop, svc.config.gate)
+            }
+            None => StreamGate::new(loaded.model.clone(), hop, svc.config.gate),
         };
         let tcn_state = if gate.is_incremental() {
             loaded.batcher.new_state()
         } else {
             None
         };
-        Self {
+        Ok(Self {
             name: m.name.clone(),
             version,
             latency,
@@ -416,7 +660,7 @@ impl Primary {
             tcn_state,
             loaded,
             counters: Default::default(),
-        }
+        })
     }
 }
 
@@ -457,16 +701,26 @@ impl GateService {
         &self,
         inbound: &mut Streaming<pb::StreamRequest>,
         identity: Option<&PeerIdentity>,
+        token: Option<&[u8]>,
     ) -> Result<OpenPlan, Status> {
         let first = inbound
             .message()
             .await?
             .ok_or_else(|| Status::invalid_argument("the stream ended before its open message"))?;
         let Some(pb::stream_request::Msg::Open(open)) = first.msg else {
-            return Err(Status::invalid_argument(
-                "the first message of a stream must be open",
+            return Err(self.refuse(
+                "open",
+                Status::invalid_argument("the first message of a stream must be open"),
             ));
         };
+        if let Err(status) = check_open_fields(&open) {
+            let limit = if status.message().contains("device_id") {
+                "device_id"
+            } else {
+                "open"
+            };
+            return Err(self.refuse(limit, status));
+        }
         if self.require_device_identity {
             match identity {
                 Some(id) if id.matches(&open.device_id) => {}
@@ -480,6 +734,30 @@ impl GateService {
                 None => {
                     return Err(Status::unauthenticated(
                         "this server identifies devices by client certificate; none was presented",
+                    ));
+                }
+            }
+        }
+        if let Some(tokens) = &self.device_tokens {
+            match tokens.check(&open.device_id, token) {
+                Ok(()) => {}
+                Err(TokenDenied::Missing) => {
+                    return Err(self.refuse(
+                        "device_token",
+                        Status::unauthenticated(format!(
+                            "this server needs a device token: send metadata {}",
+                            device_tokens::METADATA_KEY
+                        )),
+                    ));
+                }
+                Err(TokenDenied::Wrong) => {
+                    tracing::warn!(device = %open.device_id, "stream refused: wrong device token");
+                    return Err(self.refuse(
+                        "device_token",
+                        Status::permission_denied(format!(
+                            "the device token is not the one of device {:?}",
+                            open.device_id
+                        )),
                     ));
                 }
             }
@@ -568,199 +846,517 @@ impl GateService {
         }
     }
 
-    async fn run_stream(
+    /// Runs one stream to its end, holding its slot among the open streams. A panic inside is
+    /// caught here: the device gets a final disengaging decision and INTERNAL.
+    async fn supervise(
         &self,
         plan: OpenPlan,
-        mut inbound: Streaming<pb::StreamRequest>,
+        inbound: Streaming<pb::StreamRequest>,
         tx: mpsc::Sender<Result<pb::Decision, Status>>,
+        peer: String,
+        permit: OwnedSemaphorePermit,
     ) {
+        let ctx = plan.ctx.clone();
+        let progress = Arc::new(Progress::default());
+        progress.version.store(ctx.version, Ordering::Relaxed);
+        self.metrics.active_streams.inc();
+        tracing::info!(
+            device = %ctx.device_id, %peer, group = %ctx.group, model = %ctx.model,
+            version = ctx.version, hop = plan.hop, shadows = plan.shadows.len(),
+            "stream opened"
+        );
+        let task = StreamTask::new(self, plan, tx.clone(), progress.clone(), peer.clone());
+        let ran = AssertUnwindSafe(task.run(inbound)).catch_unwind().await;
+        if let Err(panic) = ran {
+            let what = panic_text(&*panic);
+            let version = progress.version.load(Ordering::Relaxed);
+            tracing::error!(device = %ctx.device_id, %peer, panic = %what, "stream task panicked; stream ended with INTERNAL");
+            self.metrics
+                .stream_errors
+                .with_label_values(&["Internal"])
+                .inc();
+            let ctx = StreamCtx {
+                version,
+                ..ctx.clone()
+            };
+            let last = ctx.last_word(
+                progress.last_seq.load(Ordering::Relaxed),
+                Reason::ModelError,
+                "internal server error: the stream ends".into(),
+            );
+            self.telemetry.decision(&last);
+            self.telemetry
+                .stream_closed(&ctx.device_id, &ctx.model, ctx.version);
+            let _ = tx.send(Ok(last)).await;
+            let _ = tx
+                .send(Err(Status::internal(
+                    "internal server error in this stream (logged); the gate disengaged",
+                )))
+                .await;
+        }
+        self.metrics.active_streams.dec();
+        drop(permit);
+        tracing::info!(device = %ctx.device_id, "stream closed");
+    }
+}
+
+/// Why a stream task stopped.
+enum Ended {
+    /// The client half-closed and every decision went out, or the client is gone.
+    Done,
+    /// The stream ends with this status after a final decision.
+    Status(Box<pb::Decision>, Status),
+}
+
+/// One open stream: its gates, what is in flight, and the handlers of everything that can
+/// happen to it. `run` is the only loop; each event has one handler.
+struct StreamTask<'s> {
+    svc: &'s GateService,
+    ctx: StreamCtx,
+    p: Primary,
+    follow: Option<String>,
+    hop: usize,
+    lanes: Vec<ShadowLane>,
+    intake: Intake,
+    opened: Instant,
+    pending: FuturesOrdered<Pending>,
+    shadow_pending: FuturesOrdered<ShadowPending>,
+    ready_shadows: Vec<pb::ShadowResult>,
+    verdicts: Verdicts,
+    steps: Vec<Step>,
+    shadow_steps: Vec<Step>,
+    was_assisting: bool,
+    seen_generation: u64,
+    swap_to: Option<Arc<LoadedModel>>,
+    /// The last version the stream refused to move to (so the event is sent once per version).
+    stayed_for: Option<(String, u32)>,
+    tx: mpsc::Sender<Result<pb::Decision, Status>>,
+    progress: Arc<Progress>,
+    peer: String,
+    overload_logged: Option<Instant>,
+    rate_refusals: prometheus::IntCounter,
+    late: prometheus::IntCounter,
+}
+
+impl<'s> StreamTask<'s> {
+    fn new(
+        svc: &'s GateService,
+        plan: OpenPlan,
+        tx: mpsc::Sender<Result<pb::Decision, Status>>,
+        progress: Arc<Progress>,
+        peer: String,
+    ) -> Self {
         let OpenPlan {
-            mut ctx,
+            ctx,
             primary,
             follow,
             hop,
             shadows,
         } = plan;
-        let mut p = Primary::bind(self, primary, hop);
-        self.telemetry
-            .stream_opened(&ctx.device_id, &ctx.model, ctx.version);
+        let m = &primary.model.manifest;
+        let intake = Intake::new(
+            m.channels.len(),
+            m.sample_rate_hz,
+            m.window,
+            hop,
+            svc.config.intake,
+            0.0,
+        );
         let primary_key = format!("{}@{}", ctx.model, ctx.version);
-        let mut lanes: Vec<ShadowLane> = shadows
+        let lanes = shadows
             .into_iter()
-            .map(|s| self.shadow_lane(&primary_key, s))
+            .map(|s| svc.shadow_lane(&primary_key, s))
             .collect();
-        let mut pending: FuturesOrdered<Pending> = FuturesOrdered::new();
-        let mut shadow_pending: FuturesOrdered<ShadowPending> = FuturesOrdered::new();
-        let mut ready_shadows: Vec<pb::ShadowResult> = Vec::new();
-        let mut verdicts = Verdicts::default();
-        let mut steps = Vec::new();
-        let mut shadow_steps = Vec::new();
-        let mut last_seq = 0u64;
-        let mut was_assisting = false;
+        // A fresh gate cannot fail to bind.
+        let p = match Primary::bind(svc, primary, hop, None) {
+            Ok(p) => p,
+            Err(e) => unreachable!("a new gate binds: {e}"),
+        };
+        Self {
+            svc,
+            ctx,
+            p,
+            follow,
+            hop,
+            lanes,
+            intake,
+            opened: Instant::now(),
+            pending: FuturesOrdered::new(),
+            shadow_pending: FuturesOrdered::new(),
+            ready_shadows: Vec::new(),
+            verdicts: Verdicts::default(),
+            steps: Vec::new(),
+            shadow_steps: Vec::new(),
+            was_assisting: false,
+            seen_generation: svc.registry.generation(),
+            swap_to: None,
+            stayed_for: None,
+            tx,
+            progress,
+            peer,
+            overload_logged: None,
+            rate_refusals: svc.metrics.overload.with_label_values(&["rate"]),
+            late: svc.metrics.overload.with_label_values(&["late"]),
+        }
+    }
+
+    async fn run(mut self, mut inbound: Streaming<pb::StreamRequest>) {
+        self.svc
+            .telemetry
+            .stream_opened(&self.ctx.device_id, &self.ctx.model, self.ctx.version);
+        let ended = self.serve(&mut inbound).await;
+        if let Ended::Status(last, status) = ended {
+            self.svc.telemetry.decision(&last);
+            let _ = self.tx.send(Ok(*last)).await;
+            let _ = self.tx.send(Err(status)).await;
+        }
+        self.svc
+            .telemetry
+            .stream_closed(&self.ctx.device_id, &self.ctx.model, self.ctx.version);
+    }
+
+    async fn serve(&mut self, inbound: &mut Streaming<pb::StreamRequest>) -> Ended {
         let mut inbound_open = true;
-        let mut seen_generation = self.registry.generation();
-        let mut swap_to: Option<Arc<LoadedModel>> = None;
-        let channels = p.loaded.model.manifest.channels.len();
-        let max_values = self.config.max_frame_samples * channels;
+        let mut changes = self.svc.registry.changes();
         loop {
-            // A window boundary with nothing in flight: move to the model's new default.
-            if let Some(next) = swap_to.take_if(|_| pending.is_empty()) {
-                self.telemetry
-                    .stream_closed(&ctx.device_id, &ctx.model, ctx.version);
-                let from = ctx.version;
-                p = Primary::bind(self, next, hop);
-                ctx.version = p.loaded.model.manifest.version;
-                self.telemetry
-                    .stream_opened(&ctx.device_id, &ctx.model, ctx.version);
-                was_assisting = false;
-                tracing::info!(device = %ctx.device_id, model = %ctx.model, from, to = ctx.version, "stream moved to the new default version (filter reset)");
+            if let Some(end) = self.on_registry_change() {
+                return end;
             }
-            if let Some(name) = &follow {
-                let g = self.registry.generation();
-                if g != seen_generation {
-                    seen_generation = g;
-                    match self.registry.snapshot().resolve(name, 0) {
-                        Ok(l) if !Arc::ptr_eq(&l, &p.loaded) => swap_to = Some(l),
-                        Ok(_) => swap_to = None,
-                        // The model is gone: finish on the version the stream holds.
-                        Err(_) => {}
-                    }
-                }
-            }
-            let reading =
-                inbound_open && swap_to.is_none() && pending.len() < self.config.max_in_flight;
+            let reading = inbound_open
+                && self.swap_to.is_none()
+                && self.pending.len() < self.svc.config.max_in_flight;
             tokio::select! {
                 biased;
-                () = self.shutdown.cancelled() => {
-                    let mut d = ctx.decision(p.gate.draining(last_seq), Duration::ZERO);
-                    d.shadows = std::mem::take(&mut ready_shadows);
-                    self.telemetry.decision(&d);
-                    let _ = tx.send(Ok(d)).await;
-                    break;
+                () = self.svc.shutdown.cancelled() => {
+                    let mut d = self.ctx.decision(self.p.gate.draining(self.intake.last_seq()), Duration::ZERO);
+                    d.shadows = std::mem::take(&mut self.ready_shadows);
+                    self.svc.telemetry.decision(&d);
+                    let _ = self.tx.send(Ok(d)).await;
+                    return Ended::Done;
                 }
-                Some((step, score, received)) = pending.next(), if !pending.is_empty() => {
-                    let d = p.gate.resolve(step, score);
-                    if d.assist != was_assisting {
-                        let dir = if d.assist { "engage" } else { "disengage" };
-                        self.metrics.gate_transitions.with_label_values(&[p.name.as_str(), &p.version, dir]).inc();
-                        was_assisting = d.assist;
-                    }
-                    p.count(&self.metrics, d.assist, d.reason);
-                    let elapsed = received.elapsed();
-                    p.latency.observe(elapsed.as_secs_f64());
-                    verdicts.push(d.seq, d.assist);
-                    let mut d = ctx.decision(d, elapsed);
-                    // Shadow results for windows up to this one ride along.
-                    let (ride, wait): (Vec<_>, Vec<_>) =
-                        ready_shadows.drain(..).partition(|s| s.seq <= d.seq);
-                    ready_shadows = wait;
-                    d.shadows = ride
-                        .into_iter()
-                        .map(|mut s| {
-                            s.agrees_with_primary = verdicts.at(s.seq) == Some(s.would_assist);
-                            s
-                        })
-                        .collect();
-                    self.telemetry.decision(&d);
-                    if tx.send(Ok(d)).await.is_err() {
-                        break; // the client is gone
+                Some((outcome, received)) = self.pending.next(), if !self.pending.is_empty() => {
+                    if !self.on_result(outcome, received).await {
+                        return Ended::Done; // the client is gone
                     }
                 }
-                Some((lane, step, score, received)) = shadow_pending.next(), if !shadow_pending.is_empty() => {
-                    let l = &mut lanes[lane];
-                    let skipped = matches!(score, Some(Err(ScoreFailure::Deadline(_))));
-                    let d = l.gate.resolve(step, score);
-                    if skipped {
-                        l.skipped.inc();
-                    } else {
-                        let outcome = if d.assist { "assist" } else { "disengage" };
-                        self.metrics
-                            .decisions
-                            .with_label_values(&[l.name.as_str(), &l.label_version, "shadow", outcome, d.reason.as_str()])
-                            .inc();
-                        ready_shadows.push(pb::ShadowResult {
-                            model: l.name.clone(),
-                            version: l.version,
-                            seq: d.seq,
-                            score: d.score,
-                            filtered_score: d.filtered_score,
-                            p_ood: d.p_ood,
-                            threshold: d.threshold,
-                            would_assist: d.assist,
-                            reason: reason_to_pb(d.reason) as i32,
-                            latency_us: received.elapsed().as_micros() as u64,
-                            agrees_with_primary: false,
-                        });
-                        // Without primary decisions to ride on (the stream ended), keep a bound.
-                        if ready_shadows.len() > 4 * Verdicts::KEEP {
-                            ready_shadows.remove(0);
-                        }
-                    }
+                Some((lane, outcome, received)) = self.shadow_pending.next(), if !self.shadow_pending.is_empty() => {
+                    self.on_shadow(lane, outcome, received);
                 }
+                // The registry changed: handled at the top of the loop.
+                Ok(()) = changes.changed() => {}
                 msg = inbound.message(), if reading => {
                     let received = Instant::now();
                     match msg {
-                        Ok(Some(req)) => {
-                            steps.clear();
-                            match req.msg {
-                                Some(pb::stream_request::Msg::Frames(f)) => {
-                                    if f.samples.len() > max_values {
-                                        steps.push(Step::Problem {
-                                            seq: f.seq,
-                                            reason: Reason::InvalidInput,
-                                            detail: format!(
-                                                "frame of {} values exceeds the limit of {} samples x {channels} channels",
-                                                f.samples.len(), self.config.max_frame_samples
-                                            ),
-                                        });
-                                    } else {
-                                        p.gate.push_frames(f.seq, &f.samples, &mut steps);
-                                        for (i, l) in lanes.iter_mut().enumerate() {
-                                            shadow_steps.clear();
-                                            l.gate.push_frames(f.seq, &f.samples, &mut shadow_steps);
-                                            for step in shadow_steps.drain(..) {
-                                                let fut = submit_step(l.loaded.shadow_batcher(), None, step, received + l.budget);
-                                                shadow_pending.push_back(Box::pin(fut.map(move |(s, r)| (i, s, r, received))));
-                                            }
-                                        }
-                                    }
-                                }
-                                Some(pb::stream_request::Msg::Window(w)) => p.gate.push_window(w.seq, &w.data, &mut steps),
-                                Some(pb::stream_request::Msg::Open(_)) => steps.push(Step::Problem {
-                                    seq: last_seq,
-                                    reason: Reason::InvalidInput,
-                                    detail: "the stream is already open (a second open message is ignored)".into(),
-                                }),
-                                None => steps.push(Step::Problem {
-                                    seq: last_seq,
-                                    reason: Reason::InvalidInput,
-                                    detail: "empty stream message".into(),
-                                }),
-                            }
-                            for step in steps.drain(..) {
-                                last_seq = last_seq.max(step.seq());
-                                let fut = submit_step(&p.loaded.batcher, p.tcn_state.as_ref(), step, received + p.deadline);
-                                pending.push_back(Box::pin(fut.map(move |(s, r)| (s, r, received))));
-                            }
-                        }
+                        Ok(Some(req)) => self.on_message(req, received),
                         Ok(None) => inbound_open = false,
                         Err(status) => {
                             // A transport or decoding failure (e.g. a message over the size
                             // limit): the stream cannot continue; tell the client why.
-                            tracing::warn!(device = %ctx.device_id, %status, "inbound stream failed");
-                            self.metrics.stream_errors.with_label_values(&[&format!("{:?}", status.code())]).inc();
-                            let _ = tx.send(Err(status)).await;
-                            break;
+                            tracing::warn!(device = %self.ctx.device_id, peer = %self.peer, %status, "inbound stream failed");
+                            self.svc.metrics.stream_errors.with_label_values(&[&format!("{:?}", status.code())]).inc();
+                            let _ = self.tx.send(Err(status)).await;
+                            return Ended::Done;
                         }
                     }
                 }
-                else => break,
+                else => return Ended::Done,
             }
-            if !inbound_open && pending.is_empty() {
-                break;
+            if !inbound_open && self.pending.is_empty() {
+                return Ended::Done;
             }
         }
-        self.telemetry
-            .stream_closed(&ctx.device_id, &ctx.model, ctx.version);
+    }
+
+    /// One message from the device: admitted by the intake, then pushed through the gates.
+    fn on_message(&mut self, req: pb::StreamRequest, received: Instant) {
+        self.steps.clear();
+        let now_s = received.duration_since(self.opened).as_secs_f64();
+        let msg = match &req.msg {
+            Some(pb::stream_request::Msg::Frames(f)) => Message::Frames {
+                seq: f.seq,
+                samples: &f.samples,
+            },
+            Some(pb::stream_request::Msg::Window(w)) => Message::Window {
+                seq: w.seq,
+                data: &w.data,
+            },
+            Some(pb::stream_request::Msg::Open(_)) => Message::Open,
+            None => Message::Empty,
+        };
+        match self.intake.admit(msg, now_s) {
+            Admitted::Frames { seq, samples } => {
+                self.p.gate.push_frames(seq, samples, &mut self.steps);
+                for (i, l) in self.lanes.iter_mut().enumerate() {
+                    self.shadow_steps.clear();
+                    l.gate.push_frames(seq, samples, &mut self.shadow_steps);
+                    for step in self.shadow_steps.drain(..) {
+                        let fut =
+                            submit_step(l.loaded.shadow_batcher(), None, step, received + l.budget);
+                        self.shadow_pending
+                            .push_back(Box::pin(fut.map(move |o| (i, o, received))));
+                    }
+                }
+            }
+            Admitted::Window { seq, data } => self.p.gate.push_window(seq, data, &mut self.steps),
+            Admitted::Refused { problem, lost } => {
+                if let Some((seq, n)) = lost {
+                    self.p.gate.skip_frame(seq, n);
+                    for l in &mut self.lanes {
+                        l.gate.skip_frame(seq, n);
+                    }
+                }
+                if let Step::Problem {
+                    reason: Reason::Overload,
+                    detail,
+                    ..
+                } = &problem
+                {
+                    self.note_overload(detail);
+                }
+                self.steps.push(problem);
+            }
+        }
+        self.progress
+            .last_seq
+            .store(self.intake.last_seq(), Ordering::Relaxed);
+        for step in self.steps.drain(..) {
+            let fut = submit_step(
+                &self.p.loaded.batcher,
+                self.p.tcn_state.as_ref(),
+                step,
+                received + self.p.deadline,
+            );
+            self.pending
+                .push_back(Box::pin(fut.map(move |o| (o, received))));
+        }
+    }
+
+    /// Counts a refusal for running ahead of real time, with a log line naming the client at
+    /// most once a second per stream.
+    fn note_overload(&mut self, detail: &str) {
+        self.rate_refusals.inc();
+        let now = Instant::now();
+        if self
+            .overload_logged
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(1))
+        {
+            self.overload_logged = Some(now);
+            tracing::warn!(device = %self.ctx.device_id, peer = %self.peer, %detail, "stream refused samples");
+        }
+    }
+
+    /// One primary result (in stream order): the decision goes out. False when the client is
+    /// gone.
+    async fn on_result(&mut self, outcome: StepOutcome, received: Instant) -> bool {
+        let (step, mut score) = outcome;
+        let elapsed = received.elapsed();
+        // Every decision is fresh or disengaging: a result past its deadline is not used.
+        if elapsed > self.p.deadline && matches!(score, Some(Ok(_))) {
+            self.late.inc();
+            score = Some(Err(ScoreFailure::Late(format!(
+                "result after {} us, past the {} us deadline",
+                elapsed.as_micros(),
+                self.p.deadline.as_micros()
+            ))));
+        }
+        let d = self.p.gate.resolve(step, score);
+        if d.assist != self.was_assisting {
+            let dir = if d.assist { "engage" } else { "disengage" };
+            self.svc
+                .metrics
+                .gate_transitions
+                .with_label_values(&[self.p.name.as_str(), &self.p.version, dir])
+                .inc();
+            self.was_assisting = d.assist;
+        }
+        self.p.count(&self.svc.metrics, d.assist, d.reason);
+        let elapsed = received.elapsed();
+        self.p.latency.observe(elapsed.as_secs_f64());
+        self.verdicts.push(d.seq, d.assist);
+        let mut d = self.ctx.decision(d, elapsed);
+        // Shadow results for windows up to this one ride along.
+        let (ride, wait): (Vec<_>, Vec<_>) =
+            self.ready_shadows.drain(..).partition(|s| s.seq <= d.seq);
+        self.ready_shadows = wait;
+        d.shadows = ride
+            .into_iter()
+            .map(|mut s| {
+                s.agrees_with_primary = self.verdicts.at(s.seq) == Some(s.would_assist);
+                s
+            })
+            .collect();
+        self.svc.telemetry.decision(&d);
+        self.tx.send(Ok(d)).await.is_ok()
+    }
+
+    /// One shadow result: kept to ride on the next primary decision.
+    fn on_shadow(&mut self, lane: usize, outcome: StepOutcome, received: Instant) {
+        let (step, score) = outcome;
+        let l = &mut self.lanes[lane];
+        let skipped = matches!(score, Some(Err(ScoreFailure::Deadline(_))));
+        let d = l.gate.resolve(step, score);
+        if skipped {
+            l.skipped.inc();
+            return;
+        }
+        let outcome = if d.assist { "assist" } else { "disengage" };
+        self.svc
+            .metrics
+            .decisions
+            .with_label_values(&[
+                l.name.as_str(),
+                &l.label_version,
+                "shadow",
+                outcome,
+                d.reason.as_str(),
+            ])
+            .inc();
+        self.ready_shadows.push(pb::ShadowResult {
+            model: l.name.clone(),
+            version: l.version,
+            seq: d.seq,
+            score: d.score,
+            filtered_score: d.filtered_score,
+            p_ood: d.p_ood,
+            threshold: d.threshold,
+            would_assist: d.assist,
+            reason: reason_to_pb(d.reason) as i32,
+            latency_us: received.elapsed().as_micros() as u64,
+            agrees_with_primary: false,
+        });
+        // Without primary decisions to ride on (the stream ended), keep a bound.
+        if self.ready_shadows.len() > 4 * Verdicts::KEEP {
+            self.ready_shadows.remove(0);
+        }
+    }
+
+    /// Follows the registry: moves to a new compatible default at a window boundary, stays
+    /// (and says why) on an incompatible one, and ends the stream when its version is gone and
+    /// it may not move.
+    fn on_registry_change(&mut self) -> Option<Ended> {
+        if let Some(end) = self.check_registry() {
+            return Some(end);
+        }
+        // A window boundary with nothing in flight: move.
+        if self.pending.is_empty()
+            && let Some(next) = self.swap_to.take()
+        {
+            return self.move_to(next);
+        }
+        None
+    }
+
+    /// Reads a registry change, if there was one: what to move to, or the stream's end.
+    fn check_registry(&mut self) -> Option<Ended> {
+        let g = self.svc.registry.generation();
+        if g == self.seen_generation {
+            return None;
+        }
+        self.seen_generation = g;
+        let snapshot = self.svc.registry.snapshot();
+        let ours = snapshot
+            .resolve(&self.ctx.model, self.ctx.version)
+            .is_ok_and(|l| Arc::ptr_eq(&l, &self.p.loaded));
+        let candidate = self
+            .follow
+            .as_ref()
+            .and_then(|name| snapshot.resolve(name, 0).ok())
+            .filter(|l| !Arc::ptr_eq(l, &self.p.loaded));
+        let compatible = candidate.and_then(|l| match self.p.gate.same_input(&l.model) {
+            Ok(()) => Some(l),
+            Err(why) => {
+                self.stay(&l, &why);
+                None
+            }
+        });
+        match compatible {
+            Some(l) => self.swap_to = Some(l),
+            None if ours => self.swap_to = None,
+            None => {
+                // Our version was unloaded and there is nothing we may move to.
+                self.swap_to = None;
+                let why = if self.follow.is_some() {
+                    "no compatible default version to move to"
+                } else {
+                    "the stream pinned this version"
+                };
+                let detail = format!(
+                    "model {} v{} was unloaded ({why}); reopen the stream",
+                    self.ctx.model, self.ctx.version
+                );
+                tracing::warn!(device = %self.ctx.device_id, model = %self.ctx.model, version = self.ctx.version, "stream ended: its version was unloaded ({why})");
+                self.event("stream_ended", json!({"reason": detail}));
+                let last =
+                    self.ctx
+                        .last_word(self.intake.last_seq(), Reason::ModelError, detail.clone());
+                return Some(Ended::Status(
+                    Box::new(last),
+                    Status::failed_precondition(detail),
+                ));
+            }
+        }
+        None
+    }
+
+    /// The stream stays on its version instead of moving to `l` (once per version).
+    fn stay(&mut self, l: &LoadedModel, why: &str) {
+        let key = (l.model.manifest.name.clone(), l.model.manifest.version);
+        if self.stayed_for.as_ref() == Some(&key) {
+            return;
+        }
+        tracing::warn!(device = %self.ctx.device_id, model = %self.ctx.model, version = self.ctx.version, to = key.1, %why, "stream stays on its version: the new default takes other input");
+        self.event("stream_stays", json!({"to": key.1, "reason": why}));
+        self.stayed_for = Some(key);
+    }
+
+    fn event(&self, kind: &str, extra: serde_json::Value) {
+        let mut v = json!({
+            "kind": kind,
+            "device": self.ctx.device_id,
+            "model": self.ctx.model,
+            "version": self.ctx.version,
+        });
+        if let (Some(o), serde_json::Value::Object(e)) = (v.as_object_mut(), extra) {
+            o.extend(e);
+        }
+        self.svc.telemetry.event(v);
+    }
+
+    /// Moves the primary to `next` (same input: checked), keeping the buffered samples.
+    fn move_to(&mut self, next: Arc<LoadedModel>) -> Option<Ended> {
+        let from = self.ctx.version;
+        let placeholder =
+            StreamGate::new(self.p.loaded.model.clone(), self.hop, self.svc.config.gate);
+        let gate = std::mem::replace(&mut self.p.gate, placeholder);
+        match Primary::bind(self.svc, next, self.hop, Some(gate)) {
+            Ok(p) => {
+                self.svc.telemetry.stream_closed(
+                    &self.ctx.device_id,
+                    &self.ctx.model,
+                    self.ctx.version,
+                );
+                self.p = p;
+                self.ctx.version = self.p.loaded.model.manifest.version;
+                self.progress
+                    .version
+                    .store(self.ctx.version, Ordering::Relaxed);
+                self.svc.telemetry.stream_opened(
+                    &self.ctx.device_id,
+                    &self.ctx.model,
+                    self.ctx.version,
+                );
+                self.was_assisting = false;
+                tracing::info!(device = %self.ctx.device_id, model = %self.ctx.model, from, to = self.ctx.version, "stream moved to the new default version (filter reset, samples kept)");
+                self.event("stream_moved", json!({"from": from}));
+                None
+            }
+            Err(why) => {
+                let detail = format!("cannot move to the new default: {why}");
+                let last =
+                    self.ctx
+                        .last_word(self.intake.last_seq(), Reason::ModelError, detail.clone());
+                Some(Ended::Status(Box::new(last), Status::internal(detail)))
+            }
+        }
     }
 }

@@ -22,6 +22,46 @@ pub struct HttpState {
     /// The dashboard's data (`crate::dashboard`).
     pub feed: Feed,
     pub admin: AdminAuth,
+    /// Slots for dashboard event streams (`--max-sse-clients`).
+    pub sse_slots: Arc<tokio::sync::Semaphore>,
+    /// Whether the server is draining (then `/ready` is 503).
+    pub serving: Arc<ServingState>,
+}
+
+/// What `/ready` and the gRPC health service report, beside the registry.
+#[derive(Debug, Default)]
+pub struct ServingState {
+    draining: std::sync::atomic::AtomicBool,
+}
+
+impl ServingState {
+    pub fn start_draining(&self) {
+        self.draining
+            .store(true, std::sync::atomic::Ordering::Release);
+    }
+
+    pub fn draining(&self) -> bool {
+        self.draining.load(std::sync::atomic::Ordering::Acquire)
+    }
+
+    /// `Ok` when the server should take traffic, or why not.
+    pub fn check(&self, registry: &Registry) -> Result<(), String> {
+        if self.draining() {
+            return Err("draining: the server is shutting down".into());
+        }
+        let snapshot = registry.snapshot();
+        if snapshot.is_empty() {
+            return Err("no model loaded".into());
+        }
+        let sick = snapshot.unhealthy();
+        if !sick.is_empty() {
+            return Err(format!(
+                "inference keeps failing (panics) for {}",
+                sick.join(", ")
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// `/live` and `/ready` are always open (probes); `/metrics` and the dashboard need the admin
@@ -64,10 +104,9 @@ async fn live() -> &'static str {
 
 /// Ready once at least one model is loaded (the latch: models load before the ports open).
 async fn ready(State(s): State<HttpState>) -> Response {
-    if s.registry.snapshot().is_empty() {
-        (StatusCode::SERVICE_UNAVAILABLE, "no model loaded\n").into_response()
-    } else {
-        (StatusCode::OK, "ready\n").into_response()
+    match s.serving.check(&s.registry) {
+        Ok(()) => (StatusCode::OK, "ready\n").into_response(),
+        Err(why) => (StatusCode::SERVICE_UNAVAILABLE, format!("{why}\n")).into_response(),
     }
 }
 

@@ -8,6 +8,7 @@ pub mod batcher;
 pub mod bench;
 pub mod dashboard;
 pub mod demo;
+pub mod device_tokens;
 pub mod eval;
 pub mod grpc;
 pub mod http;

@@ -125,6 +125,49 @@ struct ServeArgs {
     /// Most samples in one Frames message.
     #[arg(long, env = "EXOGATE_MAX_FRAME_SAMPLES", default_value_t = 4096)]
     max_frame_samples: usize,
+    /// Samples a stream may send ahead of real time, in seconds of its sample rate, on top of one
+    /// window: past it frames are refused (reason overload), not queued. `inf` turns the check
+    /// off (replaying recordings faster than real time).
+    #[arg(long, env = "EXOGATE_BURST_S", default_value_t = 0.5)]
+    burst_s: f64,
+    /// Windows of one stream in flight at once (its share of the inference queue).
+    #[arg(long, env = "EXOGATE_MAX_IN_FLIGHT", default_value_t = 16)]
+    max_in_flight: usize,
+    /// Seconds a new stream has to send its Open message.
+    #[arg(long, env = "EXOGATE_OPEN_TIMEOUT_S", default_value_t = 5.0)]
+    open_timeout_s: f64,
+    /// Open gate streams at once, over all connections (RESOURCE_EXHAUSTED past it).
+    #[arg(long, env = "EXOGATE_MAX_STREAMS", default_value_t = 2048)]
+    max_streams: usize,
+    /// HTTP/2 streams one gRPC connection may have open at once.
+    #[arg(long, env = "EXOGATE_MAX_STREAMS_PER_CONNECTION", default_value_t = 64)]
+    max_streams_per_connection: u32,
+    /// Seconds between HTTP/2 keepalive PINGs on gRPC connections; a PING unanswered for
+    /// --http2-keepalive-timeout-s closes the connection and its streams.
+    #[arg(long, env = "EXOGATE_HTTP2_KEEPALIVE_S", default_value_t = 10.0)]
+    http2_keepalive_s: f64,
+    #[arg(
+        long,
+        env = "EXOGATE_HTTP2_KEEPALIVE_TIMEOUT_S",
+        default_value_t = 10.0
+    )]
+    http2_keepalive_timeout_s: f64,
+    /// TCP keepalive idle time on gRPC connections, in seconds.
+    #[arg(long, env = "EXOGATE_TCP_KEEPALIVE_S", default_value_t = 30.0)]
+    tcp_keepalive_s: f64,
+    /// Dashboard event streams (/v1/events) open at once.
+    #[arg(long, env = "EXOGATE_MAX_SSE_CLIENTS", default_value_t = 32)]
+    max_sse_clients: usize,
+    /// Gate/Score calls served at once (RESOURCE_EXHAUSTED past it).
+    #[arg(long, env = "EXOGATE_SCORE_CONCURRENCY", default_value_t = 2)]
+    score_concurrency: usize,
+    /// Most windows in one Gate/Score call.
+    #[arg(long, env = "EXOGATE_SCORE_MAX_WINDOWS", default_value_t = 4096)]
+    score_max_windows: usize,
+    /// Per-device tokens: lines `<device_id> <sha256 hex of the token>`; every stream must then
+    /// send its device's token as metadata x-exogate-device-token.
+    #[arg(long, env = "EXOGATE_DEVICE_TOKENS")]
+    device_tokens: Option<PathBuf>,
     /// Seconds open streams get to drain on shutdown.
     #[arg(long, env = "EXOGATE_DRAIN_S", default_value_t = 5.0)]
     drain_s: f64,
@@ -237,7 +280,20 @@ fn main() -> anyhow::Result<()> {
     }
 }
 
+/// A positive, finite number of seconds from a flag.
+fn seconds(flag: &str, v: f64) -> anyhow::Result<Duration> {
+    anyhow::ensure!(
+        v.is_finite() && v > 0.0,
+        "{flag} must be a positive number of seconds, not {v}"
+    );
+    Ok(Duration::from_secs_f64(v))
+}
+
 fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.burst_s >= 0.0,
+        "--burst-s must be >= 0 (inf: no real-time check)"
+    );
     let telemetry = telemetry_config(&a)?;
     let routing = match &a.routing {
         Some(p) => exogate::routing::RoutingConfig::from_file(p)?,
@@ -283,6 +339,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 window_max_wait: Duration::from_micros(a.window_max_wait_us),
                 ..BatchConfig::default()
             },
+            backend_hook: None,
         },
         stream: StreamConfig {
             gate: GateConfig {
@@ -290,12 +347,22 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 ramp_s: a.ramp_s,
             },
             deadline: a.deadline_ms.map(|ms| Duration::from_secs_f64(ms / 1000.0)),
-            max_frame_samples: a.max_frame_samples,
+            intake: exogate_gate::intake::IntakeLimits {
+                max_frame_samples: a.max_frame_samples,
+                burst_s: a.burst_s.is_finite().then_some(a.burst_s),
+            },
+            max_in_flight: a.max_in_flight.max(1),
+            open_timeout: seconds("--open-timeout-s", a.open_timeout_s)?,
+            max_streams: a.max_streams,
+            score: exogate::grpc::ScoreLimits {
+                concurrency: a.score_concurrency,
+                max_windows: a.score_max_windows,
+                ..Default::default()
+            },
             incremental: !a.full_window,
             shadow_budget: a
                 .shadow_budget_ms
                 .map(|ms| Duration::from_secs_f64(ms / 1000.0)),
-            ..StreamConfig::default()
         },
         max_message_bytes: a.max_message_bytes,
         drain: Duration::from_secs_f64(a.drain_s),
@@ -305,6 +372,17 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         admin,
         tls,
         watch_interval,
+        device_tokens: a.device_tokens.clone(),
+        limits: exogate::server::ConnectionLimits {
+            max_streams_per_connection: a.max_streams_per_connection.max(1),
+            http2_keepalive_interval: seconds("--http2-keepalive-s", a.http2_keepalive_s)?,
+            http2_keepalive_timeout: seconds(
+                "--http2-keepalive-timeout-s",
+                a.http2_keepalive_timeout_s,
+            )?,
+            tcp_keepalive: seconds("--tcp-keepalive-s", a.tcp_keepalive_s)?,
+            max_sse_clients: a.max_sse_clients,
+        },
     };
     let mut rt = tokio::runtime::Builder::new_multi_thread();
     if let Some(n) = a.worker_threads {

@@ -34,6 +34,10 @@ pub struct Metrics {
     pub shadow_skipped: IntCounterVec,
     pub shadow_agreement: GaugeVec,
     pub admin_requests: IntCounterVec,
+    pub limit_refusals: IntCounterVec,
+    pub overload: IntCounterVec,
+    pub inference_panics: IntCounterVec,
+    pub sse_clients: IntGauge,
 }
 
 /// The window over which `exogate_ood_ratio` is computed.
@@ -141,6 +145,35 @@ impl Metrics {
             &["op", "result"],
         )
         .expect("valid metric");
+        let limit_refusals = IntCounterVec::new(
+            Opts::new(
+                "exogate_limit_refusals_total",
+                "Requests refused by a server limit, by limit: streams (total open streams), open_timeout (no Open in time), device_id, open (a malformed Open), device_token, score_concurrency, score_windows, score_auth, sse_clients.",
+            ),
+            &["limit"],
+        )
+        .expect("valid metric");
+        let overload = IntCounterVec::new(
+            Opts::new(
+                "exogate_overload_total",
+                "Work refused or dropped to protect the control period, by kind: rate (a stream faster than real time), queue_full (the inference queue), late (a result past its deadline, sent as a deadline decision), expired (dropped before it was computed).",
+            ),
+            &["kind"],
+        )
+        .expect("valid metric");
+        let inference_panics = IntCounterVec::new(
+            Opts::new(
+                "exogate_inference_panics_total",
+                "Batches whose inference panicked (the thread answers them model_error and carries on), per model and version.",
+            ),
+            &["model", "version"],
+        )
+        .expect("valid metric");
+        let sse_clients = IntGauge::new(
+            "exogate_sse_clients",
+            "Open dashboard event streams (/v1/events).",
+        )
+        .expect("valid metric");
         for c in [
             Box::new(decisions.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(inference_duration.clone()),
@@ -157,6 +190,10 @@ impl Metrics {
             Box::new(shadow_skipped.clone()),
             Box::new(shadow_agreement.clone()),
             Box::new(admin_requests.clone()),
+            Box::new(limit_refusals.clone()),
+            Box::new(overload.clone()),
+            Box::new(inference_panics.clone()),
+            Box::new(sse_clients.clone()),
         ] {
             registry.register(c).expect("metric names are unique");
         }
@@ -180,6 +217,10 @@ impl Metrics {
             shadow_skipped,
             shadow_agreement,
             admin_requests,
+            limit_refusals,
+            overload,
+            inference_panics,
+            sse_clients,
         }
     }
 

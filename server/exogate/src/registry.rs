@@ -5,7 +5,8 @@
 //! The registry changes at run time (load, unload, set default, routing, the repository watch):
 //! every change builds a new immutable [`Snapshot`] and swaps it in, bumping the generation.
 //! Readers take the current snapshot (an `Arc` clone) and never wait on a change in progress.
-//! Streams check the generation at their window boundaries (see `crate::grpc`). Windows in flight
+//! Streams hear of every change (a watch channel) and act on it at their window boundaries (see
+//! `crate::grpc`). Windows in flight
 //! hold an `Arc` of the version they started on, so an unload never cuts them short.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -15,6 +16,7 @@ use std::sync::{Arc, Mutex, OnceLock, RwLock};
 use std::time::SystemTime;
 
 use exogate_gate::bundle::GateModel;
+use exogate_gate::infer::Backend;
 use exogate_ort::{OrtBackend, SessionConfig};
 use serde::Serialize;
 use serde_json::json;
@@ -32,6 +34,9 @@ pub struct LoadedModel {
     /// The model's second inference thread, at background priority, for its shadow work (made on
     /// first use: its own ONNX Runtime session).
     shadow: OnceLock<Result<Batcher, String>>,
+    /// A third, for `Gate/Score` calls: their own bounded queue at background priority, so that
+    /// batch scoring never queues in front of a stream's window.
+    score: OnceLock<Result<Batcher, String>>,
     opts: LoadOptions,
     metrics: Metrics,
 }
@@ -40,25 +45,59 @@ impl LoadedModel {
     /// The batcher for this model's shadow windows (background priority). Falls back to the
     /// primary batcher, with a warning, if its session cannot be opened.
     pub fn shadow_batcher(&self) -> &Batcher {
-        let made = self.shadow.get_or_init(|| {
-            let backend = open_backend(&self.model, self.opts.session)?;
-            Batcher::spawn_background(
-                self.model.clone(),
-                Box::new(backend),
-                self.opts.batch,
-                self.metrics.clone(),
-            )
-            .map_err(|e| format!("cannot start the shadow inference thread: {e}"))
-        });
-        match made {
+        self.background_batcher(&self.shadow, self.opts.batch, "shadow windows")
+    }
+
+    /// The batcher for `Gate/Score` windows (background priority, a queue of its own of
+    /// [`SCORE_QUEUE`] windows). Falls back to the shadow batcher if it cannot start.
+    pub fn score_batcher(&self) -> &Batcher {
+        let cfg = BatchConfig {
+            queue: SCORE_QUEUE,
+            ..self.opts.batch
+        };
+        match self.score.get_or_init(|| self.spawn_background(cfg)) {
             Ok(b) => b,
             Err(e) => {
-                tracing::warn!(model = %self.model.manifest.name, %e, "shadow windows share the primary's inference thread");
+                tracing::warn!(model = %self.model.manifest.name, %e, "score windows share the shadow inference thread");
+                self.shadow_batcher()
+            }
+        }
+    }
+
+    fn spawn_background(&self, cfg: BatchConfig) -> Result<Batcher, String> {
+        let backend = open_backend(&self.model, self.opts.session)?;
+        Batcher::spawn_background(
+            self.model.clone(),
+            self.opts.wrap(Box::new(backend)),
+            cfg,
+            self.metrics.clone(),
+        )
+        .map_err(|e| format!("cannot start a background inference thread: {e}"))
+    }
+
+    fn background_batcher<'a>(
+        &'a self,
+        slot: &'a OnceLock<Result<Batcher, String>>,
+        cfg: BatchConfig,
+        what: &str,
+    ) -> &'a Batcher {
+        match slot.get_or_init(|| self.spawn_background(cfg)) {
+            Ok(b) => b,
+            Err(e) => {
+                tracing::warn!(model = %self.model.manifest.name, %e, "{what} share the primary's inference thread");
                 &self.batcher
             }
         }
     }
+
+    /// Whether this version's primary inference thread is healthy (see [`Batcher::healthy`]).
+    pub fn healthy(&self) -> bool {
+        self.batcher.healthy()
+    }
 }
+
+/// Queue of a model's `Gate/Score` batcher: a call waits for room rather than overflow it.
+pub const SCORE_QUEUE: usize = 256;
 
 #[derive(Debug, Default, Clone)]
 pub struct ModelVersions {
@@ -125,10 +164,26 @@ impl From<RoutingError> for LifecycleError {
     }
 }
 
+/// See [`LoadOptions::backend_hook`].
+pub type BackendHook = fn(Box<dyn Backend>) -> Box<dyn Backend>;
+
 #[derive(Debug, Clone, Copy, Default)]
 pub struct LoadOptions {
     pub session: SessionConfig,
     pub batch: BatchConfig,
+    /// Wraps every inference backend the registry starts (after its golden check): the seam
+    /// for fault injection in tests (a backend that errors, stalls or panics). `None` in
+    /// production.
+    pub backend_hook: Option<BackendHook>,
+}
+
+impl LoadOptions {
+    fn wrap(&self, backend: Box<dyn Backend>) -> Box<dyn Backend> {
+        match self.backend_hook {
+            Some(hook) => hook(backend),
+            None => backend,
+        }
+    }
 }
 
 /// Summary of a loaded model version, for `/v1/models` and logs.
@@ -175,6 +230,19 @@ impl Snapshot {
             .get(&v)
             .cloned()
             .ok_or_else(|| ResolveError::UnknownVersion(name.to_string(), version))
+    }
+
+    /// `model@version` of every loaded version whose inference thread is unhealthy.
+    pub fn unhealthy(&self) -> Vec<String> {
+        self.models
+            .iter()
+            .flat_map(|(name, mv)| {
+                mv.versions
+                    .iter()
+                    .filter(|(_, l)| !l.healthy())
+                    .map(move |(v, _)| format!("{name}@{v}"))
+            })
+            .collect()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -289,7 +357,7 @@ enum Origin {
     Api,
 }
 
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone)]
 struct Books {
     origins: BTreeMap<(String, u32), Origin>,
     /// Refused bundle directories with the newest modification time of their files when they
@@ -308,6 +376,9 @@ pub struct Registry {
     routing_file: Option<PathBuf>,
     current: RwLock<Arc<Snapshot>>,
     generation: AtomicU64,
+    /// Wakes the streams on every change (the generation), so that an idle stream hears of an
+    /// unload at once instead of at its next message.
+    changes: tokio::sync::watch::Sender<u64>,
     /// Serialises changes (they are rare and may take seconds: golden vectors).
     books: Mutex<Books>,
     events: OnceLock<WeakTelemetry>,
@@ -384,6 +455,7 @@ impl Registry {
                 ..Snapshot::default()
             })),
             generation: AtomicU64::new(0),
+            changes: tokio::sync::watch::Sender::new(0),
             books: Mutex::new(Books::default()),
             events: OnceLock::new(),
         });
@@ -416,6 +488,7 @@ impl Registry {
             routing_file: None,
             current: RwLock::new(Arc::new(Snapshot::default())),
             generation: AtomicU64::new(0),
+            changes: tokio::sync::watch::Sender::new(0),
             books: Mutex::new(Books::default()),
             events: OnceLock::new(),
         })
@@ -430,6 +503,11 @@ impl Registry {
     }
 
     /// Bumped by every change; streams compare it at window boundaries.
+    /// A receiver that changes with every registry change.
+    pub fn changes(&self) -> tokio::sync::watch::Receiver<u64> {
+        self.changes.subscribe()
+    }
+
     pub fn generation(&self) -> u64 {
         self.generation.load(Ordering::Acquire)
     }
@@ -454,7 +532,8 @@ impl Registry {
             .current
             .write()
             .unwrap_or_else(std::sync::PoisonError::into_inner) = Arc::new(next);
-        self.generation.fetch_add(1, Ordering::AcqRel);
+        let g = self.generation.fetch_add(1, Ordering::AcqRel) + 1;
+        self.changes.send_replace(g);
     }
 
     fn bundle_dir(&self, name: &str, version: u32) -> PathBuf {
@@ -520,7 +599,43 @@ impl Registry {
         let disk = scan_disk(&self.repo)?;
         let mut books = lock(&self.books);
         let mut next = (*self.snapshot()).clone();
+        let (report, gone) = self.scan_into(&disk, &mut books, &mut next);
+        if !report.is_empty() {
+            self.publish(next);
+            self.note_scan(&report, &gone, "repository", "version policy");
+        }
+        Ok(report)
+    }
+
+    /// The loads and unloads of `report` as logs, metrics and events, once they are published.
+    fn note_scan(
+        &self,
+        report: &ScanReport,
+        gone: &[(String, u32, String)],
+        loaded_why: &str,
+        gone_why: &str,
+    ) {
+        let snapshot = self.snapshot();
+        for (name, v) in &report.loaded {
+            if let Ok(l) = snapshot.resolve(name, *v) {
+                self.note_loaded(name, *v, &l, loaded_why);
+            }
+        }
+        for (name, v, arch) in gone {
+            self.note_unloaded(name, *v, arch, gone_why);
+        }
+    }
+
+    /// One scan's changes applied to `next` (nothing published, nothing noted but refusals):
+    /// returns what changed and the (name, version, architecture) of each unloaded version.
+    fn scan_into(
+        &self,
+        disk: &BTreeMap<String, BTreeSet<u32>>,
+        books: &mut Books,
+        next: &mut Snapshot,
+    ) -> (ScanReport, Vec<(String, u32, String)>) {
         let mut report = ScanReport::default();
+        let mut gone_arch = Vec::new();
         // Candidates: on disk, not held out by an admin unload, not refused unchanged.
         let candidates = |books: &Books, name: &str, on_disk: &BTreeSet<u32>| -> BTreeSet<u32> {
             on_disk
@@ -536,8 +651,8 @@ impl Registry {
                 })
                 .collect()
         };
-        for (name, on_disk) in &disk {
-            let want = next.policy(name).select(&candidates(&books, name, on_disk));
+        for (name, on_disk) in disk {
+            let want = next.policy(name).select(&candidates(books, name, on_disk));
             for &v in &want {
                 if next
                     .models
@@ -549,7 +664,6 @@ impl Registry {
                 let dir = self.bundle_dir(name, v);
                 match self.open_bundle(name, v) {
                     Ok(loaded) => {
-                        self.note_loaded(name, v, &loaded, "repository");
                         books.refused_at.remove(&dir);
                         books.origins.insert((name.clone(), v), Origin::Policy);
                         next.refused.retain(|r| r.path != dir);
@@ -559,7 +673,7 @@ impl Registry {
                         report.loaded.push((name.clone(), v));
                     }
                     Err(reason) => {
-                        let r = self.note_refused(&mut books, name, v, &reason);
+                        let r = self.note_refused(books, name, v, &reason);
                         next.refused.retain(|x| x.path != dir);
                         next.refused.push(r.clone());
                         report.refused.push(r);
@@ -572,9 +686,7 @@ impl Registry {
         let mut gone = Vec::new();
         for (name, mv) in &next.models {
             let on_disk = disk.get(name).cloned().unwrap_or_default();
-            let want = next
-                .policy(name)
-                .select(&candidates(&books, name, &on_disk));
+            let want = next.policy(name).select(&candidates(books, name, &on_disk));
             for &v in mv.versions.keys() {
                 let by_policy = books.origins.get(&(name.clone(), v)) == Some(&Origin::Policy);
                 if by_policy && !want.contains(&v) {
@@ -585,8 +697,7 @@ impl Registry {
         for (name, v) in gone {
             if let Some(mv) = next.models.get_mut(&name) {
                 if let Some(l) = mv.versions.remove(&v) {
-                    let arch = l.model.manifest.architecture.to_string();
-                    self.note_unloaded(&name, v, &arch, "version policy");
+                    gone_arch.push((name.clone(), v, l.model.manifest.architecture.to_string()));
                 }
                 mv.settle_default();
                 if mv.versions.is_empty() {
@@ -596,10 +707,7 @@ impl Registry {
             books.origins.remove(&(name.clone(), v));
             report.unloaded.push((name, v));
         }
-        if !report.loaded.is_empty() || !report.unloaded.is_empty() || !report.refused.is_empty() {
-            self.publish(next);
-        }
-        Ok(report)
+        (report, gone_arch)
     }
 
     /// Loads `<repository>/<name>/<version>/` (version 0: the newest on disk). Loading a version
@@ -734,9 +842,11 @@ impl Registry {
         Ok(())
     }
 
-    /// Re-reads the routing file (`--routing`): groups, version policies and default pins. A file
-    /// that does not parse, or whose groups name models that are not loaded, changes nothing.
-    /// Otherwise the policies apply first (a scan), then the groups.
+    /// Re-reads the routing file (`--routing`): groups, version policies and default pins. All
+    /// or nothing: the policies, the scan they cause and the groups are worked out on one
+    /// candidate state, and published only if the groups then name loaded models. A file that
+    /// does not parse, a repository that cannot be read, or groups that do not fit change
+    /// nothing (versions the candidate loaded are dropped again).
     pub fn reload_routing(&self) -> Result<ScanReport, LifecycleError> {
         let Some(path) = &self.routing_file else {
             return Err(LifecycleError::Invalid(
@@ -744,23 +854,34 @@ impl Registry {
             ));
         };
         let cfg = RoutingConfig::from_file(path)?;
-        // The groups must name loaded models before anything changes.
-        self.snapshot().check_groups(&cfg.groups)?;
-        {
-            let _books = lock(&self.books);
-            let mut next = (*self.snapshot()).clone();
-            next.policies = cfg.models.clone();
-            for (name, mv) in next.models.iter_mut() {
-                mv.pinned_default = cfg.models.get(name).and_then(|p| p.default);
-                mv.settle_default();
-            }
-            self.publish(next);
-        }
-        // Apply the policies to the disk first, so that groups may name what they bring in.
-        let report = self
-            .scan()
+        let disk = scan_disk(&self.repo)
             .map_err(|e| LifecycleError::Refused(format!("cannot read the repository: {e}")))?;
-        self.set_groups(cfg.groups)?;
+        let mut books = lock(&self.books);
+        let saved = books.clone();
+        let mut next = (*self.snapshot()).clone();
+        next.policies = cfg.models.clone();
+        for (name, mv) in next.models.iter_mut() {
+            mv.pinned_default = cfg.models.get(name).and_then(|p| p.default);
+            mv.settle_default();
+        }
+        // The policies apply to the disk first, so that groups may name what they bring in.
+        let (report, gone) = self.scan_into(&disk, &mut books, &mut next);
+        for (name, mv) in next.models.iter_mut() {
+            mv.pinned_default = cfg.models.get(name).and_then(|p| p.default);
+            mv.settle_default();
+        }
+        if let Err(e) = next.check_groups(&cfg.groups) {
+            *books = saved;
+            tracing::warn!(%e, "routing reload refused: nothing changed");
+            return Err(e);
+        }
+        next.groups = cfg.groups;
+        let names: Vec<String> = next.groups.keys().cloned().collect();
+        self.publish(next);
+        drop(books);
+        self.note_scan(&report, &gone, "routing", "routing");
+        tracing::info!(groups = ?names, "routing reloaded");
+        self.event(json!({"kind": "routing", "groups": names}));
         Ok(report)
     }
 }
@@ -815,7 +936,7 @@ fn load_one(
     let model = Arc::new(model);
     let batcher = Batcher::spawn(
         model.clone(),
-        Box::new(backend),
+        opts.wrap(Box::new(backend)),
         opts.batch,
         metrics.clone(),
     )
@@ -825,6 +946,7 @@ fn load_one(
         batcher,
         golden_max_deviation,
         shadow: OnceLock::new(),
+        score: OnceLock::new(),
         opts: *opts,
         metrics: metrics.clone(),
     })

@@ -13,8 +13,9 @@ use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
 use crate::admin::{AdminAuth, ModelsService};
+use crate::device_tokens::DeviceTokens;
 use crate::grpc::{GateService, StreamConfig};
-use crate::http::{HttpState, router};
+use crate::http::{HttpState, ServingState, router};
 use crate::metrics::Metrics;
 use crate::registry::{LoadOptions, Registry};
 use crate::routing::RoutingConfig;
@@ -44,6 +45,38 @@ pub struct ServerConfig {
     pub tls: Option<TlsFiles>,
     /// Period of the repository watch (`None`: no watch).
     pub watch_interval: Option<Duration>,
+    /// Per-device tokens (`--device-tokens`): `<device_id> <sha256 hex>` lines.
+    pub device_tokens: Option<PathBuf>,
+    /// Connection limits and keepalives.
+    pub limits: ConnectionLimits,
+}
+
+/// Limits on connections and the HTTP side, so that vanished devices are reaped and no client
+/// can hold unbounded server resources.
+#[derive(Debug, Clone, Copy)]
+pub struct ConnectionLimits {
+    /// HTTP/2 streams one gRPC connection may open at once (SETTINGS_MAX_CONCURRENT_STREAMS).
+    pub max_streams_per_connection: u32,
+    /// HTTP/2 PING interval on idle gRPC connections, and how long a PING may go unanswered
+    /// before the connection (and its streams) are closed.
+    pub http2_keepalive_interval: Duration,
+    pub http2_keepalive_timeout: Duration,
+    /// TCP keepalive on accepted gRPC connections (the kernel reaps a peer that vanished).
+    pub tcp_keepalive: Duration,
+    /// Dashboard event streams (`/v1/events`) at once.
+    pub max_sse_clients: usize,
+}
+
+impl Default for ConnectionLimits {
+    fn default() -> Self {
+        Self {
+            max_streams_per_connection: 64,
+            http2_keepalive_interval: Duration::from_secs(10),
+            http2_keepalive_timeout: Duration::from_secs(10),
+            tcp_keepalive: Duration::from_secs(30),
+            max_sse_clients: 32,
+        }
+    }
 }
 
 impl ServerConfig {
@@ -63,6 +96,8 @@ impl ServerConfig {
             admin: AdminAuth::default(),
             tls: None,
             watch_interval: None,
+            device_tokens: None,
+            limits: ConnectionLimits::default(),
         }
     }
 }
@@ -136,14 +171,25 @@ impl RunningServer {
             crate::telemetry::spawn(&cfg.telemetry, &metrics, facts, shutdown.clone()).await?;
         registry.set_events(telemetry.telemetry.downgrade());
         let mtls = cfg.tls.as_ref().is_some_and(|t| t.client_ca.is_some());
-        let gate = GateService {
-            registry: registry.clone(),
-            metrics: metrics.clone(),
-            config: cfg.stream,
-            shutdown: shutdown.clone(),
-            telemetry: telemetry.telemetry,
-            require_device_identity: mtls,
+        let device_tokens = match &cfg.device_tokens {
+            Some(p) => {
+                let t = DeviceTokens::from_file(p)?;
+                tracing::info!(devices = t.len(), "device tokens loaded");
+                Some(Arc::new(t))
+            }
+            None => None,
         };
+        let gate = GateService::new(
+            registry.clone(),
+            metrics.clone(),
+            cfg.stream,
+            shutdown.clone(),
+            telemetry.telemetry,
+            mtls,
+            device_tokens,
+            cfg.admin.clone(),
+        );
+        let serving = Arc::new(ServingState::default());
         let gate = pb::gate_server::GateServer::new(gate)
             .max_decoding_message_size(cfg.max_message_bytes)
             .max_encoding_message_size(cfg.max_message_bytes);
@@ -152,7 +198,11 @@ impl RunningServer {
             auth: cfg.admin.clone(),
             metrics: metrics.clone(),
         });
-        let mut builder = tonic::transport::Server::builder();
+        let limits = cfg.limits;
+        let mut builder = tonic::transport::Server::builder()
+            .max_concurrent_streams(Some(limits.max_streams_per_connection))
+            .http2_keepalive_interval(Some(limits.http2_keepalive_interval))
+            .http2_keepalive_timeout(Some(limits.http2_keepalive_timeout));
         if let Some(tls) = &cfg.tls {
             builder = builder
                 .tls_config(tls.grpc()?)
@@ -167,7 +217,25 @@ impl RunningServer {
             "access control"
         );
 
+        // Health follows the serving state: NOT_SERVING while draining, with no model, or while
+        // a model's inference keeps panicking; SERVING again once it recovers.
+        let health_task = tokio::spawn(health_monitor(
+            registry.clone(),
+            serving.clone(),
+            health_reporter.clone(),
+            shutdown.clone(),
+        ));
         let token = shutdown.clone();
+        let drain_serving = serving.clone();
+        let drain_health = health_reporter.clone();
+        // The drain turns health NOT_SERVING (and /ready 503) before the listeners stop.
+        let stopped = async move {
+            token.cancelled().await;
+            drain_serving.start_draining();
+            drain_health
+                .set_not_serving::<pb::gate_server::GateServer<GateService>>()
+                .await;
+        };
         let grpc = tokio::spawn(async move {
             builder
                 .add_service(health_service)
@@ -178,8 +246,9 @@ impl RunningServer {
                     // TCP_NODELAY: a decision is a small write that must leave at once; with
                     // Nagle it waits for the device's next frame to carry the ACK (one period).
                     tonic::transport::server::TcpIncoming::from(grpc_listener)
-                        .with_nodelay(Some(true)),
-                    token.cancelled_owned(),
+                        .with_nodelay(Some(true))
+                        .with_keepalive(Some(limits.tcp_keepalive)),
+                    stopped,
                 )
                 .await
                 .context("gRPC server failed")
@@ -190,6 +259,8 @@ impl RunningServer {
             metrics: metrics.clone(),
             feed: telemetry.feed,
             admin: cfg.admin.clone(),
+            sse_slots: Arc::new(tokio::sync::Semaphore::new(limits.max_sse_clients)),
+            serving: serving.clone(),
         });
         let drain = cfg.drain;
         let http = match http_tls {
@@ -220,7 +291,7 @@ impl RunningServer {
                 })
             }
         };
-        let mut tasks = vec![grpc, http, telemetry.task];
+        let mut tasks = vec![grpc, http, telemetry.task, health_task];
         if let Some(period) = cfg.watch_interval {
             tasks.push(tokio::spawn(watch(
                 registry.clone(),
@@ -268,6 +339,44 @@ impl RunningServer {
     pub async fn stop(self) -> anyhow::Result<()> {
         self.shutdown.cancel();
         self.wait().await
+    }
+}
+
+/// Keeps the gRPC health service in step with [`ServingState::check`].
+async fn health_monitor(
+    registry: Arc<Registry>,
+    serving: Arc<ServingState>,
+    reporter: tonic_health::server::HealthReporter,
+    shutdown: CancellationToken,
+) -> anyhow::Result<()> {
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut last: Option<bool> = None;
+    loop {
+        tokio::select! {
+            () = shutdown.cancelled() => return Ok(()),
+            _ = tick.tick() => {}
+        }
+        let verdict = serving.check(&registry);
+        let up = verdict.is_ok();
+        if last != Some(up) {
+            if up {
+                reporter
+                    .set_serving::<pb::gate_server::GateServer<GateService>>()
+                    .await;
+            } else {
+                reporter
+                    .set_not_serving::<pb::gate_server::GateServer<GateService>>()
+                    .await;
+            }
+            if last.is_some() {
+                match &verdict {
+                    Ok(()) => tracing::info!("health: SERVING"),
+                    Err(why) => tracing::warn!(%why, "health: NOT_SERVING"),
+                }
+            }
+            last = Some(up);
+        }
     }
 }
 

@@ -171,6 +171,7 @@ pub fn reason_name(r: i32) -> &'static str {
         pb::Reason::ModelError => "model_error",
         pb::Reason::Draining => "draining",
         pb::Reason::Hold => "hold",
+        pb::Reason::Overload => "overload",
     }
 }
 
@@ -280,6 +281,11 @@ impl Telemetry {
         if self.tx.try_send(ev).is_err() {
             self.dropped.inc();
         }
+    }
+
+    /// A stream or lifecycle event (JSON on `exogate/<server-id>/event`).
+    pub fn event(&self, v: Value) {
+        self.push(Event::Lifecycle(v));
     }
 
     /// A decision was sent (or is about to be) on a gate stream.

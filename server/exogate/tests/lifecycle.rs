@@ -357,7 +357,8 @@ async fn a_new_default_moves_unpinned_streams_at_a_window_boundary_and_pinned_on
     assert!(!d.assist);
     assert_ne!(a.last().unwrap().reason, pb::Reason::WarmUp as i32);
 
-    // Unloading v1 does not cut the pinned stream: it finishes on the version it holds.
+    // Unloading v1 ends the pinned stream: a final disengaging decision, then
+    // FAILED_PRECONDITION (a pinned stream may not move). Nothing is sent meanwhile.
     let r = admin
         .unload(with_token(
             pb::UnloadModelRequest {
@@ -370,9 +371,20 @@ async fn a_new_default_moves_unpinned_streams_at_a_window_boundary_and_pinned_on
         .unwrap()
         .into_inner();
     assert_eq!(r.versions, vec![1]);
+    let last = tokio::time::timeout(Duration::from_secs(10), pinned.rx.message())
+        .await
+        .expect("the pinned stream hears of the unload without sending anything")
+        .expect("a last decision before the status")
+        .expect("a decision");
+    assert!(!last.assist && last.torque_scale == 0.0, "{last:?}");
+    assert_eq!(last.reason, pb::Reason::ModelError as i32, "{last:?}");
+    assert!(last.detail.contains("unloaded"), "{}", last.detail);
+    let end = pinned.rx.message().await.expect_err("then the stream ends");
+    assert_eq!(end.code(), Code::FailedPrecondition, "{end:?}");
+    // The unpinned stream had moved to v2 already: unaffected.
     let t0 = warm + span;
-    let b = stream_span(&mut pinned, t0, 4 * hop, hop).await;
-    assert!(b.iter().all(|d| d.version == 1));
+    let a = stream_span(&mut follow, t0, 4 * hop, hop).await;
+    assert!(a.iter().all(|d| d.version == 2));
     // A new stream pinned to v1 is refused: it is gone.
     let err = match open(&mut gate, open_as("exo-late", 1, hop as u32)).await {
         Ok(mut s) => s.rx.message().await.unwrap_err(),

@@ -224,7 +224,7 @@ async fn oversized_message_is_refused_with_the_configured_limit() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn frame_sample_limit_disengages() {
     let mut cfg = config(&repository());
-    cfg.stream.max_frame_samples = 100;
+    cfg.stream.intake.max_frame_samples = 100;
     let server = start(cfg).await;
     let mut s = open_default(&server, 1).await;
     s.tx.send(frames(0, synthetic(0, 101))).await.unwrap();

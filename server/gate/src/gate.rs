@@ -25,10 +25,12 @@ pub enum Reason {
     ModelError,
     Draining,
     Hold,
+    /// The stream sent faster than real time, or the server refused the work under overload.
+    Overload,
 }
 
 impl Reason {
-    pub const ALL: [Reason; 9] = [
+    pub const ALL: [Reason; 10] = [
         Self::InDistribution,
         Self::OutOfDistribution,
         Self::WarmUp,
@@ -38,6 +40,7 @@ impl Reason {
         Self::ModelError,
         Self::Draining,
         Self::Hold,
+        Self::Overload,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -51,6 +54,7 @@ impl Reason {
             Self::ModelError => "model_error",
             Self::Draining => "draining",
             Self::Hold => "hold",
+            Self::Overload => "overload",
         }
     }
 }

@@ -10,6 +10,7 @@ pub mod metrics;
 pub mod bundle;
 pub mod gate;
 pub mod infer;
+pub mod intake;
 pub mod manifest;
 pub mod pipeline;
 pub mod score;

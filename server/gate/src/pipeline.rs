@@ -49,8 +49,13 @@ impl Step {
 /// Why a window that was sent to be scored has no score.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ScoreFailure {
-    /// Not scored within its deadline.
+    /// Not scored within its deadline (dropped or refused: an incremental state missed samples).
     Deadline(String),
+    /// Scored, but the result came after its deadline: it is not used (the decision is stale),
+    /// though the model state did advance.
+    Late(String),
+    /// Refused before scoring under overload (the stream's samples were not taken in).
+    Overload(String),
     /// Inference failed.
     Model(String),
 }
@@ -181,6 +186,73 @@ impl StreamGate {
         self.scratch = items;
     }
 
+    /// A frame of `n` samples starting at `seq` was refused before reaching the gate (too large,
+    /// faster than real time): its samples are lost. The signal restarts after it, and the
+    /// refusal itself is the only report (the next frame is not also a gap).
+    pub fn skip_frame(&mut self, seq: u64, n: u64) {
+        self.buffer.skip(seq, n);
+        if self.incremental {
+            self.feed.clear();
+            self.feed_reset = true;
+        }
+    }
+
+    /// Whether `other` takes the same input as this gate's model: channel names, order and
+    /// ranges, sample rate and window. Only then may a stream move to it without reopening.
+    pub fn same_input(&self, other: &GateModel) -> Result<(), String> {
+        let a = &self.model.manifest;
+        let b = &other.manifest;
+        if a.channels.len() != b.channels.len()
+            || a.channels.iter().zip(&b.channels).any(|(x, y)| {
+                x.name != y.name
+                    || x.min.to_bits() != y.min.to_bits()
+                    || x.max.to_bits() != y.max.to_bits()
+            })
+        {
+            return Err(format!(
+                "{} v{} takes channels {:?}, the stream was opened for {:?}",
+                b.name,
+                b.version,
+                b.channel_names(),
+                a.channel_names()
+            ));
+        }
+        if a.sample_rate_hz.to_bits() != b.sample_rate_hz.to_bits() {
+            return Err(format!(
+                "{} v{} runs at {} Hz, the stream at {} Hz",
+                b.name, b.version, b.sample_rate_hz, a.sample_rate_hz
+            ));
+        }
+        if a.window != b.window {
+            return Err(format!(
+                "{} v{} scores windows of {} samples, the stream's model {}",
+                b.name, b.version, b.window, a.window
+            ));
+        }
+        Ok(())
+    }
+
+    /// Moves the stream to another version of the same input layout (see
+    /// [`same_input`](Self::same_input)): the buffered raw samples stay, so windows keep coming at
+    /// every hop, but the filter, the hold and the incremental state start over: every decision
+    /// disengages until the new version's filter is full and the hold has passed.
+    pub fn rebind(&mut self, model: Arc<GateModel>, incremental: bool) -> Result<(), String> {
+        self.same_input(&model)?;
+        let rows = self.buffer.recent_rows();
+        self.model = model;
+        self.filter = MedianFilter::new(self.model.manifest.median_filter.length_at(self.hop));
+        self.state = GateState::default();
+        self.untrusted_until = 0;
+        self.incremental = incremental && self.model.incremental.model().is_some();
+        self.buffer.set_copy_windows(!self.incremental);
+        self.feed.clear();
+        self.feed_reset = true;
+        if self.incremental {
+            self.feed_rows(&rows);
+        }
+        Ok(())
+    }
+
     /// Pushes a whole window (row-major `window x channels`) whose last sample is `seq`.
     /// Consecutive windows must be exactly `hop` samples apart.
     pub fn push_window(&mut self, seq: u64, samples: &[f32], out: &mut Vec<Step>) {
@@ -291,9 +363,14 @@ impl StreamGate {
 
     /// Resolves a `Step::Score` with its raw score, or why it has none (call in stream order).
     pub fn resolve_score(&mut self, seq: u64, score: Result<f64, ScoreFailure>) -> GateDecision {
-        if score.is_err() && self.incremental {
-            self.untrusted_until = seq + self.model.window() as u64;
+        // Any failure empties the filter, like any fault: the gate warms up again on fresh
+        // scores only. In incremental mode a step that may have lost samples also makes the
+        // state untrusted until a window of samples went through it.
+        if score.is_err() {
             self.filter.reset();
+        }
+        if self.incremental && matches!(score, Err(ref e) if !matches!(e, ScoreFailure::Late(_))) {
+            self.untrusted_until = seq.saturating_add(self.model.window() as u64);
         }
         let score = match score {
             Ok(s) if self.incremental && seq < self.untrusted_until => {
@@ -314,8 +391,11 @@ impl StreamGate {
                     format!("the model returned a non-finite score ({s})"),
                 );
             }
-            Err(ScoreFailure::Deadline(d)) => {
+            Err(ScoreFailure::Deadline(d) | ScoreFailure::Late(d)) => {
                 return self.disengaged(seq, None, Reason::Deadline, d);
+            }
+            Err(ScoreFailure::Overload(d)) => {
+                return self.disengaged(seq, None, Reason::Overload, d);
             }
             Err(ScoreFailure::Model(d)) => {
                 return self.disengaged(seq, None, Reason::ModelError, d);
@@ -392,6 +472,14 @@ mod tests {
     use crate::score::Scorer;
 
     fn model(window: usize, median: usize) -> Arc<GateModel> {
+        model_with(window, median, |_| {})
+    }
+
+    fn model_with(
+        window: usize,
+        median: usize,
+        edit: impl FnOnce(&mut Manifest),
+    ) -> Arc<GateModel> {
         let channels: Vec<ChannelSpec> = (0..2)
             .map(|i| ChannelSpec {
                 name: format!("c{i}"),
@@ -434,6 +522,8 @@ mod tests {
             evaluation: serde_json::Value::Null,
             incremental: None,
         };
+        let mut manifest = manifest;
+        edit(&mut manifest);
         Arc::new(GateModel {
             dir: "/nonexistent".into(),
             scorer: Scorer::OneMinusD { output: "d".into() },
@@ -684,5 +774,100 @@ mod tests {
         let d = g.resolve_score(12, Ok(0.1));
         assert_eq!(d.reason, Reason::WarmUp, "filter of 2 warming up again");
         assert!(!d.detail.contains("resynchronising"));
+    }
+    #[test]
+    fn every_failure_empties_the_filter_and_late_results_are_deadlines() {
+        let cfg = GateConfig {
+            hold_s: 0.0,
+            ramp_s: 0.0,
+        };
+        let mut g = StreamGate::new(model(4, 2), 1, cfg);
+        g.resolve_score(0, Ok(0.1));
+        assert!(g.resolve_score(1, Ok(0.1)).assist);
+        for (k, failure) in [
+            ScoreFailure::Late("result after its deadline".into()),
+            ScoreFailure::Deadline("dropped".into()),
+            ScoreFailure::Overload("shed".into()),
+            ScoreFailure::Model("boom".into()),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let seq = 2 + 3 * k as u64;
+            let want = match failure {
+                ScoreFailure::Late(_) | ScoreFailure::Deadline(_) => Reason::Deadline,
+                ScoreFailure::Overload(_) => Reason::Overload,
+                ScoreFailure::Model(_) => Reason::ModelError,
+            };
+            let d = g.resolve_score(seq, Err(failure));
+            assert_eq!((d.assist, d.reason), (false, want));
+            let d = g.resolve_score(seq + 1, Ok(0.1));
+            assert_eq!(
+                d.reason,
+                Reason::WarmUp,
+                "after {want}: the filter starts over"
+            );
+            assert!(g.resolve_score(seq + 2, Ok(0.1)).assist);
+        }
+    }
+
+    #[test]
+    fn a_late_incremental_result_does_not_distrust_the_state() {
+        let mut g = StreamGate::with_incremental(
+            incremental_model(4),
+            1,
+            GateConfig {
+                hold_s: 0.0,
+                ramp_s: 0.0,
+            },
+        );
+        let d = g.resolve_score(10, Err(ScoreFailure::Late("late".into())));
+        assert_eq!(d.reason, Reason::Deadline);
+        // Filter of 2: one warm-up, then a verdict (no resynchronisation: no samples were lost).
+        assert_eq!(g.resolve_score(11, Ok(0.1)).reason, Reason::WarmUp);
+        assert!(g.resolve_score(12, Ok(0.1)).assist);
+    }
+
+    #[test]
+    fn a_skipped_frame_restarts_the_signal_without_a_second_report() {
+        let mut g = StreamGate::new(model(3, 1), 1, GateConfig::default());
+        let mut steps = Vec::new();
+        g.push_frames(0, &samples(0, 5), &mut steps);
+        assert_eq!(steps.len(), 3);
+        steps.clear();
+        g.skip_frame(5, 4);
+        g.push_frames(9, &samples(9, 3), &mut steps);
+        // No gap reported at 9; the window needs 3 new samples.
+        assert_eq!(steps.len(), 1, "{steps:?}");
+        assert!(matches!(steps[0], Step::Score { seq: 11, .. }));
+    }
+
+    #[test]
+    fn rebind_keeps_the_samples_and_restarts_the_verdict() {
+        let cfg = GateConfig {
+            hold_s: 0.0,
+            ramp_s: 0.0,
+        };
+        let mut g = StreamGate::new(model(3, 2), 1, cfg);
+        let mut steps = Vec::new();
+        g.push_frames(0, &samples(0, 4), &mut steps);
+        for s in steps.drain(..) {
+            g.resolve(s, Some(Ok(0.1)));
+        }
+        assert!(g.resolve_score(4, Ok(0.1)).assist);
+        // Another layout is refused and changes nothing.
+        let other = model_with(3, 2, |m| m.channels[1].name = "other".into());
+        assert!(g.rebind(other, false).is_err());
+        let faster = model_with(3, 2, |m| m.sample_rate_hz = 200.0);
+        assert!(g.rebind(faster, false).is_err());
+        assert!(g.resolve_score(5, Ok(0.1)).assist);
+        // The same layout: the next frame gives a window at once (samples kept), warm-up first.
+        let next = model_with(3, 2, |m| m.version = 2);
+        g.rebind(next, false).unwrap_or_else(|e| panic!("{e}"));
+        g.push_frames(4, &samples(4, 1), &mut steps);
+        assert_eq!(steps.len(), 1);
+        let d = g.resolve(steps.remove(0), Some(Ok(0.1)));
+        assert_eq!((d.assist, d.reason), (false, Reason::WarmUp));
+        assert_eq!(g.model().manifest.version, 2);
     }
 }

@@ -109,6 +109,30 @@ impl WindowBuffer {
         self.saturated_count = 0;
     }
 
+    /// Accounts for a frame of `n` samples starting at `seq` that was refused before it reached
+    /// the buffer (too large, faster than real time): its samples are lost, so the buffer
+    /// restarts, and the next frame is expected right after it (no second report as a gap).
+    pub fn skip(&mut self, seq: u64, n: u64) {
+        self.restart();
+        let end = seq.saturating_add(n);
+        self.next_seq = Some(self.next_seq.map_or(end, |e| e.max(end)));
+    }
+
+    /// The buffered samples, oldest first (row-major `filled x channels`).
+    pub fn recent_rows(&self) -> Vec<f32> {
+        let c = self.channels();
+        if self.filled == self.window {
+            let split = self.head * c;
+            let mut rows = Vec::with_capacity(self.ring.len());
+            rows.extend_from_slice(&self.ring[split..]);
+            rows.extend_from_slice(&self.ring[..split]);
+            rows
+        } else {
+            // After a restart the ring fills from row 0.
+            self.ring[..self.filled * c].to_vec()
+        }
+    }
+
     /// Pushes a frame of `samples.len() / channels` samples whose first sample is `seq`.
     pub fn push(&mut self, seq: u64, samples: &[f32], out: &mut Vec<Item>) -> Pushed {
         let c = self.channels();

@@ -84,6 +84,11 @@ pub async fn start_server_with(
         stream: StreamConfig {
             // Generous: a loaded 2-core machine; the client's own deadline is what is tested.
             deadline: Some(Duration::from_secs(30)),
+            // Streams here replay recordings faster than real time: no real-time budget.
+            intake: exogate_gate::intake::IntakeLimits {
+                burst_s: None,
+                ..Default::default()
+            },
             ..StreamConfig::default()
         },
         max_message_bytes: 1 << 20,
@@ -94,6 +99,8 @@ pub async fn start_server_with(
         admin: Default::default(),
         tls,
         watch_interval: None,
+        device_tokens: None,
+        limits: Default::default(),
     };
     RunningServer::start(cfg).await.expect("server starts")
 }

@@ -62,6 +62,7 @@ class Reason(str, enum.Enum):
     MODEL_ERROR = "model_error"
     DRAINING = "draining"
     HOLD = "hold"
+    OVERLOAD = "overload"
     UNSPECIFIED = "unspecified"
     # Local: no stream yet, or no decision on the new stream yet.
     CONNECTING = "connecting"
@@ -102,6 +103,7 @@ _FROM_PB = {
     pb.REASON_MODEL_ERROR: Reason.MODEL_ERROR,
     pb.REASON_DRAINING: Reason.DRAINING,
     pb.REASON_HOLD: Reason.HOLD,
+    pb.REASON_OVERLOAD: Reason.OVERLOAD,
 }
 
 # After these the next window comes `hop` samples later; after a fault the server refills a window.

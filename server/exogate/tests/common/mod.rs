@@ -74,6 +74,11 @@ pub fn config(repo: &Path) -> ServerConfig {
         stream: StreamConfig {
             // Generous: these tests check decisions, not timing, on a loaded 2-core machine.
             deadline: Some(Duration::from_secs(30)),
+            // Streams here replay recordings faster than real time: no real-time budget.
+            intake: exogate_gate::intake::IntakeLimits {
+                burst_s: None,
+                ..Default::default()
+            },
             ..StreamConfig::default()
         },
         max_message_bytes: 1 << 20,
@@ -84,6 +89,8 @@ pub fn config(repo: &Path) -> ServerConfig {
         admin: Default::default(),
         tls: None,
         watch_interval: None,
+        device_tokens: None,
+        limits: Default::default(),
     }
 }
 
