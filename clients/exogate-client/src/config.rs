@@ -40,6 +40,48 @@ pub struct ClientConfig {
     /// TLS to the server (an `https://` endpoint); with a device certificate, mTLS: the server
     /// then checks that the certificate names `device_id`.
     pub tls: Option<ClientTls>,
+    /// This device's token for a server started with `--device-tokens`: sent as the metadata
+    /// [`DEVICE_TOKEN_METADATA_KEY`] on every stream open, reconnections included. Set it with
+    /// [`ClientConfig::device_token`]; it is never logged and `Debug` shows only whether it is
+    /// set.
+    pub(crate) device_token: Option<DeviceToken>,
+}
+
+/// The gRPC metadata key a device's token travels in (the server's
+/// `exogate::device_tokens::METADATA_KEY`).
+pub const DEVICE_TOKEN_METADATA_KEY: &str = "x-exogate-device-token";
+
+/// A device token: a bearer secret, shown by `Debug` as `<redacted>`.
+#[derive(Clone, PartialEq, Eq)]
+pub(crate) struct DeviceToken(String);
+
+impl std::fmt::Debug for DeviceToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("<redacted>")
+    }
+}
+
+impl DeviceToken {
+    /// The metadata value, marked sensitive (HTTP/2 does not index it; `Debug` hides it).
+    pub(crate) fn metadata(
+        &self,
+    ) -> Result<tonic::metadata::MetadataValue<tonic::metadata::Ascii>, ClientError> {
+        // gRPC ASCII metadata: printable ASCII; HTTP/2 peers strip spaces at the ends, which
+        // would change the token's hash on the server.
+        let t = &self.0;
+        let printable = t.bytes().all(|b| (0x20..=0x7e).contains(&b));
+        if t.is_empty() || !printable || t.trim() != t {
+            return Err(ClientError::Config(
+                "the device token must be non-empty printable ASCII without spaces at its ends"
+                    .into(),
+            ));
+        }
+        let mut v = tonic::metadata::MetadataValue::try_from(t.as_str()).map_err(|_| {
+            ClientError::Config("the device token is not a valid metadata value".into())
+        })?;
+        v.set_sensitive(true);
+        Ok(v)
+    }
 }
 
 /// TLS settings of a device: PEM bytes, never logged.
@@ -102,7 +144,23 @@ impl ClientConfig {
             backoff: Backoff::default(),
             decision_buffer: 1024,
             tls: None,
+            device_token: None,
         }
+    }
+
+    /// Sends `token` as this device's token ([`DEVICE_TOKEN_METADATA_KEY`]) on every stream open,
+    /// for a server started with `--device-tokens`. The server refuses a stream without it
+    /// (UNAUTHENTICATED) or with a token that is not `device_id`'s (PERMISSION_DENIED); both are
+    /// permanent refusals. A token travels in the clear without TLS: use an `https://` endpoint.
+    #[must_use]
+    pub fn device_token(mut self, token: impl Into<String>) -> Self {
+        self.device_token = Some(DeviceToken(token.into()));
+        self
+    }
+
+    /// Whether a device token is set.
+    pub fn has_device_token(&self) -> bool {
+        self.device_token.is_some()
     }
 
     /// Samples between two evaluated windows (at least 1).
@@ -151,6 +209,9 @@ impl ClientConfig {
                 "TLS is configured but the endpoint {:?} is not https://",
                 self.endpoint
             ));
+        }
+        if let Some(t) = &self.device_token {
+            t.metadata()?;
         }
         self.backoff.validate()
     }
@@ -260,5 +321,34 @@ mod tests {
         assert!(c.validate().is_ok());
         c.endpoint = "not a uri".into();
         assert!(matches!(c.validate(), Err(ClientError::Config(_))));
+    }
+
+    #[test]
+    fn a_device_token_is_validated_and_never_shown() {
+        let base = ClientConfig::new("http://127.0.0.1:1", "d", "m", vec!["a".into()], 175.0);
+        assert!(!base.has_device_token());
+        let c = base.clone().device_token("s3cr3t-t0ken");
+        assert!(c.has_device_token());
+        assert!(c.validate().is_ok());
+        let shown = format!("{c:?} {c:#?}");
+        assert!(!shown.contains("s3cr3t-t0ken"), "{shown}");
+        assert!(shown.contains("<redacted>"), "{shown}");
+        let m = c
+            .device_token
+            .as_ref()
+            .and_then(|t| t.metadata().ok())
+            .expect("a valid token");
+        assert!(m.is_sensitive());
+        assert_eq!(m.to_str().ok(), Some("s3cr3t-t0ken"));
+        assert!(!format!("{m:?}").contains("s3cr3t"));
+        for bad in ["", "line\nbreak", "tab\tinside", "caf\u{e9}", " padded"] {
+            let e = base.clone().device_token(bad).validate();
+            match e {
+                Err(ClientError::Config(msg)) => {
+                    assert!(bad.is_empty() || !msg.contains(bad), "{msg}")
+                }
+                other => panic!("{bad:?}: {other:?}"),
+            }
+        }
     }
 }

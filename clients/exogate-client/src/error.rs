@@ -9,7 +9,9 @@ pub enum ClientError {
     #[error("invalid client configuration: {0}")]
     Config(String),
     /// The server refused the stream for a reason retrying cannot fix (unknown model or version,
-    /// channel layout or rate that does not match the model, bad `Open`). Not retried.
+    /// channel layout or rate that does not match the model, bad `Open`; a device id its client
+    /// certificate does not name; a missing device token (UNAUTHENTICATED) or one that is not
+    /// this device's (PERMISSION_DENIED)). Not retried.
     #[error(
         "the server refused the gate stream for model {model:?} v{version} ({code:?}): {message}"
     )]
@@ -69,6 +71,10 @@ mod tests {
             Code::NotFound,
             Code::FailedPrecondition,
             Code::InvalidArgument,
+            Code::Unimplemented,
+            // A missing device token, or another device's (and mTLS's wrong certificate).
+            Code::Unauthenticated,
+            Code::PermissionDenied,
         ] {
             assert!(is_permanent(c), "{c:?}");
         }

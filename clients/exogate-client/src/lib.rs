@@ -34,7 +34,8 @@
 //!   backoff and reopens the stream. Sequence numbers continue, so the server reports the gap as a
 //!   sensor fault and warms up again before it assists;
 //! - the server refuses the stream permanently (NOT_FOUND, FAILED_PRECONDITION, INVALID_ARGUMENT,
-//!   ...: [`Reason::Refused`] and [`ClientError::Refused`]); that is not retried.
+//!   UNAUTHENTICATED, PERMISSION_DENIED, ...: [`Reason::Refused`] and [`ClientError::Refused`]);
+//!   that is not retried ([`is_permanent`]).
 //!
 //! The watchdog is evaluated inside `current()` from the samples' push times, so it holds even if
 //! the client's task is starved.
@@ -43,6 +44,22 @@
 //! certificate, and for mTLS this device's certificate and key) and use an `https://` endpoint.
 //! A server started with `--tls-client-ca` refuses a stream whose device id the certificate does
 //! not name (PERMISSION_DENIED: permanent, not retried).
+//!
+//! Per-device tokens: for a server started with `--device-tokens FILE`, set this device's token
+//! with [`ClientConfig::device_token`]. It is sent as the metadata
+//! [`DEVICE_TOKEN_METADATA_KEY`] (`x-exogate-device-token`) on every stream open, reconnections
+//! included, and is never logged (`Debug` shows `<redacted>`). Without it the server refuses the
+//! stream with UNAUTHENTICATED, with another device's token with PERMISSION_DENIED: both
+//! permanent. Use it over TLS; in plaintext the token crosses the network in the clear.
+//!
+//! ```no_run
+//! # fn demo(channels: Vec<String>) -> exogate_client::ClientConfig {
+//! use exogate_client::ClientConfig;
+//! let token = std::fs::read_to_string("/etc/exo/exo-7.token").unwrap_or_default();
+//! ClientConfig::new("https://exogate:50051", "exo-7", "ensemble-gait-phase", channels, 175.0)
+//!     .device_token(token.trim())
+//! # }
+//! ```
 
 mod client;
 mod config;
@@ -51,6 +68,6 @@ mod state;
 mod worker;
 
 pub use client::{Connection, Decisions, GateClient};
-pub use config::{Backoff, ClientConfig, ClientTls};
+pub use config::{Backoff, ClientConfig, ClientTls, DEVICE_TOKEN_METADATA_KEY};
 pub use error::{ClientError, PushError, is_permanent};
 pub use state::{Decision, GateState, Reason, ShadowResult, Stats};

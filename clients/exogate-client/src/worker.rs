@@ -391,7 +391,17 @@ async fn open(
     };
     tx.try_send(open)
         .map_err(|_| OpenError::Transient("cannot queue the open message".into()))?;
-    match tokio::time::timeout(cfg.connect_timeout, client.stream(ReceiverStream::new(rx))).await {
+    let mut request = tonic::Request::new(ReceiverStream::new(rx));
+    if let Some(token) = &cfg.device_token {
+        // Checked by `validate` before the client started.
+        let value = token
+            .metadata()
+            .map_err(|e| OpenError::Transient(e.to_string()))?;
+        request
+            .metadata_mut()
+            .insert(crate::config::DEVICE_TOKEN_METADATA_KEY, value);
+    }
+    match tokio::time::timeout(cfg.connect_timeout, client.stream(request)).await {
         Err(_) => Err(OpenError::Transient(format!(
             "the server did not accept the stream within {:?}",
             cfg.connect_timeout

@@ -75,6 +75,15 @@ pub async fn start_server_with(
     addr: SocketAddr,
     tls: Option<exogate::tls::TlsFiles>,
 ) -> RunningServer {
+    start_server_full(addr, tls, None).await
+}
+
+/// The real server on `addr`, with TLS and a device token file (`--device-tokens`) when given.
+pub async fn start_server_full(
+    addr: SocketAddr,
+    tls: Option<exogate::tls::TlsFiles>,
+    device_tokens: Option<PathBuf>,
+) -> RunningServer {
     exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
     let cfg = ServerConfig {
         repository: repository(),
@@ -99,7 +108,7 @@ pub async fn start_server_with(
         admin: Default::default(),
         tls,
         watch_interval: None,
-        device_tokens: None,
+        device_tokens,
         limits: Default::default(),
     };
     RunningServer::start(cfg).await.expect("server starts")
