@@ -2,6 +2,7 @@
 
 from .client import (
     CHANNELS,
+    DEVICE_TOKEN_METADATA_KEY,
     PERMANENT_CODES,
     Backoff,
     ClientClosed,
@@ -19,6 +20,7 @@ from .client import (
 
 __all__ = [
     "CHANNELS",
+    "DEVICE_TOKEN_METADATA_KEY",
     "PERMANENT_CODES",
     "Backoff",
     "ClientClosed",

@@ -119,7 +119,12 @@ _EXPECTS_NEXT_WINDOW = frozenset(
     }
 )
 
+#: The gRPC metadata key a device's token travels in (a server with ``--device-tokens``).
+DEVICE_TOKEN_METADATA_KEY = "x-exogate-device-token"
+
 #: Status codes that refuse a stream for good: retrying the same ``Open`` cannot succeed.
+#: UNAUTHENTICATED and PERMISSION_DENIED also answer a missing or wrong device token (and, with
+#: mTLS, a certificate that does not name the device).
 PERMANENT_CODES = frozenset(
     {
         grpc.StatusCode.NOT_FOUND,
@@ -138,7 +143,8 @@ class ClientError(Exception):
 
 class StreamRefused(ClientError):
     """The server refused the stream permanently (unknown model or version, wrong channels or
-    rate, bad open). Not retried."""
+    rate, bad open; no device token: UNAUTHENTICATED; another device's token or certificate:
+    PERMISSION_DENIED). Not retried."""
 
     def __init__(self, code: grpc.StatusCode, details: str, model: str, version: int):
         self.code = code
@@ -314,6 +320,12 @@ class GateClient:
 
     ``target`` is ``host:port`` (e.g. ``127.0.0.1:50051``). Call :meth:`start` (or use it as a
     context manager), then :meth:`push_samples` every tick and read :meth:`current`.
+
+    ``device_token``: this device's token for a server started with ``--device-tokens``, sent as
+    the metadata ``x-exogate-device-token`` on every stream open (reconnections included). It is
+    never logged. Without it such a server refuses the stream (UNAUTHENTICATED), with another
+    device's token too (PERMISSION_DENIED): both raise :class:`StreamRefused`. Use it with
+    ``tls``: in plaintext the token crosses the network in the clear.
     """
 
     def __init__(
@@ -334,6 +346,7 @@ class GateClient:
         backoff: Optional[Backoff] = None,
         decision_buffer: int = 1024,
         tls: Optional["Tls"] = None,
+        device_token: Optional[str] = None,
     ):
         if not device_id.strip():
             raise ValueError("device_id is empty")
@@ -345,6 +358,20 @@ class GateClient:
             raise ValueError(f"sample rate {sample_rate_hz} Hz is not positive")
         if queue_capacity < 1 or max_frame_samples < 1 or decision_buffer < 1:
             raise ValueError("queue_capacity, max_frame_samples and decision_buffer must be >= 1")
+        self._metadata: Tuple[Tuple[str, str], ...] = ()
+        if device_token is not None:
+            # gRPC ASCII metadata; HTTP/2 peers strip spaces at the ends, which would change the
+            # token's hash on the server. The message never includes the token.
+            if (
+                not isinstance(device_token, str)
+                or not device_token
+                or device_token.strip() != device_token
+                or not all(0x20 <= ord(ch) <= 0x7E for ch in device_token)
+            ):
+                raise ValueError(
+                    "device_token must be a non-empty str of printable ASCII without spaces at its ends"
+                )
+            self._metadata = ((DEVICE_TOKEN_METADATA_KEY, device_token),)
         self.target = target
         self.tls = tls
         self.device_id = device_id
@@ -605,7 +632,7 @@ class GateClient:
         try:
             self._wait_connected(channel)
             conn = _Conn(quiet_since=time.monotonic())
-            call = pb_grpc.GateStub(channel).Stream(self._requests(conn))
+            call = pb_grpc.GateStub(channel).Stream(self._requests(conn), metadata=self._metadata)
             # Headers (accepted) or the status (refused) arrive in one round trip.
             waiter = threading.Thread(target=call.initial_metadata, daemon=True)
             waiter.start()
