@@ -1,8 +1,8 @@
 //! `exo-sim fleet` against the real server in-process on 127.0.0.1:0 (real bundles, ONNX Runtime):
 //! the report is complete, its metrics are what the gate library's metric functions give on the
 //! recorded decisions, fault windows are all disengaged, the JSON has every figure, realtime
-//! pacing follows the device rate, an unknown model fails clearly, and the fleet streams over
-//! mTLS with a certificate per device.
+//! pacing follows the device rate, an unknown model fails clearly, the fleet streams over
+//! mTLS with a certificate per device, and with a token per device (`--device-token-dir`).
 //!
 //! `EXOGATE_TEST_REPOSITORY` points the tests at another model repository (default
 //! `models/repository`), `EXOGATE_TEST_MODEL` at another model (default `ensemble-gait-phase`).
@@ -43,6 +43,14 @@ async fn start_with(
     routing: exogate::routing::RoutingConfig,
     tls: Option<exogate::tls::TlsFiles>,
 ) -> RunningServer {
+    start_full(routing, tls, None).await
+}
+
+async fn start_full(
+    routing: exogate::routing::RoutingConfig,
+    tls: Option<exogate::tls::TlsFiles>,
+    device_tokens: Option<PathBuf>,
+) -> RunningServer {
     exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
     let cfg = ServerConfig {
         repository: repository(),
@@ -67,7 +75,7 @@ async fn start_with(
         admin: Default::default(),
         tls,
         watch_interval: None,
-        device_tokens: None,
+        device_tokens,
         limits: Default::default(),
     };
     let s = RunningServer::start(cfg).await.expect("server starts");
@@ -685,5 +693,161 @@ async fn the_fleet_streams_over_mtls_with_a_certificate_per_device() {
         .find(|d| d.id == "exo-001")
         .unwrap();
     assert!(ok.decisions > 0, "{ok:?}");
+    server.stop().await.unwrap();
+}
+
+/// SHA-256 (hex) of `token`'s bytes, by the coreutils command (as docs/DEPLOY.md makes the file).
+fn sha256_hex(token: &str) -> String {
+    use std::io::Write;
+    let mut child = std::process::Command::new("sha256sum")
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("sha256sum runs");
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(token.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    text.split_whitespace().next().unwrap().to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_fleet_streams_with_a_token_per_device() {
+    let tmp = tempfile::tempdir().unwrap();
+    let tokens = [
+        ("exo-001", "3c0f9a1e5b7d4f22a8e6c1d0b9f3a7e4"),
+        ("exo-002", "e81b2d6f0a4c9e3752d1f8a6b0c4e297"),
+    ];
+    // The server's file: hashes only.
+    let file = tmp.path().join("device-tokens.sha256");
+    let lines: String = tokens
+        .iter()
+        .map(|(id, t)| format!("{id} {}\n", sha256_hex(t)))
+        .collect();
+    std::fs::write(&file, lines).unwrap();
+    // The devices' files: one a device; a trailing newline (an editor's, `echo`'s) is trimmed.
+    let dir = tmp.path().join("device-tokens");
+    std::fs::create_dir(&dir).unwrap();
+    for (id, t) in tokens {
+        std::fs::write(dir.join(format!("{id}.token")), format!("{t}\n")).unwrap();
+    }
+    let server = start_full(Default::default(), None, Some(file)).await;
+    let mut cfg = FleetConfig::new(
+        format!("127.0.0.1:{}", server.grpc_addr.port()),
+        2,
+        Duration::from_secs(3),
+    );
+    cfg.models = vec![model()];
+    cfg.device_token_dir = Some(dir.clone());
+    let report = tokio::time::timeout(
+        Duration::from_secs(60),
+        fleet::run(&cfg, CancellationToken::new()),
+    )
+    .await
+    .expect("finishes in time")
+    .expect("runs with the tokens");
+    assert!(report.errors.is_empty(), "{:?}", report.errors);
+    assert_eq!(report.per_device.len(), 2);
+    for d in &report.per_device {
+        assert!(d.decisions > 0, "{d:?}");
+    }
+
+    // A device without its token file: the run fails before any device connects, naming the
+    // file (not with the server's refusal).
+    cfg.devices = 3;
+    let err = tokio::time::timeout(
+        Duration::from_secs(10),
+        fleet::run(&cfg, CancellationToken::new()),
+    )
+    .await
+    .expect("fails at once")
+    .expect_err("exo-003 has no token");
+    let msg = format!("{err:#}");
+    assert!(msg.contains("exo-003.token"), "{msg}");
+    assert!(!msg.contains("refused"), "{msg}");
+    // An empty token file is refused the same way.
+    std::fs::write(dir.join("exo-003.token"), "  \n").unwrap();
+    let msg = format!(
+        "{:#}",
+        fleet::run(&cfg, CancellationToken::new())
+            .await
+            .unwrap_err()
+    );
+    assert!(
+        msg.contains("exo-003.token") && msg.contains("empty"),
+        "{msg}"
+    );
+    std::fs::remove_file(dir.join("exo-003.token")).unwrap();
+
+    // No tokens at all: the server refuses every stream (UNAUTHENTICATED).
+    cfg.devices = 2;
+    cfg.device_token_dir = None;
+    let err = fleet::run(&cfg, CancellationToken::new())
+        .await
+        .expect_err("no device has a token");
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("Unauthenticated") && msg.contains("x-exogate-device-token"),
+        "{msg}"
+    );
+
+    // exo-002's token in exo-001's file: exo-001 is refused (PERMISSION_DENIED), exo-002 streams.
+    let swapped = tmp.path().join("swapped");
+    std::fs::create_dir(&swapped).unwrap();
+    std::fs::write(swapped.join("exo-001.token"), tokens[1].1).unwrap();
+    std::fs::write(swapped.join("exo-002.token"), tokens[1].1).unwrap();
+    cfg.device_token_dir = Some(swapped);
+    let report = fleet::run(&cfg, CancellationToken::new())
+        .await
+        .expect("one device streams");
+    let refused = report.errors.join("\n");
+    assert!(
+        refused.contains("exo-001") && refused.contains("PermissionDenied"),
+        "{refused}"
+    );
+    assert!(!refused.contains(tokens[1].1), "{refused}");
+    let ok = report
+        .per_device
+        .iter()
+        .find(|d| d.id == "exo-002")
+        .unwrap();
+    assert!(ok.decisions > 0, "{ok:?}");
+
+    // The command line: `exo-sim fleet --device-token-dir DIR` streams; a missing file fails
+    // with its name.
+    let exe = env!("CARGO_BIN_EXE_exo-sim");
+    let addr = format!("127.0.0.1:{}", server.grpc_addr.port());
+    let model = model();
+    let fleet_cmd = move |devices: &str| {
+        std::process::Command::new(exe)
+            .args(["fleet", "--server", &addr])
+            .args(["--devices", devices, "--duration", "2", "--quiet"])
+            .args(["--model", &model])
+            .arg("--device-token-dir")
+            .arg(&dir)
+            .output()
+            .expect("exo-sim runs")
+    };
+    let out = tokio::task::spawn_blocking(move || (fleet_cmd("2"), fleet_cmd("3")))
+        .await
+        .unwrap();
+    let (ok, missing) = out;
+    let stdout = String::from_utf8_lossy(&ok.stdout);
+    let stderr = String::from_utf8_lossy(&ok.stderr);
+    assert!(ok.status.success(), "{stdout}\n{stderr}");
+    for (_, t) in tokens {
+        assert!(
+            !stdout.contains(t) && !stderr.contains(t),
+            "the token is printed"
+        );
+    }
+    assert!(!missing.status.success());
+    let stderr = String::from_utf8_lossy(&missing.stderr);
+    assert!(stderr.contains("exo-003.token"), "{stderr}");
     server.stop().await.unwrap();
 }

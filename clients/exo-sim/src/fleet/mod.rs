@@ -97,6 +97,35 @@ pub struct FleetConfig {
     pub view: View,
     /// TLS to the server (the endpoint becomes `https://`), with each device's identity for mTLS.
     pub tls: Option<FleetTls>,
+    /// Per-device tokens (a server with `--device-tokens`): `DIR/<device-id>.token` per device,
+    /// its content trimmed. Every file is read before any device connects.
+    pub device_token_dir: Option<PathBuf>,
+}
+
+/// Each device's token from `dir/<id>.token` (the file's content, trimmed), in the order of
+/// `ids`. A missing, unreadable or empty file fails, naming it.
+fn read_device_tokens<'a>(
+    dir: &std::path::Path,
+    ids: impl Iterator<Item = &'a str>,
+) -> anyhow::Result<Vec<String>> {
+    ids.map(|id| {
+        let path = dir.join(format!("{id}.token"));
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "device {id}: cannot read its device token file {}",
+                path.display()
+            )
+        })?;
+        let token = text.trim();
+        if token.is_empty() {
+            bail!(
+                "device {id}: the device token file {} is empty",
+                path.display()
+            );
+        }
+        Ok(token.to_string())
+    })
+    .collect()
 }
 
 /// TLS of a fleet: the CA that signed the server's certificate, and where each device's
@@ -172,6 +201,7 @@ impl FleetConfig {
             deadline: None,
             view: View::Off,
             tls: None,
+            device_token_dir: None,
         }
     }
 
@@ -314,6 +344,14 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
             .collect(),
         None => vec![None; sources.len()],
     };
+    // So is every device's token.
+    let tokens: Vec<Option<String>> = match &cfg.device_token_dir {
+        Some(dir) => read_device_tokens(dir, sources.iter().map(|(id, _)| id.as_str()))?
+            .into_iter()
+            .map(Some)
+            .collect(),
+        None => vec![None; sources.len()],
+    };
     let shared: Arc<Vec<Arc<DeviceShared>>> = Arc::new(
         sources
             .iter()
@@ -343,13 +381,13 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
         View::Off => None,
     };
     let mut tasks = Vec::with_capacity(cfg.devices);
-    for (i, ((id, src), tls)) in sources.into_iter().zip(tls).enumerate() {
+    for (i, (((id, src), tls), token)) in sources.into_iter().zip(tls).zip(tokens).enumerate() {
         let model = cfg.models[i % cfg.models.len()].clone();
         let cfg = cfg.clone();
         let sh = shared[i].clone();
         let stop = stop.clone();
         tasks.push(tokio::spawn(async move {
-            device(id, model, src, tls, cfg, sh, stop, t0).await
+            device(id, model, src, tls, token, cfg, sh, stop, t0).await
         }));
     }
     let mut runs = Vec::with_capacity(tasks.len());
@@ -378,6 +416,7 @@ async fn device(
     model: String,
     src: Source,
     tls: Option<exogate_client::ClientTls>,
+    token: Option<String>,
     cfg: FleetConfig,
     shared: Arc<DeviceShared>,
     stop: CancellationToken,
@@ -400,6 +439,9 @@ async fn device(
     ccfg.queue_capacity = 4096;
     ccfg.max_frame_samples = MAX_MESSAGE_SAMPLES;
     ccfg.tls = tls;
+    if let Some(t) = token {
+        ccfg = ccfg.device_token(t);
+    }
     let Source {
         samples,
         truth,
@@ -727,6 +769,11 @@ pub struct FleetArgs {
     /// mTLS: a directory with `<device-id>.pem` and `<device-id>.key` per device (exo-001, ...).
     #[arg(long, requires = "tls_ca")]
     pub tls_identity_dir: Option<PathBuf>,
+    /// Per-device tokens (a server with --device-tokens): a directory with `<device-id>.token`
+    /// per device (exo-001, ...), the token being the file's content trimmed; sent as the
+    /// metadata x-exogate-device-token. Use with TLS: tokens travel in the clear without it.
+    #[arg(long)]
+    pub device_token_dir: Option<PathBuf>,
 }
 
 impl FleetArgs {
@@ -771,6 +818,7 @@ impl FleetArgs {
                 _ => FleetIdentity::None,
             },
         });
+        cfg.device_token_dir = self.device_token_dir.clone();
         use std::io::IsTerminal;
         cfg.view = if self.quiet || !std::io::stdout().is_terminal() {
             View::Off
