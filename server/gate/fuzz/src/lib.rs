@@ -1528,6 +1528,8 @@ pub enum WindowLen {
     Short(u8),
     Long(u8),
     Empty,
+    /// A whole window and part of a sample more.
+    Ragged(u8),
 }
 
 /// The values of a message before its patches.
@@ -1774,10 +1776,10 @@ pub fn run_sequence(data: &[u8]) -> Stats {
                     WindowLen::Short(k) => (w.saturating_sub(1 + k as usize % w), 0),
                     WindowLen::Long(k) => (w + 1 + k as usize % w, 0),
                     WindowLen::Empty => (0, 0),
+                    WindowLen::Ragged(e) => (w, 1 + e as usize % c.saturating_sub(1).max(1)),
                 };
-                let _ = extra;
                 let first = seq.wrapping_sub(rows.saturating_sub(1) as u64);
-                let data = fill(&content, rows, c, first, 0, &mut u);
+                let data = fill(&content, rows, c, first, extra, &mut u);
                 dev.tick(dt, hop, rate);
                 dev.last_window = Some(seq);
                 let req = pb::StreamRequest {
