@@ -116,6 +116,9 @@ pub struct StreamConfig {
     /// RESOURCE_EXHAUSTED.
     pub max_streams: usize,
     pub score: ScoreLimits,
+    /// Test seam: the stream task panics on a frame starting at this sequence number.
+    #[cfg(test)]
+    pub panic_at_seq: Option<u64>,
 }
 
 impl Default for StreamConfig {
@@ -130,6 +133,8 @@ impl Default for StreamConfig {
             open_timeout: Duration::from_secs(5),
             max_streams: 2048,
             score: ScoreLimits::default(),
+            #[cfg(test)]
+            panic_at_seq: None,
         }
     }
 }
@@ -499,7 +504,13 @@ impl pb::gate_server::Gate for GateService {
         }
         drop(req);
         let started = Instant::now();
-        let batcher = loaded.score_batcher();
+        // The first call starts the model's score thread (an ONNX Runtime session: blocking
+        // work, kept off the async workers that serve the streams).
+        let l = loaded.clone();
+        let batcher = tokio::task::spawn_blocking(move || l.score_batcher().clone())
+            .await
+            .map_err(|e| Status::internal(format!("cannot start the score thread: {e}")))?;
+        let batcher = &batcher;
         let mut resp = pb::ScoreResponse {
             model: m.name.clone(),
             version: m.version,
@@ -802,6 +813,13 @@ impl GateService {
                 tracing::warn!(group = %group, shadow = %s.model, e = %e.message(), "shadow does not fit the stream: skipped");
                 continue;
             }
+            // The shadow's thread starts on first use (an ONNX Runtime session): blocking
+            // work, done here off the async workers and before the stream's first frame.
+            let l = loaded.clone();
+            let _ = tokio::task::spawn_blocking(move || {
+                l.shadow_batcher();
+            })
+            .await;
             let want = (s.hop as usize).max(hop);
             let shadow_hop = (want.div_ceil(hop) * hop).min(loaded.model.window());
             planned.push(ShadowPlan {
@@ -1083,6 +1101,12 @@ impl<'s> StreamTask<'s> {
             Some(pb::stream_request::Msg::Open(_)) => Message::Open,
             None => Message::Empty,
         };
+        #[cfg(test)]
+        if let Message::Frames { seq, .. } = msg
+            && self.svc.config.panic_at_seq == Some(seq)
+        {
+            panic!("injected panic in the stream task at seq {seq}");
+        }
         match self.intake.admit(msg, now_s) {
             Admitted::Frames { seq, samples } => {
                 self.p.gate.push_frames(seq, samples, &mut self.steps);
@@ -1358,5 +1382,103 @@ impl<'s> StreamTask<'s> {
                 Some(Ended::Status(Box::new(last), Status::internal(detail)))
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+    use crate::server::{RunningServer, ServerConfig};
+
+    fn sample(t: u64) -> Vec<f32> {
+        (0..16)
+            .map(|ch| {
+                let amp = if ch % 8 < 3 { 0.8 } else { 40.0 };
+                amp * ((t as f32 / 175.0) * 11.0 + ch as f32).sin()
+            })
+            .collect()
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_panic_in_a_stream_task_sends_a_last_decision_and_internal() {
+        exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
+        let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/repository");
+        let mut cfg = ServerConfig::new(
+            repo,
+            "127.0.0.1:0".parse().unwrap(),
+            "127.0.0.1:0".parse().unwrap(),
+        );
+        cfg.telemetry.zenoh = None;
+        cfg.telemetry.zenoh_required = false;
+        cfg.stream.panic_at_seq = Some(175);
+        cfg.stream.deadline = Some(Duration::from_secs(30));
+        let server = RunningServer::start(cfg).await.unwrap();
+        let mut c = pb::gate_client::GateClient::connect(format!("http://{}", server.grpc_addr))
+            .await
+            .unwrap();
+        let channels: Vec<String> = server
+            .registry
+            .snapshot()
+            .resolve("ensemble-gait-phase", 0)
+            .unwrap()
+            .model
+            .manifest
+            .channel_names()
+            .into_iter()
+            .map(String::from)
+            .collect();
+        let open_req = |device: &str| pb::StreamRequest {
+            msg: Some(pb::stream_request::Msg::Open(pb::Open {
+                device_id: device.into(),
+                model: "ensemble-gait-phase".into(),
+                version: 0,
+                channels: channels.clone(),
+                sample_rate_hz: 175.0,
+                hop: 25,
+            })),
+        };
+        let frames = |seq: u64, n: u64| pb::StreamRequest {
+            msg: Some(pb::stream_request::Msg::Frames(pb::Frames {
+                seq,
+                samples: (seq..seq + n).flat_map(sample).collect(),
+            })),
+        };
+        let (tx, rx) = mpsc::channel(16);
+        tx.send(open_req("p")).await.unwrap();
+        let mut decisions = c
+            .stream(ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        tx.send(frames(0, 175)).await.unwrap();
+        let first = decisions.message().await.unwrap().unwrap();
+        assert_eq!(first.seq, 174);
+        tx.send(frames(175, 25)).await.unwrap();
+        let last = decisions.message().await.unwrap().unwrap();
+        assert!(!last.assist && last.torque_scale == 0.0, "{last:?}");
+        assert_eq!(last.reason, pb::Reason::ModelError as i32);
+        assert_eq!(last.seq, 174, "the last sample the stream took in");
+        let end = decisions.message().await.unwrap_err();
+        assert_eq!(end.code(), tonic::Code::Internal, "{end:?}");
+        // The server serves on, and the stream's slot is free.
+        let (tx2, rx2) = mpsc::channel(16);
+        tx2.send(open_req("q")).await.unwrap();
+        let mut d2 = c
+            .stream(ReceiverStream::new(rx2))
+            .await
+            .unwrap()
+            .into_inner();
+        tx2.send(frames(0, 175)).await.unwrap();
+        assert_eq!(d2.message().await.unwrap().unwrap().seq, 174);
+        drop(tx2);
+        while let Ok(Some(_)) = d2.message().await {}
+        let t0 = Instant::now();
+        while server.metrics.active_streams.get() != 0 && t0.elapsed() < Duration::from_secs(5) {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        assert_eq!(server.metrics.active_streams.get(), 0);
+        server.stop().await.unwrap();
     }
 }

@@ -38,6 +38,7 @@ pub struct Metrics {
     pub overload: IntCounterVec,
     pub inference_panics: IntCounterVec,
     pub sse_clients: IntGauge,
+    pub alive_tasks: IntGauge,
 }
 
 /// The window over which `exogate_ood_ratio` is computed.
@@ -174,6 +175,11 @@ impl Metrics {
             "Open dashboard event streams (/v1/events).",
         )
         .expect("valid metric");
+        let alive_tasks = IntGauge::new(
+            "exogate_runtime_alive_tasks",
+            "Tasks alive in the server's async runtime (streams, connections, telemetry); sampled every 250 ms. Should return to its idle level when the streams close.",
+        )
+        .expect("valid metric");
         for c in [
             Box::new(decisions.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(inference_duration.clone()),
@@ -194,6 +200,7 @@ impl Metrics {
             Box::new(overload.clone()),
             Box::new(inference_panics.clone()),
             Box::new(sse_clients.clone()),
+            Box::new(alive_tasks.clone()),
         ] {
             registry.register(c).expect("metric names are unique");
         }
@@ -221,6 +228,7 @@ impl Metrics {
             overload,
             inference_panics,
             sse_clients,
+            alive_tasks,
         }
     }
 

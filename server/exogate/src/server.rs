@@ -223,6 +223,7 @@ impl RunningServer {
             registry.clone(),
             serving.clone(),
             health_reporter.clone(),
+            metrics.clone(),
             shutdown.clone(),
         ));
         let token = shutdown.clone();
@@ -342,13 +343,16 @@ impl RunningServer {
     }
 }
 
-/// Keeps the gRPC health service in step with [`ServingState::check`].
+/// Keeps the gRPC health service in step with [`ServingState::check`], and samples the runtime's
+/// task count.
 async fn health_monitor(
     registry: Arc<Registry>,
     serving: Arc<ServingState>,
     reporter: tonic_health::server::HealthReporter,
+    metrics: Metrics,
     shutdown: CancellationToken,
 ) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Handle::current().metrics();
     let mut tick = tokio::time::interval(Duration::from_millis(250));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut last: Option<bool> = None;
@@ -357,6 +361,9 @@ async fn health_monitor(
             () = shutdown.cancelled() => return Ok(()),
             _ = tick.tick() => {}
         }
+        metrics
+            .alive_tasks
+            .set(i64::try_from(runtime.num_alive_tasks()).unwrap_or(i64::MAX));
         let verdict = serving.check(&registry);
         let up = verdict.is_ok();
         if last != Some(up) {
