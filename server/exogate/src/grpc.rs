@@ -36,6 +36,12 @@
 //! # Faults
 //! A panic in a stream task is caught: the device gets a final disengaging decision and
 //! `INTERNAL`, and the server goes on.
+//!
+//! # One stream per device
+//! A stream opened under a device id that already streams supersedes the older stream: that one
+//! gets a final disengaging decision (reason `draining`) and `ABORTED`. A device that reconnects
+//! before its old connection was reaped gets through at once, and two streams never mix under
+//! one id.
 
 use std::collections::VecDeque;
 use std::panic::AssertUnwindSafe;
@@ -154,6 +160,9 @@ pub struct GateService {
     pub admin: AdminAuth,
     streams: Arc<Semaphore>,
     score_calls: Arc<Semaphore>,
+    /// The live stream of each device id: a newer stream under the same id supersedes it.
+    live: Arc<std::sync::Mutex<std::collections::HashMap<String, (u64, CancellationToken)>>>,
+    next_stream: Arc<AtomicU64>,
 }
 
 impl GateService {
@@ -171,6 +180,8 @@ impl GateService {
         Self {
             streams: Arc::new(Semaphore::new(config.max_streams)),
             score_calls: Arc::new(Semaphore::new(config.score.concurrency)),
+            live: Arc::default(),
+            next_stream: Arc::default(),
             registry,
             metrics,
             config,
@@ -361,6 +372,10 @@ struct Progress {
 }
 
 type DecisionStream = Pin<Box<dyn futures::Stream<Item = Result<pb::Decision, Status>> + Send>>;
+
+fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 
 fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
     p.downcast_ref::<&str>()
@@ -883,8 +898,25 @@ impl GateService {
             version = ctx.version, hop = plan.hop, shadows = plan.shadows.len(),
             "stream opened"
         );
-        let task = StreamTask::new(self, plan, tx.clone(), progress.clone(), peer.clone());
+        // One live stream per device id: a newer one (a device that reconnects before its old
+        // connection was reaped, or another client under its id) ends the older one, so that
+        // two streams never mix under one id (its arm, telemetry key and dashboard line).
+        let id = self.next_stream.fetch_add(1, Ordering::Relaxed);
+        let superseded = CancellationToken::new();
+        if let Some((_, older)) =
+            lock(&self.live).insert(ctx.device_id.clone(), (id, superseded.clone()))
+        {
+            older.cancel();
+        }
+        let mut task = StreamTask::new(self, plan, tx.clone(), progress.clone(), peer.clone());
+        task.superseded = superseded;
         let ran = AssertUnwindSafe(task.run(inbound)).catch_unwind().await;
+        {
+            let mut live = lock(&self.live);
+            if live.get(&ctx.device_id).is_some_and(|(i, _)| *i == id) {
+                live.remove(&ctx.device_id);
+            }
+        }
         if let Err(panic) = ran {
             let what = panic_text(&*panic);
             let version = progress.version.load(Ordering::Relaxed);
@@ -952,6 +984,8 @@ struct StreamTask<'s> {
     progress: Arc<Progress>,
     peer: String,
     overload_logged: Option<Instant>,
+    /// Cancelled when a newer stream opens under the same device id.
+    superseded: CancellationToken,
     rate_refusals: prometheus::IntCounter,
     late: prometheus::IntCounter,
 }
@@ -1013,6 +1047,7 @@ impl<'s> StreamTask<'s> {
             progress,
             peer,
             overload_logged: None,
+            superseded: CancellationToken::new(),
             rate_refusals: svc.metrics.overload.with_label_values(&["rate"]),
             late: svc.metrics.overload.with_label_values(&["late"]),
         }
@@ -1051,6 +1086,15 @@ impl<'s> StreamTask<'s> {
                     self.svc.telemetry.decision(&d);
                     let _ = self.tx.send(Ok(d)).await;
                     return Ended::Done;
+                }
+                () = self.superseded.cancelled() => {
+                    let detail = format!(
+                        "superseded: a newer stream opened under device id {:?}; this one ends",
+                        self.ctx.device_id
+                    );
+                    tracing::warn!(device = %self.ctx.device_id, peer = %self.peer, "stream superseded by a newer one under the same device id");
+                    let last = self.ctx.last_word(self.intake.last_seq(), Reason::Draining, detail.clone());
+                    return Ended::Status(Box::new(last), Status::aborted(detail));
                 }
                 Some((outcome, received)) = self.pending.next(), if !self.pending.is_empty() => {
                     if !self.on_result(outcome, received).await {

@@ -1325,3 +1325,37 @@ async fn a_routing_reload_that_fails_changes_nothing_at_all() {
     assert_eq!(state(), (vec![1], 1, vec!["h".to_string()], 1));
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_newer_stream_under_the_same_device_id_supersedes_the_older() {
+    let _timing = TIMING.read().await;
+    let server = start(config(&repository())).await;
+    let mut c = client(&server).await;
+    let mut old = open(&mut c, open_as(MODEL, "exo-7", 0, 25)).await.unwrap();
+    old.tx.send(frames(0, walk(0, 175))).await.unwrap();
+    old.next().await;
+    let mut new = open(&mut c, open_as(MODEL, "exo-7", 0, 25)).await.unwrap();
+    let last = old.next().await;
+    assert_eq!(
+        (reason(&last), last.assist),
+        (pb::Reason::Draining, false),
+        "{last:?}"
+    );
+    assert!(last.detail.contains("superseded"), "{}", last.detail);
+    assert_eq!(old.rx.message().await.unwrap_err().code(), Code::Aborted);
+    new.tx.send(frames(0, walk(0, 175))).await.unwrap();
+    assert_eq!(new.next().await.seq, 174);
+    // The older stream's end does not unregister the newer one: a third supersedes the second.
+    let mut third = open(&mut c, open_as(MODEL, "exo-7", 0, 25)).await.unwrap();
+    assert_eq!(reason(&new.next().await), pb::Reason::Draining);
+    third.tx.send(frames(0, walk(0, 175))).await.unwrap();
+    assert_eq!(third.next().await.seq, 174);
+    eventually(Duration::from_secs(5), "one stream left", async || {
+        metric(
+            &http_get(server.http_addr, "/metrics").await.1,
+            "exogate_active_streams",
+        ) == 1.0
+    })
+    .await;
+    server.stop().await.unwrap();
+}
