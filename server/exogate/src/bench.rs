@@ -802,6 +802,13 @@ async fn overhead_at(
         "127.0.0.1:0",
     ])
     .args(["--full-window", "--no-zenoh", "--deadline-ms", "2000"])
+    // Throughput, not real time: the streams keep whole windows in flight as fast as they are
+    // answered, which the real-time budget would refuse (an older build has no budget).
+    .args(if cfg.server_exe.is_none() {
+        &["--burst-s", "inf"][..]
+    } else {
+        &[][..]
+    })
     .args([
         "--max-batch",
         &batch.to_string(),

@@ -1203,6 +1203,11 @@ impl<'s> StreamTask<'s> {
     /// most once a second per stream.
     fn note_overload(&mut self, detail: &str) {
         self.rate_refusals.inc();
+        self.log_overload(detail);
+    }
+
+    /// A log line naming the client, at most once a second per stream.
+    fn log_overload(&mut self, detail: &str) {
         let now = Instant::now();
         if self
             .overload_logged
@@ -1217,6 +1222,10 @@ impl<'s> StreamTask<'s> {
     /// gone.
     async fn on_result(&mut self, outcome: StepOutcome, received: Instant) -> bool {
         let (step, mut score) = outcome;
+        if let Some(Err(ScoreFailure::Overload(detail))) = &score {
+            // The inference queue was full: counted by the batcher; logged here with the client.
+            self.log_overload(detail);
+        }
         let elapsed = received.elapsed();
         // Every decision is fresh or disengaging: a result past its deadline is not used.
         if elapsed > self.p.deadline && matches!(score, Some(Ok(_))) {
