@@ -14,7 +14,8 @@
 #
 # Environment: EXOGATE_FUZZ_TARGET_DIR (default <repo>/target/fuzz), EXOGATE_FUZZ_SANITIZER
 # (default none; address needs a nightly toolchain), EXOGATE_FUZZ_NICE (default 10),
-# EXOGATE_FUZZ_STRICT (check known issues too: a name from KnownIssue, or all).
+# EXOGATE_FUZZ_STRICT (check known issues too: a name from KnownIssue, or all), EXOGATE_FUZZ_UNIT=0
+# (skip the harness tests: saves their debug build, a few minutes on a cold cache).
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 fuzz_dir="$repo/server/gate/fuzz"
@@ -41,8 +42,10 @@ cd "$fuzz_dir"
 say "the lock file is current"
 cargo fetch --locked >/dev/null
 
-say "harness tests (cargo test --lib)"
-run cargo test --locked --lib -q
+if [[ "${EXOGATE_FUZZ_UNIT:-1}" != 0 ]]; then
+    say "harness tests (cargo test --lib)"
+    run cargo test --locked --lib -q
+fi
 
 say "build (sanitizer: $sanitizer)"
 run cargo fuzz build --sanitizer "$sanitizer"
