@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The project's test command (`make test`; CI's .ci/run calls it). On a fresh machine it installs
 # the Python venv (PyTorch, onnxruntime==1.31.1, ...; ~3 GB, reused after), then runs every check:
-# formatting, lints, the Rust tests (real ONNX Runtime, real server on 127.0.0.1:0) and the Python
-# tests (real PyTorch, real onnxruntime).
+# formatting, lints, the Rust tests (real ONNX Runtime, real server on 127.0.0.1:0), a short
+# coverage-guided fuzz run of the stream's untrusted input (cargo-fuzz, stable toolchain) and the
+# Python tests (real PyTorch, real onnxruntime).
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
@@ -37,6 +38,9 @@ cargo clippy --workspace --all-targets --locked -- -D warnings
 
 step "cargo test"
 cargo test --workspace --locked
+
+step "fuzz targets (tests/fuzz.sh: harness tests, regressions, 30 s of libFuzzer per target)"
+bash tests/fuzz.sh
 
 step "pytest (training pipeline)"
 .venv/bin/python -m pytest -q models/tests

@@ -168,17 +168,32 @@ async fn bad_messages_disengage_and_the_stream_stays_open() {
     assert_eq!(reason(&d), pb::Reason::SensorFault);
     assert!(d.detail.contains("gap of 122"), "{}", d.detail);
 
-    // A wrong-length whole window.
+    // A wrong-length whole window: first the switch from frames to windows (a break: their
+    // sample numbers are unrelated), then the window itself.
     s.tx.send(window(1000, vec![0.5; 10])).await.unwrap();
     let d = s.next().await;
     assert_eq!(reason(&d), pb::Reason::InvalidInput);
+    assert!(
+        d.detail.contains("switched from frames to whole windows"),
+        "{}",
+        d.detail
+    );
+    let d = s.next().await;
+    assert_eq!(reason(&d), pb::Reason::InvalidInput);
+    assert!(d.detail.contains("window has 10 values"), "{}", d.detail);
 
-    // A frozen channel over a whole window.
+    // A frozen channel over a whole window (after the switch back to frames).
     let mut frozen = synthetic(301, 175);
     for row in frozen.chunks_exact_mut(c) {
         row[6] = 3.25;
     }
     s.tx.send(frames(301, frozen)).await.unwrap();
+    let d = s.next().await;
+    assert!(
+        d.detail.contains("switched from whole windows to frames"),
+        "{}",
+        d.detail
+    );
     let d = s.next().await;
     assert_eq!(reason(&d), pb::Reason::SensorFault);
     assert!(d.detail.contains("l_ankle_angle is frozen"), "{}", d.detail);

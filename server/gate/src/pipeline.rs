@@ -78,6 +78,19 @@ pub struct StreamGate {
     /// Incremental mode: after a failed step the model state may have missed samples; scores
     /// before this sample are not trusted (it heals once a window of samples went through).
     untrusted_until: u64,
+    /// The sample the hold and ramp count from: the first verdict since the gate last
+    /// disengaged for a problem or failure. Stream time is `(seq - origin) / rate`, exact in an
+    /// f64 for any stream shorter than 2^53 samples, whatever sequence numbers the device uses.
+    origin: Option<u64>,
+    /// Which kind of message the stream sent last: frames and whole windows carry sequence
+    /// numbers of their own, so a switch between them is a break (the filter and hold restart).
+    track: Option<Track>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Track {
+    Frames,
+    Windows,
 }
 
 impl StreamGate {
@@ -100,6 +113,8 @@ impl StreamGate {
             feed: Vec::new(),
             feed_reset: true,
             untrusted_until: 0,
+            origin: None,
+            track: None,
         }
     }
 
@@ -149,6 +164,7 @@ impl StreamGate {
 
     /// Pushes consecutive samples (row-major `n x channels`) starting at sample `seq`.
     pub fn push_frames(&mut self, seq: u64, samples: &[f32], out: &mut Vec<Step>) {
+        self.switch_track(Track::Frames, seq, out);
         let mut items = std::mem::take(&mut self.scratch);
         items.clear();
         let pushed = self.buffer.push(seq, samples, &mut items);
@@ -184,6 +200,26 @@ impl StreamGate {
             self.feed_rows(&samples[fed * c..]);
         }
         self.scratch = items;
+    }
+
+    /// A switch between frames and whole windows: their sequence numbers are unrelated, so the
+    /// verdict so far cannot count towards the hold (a problem step empties the filter).
+    fn switch_track(&mut self, to: Track, seq: u64, out: &mut Vec<Step>) {
+        let from = self.track.replace(to);
+        if from.is_some_and(|f| f != to) {
+            let (a, b) = match to {
+                Track::Frames => ("whole windows", "frames"),
+                Track::Windows => ("frames", "whole windows"),
+            };
+            out.push(Step::Problem {
+                seq,
+                reason: Reason::InvalidInput,
+                detail: format!(
+                    "the stream switched from {a} to {b}: their sample numbers are unrelated, \
+                     so the filter and the hold start over"
+                ),
+            });
+        }
     }
 
     /// A frame of `n` samples starting at `seq` was refused before reaching the gate (too large,
@@ -242,6 +278,7 @@ impl StreamGate {
         self.model = model;
         self.filter = MedianFilter::new(self.model.manifest.median_filter.length_at(self.hop));
         self.state = GateState::default();
+        self.origin = None;
         self.untrusted_until = 0;
         self.incremental = incremental && self.model.incremental.model().is_some();
         self.buffer.set_copy_windows(!self.incremental);
@@ -256,6 +293,7 @@ impl StreamGate {
     /// Pushes a whole window (row-major `window x channels`) whose last sample is `seq`.
     /// Consecutive windows must be exactly `hop` samples apart.
     pub fn push_window(&mut self, seq: u64, samples: &[f32], out: &mut Vec<Step>) {
+        self.switch_track(Track::Windows, seq, out);
         if let Some(last) = self.last_window_seq {
             if seq <= last {
                 out.push(Step::Problem {
@@ -328,8 +366,10 @@ impl StreamGate {
         }
     }
 
-    fn time(&self, seq: u64) -> f64 {
-        seq as f64 / self.model.manifest.sample_rate_hz
+    /// Stream time of a verdict at `seq`, from the gate's origin (see the field).
+    fn time(&mut self, seq: u64) -> f64 {
+        let origin = *self.origin.get_or_insert(seq);
+        seq.saturating_sub(origin) as f64 / self.model.manifest.sample_rate_hz
     }
 
     fn disengaged(
@@ -340,6 +380,7 @@ impl StreamGate {
         detail: String,
     ) -> GateDecision {
         self.state.disengage();
+        self.origin = None;
         GateDecision {
             seq,
             score,
@@ -414,9 +455,10 @@ impl StreamGate {
         };
         let p = m.calibration.p_ood(filtered, threshold);
         let ood = filtered > threshold;
+        let t = self.time(seq);
         let e = self
             .state
-            .step(&self.cfg, self.time(seq), !ood, Reason::OutOfDistribution);
+            .step(&self.cfg, t, !ood, Reason::OutOfDistribution);
         GateDecision {
             seq,
             score: Some(score),
@@ -746,10 +788,18 @@ mod tests {
             }
         ));
         assert_eq!(advances(&steps), vec![(23, true, 4)]);
-        // Whole windows are scored as windows even in incremental mode.
+        // Whole windows are scored as windows even in incremental mode (after the switch from
+        // frames, which is a break).
         steps.clear();
         g.push_window(3, &samples(0, 4), &mut steps);
-        assert!(matches!(steps[0], Step::Score { seq: 3, .. }));
+        assert!(matches!(
+            steps[0],
+            Step::Problem {
+                reason: Reason::InvalidInput,
+                ..
+            }
+        ));
+        assert!(matches!(steps[1], Step::Score { seq: 3, .. }));
     }
 
     #[test]
@@ -869,5 +919,69 @@ mod tests {
         let d = g.resolve(steps.remove(0), Some(Ok(0.1)));
         assert_eq!((d.assist, d.reason), (false, Reason::WarmUp));
         assert_eq!(g.model().manifest.version, 2);
+    }
+    #[test]
+    fn frames_at_the_end_of_the_sequence_space_are_refused_not_wrapped() {
+        let mut g = StreamGate::new(model(3, 1), 1, GateConfig::default());
+        let mut steps = Vec::new();
+        g.push_frames(u64::MAX - 1, &samples(0, 2), &mut steps);
+        assert_eq!(steps.len(), 1, "{steps:?}");
+        assert!(
+            matches!(&steps[0], Step::Problem { reason: Reason::InvalidInput, detail, .. } if detail.contains("2^64"))
+        );
+        steps.clear();
+        // The last frame that fits ends at u64::MAX - 1.
+        g.push_frames(u64::MAX - 4, &samples(0, 3), &mut steps);
+        assert!(
+            matches!(steps[..], [Step::Score { seq, .. }] if seq == u64::MAX - 2),
+            "{steps:?}"
+        );
+    }
+
+    #[test]
+    fn the_hold_is_exact_at_any_sequence_number() {
+        // 100 Hz, hold 0.02 s = 2 samples: at hop 1 the third in-distribution verdict assists,
+        // at seq 2^56 as at seq 0 (seq / rate in an f64 steps by many samples up there).
+        let cfg = GateConfig {
+            hold_s: 0.02,
+            ramp_s: 0.0,
+        };
+        for base in [0u64, 1 << 40, (1 << 56) - 1, u64::MAX - 1000] {
+            let mut g = StreamGate::new(model(3, 1), 1, cfg);
+            let d: Vec<bool> = (0..4)
+                .map(|k| g.resolve_score(base + k, Ok(0.1)).assist)
+                .collect();
+            assert_eq!(d, [false, false, true, true], "from {base}");
+        }
+    }
+
+    #[test]
+    fn switching_between_frames_and_windows_restarts_the_hold() {
+        let mut g = StreamGate::new(model(4, 1), 2, GateConfig::default());
+        let mut steps = Vec::new();
+        g.push_frames(0, &samples(0, 6), &mut steps);
+        g.push_window(255, &samples(252, 4), &mut steps);
+        g.push_frames(6, &samples(6, 2), &mut steps);
+        let kinds: Vec<Option<Reason>> = steps
+            .iter()
+            .map(|s| match s {
+                Step::Problem { reason, .. } => Some(*reason),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            kinds,
+            vec![
+                None,
+                None,
+                Some(Reason::InvalidInput),
+                None,
+                Some(Reason::InvalidInput),
+                None
+            ]
+        );
+        assert!(
+            matches!(&steps[2], Step::Problem { detail, .. } if detail.contains("switched from frames to whole windows"))
+        );
     }
 }

@@ -149,6 +149,20 @@ impl WindowBuffer {
             return pushed;
         }
         let n = (samples.len() / c) as u64;
+        // The next expected sequence number must exist: a frame may end at u64::MAX - 1 at most.
+        if seq.checked_add(n).is_none() {
+            out.push(Item::Problem {
+                seq,
+                problem: Problem::InvalidInput,
+                detail: format!(
+                    "frame of {n} samples at sample {seq} runs past the last sequence number                      (2^64 - 1): dropped, the stream starts over"
+                ),
+            });
+            self.restart();
+            self.next_seq = None;
+            pushed.restarted = true;
+            return pushed;
+        }
         if let Some(expected) = self.next_seq {
             if seq < expected {
                 out.push(Item::Problem {
@@ -174,7 +188,7 @@ impl WindowBuffer {
                 pushed.restarted = true;
             }
         }
-        self.next_seq = Some(seq.saturating_add(n));
+        self.next_seq = Some(seq + n);
         if let Some((i, ch, v)) = self.first_invalid(samples) {
             self.restart();
             pushed.restarted = true;
