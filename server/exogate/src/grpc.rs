@@ -269,9 +269,9 @@ impl StreamCtx {
     }
 }
 
-/// Checks the parts of an `Open` that need no model: the device id and every float.
-fn check_open_fields(open: &pb::Open) -> Result<(), Status> {
-    let id = &open.device_id;
+/// Checks an `Open.device_id`: at most [`MAX_DEVICE_ID_BYTES`] printable bytes, no leading or
+/// trailing space (it names the device in logs, Zenoh keys and the dashboard).
+fn check_device_id(id: &str) -> Result<(), Status> {
     if id.trim().is_empty() {
         return Err(Status::invalid_argument("open.device_id is empty"));
     }
@@ -295,6 +295,12 @@ fn check_open_fields(open: &pb::Open) -> Result<(), Status> {
             "open.device_id has leading or trailing spaces",
         ));
     }
+    Ok(())
+}
+
+/// Checks the parts of an `Open` that need no model: the device id and every float.
+fn check_open_fields(open: &pb::Open) -> Result<(), Status> {
+    check_device_id(&open.device_id)?;
     if !open.sample_rate_hz.is_finite() || open.sample_rate_hz <= 0.0 {
         return Err(Status::invalid_argument(format!(
             "open.sample_rate_hz must be a finite positive number, not {}",
@@ -739,13 +745,11 @@ impl GateService {
                 Status::invalid_argument("the first message of a stream must be open"),
             ));
         };
+        if let Err(status) = check_device_id(&open.device_id) {
+            return Err(self.refuse("device_id", status));
+        }
         if let Err(status) = check_open_fields(&open) {
-            let limit = if status.message().contains("device_id") {
-                "device_id"
-            } else {
-                "open"
-            };
-            return Err(self.refuse(limit, status));
+            return Err(self.refuse("open", status));
         }
         if self.require_device_identity {
             match identity {
