@@ -6,16 +6,16 @@
 #   tests/fuzz.sh [SECONDS]     libFuzzer time per target (default 30, or EXOGATE_FUZZ_SECONDS)
 #   EXOGATE_FUZZ_RUNS=N tests/fuzz.sh [SECONDS]   ... or until N executions, whichever comes first
 #
-# Steps: the harness's own tests (seed corpus current, every committed input passes, known issues
-# still reproduce), a build of the targets, a replay of every saved regression (and each known
-# issue's input must still fail with its check on), then SECONDS of fuzzing per target from the
-# seed corpus (new inputs go to a scratch directory; the committed corpus is not touched). Exits
-# non-zero on a crash, a failed check or a regression; prints each target's executions.
+# Steps: the harness's own tests (seed corpus current, every committed input passes), a build of
+# the targets, a replay of every saved regression (each must pass), then SECONDS of fuzzing per
+# target from the seed corpus (new inputs go to a scratch directory; the committed corpus is not
+# touched). Exits non-zero on a crash, a failed check or a regression; prints each target's
+# executions.
 #
 # Environment: EXOGATE_FUZZ_TARGET_DIR (default <repo>/target/fuzz), EXOGATE_FUZZ_SANITIZER
 # (default none; address needs a nightly toolchain), EXOGATE_FUZZ_NICE (default 10),
-# EXOGATE_FUZZ_STRICT (check known issues too: a name from KnownIssue, or all), EXOGATE_FUZZ_UNIT=0
-# (skip the harness tests: saves their debug build, a few minutes on a cold cache).
+# EXOGATE_FUZZ_UNIT=0 (skip the harness tests: saves their debug build, a few minutes on a cold
+# cache).
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 fuzz_dir="$repo/server/gate/fuzz"
@@ -63,19 +63,7 @@ for t in "${targets[@]}"; do
             failed=1
             continue
         fi
-        name="$(basename "$f")"
-        issue="${name%%-*}"
-        if [[ "$name" == *-* ]] && [[ "$issue" =~ ^(overflow|hold|tracks)$ ]]; then
-            EXOGATE_FUZZ_STRICT="$issue" "$bin_dir/$t" -runs=1 "$f" >/tmp/fuzz-regression.$$.log 2>&1 || true
-            if ! grep -q 'panicked at' /tmp/fuzz-regression.$$.log; then
-                echo "FAIL $t $f: known issue '$issue' no longer reproduces (fixed? drop its exemption in src/lib.rs)"
-                failed=1
-                continue
-            fi
-            echo "ok   $t $name (known issue '$issue': stepped around, still reproduces when checked)"
-        else
-            echo "ok   $t $name"
-        fi
+        echo "ok   $t $(basename "$f")"
     done
 done
 rm -f /tmp/fuzz-regression.$$.log

@@ -25,7 +25,14 @@
 //!   filter; an assist needs a full filter of clean scores after it, then in-distribution verdicts
 //!   spanning the hold time (counted in verdicts, `hop` samples apart, so it cannot be shortened by
 //!   a jump in the device's sequence numbers); in incremental mode a failed step (not a late one)
-//!   also makes the scores of the next window of samples untrusted.
+//!   also makes the scores of the next window of samples untrusted;
+//! - in-distribution verdicts in a row are one hop apart and all from frames or all from whole
+//!   windows;
+//! - the hold and ramp exactly as specified, at any sequence number: stream time is
+//!   `(seq - origin) / rate`, `origin` the first verdict since the gate last disengaged for a
+//!   problem, failure or warm-up (an out-of-distribution verdict keeps it) or was rebound; the
+//!   hold passes at the first in-distribution verdict `hold_s` after the run's first, the torque
+//!   scale then ramps from 0 to 1 over `ramp_s`, and the gate assists exactly when it is positive.
 //!
 //! Per step:
 //! - a window scored from frames (`Score` or `Advance`) ends where the oracle's own window
@@ -38,6 +45,12 @@
 //! - a window that is not scored is a problem the oracle agrees with (gap, reorder, ragged,
 //!   invalid value, saturation, frozen channel, window spacing, length);
 //! - whole-window messages are checked like frames;
+//! - a frame whose samples run past `u64::MAX` (`seq + n` overflows: the last may end at
+//!   `u64::MAX - 1`) is one invalid-input problem at its `seq`, whatever came before, and the
+//!   stream starts over with no expected sequence number;
+//! - frames after a whole window, or a whole window after frames, start with an invalid-input
+//!   problem at the message's `seq` (the two kinds' sequence numbers are unrelated), before the
+//!   message's own steps;
 //! - intake: a second `Open` or an empty message is invalid input, an oversized frame is invalid
 //!   input and lost, a frame or window over the real-time budget is an overload refusal (none
 //!   without a budget).
@@ -114,70 +127,6 @@ static ALLOCATOR: Counting = Counting;
 pub fn live_bytes() -> usize {
     LIVE.load(Ordering::Relaxed)
 }
-
-// ---------------------------------------------------------------------------------------------
-// Known issues
-
-/// Library bugs these targets found that are not fixed yet. Each is stepped around by default, so
-/// that a run keeps looking for new ones (and the project's test command passes), and checked
-/// with `EXOGATE_FUZZ_STRICT` naming it (comma-separated, or `all`); its crash input is under
-/// `regressions/`, and the `known_issues_still_reproduce` test fails once it is fixed, to drop its
-/// exemption here.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum KnownIssue {
-    /// The end of the sequence space. `WindowBuffer::push` computes a window's last sequence
-    /// number as `seq + i` (and an invalid sample's as `seq + i`): a frame whose samples run past
-    /// `u64::MAX` panics with overflow checks on (debug builds, `cargo test`) and wraps around in
-    /// release builds. And the next expected sequence number saturates at `u64::MAX`: after a
-    /// frame that ends at `u64::MAX` (or is refused there), a frame at `u64::MAX` again is taken
-    /// as its continuation, a duplicate not reported. Stepped around by not sending frames whose
-    /// `seq + n` overflows.
-    FrameSeqOverflow,
-    /// The hold time is measured as `seq as f64 / rate`, which loses precision at large sequence
-    /// numbers: from about 2^48 the difference of two such times jumps in steps of several
-    /// samples, and the gate re-engages after fewer in-distribution verdicts than the hold time
-    /// spans (e.g. 2 instead of 3). Stepped around by not checking the hold at `seq >= 2^40`.
-    HoldPrecision,
-    /// Frames and whole windows carry sequence numbers of their own, checked separately (frames
-    /// for gaps and reordering, windows for their spacing), but they feed one filter and one
-    /// hold, timed by the sequence number of each decision. A stream that sends both can end
-    /// the hold at once: after a run of in-distribution verdicts on frames, a clean whole window
-    /// whose `seq` is far ahead of the frames (nothing relates the two) counts as hold time
-    /// passed. Stepped around by not checking the hold on a run of verdicts from both.
-    HoldAcrossTracks,
-}
-
-impl KnownIssue {
-    pub const ALL: [Self; 3] = [
-        Self::FrameSeqOverflow,
-        Self::HoldPrecision,
-        Self::HoldAcrossTracks,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::FrameSeqOverflow => "overflow",
-            Self::HoldPrecision => "hold",
-            Self::HoldAcrossTracks => "tracks",
-        }
-    }
-
-    /// Whether `EXOGATE_FUZZ_STRICT` asks to check this issue (then it is not stepped around).
-    pub fn checked(self) -> bool {
-        static STRICT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-        let s = STRICT.get_or_init(|| std::env::var("EXOGATE_FUZZ_STRICT").unwrap_or_default());
-        s.split(',')
-            .map(str::trim)
-            .any(|w| w == "all" || w == "1" || w == self.name())
-            || FORCE_STRICT.load(Ordering::Relaxed)
-    }
-}
-
-/// Tests: check every known issue regardless of the environment.
-static FORCE_STRICT: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// Sequence numbers from which the hold is not checked unless [`KnownIssue::HoldPrecision`] is.
-const HOLD_PRECISION_FROM: u64 = 1 << 40;
 
 // ---------------------------------------------------------------------------------------------
 // The synthetic model
@@ -585,12 +534,6 @@ impl Driver {
     /// One message from the device, received `now_s` after the stream opened: the body of the
     /// server's `StreamTask::on_message`, with every step checked.
     pub fn on_message(&mut self, req: &pb::StreamRequest, now_s: f64) {
-        if let Some(pb::stream_request::Msg::Frames(f)) = &req.msg {
-            let n = (f.samples.len() / self.cfg.model.channels.max(1)) as u64;
-            if n > 0 && f.seq.checked_add(n).is_none() && !KnownIssue::FrameSeqOverflow.checked() {
-                return;
-            }
-        }
         self.stats.messages += 1;
         self.steps.clear();
         let msg = match &req.msg {
@@ -655,6 +598,16 @@ impl Driver {
             _ => choice.result(self.model().manifest.threshold),
         };
         let d = self.gate.resolve(step.clone(), score.clone());
+        if trace() {
+            let what = match &step {
+                Step::Problem { reason, detail, .. } => format!("problem {reason} ({detail})"),
+                _ => format!("{score:?}"),
+            };
+            eprintln!(
+                "  decision at {}: {what} -> {} scale {} (filtered {:?})",
+                d.seq, d.reason, d.torque_scale, d.filtered_score
+            );
+        }
         self.oracle.decision(&step, from_window, &score, &d);
         self.stats.decisions += 1;
         self.stats.assisting = d.assist;
@@ -753,16 +706,25 @@ struct Oracle {
     inc: Option<(u128, u128)>,
     // Whole windows.
     last_window: Option<u64>,
+    /// Which kind of message the gate was last given (`true`: a whole window), if any.
+    track: Option<bool>,
     // Decisions: the clean scores since the last reset (at most `filter_len`), the
     // in-distribution verdicts in a row, and the incremental resynchronisation.
     filter_len: usize,
     filter: VecDeque<f64>,
     verdicts: u64,
     untrusted_until: u64,
-    /// Whether the run of verdicts began on a whole-window message, and whether it has had
-    /// verdicts from both frames and whole windows since.
+    /// The run of in-distribution verdicts: whether it came from whole windows, and its last
+    /// verdict's `seq` (each is `hop` samples after the one before).
     run_window: bool,
-    run_mixed: bool,
+    run_last: u64,
+    // The hold and ramp, as specified: stream time is `(seq - origin) / rate`, `origin` the
+    // first verdict's `seq` since the gate last disengaged for a problem, a failure or a warm-up
+    // (not for an out-of-distribution verdict) or was rebound; `id_since` the time of the first
+    // in-distribution verdict of the run, `engaged_at` the time the hold had passed.
+    origin: Option<u64>,
+    id_since: Option<f64>,
+    engaged_at: Option<f64>,
 }
 
 fn problem_of(step: &Step) -> Option<(u64, Reason)> {
@@ -784,6 +746,20 @@ fn expect_problem(step: Option<&Step>, seq: u128, reason: Reason, why: &str) {
     match step.and_then(problem_of) {
         Some((s, r)) if u128::from(s) == seq && r == reason => {}
         _ => panic!("{why}: expected a {reason} problem at {seq}, got {step:?}"),
+    }
+}
+
+/// Like [`expect_problem`], and the detail says `words` (compared with runs of whitespace taken
+/// as one space).
+#[track_caller]
+fn expect_problem_saying(step: Option<&Step>, seq: u128, reason: Reason, why: &str, words: &str) {
+    expect_problem(step, seq, reason, why);
+    if let Some(Step::Problem { detail, .. }) = step {
+        let said = detail.split_whitespace().collect::<Vec<_>>().join(" ");
+        assert!(
+            said.contains(words),
+            "{why}: the problem's detail does not say \"{words}\": {detail:?}"
+        );
     }
 }
 
@@ -812,12 +788,16 @@ impl Oracle {
             since_emit: 0,
             inc: None,
             last_window: None,
+            track: None,
             filter_len,
             filter: VecDeque::new(),
             verdicts: 0,
             untrusted_until: 0,
             run_window: false,
-            run_mixed: false,
+            run_last: 0,
+            origin: None,
+            id_since: None,
+            engaged_at: None,
             model,
         }
     }
@@ -936,10 +916,33 @@ impl Oracle {
         self.hist.range(a..b).copied().collect()
     }
 
+    /// The gate was given a frame (`window` false) or a whole window at `seq`: after the other
+    /// kind, the first step is a problem (the two kinds' sequence numbers are unrelated, so the
+    /// filter and the hold start over). The steps after it.
+    fn switch_track<'s>(&mut self, window: bool, seq: u64, steps: &'s [Step]) -> &'s [Step] {
+        if self.track.replace(window).is_none_or(|w| w == window) {
+            return steps;
+        }
+        let words = if window {
+            "the stream switched from frames to whole windows"
+        } else {
+            "the stream switched from whole windows to frames"
+        };
+        expect_problem_saying(
+            steps.first(),
+            seq.into(),
+            Reason::InvalidInput,
+            "a switch between frames and whole windows",
+            words,
+        );
+        &steps[1..]
+    }
+
     /// An admitted frame and the steps the gate made of it.
     fn frames(&mut self, seq: u64, samples: &[f32], steps: &[Step]) {
         let c = self.c;
         let w = self.w as u128;
+        let steps = self.switch_track(false, seq, steps);
         if samples.is_empty() || !samples.len().is_multiple_of(c) {
             assert_eq!(steps.len(), 1, "{steps:?}");
             expect_problem(
@@ -951,6 +954,22 @@ impl Oracle {
             return;
         }
         let n = samples.len() / c;
+        // The end of the sequence space: a frame's samples must leave a next sequence number
+        // (the last may be u64::MAX - 1). Refused whatever came before; the stream starts over
+        // and any next frame is a fresh start.
+        if seq.checked_add(n as u64).is_none() {
+            assert_eq!(steps.len(), 1, "a frame past u64::MAX: {steps:?}");
+            expect_problem_saying(
+                steps.first(),
+                seq.into(),
+                Reason::InvalidInput,
+                "a frame past u64::MAX",
+                "runs past the last sequence number (2^64 - 1)",
+            );
+            self.restart();
+            self.next = None;
+            return;
+        }
         let mut steps = steps.iter().peekable();
         if let Some(next) = self.next {
             if seq < next {
@@ -968,7 +987,7 @@ impl Oracle {
                 self.restart();
             }
         }
-        self.next = Some(seq.saturating_add(n as u64));
+        self.next = Some(seq + n as u64);
         if let Some(i) = samples.chunks_exact(c).position(|r| self.invalid(r)) {
             self.restart();
             expect_problem(
@@ -1097,6 +1116,7 @@ impl Oracle {
 
     /// An admitted whole window and the step the gate made of it.
     fn window(&mut self, seq: u64, data: &[f32], steps: &[Step]) {
+        let steps = self.switch_track(true, seq, steps);
         assert_eq!(steps.len(), 1, "a window makes one step: {steps:?}");
         let step = &steps[0];
         let hop = self.hop as u64;
@@ -1152,7 +1172,7 @@ impl Oracle {
         self.incremental = incremental;
         self.filter_len = filter_len;
         self.filter.clear();
-        self.verdicts = 0;
+        self.disengage();
         self.untrusted_until = 0;
         // The incremental state starts over on the kept samples.
         self.inc = None;
@@ -1217,7 +1237,7 @@ impl Oracle {
         expect(*reason);
         assert!(d.filtered_score.is_none() && d.ood.is_none(), "{d:?}");
         self.filter.clear();
-        self.verdicts = 0;
+        self.disengage();
     }
 
     fn scored(
@@ -1242,10 +1262,10 @@ impl Oracle {
         if self.incremental && matches!(sc, Err(ref e) if !matches!(e, ScoreFailure::Late(_))) {
             self.untrusted_until = seq.saturating_add(self.w as u64);
         }
-        self.verdicts = match sc {
+        match sc {
             Ok(_) if self.incremental && seq < self.untrusted_until => {
                 expect(Reason::WarmUp);
-                0
+                self.disengage();
             }
             Ok(s) if s.is_finite() => {
                 self.filter.push_back(s);
@@ -1255,78 +1275,127 @@ impl Oracle {
                 if self.filter.len() < self.filter_len {
                     expect(Reason::WarmUp);
                     assert_eq!(d.score, Some(s));
-                    0
-                } else {
-                    let med = self.median();
-                    assert!(
-                        d.filtered_score == Some(med),
-                        "filtered score {:?}, the median of the last {} clean scores {:?} is {med}",
-                        d.filtered_score,
-                        self.filter_len,
-                        self.filter
-                    );
-                    let ood = med > self.model.manifest.threshold;
-                    assert_eq!(d.ood, Some(ood), "{d:?}");
-                    if ood {
-                        expect(Reason::OutOfDistribution);
-                        0
-                    } else {
-                        assert!(
-                            matches!(d.reason, Reason::InDistribution | Reason::Hold),
-                            "an in-distribution verdict with reason {}",
-                            d.reason
-                        );
-                        let k = self.verdicts + 1;
-                        if k == 1 {
-                            self.run_window = from_window;
-                            self.run_mixed = false;
-                        } else if from_window != self.run_window {
-                            self.run_mixed = true;
-                        }
-                        if d.assist {
-                            self.hold_passed(seq, k);
-                        }
-                        k
-                    }
+                    self.disengage();
+                    return;
                 }
+                let med = self.median();
+                assert!(
+                    d.filtered_score == Some(med),
+                    "filtered score {:?}, the median of the last {} clean scores {:?} is {med}",
+                    d.filtered_score,
+                    self.filter_len,
+                    self.filter
+                );
+                let ood = med > self.model.manifest.threshold;
+                assert_eq!(d.ood, Some(ood), "{d:?}");
+                // A verdict: the stream time counts from here if it does not already.
+                let t = self.time(seq);
+                if ood {
+                    expect(Reason::OutOfDistribution);
+                    self.verdicts = 0;
+                    self.id_since = None;
+                    self.engaged_at = None;
+                    return;
+                }
+                let k = self.verdicts + 1;
+                if k > 1 {
+                    assert_eq!(
+                        from_window, self.run_window,
+                        "in-distribution verdicts in a row at {} and {seq}, one from frames and \
+                         one from a whole window",
+                        self.run_last
+                    );
+                    assert_eq!(
+                        u128::from(seq),
+                        u128::from(self.run_last) + self.hop as u128,
+                        "in-distribution verdicts in a row at {} and {seq}, not one hop ({}) apart",
+                        self.run_last,
+                        self.hop
+                    );
+                }
+                self.run_window = from_window;
+                self.run_last = seq;
+                self.verdicts = k;
+                self.hold(seq, t, k, d);
             }
             Ok(_) => {
                 expect(Reason::ModelError);
                 self.filter.clear();
-                0
+                self.disengage();
             }
             Err(ScoreFailure::Deadline(_) | ScoreFailure::Late(_)) => {
                 expect(Reason::Deadline);
-                0
+                self.disengage();
             }
             Err(ScoreFailure::Overload(_)) => {
                 expect(Reason::Overload);
-                0
+                self.disengage();
             }
             Err(ScoreFailure::Model(_)) => {
                 expect(Reason::ModelError);
-                0
+                self.disengage();
             }
-        };
+        }
     }
 
-    /// An assist at `seq` after `k` in-distribution verdicts in a row (each `hop` samples
-    /// after the last, on one track): they must span the hold time.
-    fn hold_passed(&self, seq: u64, k: u64) {
-        if seq >= HOLD_PRECISION_FROM && !KnownIssue::HoldPrecision.checked() {
-            return;
-        }
-        if self.run_mixed && !KnownIssue::HoldAcrossTracks.checked() {
-            return;
-        }
-        let rate = self.model.manifest.sample_rate_hz;
-        let span = (k - 1) as f64 * self.hop as f64 / rate;
-        let hold = self.gate.hold_s;
+    /// A problem, a failure, a warm-up or a rebind: the run of verdicts ends and the stream
+    /// time's origin is forgotten (the next verdict is the new origin).
+    fn disengage(&mut self) {
+        self.verdicts = 0;
+        self.origin = None;
+        self.id_since = None;
+        self.engaged_at = None;
+    }
+
+    /// Stream time of a verdict at `seq`: `(seq - origin) / rate`, the origin the first verdict
+    /// since the last [`disengage`](Self::disengage).
+    fn time(&mut self, seq: u64) -> f64 {
+        let origin = *self.origin.get_or_insert(seq);
         assert!(
-            span >= hold - 1e-9 * hold.max(1.0),
+            seq >= origin,
+            "a verdict at {seq} before the first one ({origin}) since the gate disengaged"
+        );
+        (seq - origin) as f64 / self.model.manifest.sample_rate_hz
+    }
+
+    /// The `k`-th in-distribution verdict in a row, at `seq` (stream time `t`), decided `d`.
+    ///
+    /// Counted in verdicts, whatever the sequence numbers: `k` verdicts `hop` samples apart
+    /// span `(k - 1) * hop` samples, and an assist needs that to reach the hold time. Timed as
+    /// specified: the hold passes at the first verdict `hold_s` after the run's first, and the
+    /// torque scale then ramps from 0 (at that verdict) to 1 over `ramp_s` (at once without a
+    /// ramp); the gate assists exactly when the scale is positive.
+    fn hold(&mut self, seq: u64, t: f64, k: u64, d: &GateDecision) {
+        let rate = self.model.manifest.sample_rate_hz;
+        let (hold, ramp) = (self.gate.hold_s, self.gate.ramp_s);
+        let span = (k - 1) as f64 * self.hop as f64 / rate;
+        assert!(
+            !d.assist || span >= hold - 1e-9 * hold.max(1.0),
             "assist at {seq} after {k} in-distribution verdicts ({span} s at hop {} and {rate} Hz), \
              before the hold time of {hold} s",
             self.hop
+        );
+        let since = *self.id_since.get_or_insert(t);
+        if self.engaged_at.is_none() && t - since >= hold {
+            self.engaged_at = Some(t);
+        }
+        let scale = match self.engaged_at {
+            None => 0.0,
+            Some(_) if ramp <= 0.0 => 1.0,
+            Some(e) => ((t - e) / ramp).clamp(0.0, 1.0),
+        };
+        let reason = if scale > 0.0 {
+            Reason::InDistribution
+        } else {
+            Reason::Hold
+        };
+        assert!(
+            d.torque_scale.to_bits() == scale.to_bits() && d.reason == reason,
+            "in-distribution verdict {k} in a row at {seq} (origin {:?}, t {t} s, in distribution \
+             since {since} s, hold {hold} s, engaged at {:?}, ramp {ramp} s): expected torque \
+             scale {scale} ({reason}), got {d:?}",
+            self.origin,
+            self.engaged_at
         );
     }
 }
@@ -1681,7 +1750,8 @@ fn fill(
     v
 }
 
-/// `EXOGATE_FUZZ_TRACE=1`: print each operation of a sequence (to read a crash input).
+/// `EXOGATE_FUZZ_TRACE=1`: print each operation of a sequence and each decision (to read a crash
+/// input).
 fn trace() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *ON.get_or_init(|| std::env::var_os("EXOGATE_FUZZ_TRACE").is_some())
@@ -2013,45 +2083,5 @@ mod tests {
                 run(&data);
             }
         }
-    }
-
-    /// A regression named after a known issue (`<issue>-...`) still fails with that issue
-    /// checked: when it stops failing the issue is fixed, and its exemption goes. Any other
-    /// regression passes with every check on.
-    #[test]
-    fn known_issues_still_reproduce() {
-        let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-        FORCE_STRICT.store(true, Ordering::Relaxed);
-        let mut failures = Vec::new();
-        for (target, run) in [
-            ("stream_request_decode", run_decode as fn(&[u8]) -> Stats),
-            ("stream_sequence", run_sequence),
-        ] {
-            for f in files(&format!("regressions/{target}")) {
-                let data = std::fs::read(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-                let name = f
-                    .file_name()
-                    .and_then(|n| n.to_str())
-                    .unwrap_or_default()
-                    .to_owned();
-                let issue = KnownIssue::ALL
-                    .into_iter()
-                    .find(|i| name.starts_with(&format!("{}-", i.name())));
-                let failed = std::panic::catch_unwind(|| run(&data)).is_err();
-                match issue {
-                    Some(i) if !failed => failures.push(format!(
-                        "{}: known issue {i:?} no longer reproduces; if it is fixed, drop its \
-                         exemption (KnownIssue) and rename the file",
-                        f.display()
-                    )),
-                    None if failed => {
-                        failures.push(format!("{}: fails with every check on", f.display()))
-                    }
-                    _ => {}
-                }
-            }
-        }
-        FORCE_STRICT.store(false, Ordering::Relaxed);
-        assert!(failures.is_empty(), "{failures:#?}");
     }
 }
