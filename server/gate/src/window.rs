@@ -155,7 +155,8 @@ impl WindowBuffer {
                 seq,
                 problem: Problem::InvalidInput,
                 detail: format!(
-                    "frame of {n} samples at sample {seq} runs past the last sequence number                      (2^64 - 1): dropped, the stream starts over"
+                    "frame of {n} samples at sample {seq} runs past the last sequence number \
+                     (2^64 - 1): dropped, the stream starts over"
                 ),
             });
             self.restart();
