@@ -429,11 +429,7 @@ fn run(
             Err(panic) => {
                 panics.inc();
                 let n = panics_in_a_row.fetch_add(1, Ordering::Relaxed) + 1;
-                let what = panic
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| panic.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "unknown panic".into());
+                let what = panic_text(&*panic);
                 tracing::error!(model = %labels[0], version = %labels[1], panic = %what, in_a_row = n, "inference panicked; its batch is answered model_error");
                 0
             }
@@ -443,6 +439,14 @@ fn run(
         duration.observe(took.as_secs_f64());
         sizes.observe(items as f64);
     }
+}
+
+/// The message of a caught panic.
+pub(crate) fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
 }
 
 /// Steps every lane's pending samples in rounds: each round advances every lane with samples

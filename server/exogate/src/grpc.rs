@@ -63,6 +63,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::admin::AdminAuth;
+use crate::batcher::panic_text;
 use crate::device_tokens::{self, DeviceTokens, TokenDenied};
 use crate::metrics::Metrics;
 use crate::registry::{LoadedModel, Registry, ResolveError};
@@ -383,13 +384,6 @@ fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
-    p.downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| p.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "unknown panic".into())
-}
-
 #[tonic::async_trait]
 impl pb::gate_server::Gate for GateService {
     type StreamStream = DecisionStream;
@@ -650,14 +644,34 @@ impl Primary {
         c.inc();
     }
 
-    /// Binds a stream to `loaded`: a fresh gate, or `gate` moved over to it (see
-    /// [`StreamGate::rebind`]).
-    fn bind(
+    /// Binds a new stream to `loaded` with a fresh gate.
+    fn new(svc: &GateService, loaded: Arc<LoadedModel>, hop: usize) -> Self {
+        let gate = if svc.config.incremental {
+            StreamGate::with_incremental(loaded.model.clone(), hop, svc.config.gate)
+        } else {
+            StreamGate::new(loaded.model.clone(), hop, svc.config.gate)
+        };
+        Self::with_gate(svc, loaded, hop, gate)
+    }
+
+    /// Moves a stream's gate over to `loaded` (see [`StreamGate::rebind`]): the buffered
+    /// samples stay, the verdict starts over. Fails when `loaded` takes other input.
+    fn moved(
         svc: &GateService,
         loaded: Arc<LoadedModel>,
         hop: usize,
-        gate: Option<StreamGate>,
+        mut gate: StreamGate,
     ) -> Result<Self, String> {
+        gate.rebind(loaded.model.clone(), svc.config.incremental)?;
+        Ok(Self::with_gate(svc, loaded, hop, gate))
+    }
+
+    fn with_gate(
+        svc: &GateService,
+        loaded: Arc<LoadedModel>,
+        hop: usize,
+        gate: StreamGate,
+    ) -> Self {
         let m = &loaded.model.manifest;
         let version = m.version.to_string();
         let latency = svc
@@ -668,22 +682,12 @@ impl Primary {
             .config
             .deadline
             .unwrap_or_else(|| Duration::from_secs_f64(hop as f64 / m.sample_rate_hz));
-        let gate = match gate {
-            Some(mut g) => {
-                g.rebind(loaded.model.clone(), svc.config.incremental)?;
-                g
-            }
-            None if svc.config.incremental => {
-                StreamGate::with_incremental(loaded.model.clone(), hop, svc.config.gate)
-            }
-            None => StreamGate::new(loaded.model.clone(), hop, svc.config.gate),
-        };
         let tcn_state = if gate.is_incremental() {
             loaded.batcher.new_state()
         } else {
             None
         };
-        Ok(Self {
+        Self {
             name: m.name.clone(),
             version,
             latency,
@@ -692,7 +696,7 @@ impl Primary {
             tcn_state,
             loaded,
             counters: Default::default(),
-        })
+        }
     }
 }
 
@@ -1023,11 +1027,7 @@ impl<'s> StreamTask<'s> {
             .into_iter()
             .map(|s| svc.shadow_lane(&primary_key, s))
             .collect();
-        // A fresh gate cannot fail to bind.
-        let p = match Primary::bind(svc, primary, hop, None) {
-            Ok(p) => p,
-            Err(e) => unreachable!("a new gate binds: {e}"),
-        };
+        let p = Primary::new(svc, primary, hop);
         Self {
             svc,
             ctx,
@@ -1409,7 +1409,7 @@ impl<'s> StreamTask<'s> {
         let placeholder =
             StreamGate::new(self.p.loaded.model.clone(), self.hop, self.svc.config.gate);
         let gate = std::mem::replace(&mut self.p.gate, placeholder);
-        match Primary::bind(self.svc, next, self.hop, Some(gate)) {
+        match Primary::moved(self.svc, next, self.hop, gate) {
             Ok(p) => {
                 self.svc.telemetry.stream_closed(
                     &self.ctx.device_id,

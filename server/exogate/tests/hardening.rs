@@ -1183,6 +1183,20 @@ async fn an_unloaded_version_ends_its_pinned_streams_and_moves_the_others() {
 
 /// A loopback TCP proxy that can go silent (drop everything, both ways) like a lost network.
 async fn silent_proxy(to: std::net::SocketAddr) -> (std::net::SocketAddr, Arc<AtomicBool>) {
+    /// Copies `from` to `to` until muted; then keeps both open and forwards nothing.
+    async fn pump(
+        mut from: tokio::net::tcp::OwnedReadHalf,
+        mut to: tokio::net::tcp::OwnedWriteHalf,
+        mute: Arc<AtomicBool>,
+    ) {
+        let mut buf = vec![0u8; 16384];
+        while let Ok(n) = from.read(&mut buf).await {
+            if n == 0 || (!mute.load(Ordering::SeqCst) && to.write_all(&buf[..n]).await.is_err()) {
+                break;
+            }
+        }
+        std::future::pending::<()>().await;
+    }
     let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = l.local_addr().unwrap();
     let mute = Arc::new(AtomicBool::new(false));
@@ -1190,34 +1204,10 @@ async fn silent_proxy(to: std::net::SocketAddr) -> (std::net::SocketAddr, Arc<At
     tokio::spawn(async move {
         while let Ok((inbound, _)) = l.accept().await {
             let outbound = tokio::net::TcpStream::connect(to).await.unwrap();
-            let (mut ri, mut wi) = inbound.into_split();
-            let (mut ro, mut wo) = outbound.into_split();
-            let (m1, m2) = (m.clone(), m.clone());
-            tokio::spawn(async move {
-                let mut buf = vec![0u8; 16384];
-                while let Ok(n) = ri.read(&mut buf).await {
-                    if n == 0 {
-                        break;
-                    }
-                    if !m1.load(Ordering::SeqCst) && wo.write_all(&buf[..n]).await.is_err() {
-                        break;
-                    }
-                }
-                // Silent: keep the sockets open, forward nothing.
-                std::future::pending::<()>().await;
-            });
-            tokio::spawn(async move {
-                let mut buf = vec![0u8; 16384];
-                while let Ok(n) = ro.read(&mut buf).await {
-                    if n == 0 {
-                        break;
-                    }
-                    if !m2.load(Ordering::SeqCst) && wi.write_all(&buf[..n]).await.is_err() {
-                        break;
-                    }
-                }
-                std::future::pending::<()>().await;
-            });
+            let (ri, wi) = inbound.into_split();
+            let (ro, wo) = outbound.into_split();
+            tokio::spawn(pump(ri, wo, m.clone()));
+            tokio::spawn(pump(ro, wi, m.clone()));
         }
     });
     (addr, mute)
