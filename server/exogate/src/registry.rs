@@ -11,7 +11,6 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock, RwLock};
 use std::time::SystemTime;
 
@@ -45,7 +44,9 @@ impl LoadedModel {
     /// The batcher for this model's shadow windows (background priority). Falls back to the
     /// primary batcher, with a warning, if its session cannot be opened.
     pub fn shadow_batcher(&self) -> &Batcher {
-        self.background_batcher(&self.shadow, self.opts.batch, "shadow windows")
+        self.background_batcher(&self.shadow, self.opts.batch, "shadow windows", || {
+            &self.batcher
+        })
     }
 
     /// The batcher for `Gate/Score` windows (background priority, a queue of its own of
@@ -55,13 +56,7 @@ impl LoadedModel {
             queue: SCORE_QUEUE,
             ..self.opts.batch
         };
-        match self.score.get_or_init(|| self.spawn_background(cfg)) {
-            Ok(b) => b,
-            Err(e) => {
-                tracing::warn!(model = %self.model.manifest.name, %e, "score windows share the shadow inference thread");
-                self.shadow_batcher()
-            }
-        }
+        self.background_batcher(&self.score, cfg, "score windows", || self.shadow_batcher())
     }
 
     fn spawn_background(&self, cfg: BatchConfig) -> Result<Batcher, String> {
@@ -75,17 +70,20 @@ impl LoadedModel {
         .map_err(|e| format!("cannot start a background inference thread: {e}"))
     }
 
+    /// The background batcher in `slot`, started on first use; `fallback` (with a warning) if it
+    /// cannot start.
     fn background_batcher<'a>(
         &'a self,
         slot: &'a OnceLock<Result<Batcher, String>>,
         cfg: BatchConfig,
         what: &str,
+        fallback: impl FnOnce() -> &'a Batcher,
     ) -> &'a Batcher {
         match slot.get_or_init(|| self.spawn_background(cfg)) {
             Ok(b) => b,
             Err(e) => {
-                tracing::warn!(model = %self.model.manifest.name, %e, "{what} share the primary's inference thread");
-                &self.batcher
+                tracing::warn!(model = %self.model.manifest.name, %e, "{what} fall back to another inference thread");
+                fallback()
             }
         }
     }
@@ -375,9 +373,8 @@ pub struct Registry {
     metrics: Metrics,
     routing_file: Option<PathBuf>,
     current: RwLock<Arc<Snapshot>>,
-    generation: AtomicU64,
-    /// Wakes the streams on every change (the generation), so that an idle stream hears of an
-    /// unload at once instead of at its next message.
+    /// The generation, bumped by every change; a watch so that an idle stream hears of an unload
+    /// at once instead of at its next message.
     changes: tokio::sync::watch::Sender<u64>,
     /// Serialises changes (they are rare and may take seconds: golden vectors).
     books: Mutex<Books>,
@@ -454,7 +451,6 @@ impl Registry {
                 policies: routing.models.clone(),
                 ..Snapshot::default()
             })),
-            generation: AtomicU64::new(0),
             changes: tokio::sync::watch::Sender::new(0),
             books: Mutex::new(Books::default()),
             events: OnceLock::new(),
@@ -487,7 +483,6 @@ impl Registry {
             metrics: metrics.clone(),
             routing_file: None,
             current: RwLock::new(Arc::new(Snapshot::default())),
-            generation: AtomicU64::new(0),
             changes: tokio::sync::watch::Sender::new(0),
             books: Mutex::new(Books::default()),
             events: OnceLock::new(),
@@ -502,14 +497,14 @@ impl Registry {
             .clone()
     }
 
-    /// Bumped by every change; streams compare it at window boundaries.
     /// A receiver that changes with every registry change.
     pub fn changes(&self) -> tokio::sync::watch::Receiver<u64> {
         self.changes.subscribe()
     }
 
+    /// Bumped by every change; streams compare it at window boundaries.
     pub fn generation(&self) -> u64 {
-        self.generation.load(Ordering::Acquire)
+        *self.changes.borrow()
     }
 
     pub fn repository(&self) -> &Path {
@@ -532,8 +527,7 @@ impl Registry {
             .current
             .write()
             .unwrap_or_else(std::sync::PoisonError::into_inner) = Arc::new(next);
-        let g = self.generation.fetch_add(1, Ordering::AcqRel) + 1;
-        self.changes.send_replace(g);
+        self.changes.send_modify(|g| *g += 1);
     }
 
     fn bundle_dir(&self, name: &str, version: u32) -> PathBuf {
@@ -860,11 +854,8 @@ impl Registry {
         let saved = books.clone();
         let mut next = (*self.snapshot()).clone();
         next.policies = cfg.models.clone();
-        for (name, mv) in next.models.iter_mut() {
-            mv.pinned_default = cfg.models.get(name).and_then(|p| p.default);
-            mv.settle_default();
-        }
-        // The policies apply to the disk first, so that groups may name what they bring in.
+        // The policies apply to the disk first, so that groups may name what they bring in;
+        // then the pins, on every model the scan left.
         let (report, gone) = self.scan_into(&disk, &mut books, &mut next);
         for (name, mv) in next.models.iter_mut() {
             mv.pinned_default = cfg.models.get(name).and_then(|p| p.default);
