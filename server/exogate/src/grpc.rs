@@ -66,7 +66,7 @@ use crate::admin::AdminAuth;
 use crate::batcher::panic_text;
 use crate::device_tokens::{self, DeviceTokens, TokenDenied};
 use crate::metrics::Metrics;
-use crate::registry::{LoadedModel, Registry, ResolveError};
+use crate::registry::{LoadedModel, Registry, ResolveError, lock};
 use crate::telemetry::Telemetry;
 use crate::tls::PeerIdentity;
 
@@ -379,10 +379,6 @@ struct Progress {
 }
 
 type DecisionStream = Pin<Box<dyn futures::Stream<Item = Result<pb::Decision, Status>> + Send>>;
-
-fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
-}
 
 #[tonic::async_trait]
 impl pb::gate_server::Gate for GateService {

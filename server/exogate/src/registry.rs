@@ -381,7 +381,9 @@ pub struct Registry {
     events: OnceLock<WeakTelemetry>,
 }
 
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+/// Locks `m`, recovering from poisoning: a panic elsewhere must not take the registry (or the
+/// stream table in `crate::grpc`) down with it.
+pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
