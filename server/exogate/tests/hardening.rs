@@ -325,14 +325,15 @@ async fn dashboard_event_streams_are_capped() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn no_assisting_decision_is_later_than_its_deadline() {
-    // The case: full-window scoring, a tight deadline, three devices streaming a walking
-    // signal at once; late results used to be sent as ordinary decisions. The deadline is set
-    // from this machine's own latency (the 3 ms was ~ the median there), so that some
-    // results come in time and some do not, whatever the CPU.
+    // The case: full-window scoring, a deadline, three devices streaming a walking
+    // signal at once; late results used to be sent as ordinary decisions. Which results are late
+    // must not depend on this machine's speed: every 60th inference call stalls for 60 ms past
+    // a 30 ms deadline (the others take a few ms), so some results are late and most are not.
     let three_devices = async |deadline: Duration| {
         let mut cfg = config(&repository());
         cfg.stream.incremental = false;
         cfg.stream.deadline = Some(deadline);
+        cfg.load.backend_hook = Some(|b| Box::new(Hiccup(b, 0)));
         let server = start(cfg).await;
         let mut tasks = Vec::new();
         for dev in 0..3 {
@@ -364,17 +365,7 @@ async fn no_assisting_decision_is_later_than_its_deadline() {
         all
     };
     let _timing = TIMING.write().await;
-    let calm = three_devices(Duration::from_secs(30)).await;
-    let mut lat: Vec<u64> = calm.iter().map(|d| d.server_latency_us).collect();
-    lat.sort_unstable();
-    // About the 97th percentile: most results in time (the gate can warm up and assist), the
-    // slowest few not.
-    let calm_assists = calm.iter().filter(|d| d.assist).count();
-    assert!(
-        calm_assists > 0,
-        "without a deadline the gate assists on the walking signal"
-    );
-    let deadline_us = lat[lat.len() * 97 / 100].max(500);
+    let deadline_us = 30_000;
     let all = three_devices(Duration::from_micros(deadline_us)).await;
     let assists = all.iter().filter(|d| d.assist).count();
     let late = all
@@ -390,10 +381,27 @@ async fn no_assisting_decision_is_later_than_its_deadline() {
         all.len()
     );
     assert!(assists > 0, "the signal is walking: the gate does assist");
+    assert!(late > 0 && deadline >= late, "the stalls make results late");
     for d in &all {
         if d.server_latency_us > deadline_us {
             assert!(!d.assist, "a late decision assisted: {d:?}");
         }
+    }
+}
+
+/// Wraps the real backend: every 60th call stalls for 60 ms first.
+struct Hiccup(Box<dyn Backend>, u64);
+
+impl Backend for Hiccup {
+    fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<Tensor>, InferError> {
+        self.1 += 1;
+        if self.1.is_multiple_of(60) {
+            std::thread::sleep(Duration::from_millis(60));
+        }
+        self.0.run(input, batch)
+    }
+    fn io(&self) -> &IoSpec {
+        self.0.io()
     }
 }
 
