@@ -2,8 +2,9 @@
 //!
 //! The runtime library is loaded once per process from an explicit path: the binary's
 //! `--ort-dylib` flag / `ORT_DYLIB_PATH`, or [`discover_dylib`], which finds the
-//! `onnxruntime==1.31.1` wheel installed in the project's venv (`.venv/`, made by
-//! `models/setup-venv.sh`).
+//! `onnxruntime==1.31.1` wheel installed in one of the project's venvs: `.venv-ort/` (ONNX Runtime
+//! alone, made by `deploy/setup-ort.sh`, what `make demo` uses) or `.venv/` (the full Python venv,
+//! made by `models/setup-venv.sh`, what `make test` uses).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -17,7 +18,7 @@ use ort::value::{TensorRef, ValueType};
 pub enum OrtError {
     #[error(
         "ONNX Runtime library not found. Set ORT_DYLIB_PATH (or --ort-dylib) to libonnxruntime.so.1.31.1, \
-         or run `models/setup-venv.sh` to install onnxruntime==1.31.1 into .venv/ (searched: {searched})"
+         or run `deploy/setup-ort.sh` to install onnxruntime==1.31.1 into .venv-ort/ (searched: {searched})"
     )]
     NotFound { searched: String },
     #[error("cannot load ONNX Runtime from {path}: {message}")]
@@ -29,33 +30,21 @@ pub enum OrtError {
 /// The library file name the project pins.
 pub const DYLIB_NAME: &str = "libonnxruntime.so.1.31.1";
 
-/// Finds `libonnxruntime.so.1.31.1` inside a `.venv` in `start` or any of its ancestors.
+/// The venv directories searched, in this order, in each directory: ONNX Runtime alone
+/// (`deploy/setup-ort.sh`), then the full Python venv (`models/setup-venv.sh`).
+pub const VENV_DIRS: [&str; 2] = [".venv-ort", ".venv"];
+
+/// Finds `libonnxruntime.so.1.31.1` inside a `.venv-ort` or `.venv` in `start` or any of its
+/// ancestors; the nearest directory wins, and within one directory `.venv-ort` before `.venv`.
 pub fn discover_dylib(starts: &[PathBuf]) -> Result<PathBuf, OrtError> {
     let mut searched = Vec::new();
     for start in starts {
         for dir in start.ancestors() {
-            let lib = dir.join(".venv").join("lib");
-            searched.push(lib.display().to_string());
-            let Ok(entries) = std::fs::read_dir(&lib) else {
-                continue;
-            };
-            let mut pythons: Vec<PathBuf> = entries
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    p.file_name()
-                        .and_then(|n| n.to_str())
-                        .is_some_and(|n| n.starts_with("python3"))
-                })
-                .collect();
-            pythons.sort();
-            for py in pythons {
-                let candidate = py
-                    .join("site-packages")
-                    .join("onnxruntime")
-                    .join("capi")
-                    .join(DYLIB_NAME);
-                if candidate.is_file() {
-                    return Ok(candidate);
+            for venv in VENV_DIRS {
+                let lib = dir.join(venv).join("lib");
+                searched.push(lib.display().to_string());
+                if let Some(found) = find_in_venv_lib(&lib) {
+                    return Ok(found);
                 }
             }
         }
@@ -67,6 +56,30 @@ pub fn discover_dylib(starts: &[PathBuf]) -> Result<PathBuf, OrtError> {
             searched.join(", ")
         },
     })
+}
+
+/// `<lib>/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1`, the first Python
+/// directory in name order that has it.
+fn find_in_venv_lib(lib: &Path) -> Option<PathBuf> {
+    let entries = std::fs::read_dir(lib).ok()?;
+    let mut pythons: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("python3"))
+        })
+        .collect();
+    pythons.sort();
+    pythons
+        .into_iter()
+        .map(|py| {
+            py.join("site-packages")
+                .join("onnxruntime")
+                .join("capi")
+                .join(DYLIB_NAME)
+        })
+        .find(|candidate| candidate.is_file())
 }
 
 struct Runtime {
@@ -247,31 +260,80 @@ impl Backend for OrtBackend {
 mod tests {
     use super::*;
 
-    #[test]
-    fn discovery_finds_the_venv_library_in_an_ancestor() {
-        let root =
-            std::env::temp_dir().join(format!("exogate-ort-discover-{}", std::process::id()));
-        let capi = root.join(".venv/lib/python3.11/site-packages/onnxruntime/capi");
+    /// A fake wheel install: an empty `libonnxruntime.so.1.31.1` under `<root>/<venv>/lib/<python>/...`.
+    fn fake_wheel(root: &Path, venv: &str, python: &str) -> PathBuf {
+        let capi = root
+            .join(venv)
+            .join("lib")
+            .join(python)
+            .join("site-packages/onnxruntime/capi");
         std::fs::create_dir_all(&capi).expect("tempdir");
         std::fs::write(capi.join(DYLIB_NAME), b"").expect("write");
+        capi.join(DYLIB_NAME)
+    }
+
+    fn temp_root(name: &str) -> PathBuf {
+        let root = std::env::temp_dir().join(format!("exogate-ort-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).expect("tempdir");
+        root
+    }
+
+    #[test]
+    fn discovery_finds_the_venv_library_in_an_ancestor() {
+        let root = temp_root("discover");
+        let lib = fake_wheel(&root, ".venv", "python3.11");
         let deep = root.join("a/b/c");
         std::fs::create_dir_all(&deep).expect("tempdir");
         let found = discover_dylib(&[deep]).expect("found");
-        assert_eq!(found, capi.join(DYLIB_NAME));
+        assert_eq!(found, lib);
+        std::fs::remove_dir_all(&root).expect("cleanup");
+    }
+
+    #[test]
+    fn discovery_finds_the_ort_only_venv_in_an_ancestor() {
+        let root = temp_root("discover-ort");
+        let lib = fake_wheel(&root, ".venv-ort", "python3.12");
+        let deep = root.join("a/b");
+        std::fs::create_dir_all(&deep).expect("tempdir");
+        let found = discover_dylib(&[deep]).expect("found");
+        assert_eq!(found, lib);
+        std::fs::remove_dir_all(&root).expect("cleanup");
+    }
+
+    #[test]
+    fn discovery_prefers_the_ort_only_venv_then_the_nearest_directory() {
+        let root = temp_root("discover-order");
+        let full = fake_wheel(&root, ".venv", "python3.11");
+        let ort_only = fake_wheel(&root, ".venv-ort", "python3.11");
+        let found = discover_dylib(std::slice::from_ref(&root)).expect("found");
+        assert_eq!(found, ort_only, "same directory: .venv-ort first");
+        // A venv in a nearer directory wins over both.
+        let sub = root.join("sub");
+        let nearer = fake_wheel(&sub, ".venv", "python3.11");
+        let found = discover_dylib(&[sub.join("x")]).expect("found");
+        assert_eq!(found, nearer);
+        // A .venv-ort without the library does not hide the .venv beside it.
+        std::fs::remove_file(&ort_only).expect("remove");
+        let found = discover_dylib(std::slice::from_ref(&root)).expect("found");
+        assert_eq!(found, full);
         std::fs::remove_dir_all(&root).expect("cleanup");
     }
 
     #[test]
     fn discovery_failure_says_how_to_fix_it() {
-        let root = std::env::temp_dir().join(format!("exogate-ort-none-{}", std::process::id()));
-        std::fs::create_dir_all(&root).expect("tempdir");
+        let root = temp_root("none");
         let err = discover_dylib(std::slice::from_ref(&root))
             .expect_err("nothing there")
             .to_string();
         assert!(
-            err.contains("ORT_DYLIB_PATH") && err.contains("models/setup-venv.sh"),
+            err.contains("ORT_DYLIB_PATH") && err.contains("deploy/setup-ort.sh"),
             "{err}"
         );
+        for venv in VENV_DIRS {
+            let lib = root.join(venv).join("lib").display().to_string();
+            assert!(err.contains(&lib), "{lib} not in {err}");
+        }
         std::fs::remove_dir_all(&root).expect("cleanup");
     }
 }
