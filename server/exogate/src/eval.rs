@@ -474,7 +474,8 @@ pub fn document(r: &EvalReport, tables: &str, command: &str) -> String {
          (9 simulated subjects, treadmill walking and jogging) and are evaluated on its test split \
          (new simulated subjects, ID and OOD activities, new tasks), not on human recordings. They \
          show that the pipeline and the server work end to end and how the four estimators compare \
-         on this generator; they are not the paper's figures (Table I in `../../shared/METHOD.md`).\n\n",
+         on this generator; they are not the paper's figures (Table I in \
+         [docs/METHOD.md](../../docs/METHOD.md)).\n\n",
     );
     s.push_str(
         "Computed by `exogate eval`: the gate library and ONNX Runtime path the server serves, \
