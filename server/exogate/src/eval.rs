@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use exo_data::Dataset;
 use exogate_gate::bundle::GateModel;
-use exogate_gate::gate::{GateConfig, GateDecision, Reason};
+use exogate_gate::gate::{GateDecision, GateOverrides, Reason};
 use exogate_gate::infer::Backend;
 use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
 use exogate_gate::pipeline::{Step, StreamGate};
@@ -112,7 +112,7 @@ pub fn run_trial(
     hop: usize,
     batch: usize,
 ) -> anyhow::Result<Vec<GateDecision>> {
-    let mut gate = StreamGate::new(model.clone(), hop, GateConfig::default());
+    let mut gate = StreamGate::new(model.clone(), hop, GateOverrides::NONE.resolve(&model.manifest));
     let mut steps = Vec::new();
     match seq {
         // Recorded sample counters: one frame per sample, so gaps reach the gate as gaps.
@@ -228,7 +228,7 @@ pub fn evaluate_model(
             cfg.hop,
             cfg.batch,
         )?;
-        filter_len = m.median_filter.length_at(cfg.hop);
+        filter_len = m.median_len(cfg.hop);
         for d in decisions {
             let (pred, p) = match d.reason {
                 Reason::WarmUp => continue,

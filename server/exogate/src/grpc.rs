@@ -50,7 +50,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use exogate_gate::gate::{GateConfig, GateDecision, Reason};
+use exogate_gate::gate::{GateDecision, GateOverrides, Reason};
 use exogate_gate::intake::{Admitted, Intake, IntakeLimits, Message};
 use exogate_gate::pipeline::{ScoreFailure, Step, StreamGate};
 use exogate_proto::v1 as pb;
@@ -101,7 +101,8 @@ impl Default for ScoreLimits {
 /// Limits and timing of the gate streams.
 #[derive(Debug, Clone, Copy)]
 pub struct StreamConfig {
-    pub gate: GateConfig,
+    /// Hold and ramp given by the server (flags); what they leave open comes from each bundle.
+    pub gate: GateOverrides,
     /// Deadline from message received to decision; `None` = one control period of the stream
     /// (`hop / sample_rate`). A result later than this is sent as a `deadline` decision.
     pub deadline: Option<Duration>,
@@ -131,7 +132,7 @@ pub struct StreamConfig {
 impl Default for StreamConfig {
     fn default() -> Self {
         Self {
-            gate: GateConfig::default(),
+            gate: GateOverrides::NONE,
             deadline: None,
             max_in_flight: 16,
             intake: IntakeLimits::default(),
@@ -506,7 +507,7 @@ impl pb::gate_server::Gate for GateService {
             model: m.name.clone(),
             version: m.version,
         };
-        let mut gate = StreamGate::new(loaded.model.clone(), hop, self.config.gate);
+        let mut gate = StreamGate::new(loaded.model.clone(), hop, self.config.gate.resolve(m));
         let mut steps = Vec::with_capacity(req.windows.len());
         for (i, w) in req.windows.iter().enumerate() {
             // Window i ends at sample (window - 1) + i * hop.
@@ -642,10 +643,11 @@ impl Primary {
 
     /// Binds a new stream to `loaded` with a fresh gate.
     fn new(svc: &GateService, loaded: Arc<LoadedModel>, hop: usize) -> Self {
+        let cfg = svc.config.gate.resolve(&loaded.model.manifest);
         let gate = if svc.config.incremental {
-            StreamGate::with_incremental(loaded.model.clone(), hop, svc.config.gate)
+            StreamGate::with_incremental(loaded.model.clone(), hop, cfg)
         } else {
-            StreamGate::new(loaded.model.clone(), hop, svc.config.gate)
+            StreamGate::new(loaded.model.clone(), hop, cfg)
         };
         Self::with_gate(svc, loaded, hop, gate)
     }
@@ -870,7 +872,7 @@ impl GateService {
             .unwrap_or_else(|| Duration::from_secs_f64(plan.hop as f64 / m.sample_rate_hz));
         let shadow = format!("{}@{}", m.name, m.version);
         ShadowLane {
-            gate: StreamGate::new(plan.loaded.model.clone(), plan.hop, self.config.gate),
+            gate: StreamGate::new(plan.loaded.model.clone(), plan.hop, self.config.gate.resolve(m)),
             name: m.name.clone(),
             version: m.version,
             budget,
@@ -1402,8 +1404,11 @@ impl<'s> StreamTask<'s> {
     /// Moves the primary to `next` (same input: checked), keeping the buffered samples.
     fn move_to(&mut self, next: Arc<LoadedModel>) -> Option<Ended> {
         let from = self.ctx.version;
-        let placeholder =
-            StreamGate::new(self.p.loaded.model.clone(), self.hop, self.svc.config.gate);
+        let placeholder = StreamGate::new(
+            self.p.loaded.model.clone(),
+            self.hop,
+            self.svc.config.gate.resolve(&self.p.loaded.model.manifest),
+        );
         let gate = std::mem::replace(&mut self.p.gate, placeholder);
         match Primary::moved(self.svc, next, self.hop, gate) {
             Ok(p) => {

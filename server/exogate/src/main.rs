@@ -11,7 +11,7 @@ use exogate::eval::{EvalConfig, evaluate, markdown};
 use exogate::grpc::StreamConfig;
 use exogate::registry::LoadOptions;
 use exogate::server::{RunningServer, ServerConfig, shutdown_signal};
-use exogate_gate::gate::GateConfig;
+use exogate_gate::gate::GateOverrides;
 use exogate_ort::SessionConfig;
 use tracing_subscriber::EnvFilter;
 
@@ -110,12 +110,14 @@ struct ServeArgs {
     /// Decision deadline in milliseconds (default: one control period, hop / sample rate).
     #[arg(long, env = "EXOGATE_DEADLINE_MS")]
     deadline_ms: Option<f64>,
-    /// Seconds the score must stay in distribution before the gate re-engages.
-    #[arg(long, env = "EXOGATE_HOLD_S", default_value_t = GateConfig::default().hold_s)]
-    hold_s: f64,
-    /// Seconds over which the torque scale ramps from 0 to 1 after re-engagement.
-    #[arg(long, env = "EXOGATE_RAMP_S", default_value_t = GateConfig::default().ramp_s)]
-    ramp_s: f64,
+    /// Seconds the score must stay in distribution before the gate re-engages, for every model
+    /// (default: each bundle's `decision.hold_s`, else 0.5).
+    #[arg(long, env = "EXOGATE_HOLD_S", value_parser = parse_seconds)]
+    hold_s: Option<f64>,
+    /// Seconds over which the torque scale ramps from 0 to 1 after re-engagement, for every
+    /// model (default: each bundle's `decision.ramp_s`, else 0.5).
+    #[arg(long, env = "EXOGATE_RAMP_S", value_parser = parse_seconds)]
+    ramp_s: Option<f64>,
     /// Score every window through ONNX Runtime, even for models that can run incrementally.
     #[arg(long, env = "EXOGATE_FULL_WINDOW")]
     full_window: bool,
@@ -342,7 +344,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
             backend_hook: None,
         },
         stream: StreamConfig {
-            gate: GateConfig {
+            gate: GateOverrides {
                 hold_s: a.hold_s,
                 ramp_s: a.ramp_s,
             },
@@ -523,4 +525,14 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// A duration in seconds: finite and not negative.
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e| format!("{s:?} is not a number: {e}"))?;
+    if v.is_finite() && v >= 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("{v} s is not a duration (finite, >= 0)"))
+    }
 }

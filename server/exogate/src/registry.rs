@@ -195,7 +195,13 @@ pub struct ModelInfo {
     pub sample_rate_hz: f64,
     pub window: usize,
     pub threshold: f64,
+    /// The median filter's span in samples at hop 1 (88 = 0.5 s at 175 Hz).
     pub median_filter: usize,
+    /// The same span in seconds.
+    pub median_filter_s: f64,
+    /// The hold and ramp the bundle asks for (`--hold-s` / `--ramp-s` override them).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub decision: Option<exogate_gate::GateConfig>,
     pub golden_max_deviation: f64,
     /// `incremental` or `full-window` (how frame streams are scored).
     pub mode: String,
@@ -336,7 +342,9 @@ fn info(name: &str, version: u32, default: bool, l: &LoadedModel) -> ModelInfo {
         sample_rate_hz: m.sample_rate_hz,
         window: m.window,
         threshold: m.threshold,
-        median_filter: m.median_filter.length,
+        median_filter: m.median_filter.samples(m.sample_rate_hz),
+        median_filter_s: m.median_filter.seconds(m.sample_rate_hz),
+        decision: m.decision,
         golden_max_deviation: l.golden_max_deviation,
         mode: l.model.incremental.mode().to_string(),
         incremental_refused: match &l.model.incremental {

@@ -443,7 +443,7 @@ fn check(
     let decisions = gate_decisions(lane, incremental, c.hop, &msgs);
     let model = &lane.model;
     let w = model.window() as u64;
-    let filter = model.manifest.median_filter.length_at(c.hop) as u64;
+    let filter = model.manifest.median_len(c.hop) as u64;
     let hold = (GateConfig::default().hold_s * model.manifest.sample_rate_hz).floor() as u64;
     let threshold = model.manifest.threshold;
     for d in &decisions {

@@ -82,6 +82,31 @@ impl Default for GateConfig {
     }
 }
 
+/// The server's say over hold and ramp: a value given here (a `--hold-s` / `--ramp-s` flag) wins;
+/// otherwise the bundle's `decision` applies, and without one the defaults of [`GateConfig`].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct GateOverrides {
+    pub hold_s: Option<f64>,
+    pub ramp_s: Option<f64>,
+}
+
+impl GateOverrides {
+    /// No override: every model runs with its bundle's hold and ramp.
+    pub const NONE: Self = Self {
+        hold_s: None,
+        ramp_s: None,
+    };
+
+    /// The hold and ramp in force for streams of the model with this manifest.
+    pub fn resolve(&self, manifest: &crate::manifest::Manifest) -> GateConfig {
+        let bundle = manifest.decision.unwrap_or_default();
+        GateConfig {
+            hold_s: self.hold_s.unwrap_or(bundle.hold_s),
+            ramp_s: self.ramp_s.unwrap_or(bundle.ramp_s),
+        }
+    }
+}
+
 /// The engagement state of one stream.
 #[derive(Debug, Clone, Default)]
 pub struct GateState {

@@ -18,5 +18,5 @@ pub mod tcn;
 pub mod window;
 
 pub use bundle::{BundleError, GateModel};
-pub use gate::{GateConfig, GateDecision, Reason};
+pub use gate::{GateConfig, GateDecision, GateOverrides, Reason};
 pub use pipeline::{ScoreFailure, Step, StreamGate};

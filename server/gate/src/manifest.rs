@@ -3,7 +3,9 @@
 
 use serde::{Deserialize, Serialize};
 
-/// The four uncertainty-estimator architectures.
+/// The paper's four uncertainty-estimator architectures, and the baseline every deep model is
+/// judged against: `baseline-lof`, the LOF of each window's per-channel mean and standard
+/// deviation (its "network" computes those statistics; the head is the same LOF as `ae-lof`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Architecture {
@@ -11,6 +13,7 @@ pub enum Architecture {
     EnsembleSynthetic,
     AeLof,
     Gan,
+    BaselineLof,
 }
 
 impl Architecture {
@@ -20,6 +23,7 @@ impl Architecture {
             Self::EnsembleSynthetic => "ensemble-synthetic",
             Self::AeLof => "ae-lof",
             Self::Gan => "gan",
+            Self::BaselineLof => "baseline-lof",
         }
     }
 }
@@ -96,17 +100,102 @@ impl ScoreSpec {
     }
 }
 
-/// Median filter length: `round(length * at_hop / hop)` scores at a stream hop of `hop` samples.
+/// The causal median filter's span. The method defines it in seconds (0.5 s); older bundles give
+/// it in samples at a hop. Either way the filter holds, at a stream hop of `hop` samples,
+/// `round(samples / hop)` scores, where `samples` is the span in samples at hop 1: for
+/// `{"seconds": s}` that is `max(1, round(s * sample_rate_hz))` (88 at 175 Hz, 50 at 100 Hz, 5 at
+/// 10 Hz), for `{"length": n, "at_hop": h}` it is `n * h`. Both roundings are half away from zero,
+/// so `{"seconds": 0.5}` at 175 Hz and the older `{"length": 88, "at_hop": 1}` give the same
+/// filter at every hop.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct MedianSpec {
-    pub length: usize,
-    pub at_hop: usize,
+#[serde(try_from = "MedianSpecJson", into = "MedianSpecJson")]
+pub enum MedianSpec {
+    /// The span in seconds of stream time (the method's definition).
+    Seconds(f64),
+    /// The span as `length` scores at a hop of `at_hop` samples (bundles before the span was
+    /// given in seconds).
+    Samples { length: usize, at_hop: usize },
 }
 
 impl MedianSpec {
-    /// Filter length for a stream evaluated every `hop` samples (at least 1).
-    pub fn length_at(&self, hop: usize) -> usize {
-        crate::median::hop_len(self.length, self.at_hop, hop)
+    /// Filter length (scores, at least 1) for a stream evaluated every `hop` samples of a model
+    /// sampled at `sample_rate_hz`.
+    pub fn length_at(&self, hop: usize, sample_rate_hz: f64) -> usize {
+        crate::median::hop_len(self.samples(sample_rate_hz), 1, hop)
+    }
+
+    /// The span in samples at hop 1.
+    pub fn samples(&self, sample_rate_hz: f64) -> usize {
+        match *self {
+            Self::Seconds(s) => {
+                let n = (s * sample_rate_hz).round();
+                if n.is_finite() && n >= 1.0 {
+                    n as usize
+                } else {
+                    1
+                }
+            }
+            Self::Samples { length, at_hop } => length.saturating_mul(at_hop).max(1),
+        }
+    }
+
+    /// The span in seconds at `sample_rate_hz`.
+    pub fn seconds(&self, sample_rate_hz: f64) -> f64 {
+        match *self {
+            Self::Seconds(s) => s,
+            Self::Samples { length, at_hop } => (length * at_hop) as f64 / sample_rate_hz,
+        }
+    }
+}
+
+/// `median_filter` as JSON: `{"seconds": 0.5}`, or the older `{"length": 88, "at_hop": 1}`.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MedianSpecJson {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    seconds: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    length: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    at_hop: Option<usize>,
+}
+
+impl TryFrom<MedianSpecJson> for MedianSpec {
+    type Error = String;
+
+    fn try_from(j: MedianSpecJson) -> Result<Self, String> {
+        match (j.seconds, j.length, j.at_hop) {
+            (Some(s), None, None) if s.is_finite() && s > 0.0 => Ok(Self::Seconds(s)),
+            (Some(s), None, None) => Err(format!(
+                "median_filter seconds must be positive and finite, got {s}"
+            )),
+            (None, Some(length), Some(at_hop)) if length > 0 && at_hop > 0 => {
+                Ok(Self::Samples { length, at_hop })
+            }
+            (None, Some(_), Some(_)) => Err("median_filter length and at_hop must be positive".into()),
+            _ => Err(
+                "median_filter needs either `seconds` (e.g. {\"seconds\": 0.5}) or, in older bundles, \
+                 both `length` and `at_hop`"
+                    .into(),
+            ),
+        }
+    }
+}
+
+impl From<MedianSpec> for MedianSpecJson {
+    fn from(m: MedianSpec) -> Self {
+        match m {
+            MedianSpec::Seconds(s) => Self {
+                seconds: Some(s),
+                length: None,
+                at_hop: None,
+            },
+            MedianSpec::Samples { length, at_hop } => Self {
+                seconds: None,
+                length: Some(length),
+                at_hop: Some(at_hop),
+            },
+        }
     }
 }
 
@@ -155,6 +244,14 @@ pub struct Manifest {
     pub score: ScoreSpec,
     pub threshold: f64,
     pub median_filter: MedianSpec,
+    /// The window's span in seconds as trained (`window` = `round(window_s * sample_rate_hz)`);
+    /// optional, informational (older bundles lack it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window_s: Option<f64>,
+    /// The hold and ramp the bundle was judged with (seconds of stream time); a server flag
+    /// overrides them, and without either the gate's defaults (0.5 s, 0.5 s) apply.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decision: Option<crate::gate::GateConfig>,
     pub calibration: Calibration,
     pub golden: GoldenSpec,
     /// Weights for incremental (sample-by-sample) evaluation of an ensemble; optional.
@@ -235,8 +332,31 @@ impl Manifest {
         if !self.threshold.is_finite() {
             return Err("threshold is not finite".into());
         }
-        if self.median_filter.length == 0 || self.median_filter.at_hop == 0 {
+        if let MedianSpec::Samples { length, at_hop } = self.median_filter
+            && (length == 0 || at_hop == 0)
+        {
             return Err("median_filter length and at_hop must be positive".into());
+        }
+        if let MedianSpec::Seconds(s) = self.median_filter
+            && !(s.is_finite() && s > 0.0)
+        {
+            return Err(format!("median_filter seconds {s} must be positive"));
+        }
+        if let Some(ws) = self.window_s
+            && !(ws.is_finite() && (ws * self.sample_rate_hz - self.window as f64).abs() <= 0.5)
+        {
+            return Err(format!(
+                "window_s {ws} at {} Hz is not the window of {} samples",
+                self.sample_rate_hz, self.window
+            ));
+        }
+        if let Some(d) = self.decision
+            && !(d.hold_s.is_finite() && d.hold_s >= 0.0 && d.ramp_s.is_finite() && d.ramp_s >= 0.0)
+        {
+            return Err(format!(
+                "decision hold_s {} and ramp_s {} must be finite and non-negative",
+                d.hold_s, d.ramp_s
+            ));
         }
         if let Calibration::Logistic { steepness } = self.calibration
             && !(steepness.is_finite() && steepness > 0.0)
@@ -258,7 +378,10 @@ impl Manifest {
                     ));
                 }
             }
-            (Architecture::AeLof, ScoreSpec::Lof { k, latent_dim, .. }) => {
+            (
+                Architecture::AeLof | Architecture::BaselineLof,
+                ScoreSpec::Lof { k, latent_dim, .. },
+            ) => {
                 if *k == 0 || *latent_dim == 0 {
                     return Err("lof needs k >= 1 and latent_dim >= 1".into());
                 }
@@ -276,5 +399,69 @@ impl Manifest {
 
     pub fn channel_names(&self) -> Vec<&str> {
         self.channels.iter().map(|c| c.name.as_str()).collect()
+    }
+
+    /// The median filter's length in scores for a stream evaluated every `hop` samples.
+    pub fn median_len(&self, hop: usize) -> usize {
+        self.median_filter.length_at(hop, self.sample_rate_hz)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(json: &str) -> Result<MedianSpec, serde_json::Error> {
+        serde_json::from_str(json)
+    }
+
+    #[test]
+    fn median_filter_in_seconds_at_any_rate() {
+        let half = parse(r#"{"seconds": 0.5}"#).expect("parses");
+        assert_eq!(half, MedianSpec::Seconds(0.5));
+        // The method's 0.5 s: 88 samples at 175 Hz, 50 at 100 Hz, 5 at 10 Hz, 250 at 500 Hz.
+        assert_eq!(half.length_at(1, 175.0), 88);
+        assert_eq!(half.length_at(1, 100.0), 50);
+        assert_eq!(half.length_at(1, 10.0), 5);
+        assert_eq!(half.length_at(1, 500.0), 250);
+        assert_eq!(half.length_at(10, 100.0), 5);
+        assert_eq!(half.length_at(25, 10.0), 1, "never less than one score");
+        assert!((half.seconds(64.0) - 0.5).abs() < 1e-12);
+        let back = serde_json::to_string(&half).expect("serialises");
+        assert_eq!(back, r#"{"seconds":0.5}"#);
+    }
+
+    #[test]
+    fn older_bundles_in_samples_give_the_same_filter_at_every_hop() {
+        let old = parse(r#"{"length": 88, "at_hop": 1}"#).expect("parses");
+        let new = MedianSpec::Seconds(0.5);
+        for hop in 1..=200 {
+            assert_eq!(old.length_at(hop, 175.0), new.length_at(hop, 175.0), "hop {hop}");
+            assert_eq!(
+                old.length_at(hop, 175.0),
+                crate::median::hop_len(88, 1, hop),
+                "hop {hop}"
+            );
+        }
+        assert_eq!(
+            serde_json::to_string(&old).expect("serialises"),
+            r#"{"length":88,"at_hop":1}"#
+        );
+    }
+
+    #[test]
+    fn a_malformed_median_filter_is_refused_with_a_reason() {
+        for (json, needle) in [
+            (r#"{}"#, "needs either `seconds`"),
+            (r#"{"length": 88}"#, "needs either `seconds`"),
+            (r#"{"seconds": 0.5, "length": 88, "at_hop": 1}"#, "needs either"),
+            (r#"{"seconds": -0.5}"#, "must be positive"),
+            (r#"{"seconds": 0}"#, "must be positive"),
+            (r#"{"length": 0, "at_hop": 1}"#, "must be positive"),
+            (r#"{"secs": 0.5}"#, "unknown field"),
+        ] {
+            let err = parse(json).expect_err(json).to_string();
+            assert!(err.contains(needle), "{json}: {err}");
+        }
     }
 }

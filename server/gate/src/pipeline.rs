@@ -99,7 +99,7 @@ impl StreamGate {
         let hop = hop.max(1);
         let m = &model.manifest;
         let buffer = WindowBuffer::new(&m.channels, m.window, hop);
-        let filter = MedianFilter::new(m.median_filter.length_at(hop));
+        let filter = MedianFilter::new(m.median_len(hop));
         Self {
             model,
             cfg,
@@ -276,7 +276,7 @@ impl StreamGate {
         self.same_input(&model)?;
         let rows = self.buffer.recent_rows();
         self.model = model;
-        self.filter = MedianFilter::new(self.model.manifest.median_filter.length_at(self.hop));
+        self.filter = MedianFilter::new(self.model.manifest.median_len(self.hop));
         self.state = GateState::default();
         self.origin = None;
         self.untrusted_until = 0;
@@ -549,10 +549,12 @@ mod tests {
             },
             score: ScoreSpec::OneMinusD { output: "d".into() },
             threshold: 0.5,
-            median_filter: MedianSpec {
+            median_filter: MedianSpec::Samples {
                 length: median,
                 at_hop: 1,
             },
+            window_s: None,
+            decision: None,
             calibration: Calibration::Logistic { steepness: 10.0 },
             golden: GoldenSpec {
                 inputs: String::new(),
@@ -585,6 +587,34 @@ mod tests {
         (from..from + n)
             .flat_map(|t| [(t as f32 * 0.3).sin() * 5.0, (t as f32 * 0.7).cos() * 9.0])
             .collect()
+    }
+
+    #[test]
+    fn the_filter_and_the_hold_follow_the_bundle_in_seconds() {
+        // A 10 Hz bundle with a 0.5 s filter and its own hold: 5 scores at hop 1, the bundle's
+        // hold unless the server overrides it.
+        let m = model_with(10, 1, |m| {
+            m.sample_rate_hz = 10.0;
+            m.median_filter = MedianSpec::Seconds(0.5);
+            m.decision = Some(GateConfig {
+                hold_s: 1.5,
+                ramp_s: 0.25,
+            });
+        });
+        let cfg = crate::gate::GateOverrides::NONE.resolve(&m.manifest);
+        assert_eq!((cfg.hold_s, cfg.ramp_s), (1.5, 0.25));
+        let over = crate::gate::GateOverrides {
+            hold_s: Some(0.0),
+            ramp_s: None,
+        };
+        assert_eq!(over.resolve(&m.manifest).hold_s, 0.0);
+        assert_eq!(over.resolve(&m.manifest).ramp_s, 0.25);
+        assert_eq!(StreamGate::new(m.clone(), 1, cfg).filter_len(), 5);
+        assert_eq!(StreamGate::new(m, 2, cfg).filter_len(), 3);
+        // Without `decision` the gate's defaults apply.
+        let plain = model(3, 1);
+        let d = crate::gate::GateOverrides::NONE.resolve(&plain.manifest);
+        assert_eq!(d, GateConfig::default());
     }
 
     #[test]

@@ -214,10 +214,12 @@ pub fn build_model(s: &ModelSpec) -> Arc<GateModel> {
         },
         score: ScoreSpec::OneMinusD { output: "d".into() },
         threshold: s.threshold,
-        median_filter: MedianSpec {
+        median_filter: MedianSpec::Samples {
             length: s.median,
             at_hop: s.at_hop,
         },
+        window_s: None,
+        decision: None,
         calibration: Calibration::Logistic { steepness: 10.0 },
         golden: GoldenSpec {
             inputs: String::new(),
@@ -498,7 +500,7 @@ impl Driver {
         let frame = cfg.limits.max_frame_samples;
         let lmax = targets
             .iter()
-            .map(|(t, _)| t.manifest.median_filter.length_at(hop))
+            .map(|(t, _)| t.manifest.median_len(hop))
             .chain([gate.filter_len()])
             .max()
             .unwrap_or(1);
