@@ -72,7 +72,17 @@ def main(argv=None) -> int:
     c.add_argument("--tol", type=float, default=1e-6)
     d = sub.add_parser("defaults", help="print the default hyperparameters")
     d.add_argument("--arch", choices=ARCHITECTURES)
+    im = sub.add_parser("import", help="turn plain CSV/TSV recordings into a dataset, driven by a column map (JSON)")
+    im.add_argument("--map", help="the column map (JSON; reference: --map-help)")
+    im.add_argument("--input", nargs="+", help="recording files and/or directories (every .csv/.tsv/.txt[.gz] in them)")
+    im.add_argument("--out", help="the dataset directory to write (must be empty or new)")
+    im.add_argument("--dataset-id", help="the dataset's id (default: the map's dataset_id, else import/<out name>)")
+    im.add_argument("--force", action="store_true", help="replace the dataset already in --out")
+    im.add_argument("--map-help", action="store_true", help="print the column map reference and exit")
     args = ap.parse_args(argv)
+
+    if args.cmd == "import":
+        return import_cmd(args, im)
 
     if args.cmd == "defaults":
         from .config import DEFAULTS
@@ -146,6 +156,27 @@ def main(argv=None) -> int:
     if args.cmd == "evaluate":
         return evaluate_cmd(args)
     return 1
+
+
+def import_cmd(args, parser) -> int:
+    from .importer import RecordingError, import_recordings
+    from .importer import __doc__ as map_doc
+
+    try:
+        if args.map_help:
+            print(map_doc[map_doc.index("Column map reference"):])
+            return 0
+        missing = [f"--{k.replace('_', '-')}" for k in ("map", "input", "out") if not getattr(args, k)]
+        if missing:
+            parser.error(f"the following arguments are required: {', '.join(missing)}")
+        res = import_recordings(args.map, args.input, args.out, dataset_id=args.dataset_id, force=args.force)
+    except RecordingError as ex:
+        print(f"exogate-train {args.cmd}: {ex}", file=sys.stderr)
+        return 2
+    for w in res.get("warnings", []):
+        print(f"exogate-train import: warning: {w}", file=sys.stderr)
+    print(json.dumps(res, indent=1))
+    return 0
 
 
 def compare_eval(rust: dict, py: dict) -> tuple[float, list[str]]:
