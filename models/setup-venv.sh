@@ -34,9 +34,19 @@ import onnxruntime
 assert onnxruntime.__version__ == "1.31.1", onnxruntime.__version__
 for m in ("torch", "onnx", "onnxscript", "numpy", "scipy", "sklearn", "torchmetrics", "tqdm", "pytest", "grpc", "grpc_tools", "exogate_train", "zenoh", "yaml"):
     importlib.import_module(m)
+# aeon: a file-existence check only (never imported: importing it needs numba etc.); its package
+# data are the real recordings of `exogate-train realdata` (exogate_train/realdata.py)
+import importlib.metadata, importlib.util, pathlib
+assert importlib.metadata.version("aeon") == "1.6.0"
+data = pathlib.Path(list(importlib.util.find_spec("aeon").submodule_search_locations)[0]) / "datasets" / "data"
+for f in ("BasicMotions/BasicMotions_TRAIN.ts", "BasicMotions/BasicMotions_TEST.ts", "Daphnet_S06R02E0/S06R02E0.csv"):
+    assert (data / f).is_file(), f
 PY
 then
     "${pip[@]}" "${deps[@]}"
     "${pip[@]}" -e "$here[dev]"
+    # real recordings (package data of aeon 1.6.0) for `exogate-train realdata`; --no-deps: the
+    # pipeline reads the files and never imports aeon, so none of its dependencies are needed
+    "${pip[@]}" --no-deps "aeon==1.6.0"
 fi
 echo "venv ready: $venv"

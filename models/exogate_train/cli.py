@@ -79,9 +79,16 @@ def main(argv=None) -> int:
     im.add_argument("--dataset-id", help="the dataset's id (default: the map's dataset_id, else import/<out name>)")
     im.add_argument("--force", action="store_true", help="replace the dataset already in --out")
     im.add_argument("--map-help", action="store_true", help="print the column map reference and exit")
+    rd = sub.add_parser("realdata", help="real recordings shipped in the aeon==1.6.0 wheel -> train/val/test datasets")
+    rd.add_argument("which", choices=("basicmotions", "daphnet"))
+    rd.add_argument("--out", required=True, help="directory for recordings/, train/, val/, test/")
+    rd.add_argument("--subjects", choices=("case", "pooled"), default="case",
+                    help="basicmotions: one subject per case (default; the files carry no participant ids) or "
+                         "one subject 'unknown' for all")
+    rd.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
 
-    if args.cmd == "import":
+    if args.cmd in ("import", "realdata"):
         return import_cmd(args, im)
 
     if args.cmd == "defaults":
@@ -163,13 +170,25 @@ def import_cmd(args, parser) -> int:
     from .importer import __doc__ as map_doc
 
     try:
-        if args.map_help:
-            print(map_doc[map_doc.index("Column map reference"):])
-            return 0
-        missing = [f"--{k.replace('_', '-')}" for k in ("map", "input", "out") if not getattr(args, k)]
-        if missing:
-            parser.error(f"the following arguments are required: {', '.join(missing)}")
-        res = import_recordings(args.map, args.input, args.out, dataset_id=args.dataset_id, force=args.force)
+        if args.cmd == "realdata":
+            from .realdata import RealDataError, convert_basicmotions, convert_daphnet
+
+            try:
+                if args.which == "basicmotions":
+                    res = convert_basicmotions(args.out, subjects=args.subjects, force=args.force)
+                else:
+                    res = convert_daphnet(args.out, force=args.force)
+            except RealDataError as ex:
+                print(f"exogate-train realdata: {ex}", file=sys.stderr)
+                return 2
+        else:
+            if args.map_help:
+                print(map_doc[map_doc.index("Column map reference"):])
+                return 0
+            missing = [f"--{k.replace('_', '-')}" for k in ("map", "input", "out") if not getattr(args, k)]
+            if missing:
+                parser.error(f"the following arguments are required: {', '.join(missing)}")
+            res = import_recordings(args.map, args.input, args.out, dataset_id=args.dataset_id, force=args.force)
     except RecordingError as ex:
         print(f"exogate-train {args.cmd}: {ex}", file=sys.stderr)
         return 2
