@@ -46,7 +46,7 @@ def test_rust_and_python_evaluations_agree(test_split, tmp_path):
                    capture_output=True)
     rust = {m["model"]: m for m in json.loads(rust_json.read_text())["models"]}
     py = json.loads(py_json.read_text())["results"]
-    assert set(rust) == set(py) == {"ensemble-gait-phase", "ensemble-synthetic", "ae-lof", "gan"}
+    assert set(rust) == set(py) == {"ensemble-gait-phase", "ensemble-synthetic", "ae-lof", "gan", "baseline-lof"}
     for name, r in rust.items():
         p = py[name]
         assert r["windows"] == p["windows"], name

@@ -2,4 +2,4 @@
 
 __version__ = "0.1.0"
 
-ARCHITECTURES = ("ensemble-gait-phase", "ensemble-synthetic", "ae-lof", "gan")
+ARCHITECTURES = ("ensemble-gait-phase", "ensemble-synthetic", "ae-lof", "gan", "baseline-lof")

@@ -14,7 +14,7 @@ from .data import standardise
 FORMAT = "exogate-bundle"
 FORMAT_VERSION = 1
 HEADS = {"ensemble-gait-phase": "ensemble_variance", "ensemble-synthetic": "ensemble_variance",
-         "ae-lof": "lof", "gan": "one_minus_d"}
+         "ae-lof": "lof", "gan": "one_minus_d", "baseline-lof": "lof"}
 MIN_GOLDEN = 24
 
 
@@ -127,8 +127,26 @@ def check_manifest(m: dict, where: Path) -> None:
     if not math.isfinite(thr):
         _fail(where, "threshold is not finite")
     mf = _need(m, "median_filter", dict, where)
-    if _need(mf, "length", int, where, "median_filter.") < 1 or _need(mf, "at_hop", int, where, "median_filter.") < 1:
-        _fail(where, "median_filter length and at_hop must be positive")
+    if set(mf) == {"seconds"}:
+        sec = mf["seconds"]
+        if not (isinstance(sec, num) and math.isfinite(sec) and sec > 0):
+            _fail(where, f"median_filter seconds must be positive and finite, got {sec!r}")
+    elif set(mf) == {"length", "at_hop"}:  # bundles before the span was given in seconds
+        if _need(mf, "length", int, where, "median_filter.") < 1 or _need(mf, "at_hop", int, where, "median_filter.") < 1:
+            _fail(where, "median_filter length and at_hop must be positive")
+    else:
+        _fail(where, "median_filter needs either `seconds` (e.g. {\"seconds\": 0.5}) or, in older bundles, both "
+                     f"`length` and `at_hop` (got keys {sorted(mf)})")
+    if "window_s" in m:
+        ws = m["window_s"]
+        if not (isinstance(ws, num) and math.isfinite(ws) and abs(ws * m["sample_rate_hz"] - m["window"]) <= 0.5):
+            _fail(where, f"window_s {ws!r} at {m['sample_rate_hz']} Hz is not the window of {m['window']} samples")
+    if "decision" in m:
+        d = _need(m, "decision", dict, where)
+        for k in ("hold_s", "ramp_s"):
+            v = _need(d, k, num, where, "decision.")
+            if not (math.isfinite(v) and v >= 0):
+                _fail(where, f"decision.{k} {v} must be finite and non-negative")
     cal = _need(m, "calibration", dict, where)
     kind = _need(cal, "kind", str, where, "calibration.")
     if kind == "logistic":

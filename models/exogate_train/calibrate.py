@@ -24,17 +24,19 @@ def p_of(manifest: dict, f: np.ndarray) -> np.ndarray:
     return scoring.logistic(f, manifest["threshold"], cal["steepness"])
 
 
-def calibrate_on_val(scorer: Scorer, manifest: dict, val: Dataset, eval_hop: int, progress: bool) -> dict:
+def calibrate_on_val(scorer: Scorer, manifest: dict, val: Dataset, eval_hop: int, progress: bool,
+                     trials: list | None = None) -> dict:
     """Sets manifest["calibration"] (logistic: leave-one-val-subject-out Brier, final s on all val
-    subjects; GAN: identity) and returns the val summary (manifest["evaluation"])."""
+    subjects; GAN: identity) and returns the val summary (manifest["evaluation"]). `trials`: the
+    val split already scored at `eval_hop` (`score_dataset`), else it is scored here."""
     arch = manifest["architecture"]
     threshold = manifest["threshold"]
-    mf = manifest["median_filter"]
-    median_n = scoring.median_length(mf["length"], mf["at_hop"], eval_hop)
+    median_n = scoring.median_len(manifest, eval_hop)
     info: dict = {"eval_hop": eval_hop, "median_filter_at_eval_hop": median_n}
-    vt = score_dataset(scorer, val, manifest["window"], eval_hop, progress, desc="scoring val")
+    vt = trials if trials is not None else score_dataset(scorer, val, manifest["window"], eval_hop, progress,
+                                                         desc="scoring val")
     fl = filter_trials(vt, median_n)
-    if arch != "gan":
+    if manifest["calibration"]["kind"] != "identity":
         subjects = list(dict.fromkeys(fl.subject.tolist()))
         ok = np.isfinite(fl.f) & ~fl.fault
         held = {}

@@ -14,9 +14,9 @@ import numpy as np
 from . import ARCHITECTURES
 from .config import all_keys, resolve
 
-TABLE_ORDER = ["ensemble-gait-phase", "ensemble-synthetic", "ae-lof", "gan"]
+TABLE_ORDER = ["ensemble-gait-phase", "ensemble-synthetic", "ae-lof", "gan", "baseline-lof"]
 TABLE_NAMES = {"ensemble-gait-phase": "Ensemble, gait phase", "ensemble-synthetic": "Ensemble, synthetic target",
-               "ae-lof": "Autoencoder + LOF", "gan": "GAN"}
+               "ae-lof": "Autoencoder + LOF", "gan": "GAN", "baseline-lof": "Baseline: LOF on window mean/std"}
 
 
 def _add_hparams(p: argparse.ArgumentParser) -> None:
@@ -70,6 +70,12 @@ def main(argv=None) -> int:
     c.add_argument("rust_json")
     c.add_argument("python_json")
     c.add_argument("--tol", type=float, default=1e-6)
+    j = sub.add_parser("judge", help="judge existing bundles on a val split against the baseline (LOF on window "
+                                     "mean/std, fitted on the same training windows); writes evaluation.judgement")
+    j.add_argument("bundle", nargs="+")
+    j.add_argument("--data", required=True, help="the bundle's training dataset (for the baseline)")
+    j.add_argument("--val", required=True, help="validation dataset (ID + OOD)")
+    j.add_argument("--hop", type=int, default=0, help="windows every HOP samples (default: the bundle's eval hop)")
     d = sub.add_parser("defaults", help="print the default hyperparameters")
     d.add_argument("--arch", choices=ARCHITECTURES)
     im = sub.add_parser("import", help="turn plain CSV/TSV recordings into a dataset, driven by a column map (JSON)")
@@ -122,6 +128,15 @@ def main(argv=None) -> int:
             m = recalibrate(b, args.val, eval_hop=args.hop, progress=not args.no_progress)
             print(json.dumps({"bundle": b, "calibration": m["calibration"]}))
         return 0
+    if args.cmd == "judge":
+        from .judge import judge_bundle
+
+        below = False
+        for b in args.bundle:
+            jd = judge_bundle(b, args.data, args.val, eval_hop=args.hop)
+            below |= jd["verdict"]["below_baseline"]
+            print(("WARNING: " if jd["verdict"]["below_baseline"] else "") + jd["verdict"]["line"])
+        return 3 if below else 0
     if args.cmd == "add-incremental":
         from .bundle import validate_bundle
         from .incremental import add_to_bundle
@@ -157,8 +172,23 @@ def main(argv=None) -> int:
         except (DatasetError, TrainError) as ex:
             print(f"exogate-train: {ex}", file=sys.stderr)
             return 2
+        from .train import describe_training
+
+        judgement = (m.get("evaluation") or {}).get("judgement")
+        training = describe_training(m["provenance"]["epochs"]) if args.arch != "baseline-lof" else "no training"
         print(json.dumps({"bundle": args.out, "threshold": m["threshold"], "calibration": m["calibration"],
-                          "duration_s": m["provenance"]["duration_s"]}, indent=1))
+                          "duration_s": m["provenance"]["duration_s"], "training": training,
+                          "judgement": judgement}, indent=1, default=str))
+        print(f"training: {training}", file=sys.stderr)
+        if judgement is None:
+            print("verdict: not judged (no --val split with ID and OOD windows)", file=sys.stderr)
+        elif judgement["verdict"]["below_baseline"]:
+            bar = "!" * 78
+            print(f"{bar}\nWARNING: {judgement['verdict']['line']}\nThis model ranks ID against OOD worse than "
+                  f"the baseline (LOF on per-channel window mean/std). Do not serve it as it is: train longer, "
+                  f"check the data, or serve baseline-lof.\n{bar}", file=sys.stderr)
+        else:
+            print(f"verdict: {judgement['verdict']['line']}", file=sys.stderr)
         return 0
     if args.cmd == "evaluate":
         return evaluate_cmd(args)
@@ -245,7 +275,7 @@ def evaluate_cmd(args) -> int:
     from .bundle import BundleError, Scorer, validate_bundle
     from .data import load_dataset
     from .evaluation import evaluate_filtered, filter_trials, score_dataset
-    from .scoring import median_length
+    from .scoring import median_len
     from .train import scorer_p
 
     t0 = time.time()
@@ -260,7 +290,7 @@ def evaluate_cmd(args) -> int:
             refused[str(b)] = str(ex)
             continue
         sc = Scorer(b, m)
-        n = median_length(m["median_filter"]["length"], m["median_filter"]["at_hop"], args.hop)
+        n = median_len(m, args.hop)
         for checks, dest in ((True, results), (False, estimator_only)):
             tr = score_dataset(sc, ds, m["window"], args.hop, progress=not args.no_progress,
                                desc=f"scoring {m['name']}", gate_checks=checks)

@@ -4,7 +4,8 @@
 - per trial, windows end at samples t = W-1, W-1+hop, ... (hop = 10);
 - a window the gate refuses (non-finite or out-of-range value, a channel at its rail, a frozen
   channel) counts as predicted OOD with p = 1 and empties the median filter;
-- causal median filter over the last round_half_away(length * at_hop / hop) scores (9 at hop 10),
+- causal median filter over the last round_half_away(samples / hop) scores, samples = the filter's span
+  at hop 1 (`scoring.median_samples`: 0.5 s = 88 at 175 Hz; 9 scores at hop 10),
   even count = mean of the two middle values; until it is full (the first len-1 scored windows of
   a trial, or after a refused window) the window is warm-up and left out;
 - a window's label is the `ood` label at its last sample, its activity the activity there;

@@ -266,3 +266,13 @@ class DOutput(nn.Module):
 
     def forward(self, window):
         return torch.sigmoid(self.d(window))
+
+
+class WindowStats(nn.Module):
+    """The `baseline-lof` network: per channel the mean over time, then per channel the population
+    std (ddof 0), of the standardised window: `features` [batch, 2 C] (`judge.window_stats`)."""
+
+    def forward(self, window):
+        mean = window.mean(dim=2)
+        std = torch.sqrt(((window - mean[:, :, None]) ** 2).mean(dim=2))
+        return torch.cat([mean, std], dim=1)

@@ -91,6 +91,26 @@ def median_length(length: int, at_hop: int, hop: int) -> int:
     return max(1, round_half_away(length * at_hop / max(hop, 1)))
 
 
+def median_samples(spec: dict, rate_hz: float) -> int:
+    """The median filter's span in samples at hop 1, from a manifest's `median_filter`:
+    `{"seconds": s}` -> max(1, round(s * rate)) (88 at 175 Hz for 0.5 s, 50 at 100 Hz, 5 at 10 Hz);
+    the older `{"length": n, "at_hop": h}` -> n * h. Rounding half away from zero, as the server."""
+    if "seconds" in spec:
+        return max(1, round_half_away(float(spec["seconds"]) * float(rate_hz)))
+    return max(1, int(spec["length"]) * int(spec["at_hop"]))
+
+
+def median_len(manifest: dict, hop: int) -> int:
+    """Scores the median filter holds at a hop of `hop` samples: round(samples / hop), at least 1
+    (the server's `Manifest::median_len`)."""
+    return median_length(median_samples(manifest["median_filter"], manifest["sample_rate_hz"]), 1, hop)
+
+
+def samples_of(seconds: float, rate_hz: float) -> int:
+    """A span in seconds as a whole number of samples (at least 1), rounded half away from zero."""
+    return max(1, round_half_away(float(seconds) * float(rate_hz)))
+
+
 def causal_median(scores: np.ndarray, n: int) -> np.ndarray:
     """f[i] = median(scores[i-n+1 .. i]) (even n: mean of the two middle values); NaN for the
     first n-1 entries (warm-up)."""

@@ -15,6 +15,7 @@ TINY = {
                            "patience": 1, "batch_size": 64, "stride": 5, "golden_n": 24},
     "ae-lof": {"max_epochs": 2, "batch_size": 64, "lr": 1e-3, "stride": 5, "lof_reference_size": 60, "golden_n": 24},
     "gan": {"epochs": 2, "batch_size": 64, "stride": 5, "checkpoint_every": 1, "golden_n": 24},
+    "baseline-lof": {"stride": 5, "lof_reference_size": 60, "golden_n": 24},
 }
 
 

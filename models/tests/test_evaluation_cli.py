@@ -83,7 +83,7 @@ def test_cli_fit_config_file_and_evaluate(toy, tmp_path, capsys):
     m = json.loads((out / "manifest.json").read_text())
     assert m["version"] == 3 and m["provenance"]["seed"] == 5
     assert m["provenance"]["hyperparameters"]["filters"] == 4 and m["provenance"]["hyperparameters"]["n_branches"] == 3
-    assert m["provenance"]["epochs"] == {"selected": 1, "trained": 1}
+    assert {k: m["provenance"]["epochs"][k] for k in ("selected", "trained")} == {"selected": 1, "trained": 1}
     capsys.readouterr()
     md = tmp_path / "eval.md"
     js = tmp_path / "eval.json"
@@ -92,7 +92,9 @@ def test_cli_fit_config_file_and_evaluate(toy, tmp_path, capsys):
     text = md.read_text()
     assert "| Ensemble, gait phase |" in text and "stand" in text
     res = json.loads(js.read_text())["results"]["ensemble-gait-phase"]
-    assert res["median_filter"] == 9 and set(res["per_subject"]) == {"s01", "s02"}
+    # the 0.5 s filter at the toy data's 50 Hz: 25 samples, round(2.5) = 3 scores at hop 10 (it was 88
+    # samples whatever the rate before the method was given in seconds)
+    assert res["median_filter"] == 3 and set(res["per_subject"]) == {"s01", "s02"}
 
 
 def test_cli_rejects_unknown_hyperparameter(tmp_path, toy, capsys):
