@@ -11,7 +11,11 @@
 //! - AUROC ranks windows by the filtered score (a fault ranks above every score), not by p(OOD):
 //!   a steep logistic saturates p to exactly 1.0 and would turn the top of the ranking into ties;
 //! - metrics per subject, then mean and population std across subjects; per-activity accuracy
-//!   pooled over subjects.
+//!   pooled over subjects;
+//! - the same metrics pooled over every window (`pooled`; the only meaningful ones when a subject
+//!   holds one class, as in recordings of one activity per case), the false-disengage rate (ID
+//!   windows predicted OOD) and `raw_auroc`: the AUROC of the raw window score, ID vs OOD, over
+//!   every scored window, warm-up included (what the estimator itself ranks, before the filter).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -84,6 +88,12 @@ pub struct ModelReport {
     pub ood_fraction: f64,
     pub per_subject: BTreeMap<String, BinaryMetrics>,
     pub summary: Summary,
+    /// Every window of every subject together (AUROC ranked as per subject).
+    pub pooled: BinaryMetrics,
+    /// Fraction of the ID windows predicted OOD (pooled): the assistance the gate costs.
+    pub false_disengage: f64,
+    /// AUROC of the raw window score over every scored window (warm-up included).
+    pub raw_auroc: f64,
     /// Activity -> (accuracy, windows, ood label).
     pub per_activity: BTreeMap<String, ActivityAccuracy>,
 }
@@ -112,7 +122,11 @@ pub fn run_trial(
     hop: usize,
     batch: usize,
 ) -> anyhow::Result<Vec<GateDecision>> {
-    let mut gate = StreamGate::new(model.clone(), hop, GateOverrides::NONE.resolve(&model.manifest));
+    let mut gate = StreamGate::new(
+        model.clone(),
+        hop,
+        GateOverrides::NONE.resolve(&model.manifest),
+    );
     let mut steps = Vec::new();
     match seq {
         // Recorded sample counters: one frame per sample, so gaps reach the gate as gaps.
@@ -205,6 +219,7 @@ pub fn evaluate_model(
     let mut backend = open_backend(&model, cfg.session).map_err(anyhow::Error::msg)?;
     model.verify_golden(&mut backend)?;
     let mut rows = Vec::new();
+    let (mut raw_scores, mut raw_labels) = (Vec::new(), Vec::new());
     let mut filter_len = 0;
     for i in 0..ds.index.trials.len() {
         let trial = ds.load_trial(i)?;
@@ -230,6 +245,16 @@ pub fn evaluate_model(
         )?;
         filter_len = m.median_len(cfg.hop);
         for d in decisions {
+            if let Some(score) = d.score {
+                let t = match &trial.seq {
+                    Some(seq) => seq.partition_point(|&s| s < d.seq),
+                    None => d.seq as usize,
+                };
+                if let Some(&label) = labels.ood.get(t) {
+                    raw_scores.push(score);
+                    raw_labels.push(label);
+                }
+            }
             let (pred, p) = match d.reason {
                 Reason::WarmUp => continue,
                 Reason::SensorFault | Reason::InvalidInput => (true, 1.0),
@@ -324,6 +349,22 @@ pub fn evaluate_model(
         })
         .collect();
     let ood = rows.iter().filter(|r| r.label).count();
+    let pred: Vec<bool> = rows.iter().map(|r| r.pred).collect();
+    let p: Vec<f64> = rows.iter().map(|r| r.p_ood).collect();
+    let label: Vec<bool> = rows.iter().map(|r| r.label).collect();
+    let rank: Vec<f64> = rows
+        .iter()
+        .map(|r| r.filtered_score.unwrap_or(f64::INFINITY))
+        .collect();
+    let mut pooled = binary_metrics(&pred, &p, &label);
+    pooled.auroc = auroc(&rank, &label);
+    let id = rows.len() - ood;
+    let false_disengage = if id == 0 {
+        f64::NAN
+    } else {
+        rows.iter().filter(|r| !r.label && r.pred).count() as f64 / id as f64
+    };
+    let raw_auroc = auroc(&raw_scores, &raw_labels);
     Ok((
         ModelReport {
             model: m.name.clone(),
@@ -335,6 +376,9 @@ pub fn evaluate_model(
             ood_fraction: ood as f64 / rows.len() as f64,
             per_subject,
             summary,
+            pooled,
+            false_disengage,
+            raw_auroc,
             per_activity,
         },
         rows,
@@ -435,6 +479,34 @@ pub fn markdown(r: &EvalReport) -> String {
             frac(&x.ece, 2),
             frac(&x.brier, 2),
             frac(&x.auroc, 3)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nPooled over every window ({} windows): OOD caught (recall), ID windows disengaged \
+         (false disengage), AUROC of the filtered score and of the raw window score:\n",
+        r.models.first().map_or(0, |m| m.windows)
+    );
+    let _ = writeln!(
+        s,
+        "| method | acc | OOD caught | false disengage | J | ECE | Brier | AUROC | AUROC, raw score |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for m in &r.models {
+        let x = &m.pooled;
+        let _ = writeln!(
+            s,
+            "| {} v{} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {:.3} | {:.3} |",
+            m.model,
+            m.version,
+            100.0 * x.accuracy,
+            100.0 * x.recall,
+            100.0 * m.false_disengage,
+            100.0 * x.j,
+            x.ece,
+            x.brier,
+            x.auroc,
+            m.raw_auroc
         );
     }
     let _ = writeln!(s, "\nPer-activity accuracy (%), pooled over subjects:\n");

@@ -872,7 +872,11 @@ impl GateService {
             .unwrap_or_else(|| Duration::from_secs_f64(plan.hop as f64 / m.sample_rate_hz));
         let shadow = format!("{}@{}", m.name, m.version);
         ShadowLane {
-            gate: StreamGate::new(plan.loaded.model.clone(), plan.hop, self.config.gate.resolve(m)),
+            gate: StreamGate::new(
+                plan.loaded.model.clone(),
+                plan.hop,
+                self.config.gate.resolve(m),
+            ),
             name: m.name.clone(),
             version: m.version,
             budget,

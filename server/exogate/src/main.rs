@@ -529,7 +529,9 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
 
 /// A duration in seconds: finite and not negative.
 fn parse_seconds(s: &str) -> Result<f64, String> {
-    let v: f64 = s.parse().map_err(|e| format!("{s:?} is not a number: {e}"))?;
+    let v: f64 = s
+        .parse()
+        .map_err(|e| format!("{s:?} is not a number: {e}"))?;
     if v.is_finite() && v >= 0.0 {
         Ok(v)
     } else {

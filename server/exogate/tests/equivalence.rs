@@ -213,3 +213,50 @@ async fn score_rpc_errors_and_reflection() {
     );
     server.stop().await.unwrap();
 }
+
+/// The baseline every deep model is judged against is served like the others: `Gate/Score` on
+/// `baseline-lof` gives, for each golden window, the score the training pipeline recorded, which
+/// is scikit-learn's `-LocalOutlierFactor(novelty=True).score_samples` of the window's per-channel
+/// mean and std (`models/tests/test_bundle.py` holds that equality): here the server's path
+/// (standardisation, ONNX Runtime for the statistics, the gate library's LOF head) reproduces it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_baseline_lof_is_served_and_scores_as_scikit_learn() {
+    let dir = repository().join("baseline-lof").join("1");
+    let model = GateModel::load(&dir).unwrap();
+    let m = &model.manifest;
+    assert_eq!(m.architecture.as_str(), "baseline-lof");
+    let (c, w) = (model.channels(), model.window());
+    let g = &model.golden;
+    // Golden inputs are [n, channels, samples]; a window on the wire is row-major [samples, channels].
+    let windows: Vec<pb::WindowData> = (0..g.n)
+        .map(|i| {
+            let item = &g.inputs[i * c * w..(i + 1) * c * w];
+            pb::WindowData {
+                data: (0..w)
+                    .flat_map(|t| (0..c).map(move |ch| item[ch * w + t]))
+                    .collect(),
+            }
+        })
+        .collect();
+    let server = start(config(&repository())).await;
+    let resp = client(&server)
+        .await
+        .score(pb::ScoreRequest {
+            model: "baseline-lof".into(),
+            version: 0,
+            channels: m.channel_names().iter().map(|s| s.to_string()).collect(),
+            hop: 1,
+            windows,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(resp.scores.len(), g.n);
+    for (i, (got, want)) in resp.scores.iter().zip(&g.scores).enumerate() {
+        assert!(
+            (got - want).abs() <= 1e-5 + 1e-4 * want.abs(),
+            "golden window {i}: served {got}, pipeline (scikit-learn) {want}"
+        );
+    }
+    server.stop().await.unwrap();
+}

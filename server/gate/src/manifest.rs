@@ -436,7 +436,11 @@ mod tests {
         let old = parse(r#"{"length": 88, "at_hop": 1}"#).expect("parses");
         let new = MedianSpec::Seconds(0.5);
         for hop in 1..=200 {
-            assert_eq!(old.length_at(hop, 175.0), new.length_at(hop, 175.0), "hop {hop}");
+            assert_eq!(
+                old.length_at(hop, 175.0),
+                new.length_at(hop, 175.0),
+                "hop {hop}"
+            );
             assert_eq!(
                 old.length_at(hop, 175.0),
                 crate::median::hop_len(88, 1, hop),
@@ -454,7 +458,10 @@ mod tests {
         for (json, needle) in [
             (r#"{}"#, "needs either `seconds`"),
             (r#"{"length": 88}"#, "needs either `seconds`"),
-            (r#"{"seconds": 0.5, "length": 88, "at_hop": 1}"#, "needs either"),
+            (
+                r#"{"seconds": 0.5, "length": 88, "at_hop": 1}"#,
+                "needs either",
+            ),
             (r#"{"seconds": -0.5}"#, "must be positive"),
             (r#"{"seconds": 0}"#, "must be positive"),
             (r#"{"length": 0, "at_hop": 1}"#, "must be positive"),
