@@ -48,7 +48,8 @@ def main(argv=None) -> int:
     e = sub.add_parser("evaluate", help="offline evaluation (Table I) of every bundle of a repository")
     e.add_argument("--repository", required=True)
     e.add_argument("--data", required=True, help="test dataset directory")
-    e.add_argument("--hop", type=int, default=10)
+    e.add_argument("--hop", type=int, default=0,
+                   help="samples between evaluated windows (default: 10 at 175 Hz, i.e. 10/175 s at the data's rate)")
     e.add_argument("--markdown", help="write the tables to this file")
     e.add_argument("--json", help="write every figure to this JSON file")
     e.add_argument("--command", default=None, help="the command line to print in the markdown")
@@ -280,6 +281,10 @@ def evaluate_cmd(args) -> int:
 
     t0 = time.time()
     ds = load_dataset(args.data, progress=not args.no_progress)
+    if not args.hop:
+        from .scoring import samples_of
+
+        args.hop = samples_of(10 / 175, ds.sample_rate_hz)  # exogate eval's default_hop
     results, estimator_only = {}, {}
     refused = {}
     for b in find_bundles(Path(args.repository)):

@@ -2,8 +2,9 @@
 //! Runtime path as `serve`, in the layout of the paper's Table I.
 //!
 //! Convention (shared with the training pipeline's Python evaluation, `models/README.md`):
-//! - per trial, windows end at samples `t = W-1, W-1+hop, ...` (default hop 10, the paper's "every
-//!   10th window"); the median filter then holds `round(88 / hop)` scores;
+//! - per trial, windows end at samples `t = W-1, W-1+hop, ...` (default hop 10 at 175 Hz, the
+//!   paper's "every 10th window", i.e. 10 / 175 s at any rate: [`default_hop`]); the median filter
+//!   then holds 0.5 s of them (`round(88 / hop)` at 175 Hz, [`Manifest::median_len`]);
 //! - the first `len - 1` windows of every trial are warm-up and left out;
 //! - a window's label is the `ood` label of its last sample;
 //! - predicted OOD when the filtered score exceeds the threshold (the estimator's verdict, before
@@ -25,6 +26,8 @@ use exo_data::Dataset;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::gate::{GateDecision, GateOverrides, Reason};
 use exogate_gate::infer::Backend;
+#[cfg(doc)]
+use exogate_gate::manifest::Manifest;
 use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
 use exogate_gate::pipeline::{Step, StreamGate};
 use exogate_ort::SessionConfig;
@@ -424,6 +427,17 @@ pub fn default_bundles(repo: &Path, only: &[String]) -> anyhow::Result<Vec<PathB
     Ok(out)
 }
 
+/// The convention's hop at `sample_rate_hz`: 10 samples at 175 Hz, i.e. `round(rate x 10 / 175)`
+/// (half away from zero), at least 1 (1 at 10 Hz, 29 at 500 Hz).
+pub fn default_hop(sample_rate_hz: f64) -> usize {
+    let h = (sample_rate_hz * 10.0 / 175.0).round();
+    if h.is_finite() && h >= 1.0 {
+        h as usize
+    } else {
+        1
+    }
+}
+
 pub fn evaluate(cfg: &EvalConfig) -> anyhow::Result<EvalReport> {
     let ds = Dataset::open(&cfg.data)?;
     let mut models = Vec::new();
@@ -574,4 +588,19 @@ pub fn document(r: &EvalReport, tables: &str, command: &str) -> String {
     s.push('\n');
     s.push_str(tables);
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::default_hop;
+
+    #[test]
+    fn the_default_hop_is_ten_samples_at_175_hz_in_seconds() {
+        assert_eq!(default_hop(175.0), 10);
+        assert_eq!(default_hop(10.0), 1);
+        assert_eq!(default_hop(100.0), 6);
+        assert_eq!(default_hop(500.0), 29);
+        assert_eq!(default_hop(1.0), 1);
+        assert_eq!(default_hop(f64::NAN), 1);
+    }
 }

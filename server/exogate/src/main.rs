@@ -234,9 +234,10 @@ struct EvalArgs {
     /// Only these models (repeatable; default: every model, its default version).
     #[arg(long = "model")]
     models: Vec<String>,
-    /// Samples between evaluated windows.
-    #[arg(long, default_value_t = 10)]
-    hop: usize,
+    /// Samples between evaluated windows (default: the convention's 10 samples at 175 Hz, in
+    /// seconds at the dataset's rate: 10 / 175 s, at least 1 sample).
+    #[arg(long)]
+    hop: Option<usize>,
     /// Windows per inference call.
     #[arg(long, default_value_t = 64)]
     batch: usize,
@@ -465,11 +466,15 @@ fn telemetry_config(a: &ServeArgs) -> anyhow::Result<exogate::telemetry::Telemet
 }
 
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    let hop = match a.hop {
+        Some(h) => h.max(1),
+        None => exogate::eval::default_hop(exo_data::Dataset::open(&a.data)?.index.sample_rate_hz),
+    };
     let cfg = EvalConfig {
         repository: a.repository,
         data: a.data,
         models: a.models,
-        hop: a.hop.max(1),
+        hop,
         batch: a.batch,
         session: SessionConfig {
             intra_threads: a.intra_threads,
