@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Retrain the four default bundles (models/repository/<arch>/1) from the generated data, then write
+# Retrain the default bundles (models/repository/<arch>/1: the four estimators and the baseline-lof
+# they are judged against) from the generated data, then write
 # models/repository/EVALUATION.md. Usage, from the repository root:
 #   models/train-defaults.sh                      # ~26 min on 2 CPU cores (two lanes, 1 torch thread each)
 #   ARCHS="ae-lof gan" models/train-defaults.sh   # a subset, one lane
@@ -35,7 +36,7 @@ if [ -n "${ARCHS:-}" ]; then
 else
     # two lanes of about equal length on two cores: the gait-phase ensemble | the three others
     lane ensemble-gait-phase & a=$!
-    lane ae-lof gan ensemble-synthetic & b=$!
+    lane baseline-lof ae-lof gan ensemble-synthetic & b=$!
     ra=0; rb=0
     wait "$a" || ra=$?
     wait "$b" || rb=$?
