@@ -73,7 +73,7 @@ pub struct GateModel {
     pub dir: PathBuf,
     pub manifest: Manifest,
     pub scorer: Scorer,
-    /// Per-channel mean and 1/std as f32, for standardisation.
+    /// Per-channel mean and 1/std as f32, for standardisation ([`GateModel::standardise`]).
     pub mean: Vec<f32>,
     pub inv_std: Vec<f32>,
     pub golden: Golden,
@@ -215,6 +215,16 @@ impl GateModel {
         Ok(())
     }
 
+    /// Standardises one raw sample `v` of channel `ch`: `(v - mean[ch]) * inv_std[ch]`, in f32,
+    /// with `inv_std = 1 / std` computed in f64 from the manifest's scaler and rounded to f32 once
+    /// at load (a multiplication, not a division by `std`). Every standardised value the gate
+    /// feeds a model comes from here, so the window path, the incremental path and the golden
+    /// check agree to the bit.
+    #[inline]
+    pub fn standardise(&self, ch: usize, v: f32) -> f32 {
+        (v - self.mean[ch]) * self.inv_std[ch]
+    }
+
     /// Standardises a raw window given sample-major (`[window, channels]`, as devices send it)
     /// into the network's channel-major layout `[channels, window]`.
     pub fn standardise_into(&self, samples_major: &[f32], out: &mut [f32]) {
@@ -224,7 +234,7 @@ impl GateModel {
         debug_assert_eq!(out.len(), c * w);
         for (t, row) in samples_major.chunks_exact(c).enumerate() {
             for (ch, &v) in row.iter().enumerate() {
-                out[ch * w + t] = (v - self.mean[ch]) * self.inv_std[ch];
+                out[ch * w + t] = self.standardise(ch, v);
             }
         }
     }
@@ -234,7 +244,7 @@ impl GateModel {
         let w = self.window();
         for (ch, row) in window.chunks_exact_mut(w).enumerate() {
             for v in row {
-                *v = (*v - self.mean[ch]) * self.inv_std[ch];
+                *v = self.standardise(ch, *v);
             }
         }
     }

@@ -140,8 +140,7 @@ impl StreamGate {
         let c = self.model.channels();
         for row in rows.chunks_exact(c) {
             for (ch, &v) in row.iter().enumerate() {
-                self.feed
-                    .push((v - self.model.mean[ch]) * self.model.inv_std[ch]);
+                self.feed.push(self.model.standardise(ch, v));
             }
         }
         let cap = self.model.window() * c;

@@ -533,7 +533,7 @@ impl TcnModel {
             let mut samples = vec![0.0f32; c * w];
             for t in 0..w {
                 for ch in 0..c {
-                    samples[t * c + ch] = (win[ch * w + t] - model.mean[ch]) * model.inv_std[ch];
+                    samples[t * c + ch] = model.standardise(ch, win[ch * w + t]);
                 }
             }
             let out = self.advance(&mut state, &samples, &mut scratch);
