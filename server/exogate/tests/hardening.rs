@@ -934,7 +934,11 @@ async fn a_stream_stays_on_its_version_when_the_new_default_takes_other_input() 
         ds.iter().all(|d| d.version == 1),
         "scored by the version it opened with: {ds:?}"
     );
-    copy_edited(repo.path(), AE, 3, |m| m["sample_rate_hz"] = 100.0.into());
+    copy_edited(repo.path(), AE, 3, |m| {
+        // 175 samples at 100 Hz: a 1.75 s window (a manifest's window_s must match its window)
+        m["sample_rate_hz"] = 100.0.into();
+        m["window_s"] = 1.75.into();
+    });
     assert_eq!(load(&server, AE, 3).await.default_version, 3);
     s.tx.send(frames(t, synthetic(t, 4 * hop))).await.unwrap();
     t += 4 * hop;
