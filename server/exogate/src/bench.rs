@@ -149,12 +149,10 @@ pub struct MemoryCheck {
     pub state_bytes_per_stream: usize,
 }
 
+/// The gate library's quantile ([`exogate_gate::stats::quantile`]: numpy's default, linear
+/// interpolation) of sorted values, NaN (null in the JSON) when there are none.
 fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
+    exogate_gate::stats::quantile(sorted, q).unwrap_or(f64::NAN)
 }
 
 /// Raw in-process throughput of each default model.

@@ -25,6 +25,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use exogate_gate::stats::quantile;
 use exogate_proto::v1 as pb;
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -408,13 +409,12 @@ impl ModelState {
     }
 }
 
-/// Quantile `q` of sorted `v` (nearest rank).
-fn quantile(v: &[u64], q: f64) -> Option<u64> {
-    if v.is_empty() {
-        return None;
-    }
-    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
-    Some(v[rank - 1])
+/// Sorted latencies in milliseconds from microsecond samples, for [`quantile`] (the gate
+/// library's: numpy's default, linear interpolation).
+fn sorted_ms(us: impl Iterator<Item = u64>) -> Vec<f64> {
+    let mut ms: Vec<f64> = us.map(|us| us as f64 / 1000.0).collect();
+    ms.sort_by(f64::total_cmp);
+    ms
 }
 
 /// One second of a primary/shadow pair.
@@ -1018,12 +1018,8 @@ impl Worker {
                 let recent: Vec<&Bucket> = m.buckets.iter().rev().take(RATE_WINDOW_S).collect();
                 let n_recent = recent.len().max(1) as f64;
                 let rate = recent.iter().map(|k| k.decisions).sum::<u64>() as f64 / n_recent;
-                let mut lat: Vec<u64> = recent
-                    .iter()
-                    .flat_map(|k| k.latencies_us.iter().copied())
-                    .collect();
-                lat.sort_unstable();
-                let ms = |q: f64| quantile(&lat, q).map(|us| us as f64 / 1000.0);
+                let lat = sorted_ms(recent.iter().flat_map(|k| k.latencies_us.iter().copied()));
+                let ms = |q: f64| quantile(&lat, q);
                 m.last_stats = json!({
                     "server": self.server_id,
                     "time_ms": now_ms,
@@ -1034,7 +1030,7 @@ impl Worker {
                     "ood_rate": ratio,
                     "ood_window_s": window,
                     "judged": judged,
-                    "latency_ms": {"p50": ms(0.5), "p90": ms(0.9), "p99": ms(0.99), "max": lat.last().map(|&us| us as f64 / 1000.0)},
+                    "latency_ms": {"p50": ms(0.5), "p90": ms(0.9), "p99": ms(0.99), "max": lat.last()},
                     "active_streams": streams.get(&(name.clone(), *version)).copied().unwrap_or(0),
                     "decisions": {"assist": m.assist, "disengage": m.disengage, "by_reason": m.by_reason},
                     "shadows": comparisons.get(&format!("{name}@{version}")).cloned().unwrap_or_default(),
@@ -1086,15 +1082,14 @@ impl Worker {
                     let _ = self.metrics.shadow_agreement.remove_label_values(&labels);
                 }
             }
-            let mut lat: Vec<u64> = p
-                .buckets
-                .iter()
-                .rev()
-                .take(RATE_WINDOW_S)
-                .flat_map(|k| k.latencies_us.iter().copied())
-                .collect();
-            lat.sort_unstable();
-            let ms = |q: f64| quantile(&lat, q).map(|us| us as f64 / 1000.0);
+            let lat = sorted_ms(
+                p.buckets
+                    .iter()
+                    .rev()
+                    .take(RATE_WINDOW_S)
+                    .flat_map(|k| k.latencies_us.iter().copied()),
+            );
+            let ms = |q: f64| quantile(&lat, q);
             let skipped = self
                 .metrics
                 .shadow_skipped
@@ -1108,7 +1103,7 @@ impl Worker {
                 "total": p.total,
                 "skipped": skipped,
                 "ood_rate": (judged > 0).then(|| ood as f64 / judged as f64),
-                "latency_ms": {"p50": ms(0.5), "p99": ms(0.99), "max": lat.last().map(|&us| us as f64 / 1000.0)},
+                "latency_ms": {"p50": ms(0.5), "p99": ms(0.99), "max": lat.last()},
             }));
         }
         out
@@ -1208,12 +1203,12 @@ mod tests {
     }
 
     #[test]
-    fn quantiles_are_nearest_rank() {
-        let v: Vec<u64> = (1..=100).collect();
-        assert_eq!(quantile(&v, 0.5), Some(50));
-        assert_eq!(quantile(&v, 0.99), Some(99));
-        assert_eq!(quantile(&v, 1.0), Some(100));
-        assert_eq!(quantile(&[], 0.5), None);
+    fn latency_quantiles_are_the_gate_librarys() {
+        let lat = sorted_ms((1..=100).rev().map(|ms| ms * 1000));
+        assert_eq!(quantile(&lat, 0.5), Some(50.5));
+        assert_eq!(quantile(&lat, 0.99), Some(99.01));
+        assert_eq!(lat.last(), Some(&100.0));
+        assert_eq!(quantile(&sorted_ms(std::iter::empty()), 0.5), None);
     }
 
     #[test]

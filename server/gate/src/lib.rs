@@ -14,6 +14,7 @@ pub mod intake;
 pub mod manifest;
 pub mod pipeline;
 pub mod score;
+pub mod stats;
 pub mod tcn;
 pub mod window;
 

@@ -286,15 +286,10 @@ pub struct FleetReport {
     pub records: Vec<Record>,
 }
 
-/// Linear-interpolation quantile (numpy's default) of sorted values.
+/// The gate library's quantile ([`exogate_gate::stats::quantile`]: numpy's default, linear
+/// interpolation) of sorted values, NaN (null in the JSON) when there are none.
 fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let pos = q * (sorted.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
+    exogate_gate::stats::quantile(sorted, q).unwrap_or(f64::NAN)
 }
 
 fn ms(d: Duration) -> f64 {
@@ -1021,13 +1016,5 @@ mod tests {
             fault_window(&f(FaultKind::Saturation), 1375, &rails),
             (true, false)
         );
-    }
-
-    #[test]
-    fn quantiles_interpolate() {
-        let v = [1.0, 2.0, 3.0, 4.0];
-        assert_eq!(quantile(&v, 0.5), 2.5);
-        assert_eq!(quantile(&v, 1.0), 4.0);
-        assert!(quantile(&[], 0.5).is_nan());
     }
 }
