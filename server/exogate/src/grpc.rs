@@ -53,6 +53,7 @@ use std::time::{Duration, Instant};
 use exogate_gate::gate::{GateDecision, GateOverrides, Reason};
 use exogate_gate::intake::{Admitted, Intake, IntakeLimits, Message};
 use exogate_gate::pipeline::{ScoreFailure, Step, StreamGate};
+use exogate_gate::sync::lock;
 use exogate_proto::v1 as pb;
 use futures::stream::FuturesOrdered;
 use futures::{FutureExt, StreamExt};
@@ -66,7 +67,7 @@ use crate::admin::AdminAuth;
 use crate::batcher::panic_text;
 use crate::device_tokens::{self, DeviceTokens, TokenDenied};
 use crate::metrics::Metrics;
-use crate::registry::{LoadedModel, Registry, ResolveError, lock};
+use crate::registry::{LoadedModel, Registry, ResolveError};
 use crate::telemetry::Telemetry;
 use crate::tls::PeerIdentity;
 

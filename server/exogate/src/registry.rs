@@ -16,6 +16,7 @@ use std::time::SystemTime;
 
 use exogate_gate::bundle::GateModel;
 use exogate_gate::infer::Backend;
+use exogate_gate::sync::lock;
 use exogate_ort::{OrtBackend, SessionConfig};
 use serde::Serialize;
 use serde_json::json;
@@ -387,12 +388,6 @@ pub struct Registry {
     /// Serialises changes (they are rare and may take seconds: golden vectors).
     books: Mutex<Books>,
     events: OnceLock<WeakTelemetry>,
-}
-
-/// Locks `m`, recovering from poisoning: a panic elsewhere must not take the registry (or the
-/// stream table in `crate::grpc`) down with it.
-pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// The versions on disk of each model directory under `repo`.

@@ -22,10 +22,11 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::net::SocketAddr;
 use std::str::FromStr;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use exogate_gate::stats::quantile;
+use exogate_gate::sync::lock;
 use exogate_proto::v1 as pb;
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -315,10 +316,6 @@ impl Telemetry {
             version,
         });
     }
-}
-
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// One point of a device's score trace.

@@ -15,6 +15,7 @@ pub mod manifest;
 pub mod pipeline;
 pub mod score;
 pub mod stats;
+pub mod sync;
 pub mod tcn;
 pub mod window;
 

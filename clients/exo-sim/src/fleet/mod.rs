@@ -27,6 +27,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use exogate_client::{ClientConfig, Decision, GateClient, Reason, Stats};
+use exogate_gate::sync::lock;
 use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
 
@@ -272,10 +273,6 @@ pub(crate) struct DeviceShared {
     /// fault or invalid input (the buffer restarts).
     refill: AtomicBool,
     notify: Notify,
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// One device's run, for the report.

@@ -583,7 +583,7 @@ mod tests {
         let log = src.truth.clone();
         let seqs: Vec<u64> = src.samples.take(400).map(|s| s.seq).collect();
         assert_eq!(seqs, (0..400).collect::<Vec<_>>());
-        let l = log.lock().unwrap_or_else(|e| e.into_inner());
+        let l = exogate_gate::sync::lock(&log);
         assert_eq!(l.by_seq.len(), 400);
         assert_eq!(l.get(0).map(|t| t.group), Some(Group::LevelWalking));
     }

@@ -7,7 +7,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use super::{DeviceShared, lock};
+use exogate_gate::sync::lock;
+
+use super::DeviceShared;
 
 /// Most device rows drawn; the rest is summarised in one line.
 const MAX_ROWS: usize = 24;
