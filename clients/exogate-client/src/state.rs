@@ -102,6 +102,9 @@ impl Reason {
         )
     }
 
+    /// The snake-case name. The server's reasons are named as the gate names them
+    /// (`exogate_gate::Reason::as_str`; this crate does not depend on the gate library, a test
+    /// holds the two equal), the local ones are the client's own.
     pub fn as_str(self) -> &'static str {
         match self {
             Self::InDistribution => "in_distribution",
@@ -579,6 +582,23 @@ mod tests {
         for r in 0..=9 {
             let reason = Reason::from_pb(r);
             assert!(!reason.is_local());
+        }
+    }
+
+    /// The client does not link the gate library, so it names the server's reasons itself: they
+    /// must be the gate's (`exogate_gate::Reason::as_str`, the one definition) and the proto's.
+    #[test]
+    fn server_reason_names_are_the_gates() {
+        for g in exogate_gate::Reason::ALL {
+            let r = Reason::from_pb(exogate::grpc::reason_to_pb(g) as i32);
+            assert!(!r.is_local());
+            assert_eq!(r.as_str(), g.as_str());
+        }
+        for i in 0..64 {
+            if let Ok(r) = pb::Reason::try_from(i) {
+                let want = r.as_str_name().trim_start_matches("REASON_").to_lowercase();
+                assert_eq!(Reason::from_pb(i).as_str(), want);
+            }
         }
     }
 

@@ -25,6 +25,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use exogate_gate::Reason;
 use exogate_gate::stats::quantile;
 use exogate_gate::sync::lock;
 use exogate_proto::v1 as pb;
@@ -160,21 +161,13 @@ impl Keys {
     }
 }
 
-/// The snake-case name of a wire reason (the `reason` label of `exogate_decisions_total`).
+/// The snake-case name of a wire reason (the `reason` label of `exogate_decisions_total`): the
+/// gate's [`Reason::as_str`] of the reason it is the wire form of, `unspecified` for none.
 pub fn reason_name(r: i32) -> &'static str {
-    match pb::Reason::try_from(r).unwrap_or(pb::Reason::Unspecified) {
-        pb::Reason::Unspecified => "unspecified",
-        pb::Reason::InDistribution => "in_distribution",
-        pb::Reason::OutOfDistribution => "out_of_distribution",
-        pb::Reason::WarmUp => "warm_up",
-        pb::Reason::SensorFault => "sensor_fault",
-        pb::Reason::InvalidInput => "invalid_input",
-        pb::Reason::Deadline => "deadline",
-        pb::Reason::ModelError => "model_error",
-        pb::Reason::Draining => "draining",
-        pb::Reason::Hold => "hold",
-        pb::Reason::Overload => "overload",
-    }
+    Reason::ALL
+        .into_iter()
+        .find(|&g| crate::grpc::reason_to_pb(g) as i32 == r)
+        .map_or("unspecified", Reason::as_str)
 }
 
 /// A decision as JSON (the Zenoh payload and the dashboard's `last`).
@@ -1197,6 +1190,22 @@ mod tests {
         for s in [k.decision("x"), k.stats(), k.event(), k.status()] {
             zenoh::key_expr::KeyExpr::try_from(s.clone()).expect("valid key expression");
         }
+    }
+
+    #[test]
+    fn reason_names_are_the_gates_and_the_protos() {
+        for g in Reason::ALL {
+            assert_eq!(reason_name(crate::grpc::reason_to_pb(g) as i32), g.as_str());
+        }
+        // Every wire reason has its proto name in snake case (REASON_WARM_UP: warm_up).
+        for i in 0..64 {
+            if let Ok(r) = pb::Reason::try_from(i) {
+                let want = r.as_str_name().trim_start_matches("REASON_").to_lowercase();
+                assert_eq!(reason_name(i), want);
+            }
+        }
+        assert_eq!(reason_name(-1), "unspecified");
+        assert_eq!(reason_name(1000), "unspecified");
     }
 
     #[test]
