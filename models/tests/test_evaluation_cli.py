@@ -92,9 +92,10 @@ def test_cli_fit_config_file_and_evaluate(toy, tmp_path, capsys):
     text = md.read_text()
     assert "| Ensemble, gait phase |" in text and "stand" in text
     res = json.loads(js.read_text())["results"]["ensemble-gait-phase"]
-    # the 0.5 s filter at the toy data's 50 Hz: 25 samples, round(2.5) = 3 scores at hop 10 (it was 88
+    # the method in seconds at the toy data's 50 Hz: the default hop is 10/175 s = round(2.86) = 3
+    # samples, the 0.5 s filter 25 samples = round(8.33) = 8 scores at that hop (the filter was 88
     # samples whatever the rate before the method was given in seconds)
-    assert res["median_filter"] == 3 and set(res["per_subject"]) == {"s01", "s02"}
+    assert res["hop"] == 3 and res["median_filter"] == 8 and set(res["per_subject"]) == {"s01", "s02"}
 
 
 def test_cli_rejects_unknown_hyperparameter(tmp_path, toy, capsys):
