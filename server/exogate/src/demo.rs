@@ -15,14 +15,14 @@ use exogate_ort::SessionConfig;
 use tokio_util::sync::CancellationToken;
 
 use crate::grpc::StreamConfig;
-use crate::registry::LoadOptions;
+use crate::registry::{LoadOptions, default_repository};
 use crate::server::{RunningServer, ServerConfig, shutdown_signal};
 use crate::telemetry::TelemetryConfig;
 
 /// `exogate demo` options.
 #[derive(Debug, Clone, Args)]
 pub struct DemoArgs {
-    /// Model repository (default: the bundled models/repository).
+    /// Model repository (default: the bundled models/repository of the current directory or its nearest parent that has one).
     #[arg(long, env = "EXOGATE_REPOSITORY", default_value_os_t = default_repository())]
     pub repository: PathBuf,
     /// gRPC listen address, loopback only (port 0 picks a free port).
@@ -59,13 +59,6 @@ pub struct DemoArgs {
     /// ONNX Runtime intra-op threads per model.
     #[arg(long, default_value_t = 1)]
     pub intra_threads: usize,
-}
-
-fn default_repository() -> PathBuf {
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../models/repository"
-    ))
 }
 
 /// What a demo run produced.

@@ -9,7 +9,7 @@ use clap::{Args, Parser, Subcommand};
 use exogate::batcher::BatchConfig;
 use exogate::eval::{EvalConfig, evaluate, markdown};
 use exogate::grpc::StreamConfig;
-use exogate::registry::LoadOptions;
+use exogate::registry::{LoadOptions, default_repository};
 use exogate::server::{RunningServer, ServerConfig, shutdown_signal};
 use exogate_gate::gate::GateOverrides;
 use exogate_ort::SessionConfig;
@@ -41,7 +41,7 @@ enum Command {
 
 #[derive(Debug, Args)]
 struct BenchArgs {
-    /// Model repository (the default bundles).
+    /// Model repository (the default bundles; default: models/repository of the current directory or its nearest parent that has one).
     #[arg(long, default_value_os_t = default_repository())]
     repository: PathBuf,
     /// Output directory for bench.json, bench.md and latency.svg.
@@ -80,7 +80,7 @@ struct BenchArgs {
 
 #[derive(Debug, Args)]
 struct ServeArgs {
-    /// Model repository: <repository>/<model-name>/<version>/.
+    /// Model repository: <repository>/<model-name>/<version>/ (default: models/repository of the current directory or its nearest parent that has one).
     #[arg(long, env = "EXOGATE_REPOSITORY", default_value_os_t = default_repository())]
     repository: PathBuf,
     /// gRPC listen address (port 0 picks a free port).
@@ -225,7 +225,7 @@ struct ServeArgs {
 
 #[derive(Debug, Args)]
 struct EvalArgs {
-    /// Model repository.
+    /// Model repository (default: models/repository of the current directory or its nearest parent that has one).
     #[arg(long, default_value_os_t = default_repository())]
     repository: PathBuf,
     /// Labelled dataset directory (index.json + trials).
@@ -250,14 +250,6 @@ struct EvalArgs {
     /// Write the report as a markdown document (the tables, the dataset, the command) here.
     #[arg(long)]
     markdown: Option<PathBuf>,
-}
-
-/// The bundled repository: `models/repository` of the source tree this binary was built from.
-fn default_repository() -> PathBuf {
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../models/repository"
-    ))
 }
 
 fn main() -> anyhow::Result<()> {

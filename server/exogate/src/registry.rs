@@ -390,6 +390,21 @@ pub struct Registry {
     events: OnceLock<WeakTelemetry>,
 }
 
+/// Where the bundled models live in a checkout, relative to its root.
+pub const BUNDLED_REPOSITORY: &str = "models/repository";
+
+/// The repository of `--repository` when it is not given: [`BUNDLED_REPOSITORY`] of the current
+/// directory or of its nearest parent that has one (so the commands work from anywhere in a
+/// checkout), else `models/repository` relative to the current directory (which then fails to
+/// load under that name). Found at run time, never a path of the machine that built the binary.
+pub fn default_repository() -> PathBuf {
+    let rel = Path::new(BUNDLED_REPOSITORY);
+    std::env::current_dir()
+        .ok()
+        .and_then(|cwd| cwd.ancestors().map(|d| d.join(rel)).find(|p| p.is_dir()))
+        .unwrap_or_else(|| rel.to_path_buf())
+}
+
 /// The versions on disk of each model directory under `repo`.
 fn scan_disk(repo: &Path) -> std::io::Result<BTreeMap<String, BTreeSet<u32>>> {
     let mut out = BTreeMap::new();
@@ -946,4 +961,24 @@ fn load_one(
         opts: *opts,
         metrics: metrics.clone(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    /// Tests run in the crate's directory, two levels below the checkout's root: the default is
+    /// found by walking up, at run time.
+    #[test]
+    fn the_default_repository_is_found_above_the_current_directory() {
+        let found = super::default_repository();
+        assert!(found.is_absolute() && found.is_dir(), "{}", found.display());
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        assert_eq!(
+            found.canonicalize().expect("found"),
+            root.join(super::BUNDLED_REPOSITORY)
+                .canonicalize()
+                .expect("bundled")
+        );
+    }
 }
