@@ -67,7 +67,7 @@ def test_every_model_is_judged_against_the_baseline(run):
     for arch in DEEP:
         m = manifest(run, arch)
         stop = m["provenance"]["epochs"]
-        assert stop.get("stopped") and stop.get("steps", 0) > 0, (arch, stop)
+        assert stop["stopped_by"] in ("patience", "budget", "schedule", "cap") and stop["steps"] > 0, (arch, stop)
         j = m["evaluation"]["judgement"]
         for who in ("model", "baseline"):
             assert 0.0 <= j[who]["auroc"] <= 1.0 and 0.0 <= j[who]["false_disengage"] <= 1.0, (arch, who)

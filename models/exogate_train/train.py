@@ -647,7 +647,7 @@ def fit(arch: str, data_dir: str, out_dir: str, cfg: dict, val_dir: str | None =
     elif arch == "baseline-lof":
         # nothing to learn: the "network" computes each window's per-channel mean and std
         model = nets.WindowStats()
-        epochs = {"selected": 0, "trained": 0, "stopped": "no training: window statistics + LOF"}
+        epochs = {"selected": 0, "trained": 0, "steps": 0, "stopped_by": "no training", "method": "window statistics + LOF"}
         tlog["stopping"] = {**epochs, "summary": "no training (window statistics + LOF)"}
         export_module, outputs = model, ["features"]
     elif arch == "gan":
