@@ -39,7 +39,7 @@ ENSEMBLE = {
     "loso_folds": 2,  # subjects grouped into this many held-out folds (0 or >= subjects: one per subject)
     "patience": 10,  # held-out evaluations without improvement that end a fold
     "eval_steps": 5,  # the held-out loss is evaluated every max(1 epoch, eval_steps optimiser steps)
-    "min_steps": 300,  # no fold stops on patience before this many optimiser steps (small datasets)
+    "min_steps": 100,  # no fold stops on patience before this many optimiser steps (small datasets)
     "budget_s": 0.0,  # training wall time, folds + final fit; 0 = automatic (train.auto_budget_s)
     "loso_max_epochs": 0,  # optional cap on each fold's epochs (0 = none: patience and the budget decide)
     "max_epochs": 0,  # optional cap on the final fit's epochs (0 = none)
@@ -66,7 +66,7 @@ DEFAULTS = {
         "val_fraction": 0.2,
         "patience": 5,  # held-out evaluations without improvement that end the training
         "eval_steps": 20,  # the held-out loss is evaluated every max(1 epoch, eval_steps optimiser steps)
-        "min_steps": 500,  # no stop on patience before this many optimiser steps (small datasets)
+        "min_steps": 300,  # no stop on patience before this many optimiser steps (small datasets)
         "budget_s": 0.0,  # training wall time; 0 = automatic (train.auto_budget_s)
         "max_epochs": 0,  # optional cap on the epochs (0 = none: patience and the budget decide)
         "epochs": 0,  # N > 0: train exactly N epochs (still keeping the best validation state)
