@@ -66,11 +66,13 @@ def _bar(iterable, progress: bool, **kw):
 # ---------------------------------------------------------------------------------------------
 # budget and early stopping
 
-# The automatic budget (budget_s = 0): seconds per training window, with a floor. Measured on this
-# machine (2 shared cores, one torch thread; models/README.md): about 3x what the default data need
-# to converge (ensembles, AE) or to run the default schedule (GAN), so that a busier machine still
-# converges, and the floor lets a small dataset reach min_steps.
-AUTO_BUDGET = {"ensemble": (0.1, 120.0), "ae-lof": (0.01, 60.0), "gan": (0.065, 120.0)}
+# The automatic budget (budget_s = 0): seconds per training window, with a floor so that a small
+# dataset still reaches min_steps. On the default data (13,527 / 26,973 / 13,527 windows) and this
+# machine (2 shared cores, one torch thread; models/README.md, "Deviations from the paper"):
+# ensembles 1,353 s each (a fold needs ~60 epochs, about an hour here, to converge: the budget, not
+# patience, usually ends them), AE 674 s (it converges in 200-400 s), GAN 879 s (the default
+# schedule takes 300-600 s).
+AUTO_BUDGET = {"ensemble": (0.1, 120.0), "ae-lof": (0.025, 60.0), "gan": (0.065, 120.0)}
 
 
 def _budget_kind(arch: str) -> str:
@@ -454,8 +456,8 @@ def gan_schedule_epochs(n_train: int, cfg: dict) -> int:
 def train_gan(x, cfg, progress, tlog, checkpoint_dir: Path):
     """A fixed schedule (there is no held-out loss to stop on), stopped by the budget if it gets
     there first. A period is max(1 epoch, eval_steps discriminator steps) in whole epochs: the
-    learning rates decay once per period, D(val real) is logged per period, checkpoints every
-    checkpoint_every periods and at the end."""
+    learning rates decay once per period (to lr x lr_decay ** the schedule's epochs at its end),
+    D(val real) is logged per period, checkpoints every checkpoint_every periods and at the end."""
     t_start = time.monotonic()
     c, w = x.shape[1], x.shape[2]
     torch.manual_seed(cfg["seed"])
@@ -467,8 +469,6 @@ def train_gan(x, cfg, progress, tlog, checkpoint_dir: Path):
     betas = (cfg["beta1"], cfg["beta2"])
     og = torch.optim.Adam(G.parameters(), lr=cfg["lr_g"], betas=betas)
     od = torch.optim.Adam(D.parameters(), lr=cfg["lr_d"], betas=betas)
-    sg = torch.optim.lr_scheduler.ExponentialLR(og, gamma=cfg["lr_decay"])
-    sd = torch.optim.lr_scheduler.ExponentialLR(od, gamma=cfg["lr_decay"])
     rng = np.random.default_rng(cfg["seed"])
     perm = rng.permutation(len(x))
     nv = max(1, int(round(cfg["val_fraction"] * len(x))))
@@ -482,11 +482,19 @@ def train_gan(x, cfg, progress, tlog, checkpoint_dir: Path):
     spe = _steps_per_epoch(len(xtr), cfg["batch_size"])
     epochs = gan_schedule_epochs(len(xtr), cfg)
     every = max(1, math.ceil(cfg["eval_steps"] / spe))
+    # the learning rates end at lr x lr_decay ** (the schedule's epochs) whatever the data size: one
+    # decay of lr_decay per period when a period is an epoch, spread over the periods otherwise (a
+    # small dataset extended to min_steps, or periods of several epochs)
+    ref_epochs = cfg["epochs"] if cfg["epochs"] > 0 else cfg["schedule_epochs"]
+    gamma = cfg["lr_decay"] ** (ref_epochs / math.ceil(epochs / every))
+    sg = torch.optim.lr_scheduler.ExponentialLR(og, gamma=gamma)
+    sd = torch.optim.lr_scheduler.ExponentialLR(od, gamma=gamma)
     schedule = (f"fixed schedule: {epochs} epochs (--epochs)" if cfg["epochs"] > 0 else
                 f"fixed schedule: {epochs} epochs (max(schedule_epochs {cfg['schedule_epochs']}, "
                 f"min_steps {cfg['min_steps']} / {spe} steps per epoch))")
     tlog.update(d_loss=[], g_loss=[], d_real_val=[], d_fake=[], epoch=[], train_windows=len(xtr),
-                val_windows=len(xva), checkpoints=[], latent_steps=ls, steps_per_epoch=spe, period_epochs=every)
+                val_windows=len(xva), checkpoints=[], latent_steps=ls, steps_per_epoch=spe, period_epochs=every,
+                lr_decay_per_period=gamma)
     checkpoint_dir.mkdir(parents=True, exist_ok=True)
     bar = tqdm(total=epochs * spe, disable=not progress, mininterval=5, unit="step", desc="gan")
     steps, stop, ep, period = 0, None, 0, 0

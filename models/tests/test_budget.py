@@ -131,6 +131,8 @@ def test_gan_schedule_reaches_min_steps_and_budget_cuts_it(tiny, tmp_path):
     assert ep["steps_per_epoch"] == 1 and ep["steps"] == 12 and ep["trained"] == ep["selected"] == 12
     assert ep["generator_steps"] == 12 * cfg["g_steps"]
     assert tlog["epoch"] == [4, 8, 12]  # a period: max(1 epoch, 4 steps)
+    # the 3 periods decay the learning rates as the 2-epoch schedule would: lr_decay ** 2 in all
+    assert tlog["lr_decay_per_period"] ** 3 == pytest.approx(cfg["lr_decay"] ** 2)
     assert len(tlog["checkpoints"]) == 2  # every 2 periods and at the end
     assert describe_training(ep).startswith("fixed schedule: 12 epochs (12 discriminator and 60 generator steps")
     # an explicit --epochs is exactly that schedule
