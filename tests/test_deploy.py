@@ -931,7 +931,7 @@ ROUTING_KEYS = {
 
 
 def check_routing(cfg: dict, bundles: dict[str, list[int]]) -> None:
-    """The routing file's schema (server/exogate/src/routing.rs: deny_unknown_fields)."""
+    """The routing file's schema (server/core/src/routing.rs: deny_unknown_fields)."""
     assert set(cfg) <= ROUTING_KEYS["top"], set(cfg)
     assert cfg.get("groups"), "the example should name a group"
     for gname, g in cfg["groups"].items():

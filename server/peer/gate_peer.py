@@ -1,4 +1,4 @@
-"""A straightforward Python gate server: the benchmark's peer (`exogate bench`).
+"""A straightforward Python gate server: the benchmark's peer (`exogate-lab bench`).
 
 It implements the same `exogate.v1.Gate/Stream` contract over the same model bundles, the way a
 lab would write it: grpcio with a thread pool, one process, and for every evaluated window one

@@ -14,18 +14,11 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use exo_sim::fleet::{self, FleetConfig, FleetReport, Group, Pacing, Record};
-use exogate::grpc::StreamConfig;
-use exogate::registry::LoadOptions;
-use exogate::server::{RunningServer, ServerConfig};
+use exogate::server::RunningServer;
 use exogate_client::Reason;
 use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
+use exogate_testkit::{config, repository, start};
 use tokio_util::sync::CancellationToken;
-
-fn repository() -> PathBuf {
-    std::env::var_os("EXOGATE_TEST_REPOSITORY")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/repository"))
-}
 
 fn model() -> String {
     std::env::var("EXOGATE_TEST_MODEL").unwrap_or_else(|_| fleet::DEFAULT_MODEL.to_string())
@@ -35,50 +28,29 @@ async fn start_server() -> RunningServer {
     start_routed(Default::default()).await
 }
 
-async fn start_routed(routing: exogate::routing::RoutingConfig) -> RunningServer {
+async fn start_routed(routing: exogate_core::routing::RoutingConfig) -> RunningServer {
     start_with(routing, None).await
 }
 
 async fn start_with(
-    routing: exogate::routing::RoutingConfig,
+    routing: exogate_core::routing::RoutingConfig,
     tls: Option<exogate::tls::TlsFiles>,
 ) -> RunningServer {
     start_full(routing, tls, None).await
 }
 
 async fn start_full(
-    routing: exogate::routing::RoutingConfig,
+    routing: exogate_core::routing::RoutingConfig,
     tls: Option<exogate::tls::TlsFiles>,
     device_tokens: Option<PathBuf>,
 ) -> RunningServer {
-    exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
-    let cfg = ServerConfig {
-        repository: repository(),
-        grpc_addr: "127.0.0.1:0".parse().unwrap(),
-        http_addr: "127.0.0.1:0".parse().unwrap(),
-        load: LoadOptions::default(),
-        stream: StreamConfig {
-            // Generous: these tests check decisions, not timing, on a loaded 2-core machine.
-            deadline: Some(Duration::from_secs(30)),
-            // Streams here replay recordings faster than real time: no real-time budget.
-            intake: exogate_gate::intake::IntakeLimits {
-                burst_s: None,
-                ..Default::default()
-            },
-            ..StreamConfig::default()
-        },
-        max_message_bytes: 4 << 20,
-        drain: Duration::from_secs(2),
-        telemetry: Default::default(),
-        routing,
-        routing_file: None,
-        admin: Default::default(),
-        tls,
-        watch_interval: None,
-        device_tokens,
-        limits: Default::default(),
-    };
-    let s = RunningServer::start(cfg).await.expect("server starts");
+    let mut cfg = config(&repository());
+    cfg.max_message_bytes = 4 << 20;
+    cfg.drain = Duration::from_secs(2);
+    cfg.routing = routing;
+    cfg.tls = tls;
+    cfg.device_tokens = device_tokens;
+    let s = start(cfg).await;
     assert!(
         s.registry
             .snapshot()
@@ -533,7 +505,7 @@ async fn replayed_trials_are_recorded_against_their_own_labels() {
 /// they are what the gate library's metric functions give on the paired records.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_report_compares_each_arm_on_the_same_windows() {
-    let routing: exogate::routing::RoutingConfig = toml::from_str(&format!(
+    let routing: exogate_core::routing::RoutingConfig = toml::from_str(&format!(
         r#"
 [groups.ab]
 primaries = [{{ model = "{m}" }}]

@@ -590,7 +590,7 @@ mod tests {
     #[test]
     fn server_reason_names_are_the_gates() {
         for g in exogate_gate::Reason::ALL {
-            let r = Reason::from_pb(exogate::grpc::reason_to_pb(g) as i32);
+            let r = Reason::from_pb(exogate::wire::reason_to_pb(g) as i32);
             assert!(!r.is_local());
             assert_eq!(r.as_str(), g.as_str());
         }

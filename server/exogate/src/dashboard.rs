@@ -20,7 +20,7 @@ use axum::routing::get;
 use futures::{Stream, StreamExt};
 use tokio::sync::broadcast::error::RecvError;
 
-use crate::http::HttpState;
+use crate::http_state::HttpState;
 use crate::telemetry::{Feed, Push};
 
 const INDEX_HTML: &str = include_str!("../assets/index.html");

@@ -33,7 +33,7 @@ use exogate_gate::pipeline::{Step, StreamGate};
 use exogate_ort::SessionConfig;
 use serde::Serialize;
 
-use crate::registry::open_backend;
+use exogate_core::registry::open_backend;
 
 #[derive(Debug, Clone)]
 pub struct EvalConfig {

@@ -63,13 +63,14 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::admin::AdminAuth;
-use crate::batcher::panic_text;
+use crate::auth::AdminAuth;
 use crate::device_tokens::{self, DeviceTokens, TokenDenied};
-use crate::metrics::Metrics;
-use crate::registry::{LoadedModel, Registry, ResolveError};
 use crate::telemetry::Telemetry;
 use crate::tls::PeerIdentity;
+use crate::wire::reason_to_pb;
+use exogate_core::batcher::panic_text;
+use exogate_core::metrics::Metrics;
+use exogate_core::registry::{LoadedModel, Registry, ResolveError};
 
 /// Longest `Open.device_id`, in bytes.
 pub const MAX_DEVICE_ID_BYTES: usize = 128;
@@ -202,22 +203,6 @@ impl GateService {
             .with_label_values(&[limit])
             .inc();
         status
-    }
-}
-
-/// The wire form of a gate reason.
-pub fn reason_to_pb(r: Reason) -> pb::Reason {
-    match r {
-        Reason::InDistribution => pb::Reason::InDistribution,
-        Reason::OutOfDistribution => pb::Reason::OutOfDistribution,
-        Reason::WarmUp => pb::Reason::WarmUp,
-        Reason::SensorFault => pb::Reason::SensorFault,
-        Reason::InvalidInput => pb::Reason::InvalidInput,
-        Reason::Deadline => pb::Reason::Deadline,
-        Reason::ModelError => pb::Reason::ModelError,
-        Reason::Draining => pb::Reason::Draining,
-        Reason::Hold => pb::Reason::Hold,
-        Reason::Overload => pb::Reason::Overload,
     }
 }
 
@@ -566,8 +551,8 @@ type ShadowPending =
 /// Submits one step of a gate to its model: a scoring job, an incremental advance, or (for a
 /// problem) nothing.
 fn submit_step(
-    batcher: &crate::batcher::Batcher,
-    tcn_state: Option<&crate::batcher::SharedState>,
+    batcher: &exogate_core::batcher::Batcher,
+    tcn_state: Option<&exogate_core::batcher::SharedState>,
     step: Step,
     deadline: Instant,
 ) -> StepFuture {
@@ -616,7 +601,7 @@ fn submit_step(
 struct Primary {
     loaded: Arc<LoadedModel>,
     gate: StreamGate,
-    tcn_state: Option<crate::batcher::SharedState>,
+    tcn_state: Option<exogate_core::batcher::SharedState>,
     name: String,
     version: String,
     latency: prometheus::Histogram,

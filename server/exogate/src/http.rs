@@ -1,8 +1,6 @@
 //! The HTTP port (axum): `/live`, `/ready`, `/metrics`, `/v1/models`, and the dashboard (`/`,
 //! `/v1/events`, `/assets/...`; see `crate::dashboard`).
 
-use std::sync::Arc;
-
 use axum::Router;
 use axum::extract::{Request, State};
 use axum::http::{StatusCode, header};
@@ -10,59 +8,7 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 
-use crate::admin::AdminAuth;
-use crate::metrics::Metrics;
-use crate::registry::Registry;
-use crate::telemetry::Feed;
-
-#[derive(Debug, Clone)]
-pub struct HttpState {
-    pub registry: Arc<Registry>,
-    pub metrics: Metrics,
-    /// The dashboard's data (`crate::dashboard`).
-    pub feed: Feed,
-    pub admin: AdminAuth,
-    /// Slots for dashboard event streams (`--max-sse-clients`).
-    pub sse_slots: Arc<tokio::sync::Semaphore>,
-    /// Whether the server is draining (then `/ready` is 503).
-    pub serving: Arc<ServingState>,
-}
-
-/// What `/ready` and the gRPC health service report, beside the registry.
-#[derive(Debug, Default)]
-pub struct ServingState {
-    draining: std::sync::atomic::AtomicBool,
-}
-
-impl ServingState {
-    pub fn start_draining(&self) {
-        self.draining
-            .store(true, std::sync::atomic::Ordering::Release);
-    }
-
-    pub fn draining(&self) -> bool {
-        self.draining.load(std::sync::atomic::Ordering::Acquire)
-    }
-
-    /// `Ok` when the server should take traffic, or why not.
-    pub fn check(&self, registry: &Registry) -> Result<(), String> {
-        if self.draining() {
-            return Err("draining: the server is shutting down".into());
-        }
-        let snapshot = registry.snapshot();
-        if snapshot.is_empty() {
-            return Err("no model loaded".into());
-        }
-        let sick = snapshot.unhealthy();
-        if !sick.is_empty() {
-            return Err(format!(
-                "inference keeps failing (panics) for {}",
-                sick.join(", ")
-            ));
-        }
-        Ok(())
-    }
-}
+use crate::http_state::HttpState;
 
 /// `/live` and `/ready` are always open (probes); `/metrics` and the dashboard need the admin
 /// token when `protect_read` is set; `/v1/` checks its own access (`crate::admin`).

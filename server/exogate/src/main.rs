@@ -1,4 +1,5 @@
-//! `exogate`: serve the gate, or evaluate models offline.
+//! `exogate`: serve the gate, or evaluate models offline. (The benchmark and the demo, which drive
+//! a server as its users do, are `exogate-lab`, in `clients/lab`.)
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -6,11 +7,11 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use exogate::batcher::BatchConfig;
 use exogate::eval::{EvalConfig, evaluate, markdown};
 use exogate::grpc::StreamConfig;
-use exogate::registry::{LoadOptions, default_repository};
 use exogate::server::{RunningServer, ServerConfig, shutdown_signal};
+use exogate_core::batcher::BatchConfig;
+use exogate_core::registry::{LoadOptions, default_repository};
 use exogate_gate::gate::GateOverrides;
 use exogate_ort::SessionConfig;
 use tracing_subscriber::EnvFilter;
@@ -32,50 +33,6 @@ enum Command {
     Serve(Box<ServeArgs>),
     /// Evaluate models offline on a labelled dataset (the paper's Table I).
     Eval(EvalArgs),
-    /// Measure throughput and fleet capacity on this machine (writes JSON, markdown and SVG).
-    Bench(BenchArgs),
-    /// The main job: the server on the bundled models and a small simulated fleet running the
-    /// outdoor course against it, live in the terminal; prints the fleet report at the end.
-    Demo(exogate::demo::DemoArgs),
-}
-
-#[derive(Debug, Args)]
-struct BenchArgs {
-    /// Model repository (the default bundles; default: models/repository of the current directory or its nearest parent that has one).
-    #[arg(long, default_value_os_t = default_repository())]
-    repository: PathBuf,
-    /// Output directory for bench.json, bench.md and latency.svg.
-    #[arg(long, default_value = "target/bench")]
-    out: PathBuf,
-    /// Seconds per load level (after 1.5 s of warm-up).
-    #[arg(long, default_value_t = 5.0)]
-    seconds: f64,
-    /// Python with grpcio and onnxruntime for the peer server.
-    #[arg(long, default_value_os_t = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../.venv/bin/python")))]
-    python: PathBuf,
-    /// The peer server script.
-    #[arg(long, default_value_os_t = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../peer/gate_peer.py")))]
-    peer_script: PathBuf,
-    /// Skip the Python peer.
-    #[arg(long)]
-    skip_peer: bool,
-    /// A short run (two levels per sweep, 100 streams for memory) to check the bench itself.
-    #[arg(long)]
-    quick: bool,
-    /// ONNX Runtime intra-op threads (ceiling and server).
-    #[arg(long, default_value_t = 1)]
-    intra_threads: usize,
-    /// Run only these parts (comma-separated): ceiling is always measured; then incremental,
-    /// full-window, shadows, overhead, peer, memory. Default: all.
-    #[arg(long, value_delimiter = ',')]
-    only: Vec<String>,
-    /// Extra arguments for every `exogate serve` under test (e.g. `--server-arg=--max-wait-us=1500`).
-    #[arg(long = "server-arg", allow_hyphen_values = true)]
-    server_args: Vec<String>,
-    /// The `exogate` binary whose `serve` is under test (default: this one): an earlier build, to
-    /// compare two servers under the same load side by side.
-    #[arg(long)]
-    server_exe: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -254,11 +211,7 @@ struct EvalArgs {
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    // The demo draws a live view on the terminal: only warnings and errors go to stderr.
-    let filter = match cli.command {
-        Command::Demo(_) => "warn,ort=warn",
-        _ => "info,ort=warn",
-    };
+    let filter = "info,ort=warn";
     tracing_subscriber::fmt()
         .with_env_filter(
             EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(filter)),
@@ -270,8 +223,6 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(a) => serve(*a),
         Command::Eval(a) => eval(a),
-        Command::Bench(a) => bench(a),
-        Command::Demo(a) => exogate::demo::main(a),
     }
 }
 
@@ -291,8 +242,8 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
     );
     let telemetry = telemetry_config(&a)?;
     let routing = match &a.routing {
-        Some(p) => exogate::routing::RoutingConfig::from_file(p)?,
-        None => exogate::routing::RoutingConfig::default(),
+        Some(p) => exogate_core::routing::RoutingConfig::from_file(p)?,
+        None => exogate_core::routing::RoutingConfig::default(),
     };
     let token = match (
         &a.admin_token_file,
@@ -305,7 +256,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         (None, Some(t)) => Some(t),
         (None, None) => None,
     };
-    let admin = exogate::admin::AdminAuth::new(token, a.protect_read)?;
+    let admin = exogate::auth::AdminAuth::new(token, a.protect_read)?;
     let tls = match (&a.tls_cert, &a.tls_key) {
         (Some(cert), Some(key)) => Some(exogate::tls::TlsFiles {
             cert: cert.clone(),
@@ -484,43 +435,6 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         std::fs::write(&path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
-    Ok(())
-}
-
-fn bench(a: BenchArgs) -> anyhow::Result<()> {
-    use exogate::bench::{BenchConfig, markdown, run, svg};
-    let cfg = BenchConfig {
-        repository: a.repository,
-        out: a.out.clone(),
-        seconds: a.seconds,
-        python: a.python,
-        peer_script: a.peer_script,
-        skip_peer: a.skip_peer,
-        quick: a.quick,
-        intra_threads: a.intra_threads,
-        only: a.only,
-        server_args: a.server_args,
-        server_exe: a.server_exe,
-    };
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")?;
-    let report = rt.block_on(run(cfg))?;
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
-    std::fs::write(
-        a.out.join("bench.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
-    let md = markdown(&report);
-    std::fs::write(a.out.join("bench.md"), &md)?;
-    std::fs::write(a.out.join("latency.svg"), svg(&report))?;
-    print!("{md}");
-    eprintln!(
-        "wrote {}/bench.json, bench.md, latency.svg",
-        a.out.display()
-    );
     Ok(())
 }
 

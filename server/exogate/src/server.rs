@@ -12,15 +12,17 @@ use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
-use crate::admin::{AdminAuth, ModelsService};
+use crate::admin::ModelsService;
+use crate::auth::AdminAuth;
 use crate::device_tokens::DeviceTokens;
 use crate::grpc::{GateService, StreamConfig};
-use crate::http::{HttpState, ServingState, router};
-use crate::metrics::Metrics;
-use crate::registry::{LoadOptions, Registry};
-use crate::routing::RoutingConfig;
+use crate::http::router;
+use crate::http_state::{HttpState, ServingState};
 use crate::telemetry::{ServerFacts, TelemetryConfig};
 use crate::tls::TlsFiles;
+use exogate_core::metrics::Metrics;
+use exogate_core::registry::{LoadOptions, Registry};
+use exogate_core::routing::RoutingConfig;
 
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
@@ -169,7 +171,7 @@ impl RunningServer {
         };
         let telemetry =
             crate::telemetry::spawn(&cfg.telemetry, &metrics, facts, shutdown.clone()).await?;
-        registry.set_events(telemetry.telemetry.downgrade());
+        registry.set_events(std::sync::Arc::new(telemetry.telemetry.downgrade()));
         let mtls = cfg.tls.as_ref().is_some_and(|t| t.client_ca.is_some());
         let device_tokens = match &cfg.device_tokens {
             Some(p) => {

@@ -35,8 +35,9 @@ use tokio::sync::{broadcast, mpsc};
 use tokio_util::sync::CancellationToken;
 use zenoh::bytes::Encoding;
 
-use crate::metrics::{Metrics, OOD_WINDOW};
-use crate::registry::Registry;
+use exogate_core::events::{EventSink, LifecycleEvent};
+use exogate_core::metrics::{Metrics, OOD_WINDOW};
+use exogate_core::registry::Registry;
 
 /// The default Zenoh configuration (peer mode, scouting off, listening on 127.0.0.1:7447), used
 /// when no `--zenoh-config` is given. The same text as `deploy/zenoh/exogate.json5`.
@@ -166,7 +167,7 @@ impl Keys {
 pub fn reason_name(r: i32) -> &'static str {
     Reason::ALL
         .into_iter()
-        .find(|&g| crate::grpc::reason_to_pb(g) as i32 == r)
+        .find(|&g| crate::wire::reason_to_pb(g) as i32 == r)
         .map_or("unspecified", Reason::as_str)
 }
 
@@ -260,6 +261,16 @@ impl WeakTelemetry {
             && tx.try_send(Event::Lifecycle(v)).is_err()
         {
             self.dropped.inc();
+        }
+    }
+}
+
+/// The registry's lifecycle events go to the bus and the dashboard as their JSON.
+impl EventSink for WeakTelemetry {
+    fn lifecycle(&self, event: LifecycleEvent) {
+        match serde_json::to_value(&event) {
+            Ok(v) => self.event(v),
+            Err(e) => tracing::error!(?event, error = %e, "lifecycle event not serialisable"),
         }
     }
 }
@@ -1195,7 +1206,7 @@ mod tests {
     #[test]
     fn reason_names_are_the_gates_and_the_protos() {
         for g in Reason::ALL {
-            assert_eq!(reason_name(crate::grpc::reason_to_pb(g) as i32), g.as_str());
+            assert_eq!(reason_name(crate::wire::reason_to_pb(g) as i32), g.as_str());
         }
         // Every wire reason has its proto name in snake case (REASON_WARM_UP: warm_up).
         for i in 0..64 {

@@ -9,7 +9,7 @@
 //! once per block of streams and applied to every stream's taps where they lie in its ring, so a
 //! step copies nothing but its new sample and each layer's new output column (see [`kernel`]).
 //! The kernel is chosen at load from the CPU (AVX-512, AVX2+FMA, or portable) and can be forced
-//! with [`TcnModel::set_kernel`]; `exogate bench` measures them side by side.
+//! with [`TcnModel::set_kernel`]; `exogate-lab bench` measures them side by side.
 //!
 //! Exactness: a branch's prediction at a window's last sample depends on the last
 //! `1 + (K-1) sum(d)` samples only (134 for K=20, d=1,2,4), fewer than the window (175), so it needs

@@ -6,7 +6,7 @@
 //! reported in the layout of the paper's online evaluation (Tables II and III of `METHOD.md`),
 //! with the gate library's own metric functions, plus latency, deadline misses and, with faults,
 //! how the faulty windows were answered. [`run`] is the library entry point (the `exo-sim fleet`
-//! command and `exogate demo` both call it); it returns the [`FleetReport`] including every
+//! command and `exogate-lab demo` both call it); it returns the [`FleetReport`] including every
 //! recorded decision.
 //!
 //! Pacing: realtime (a tokio interval per device, frames of a few samples, the sample counter

@@ -11,9 +11,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use exogate::grpc::StreamConfig;
-use exogate::registry::LoadOptions;
 use exogate::server::{RunningServer, ServerConfig};
 use exogate_client::{Backoff, ClientConfig, Decision, Decisions, GateClient};
+use exogate_core::registry::LoadOptions;
 
 /// The bundled default repository (`EXOGATE_TEST_REPOSITORY` points the tests at another one).
 pub fn repository() -> PathBuf {

@@ -8,7 +8,7 @@
 //!   frame's samples -> `skip_frame`, then the problem step), keeps the steps in flight in stream
 //!   order like the server's queue and resolves them with scores the caller picks;
 //! - an [`Oracle`] that follows the same stream on its own and checks every step and every
-//!   decision against the safety invariants of `server/exogate/tests/safety.rs` that need no
+//!   decision against the safety invariants of `server/exogate/tests/it/safety.rs` that need no
 //!   real model. A violated invariant panics, which libFuzzer reports as a crash.
 //!
 //! # Invariants checked

@@ -6,7 +6,7 @@
 //! every change builds a new immutable [`Snapshot`] and swaps it in, bumping the generation.
 //! Readers take the current snapshot (an `Arc` clone) and never wait on a change in progress.
 //! Streams hear of every change (a watch channel) and act on it at their window boundaries (see
-//! `crate::grpc`). Windows in flight
+//! the `exogate` crate's stream task). Windows in flight
 //! hold an `Arc` of the version they started on, so an unload never cuts them short.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -19,12 +19,11 @@ use exogate_gate::infer::Backend;
 use exogate_gate::sync::lock;
 use exogate_ort::{OrtBackend, SessionConfig};
 use serde::Serialize;
-use serde_json::json;
 
 use crate::batcher::{BatchConfig, Batcher};
+use crate::events::{EventSink, LifecycleEvent};
 use crate::metrics::Metrics;
 use crate::routing::{Group, ModelPolicy, RoutingConfig, RoutingError, VersionPolicy};
-use crate::telemetry::WeakTelemetry;
 #[derive(Debug)]
 pub struct LoadedModel {
     pub model: Arc<GateModel>,
@@ -387,7 +386,7 @@ pub struct Registry {
     changes: tokio::sync::watch::Sender<u64>,
     /// Serialises changes (they are rare and may take seconds: golden vectors).
     books: Mutex<Books>,
-    events: OnceLock<WeakTelemetry>,
+    events: OnceLock<Arc<dyn EventSink>>,
 }
 
 /// Where the bundled models live in a checkout, relative to its root.
@@ -531,14 +530,14 @@ impl Registry {
         &self.repo
     }
 
-    /// Where lifecycle events go (set once the telemetry worker runs).
-    pub fn set_events(&self, t: WeakTelemetry) {
-        let _ = self.events.set(t);
+    /// Where lifecycle events go (set once, when the telemetry worker runs).
+    pub fn set_events(&self, sink: Arc<dyn EventSink>) {
+        let _ = self.events.set(sink);
     }
 
-    fn event(&self, v: serde_json::Value) {
-        if let Some(t) = self.events.get() {
-            t.event(v);
+    fn event(&self, event: LifecycleEvent) {
+        if let Some(sink) = self.events.get() {
+            sink.lifecycle(event);
         }
     }
 
@@ -579,7 +578,12 @@ impl Registry {
             .models_loaded
             .with_label_values(&[name, &version.to_string(), arch.as_str()])
             .set(1);
-        self.event(json!({"kind": "model_load", "model": name, "version": version, "architecture": arch, "why": why}));
+        self.event(LifecycleEvent::ModelLoad {
+            model: name.to_string(),
+            version,
+            architecture: arch,
+            why: why.to_string(),
+        });
     }
 
     fn note_refused(&self, books: &mut Books, name: &str, version: u32, reason: &str) -> Refusal {
@@ -590,7 +594,12 @@ impl Registry {
             .with_label_values(&[name, &version.to_string()])
             .inc();
         books.refused_at.insert(path.clone(), newest_mtime(&path));
-        self.event(json!({"kind": "model_refused", "model": name, "version": version, "path": path, "reason": reason}));
+        self.event(LifecycleEvent::ModelRefused {
+            model: name.to_string(),
+            version,
+            path: path.clone(),
+            reason: reason.to_string(),
+        });
         Refusal {
             path,
             reason: reason.to_string(),
@@ -603,7 +612,11 @@ impl Registry {
             .metrics
             .models_loaded
             .remove_label_values(&[name, &version.to_string(), arch]);
-        self.event(json!({"kind": "model_unload", "model": name, "version": version, "why": why}));
+        self.event(LifecycleEvent::ModelUnload {
+            model: name.to_string(),
+            version,
+            why: why.to_string(),
+        });
     }
 
     /// One pass of the repository watch: loads the versions the policy wants that are not
@@ -840,7 +853,11 @@ impl Registry {
         let status = next.status(name);
         self.publish(next);
         tracing::info!(model = %name, before, after, "default version set");
-        self.event(json!({"kind": "model_default", "model": name, "from": before, "to": after}));
+        self.event(LifecycleEvent::ModelDefault {
+            model: name.to_string(),
+            from: before,
+            to: after,
+        });
         status.ok_or_else(|| LifecycleError::NotFound(name.to_string()))
     }
 
@@ -852,7 +869,8 @@ impl Registry {
         next.groups = groups;
         self.publish(next);
         tracing::info!("routing groups replaced");
-        self.event(json!({"kind": "routing", "groups": crate::routing::groups_to_pb(&self.snapshot().groups).groups.iter().map(|g| g.name.clone()).collect::<Vec<_>>()}));
+        let groups = self.snapshot().groups.keys().cloned().collect();
+        self.event(LifecycleEvent::Routing { groups });
         Ok(())
     }
 
@@ -892,7 +910,7 @@ impl Registry {
         drop(books);
         self.note_scan(&report, &gone, "routing", "routing");
         tracing::info!(groups = ?names, "routing reloaded");
-        self.event(json!({"kind": "routing", "groups": names}));
+        self.event(LifecycleEvent::Routing { groups: names });
         Ok(report)
     }
 }

@@ -22,13 +22,10 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::sync::{Arc, Mutex, OnceLock};
 
-use common::*;
 use exo_sim::{Activity, Condition, Setting, Subject, synthesize_trial};
-use exogate::registry::open_backend;
+use exogate_core::registry::open_backend;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::gate::{GateConfig, GateDecision, Reason};
 use exogate_gate::infer::Backend;
@@ -36,6 +33,7 @@ use exogate_gate::pipeline::{Step, StreamGate};
 use exogate_gate::score::ensemble_variance;
 use exogate_gate::tcn::TcnScratch;
 use exogate_ort::SessionConfig;
+use exogate_testkit::*;
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
 use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};

@@ -1,4 +1,4 @@
-//! `exogate demo`: the server in-process on the bundled models (loopback), and a small simulated
+//! `exogate-lab demo`: the server in-process on the bundled models (loopback), and a small simulated
 //! fleet running the outdoor course against it in real time (`exo_sim::fleet`, through the real
 //! client library). The terminal shows, per device, the current activity, score, decision and
 //! torque scale, with the dashboard's URL; at the end (Ctrl-C or `--duration`) the fleet report
@@ -14,12 +14,12 @@ use exo_sim::fleet::{self, FleetConfig, FleetReport, Pacing, View};
 use exogate_ort::SessionConfig;
 use tokio_util::sync::CancellationToken;
 
-use crate::grpc::StreamConfig;
-use crate::registry::{LoadOptions, default_repository};
-use crate::server::{RunningServer, ServerConfig, shutdown_signal};
-use crate::telemetry::TelemetryConfig;
+use exogate::grpc::StreamConfig;
+use exogate::server::{RunningServer, ServerConfig, shutdown_signal};
+use exogate::telemetry::TelemetryConfig;
+use exogate_core::registry::{LoadOptions, default_repository};
 
-/// `exogate demo` options.
+/// `exogate-lab demo` options.
 #[derive(Debug, Clone, Args)]
 pub struct DemoArgs {
     /// Model repository (default: the bundled models/repository of the current directory or its nearest parent that has one).
@@ -113,7 +113,7 @@ pub async fn run(
         },
         routing: demo_routing(),
         routing_file: None,
-        admin: crate::admin::AdminAuth::default(),
+        admin: exogate::auth::AdminAuth::default(),
         tls: None,
         watch_interval: None,
         device_tokens: None,
@@ -169,7 +169,7 @@ pub async fn run(
     let (grpc_addr, http_addr) = (server.grpc_addr, server.http_addr);
     let header = vec![
         format!(
-            "exogate demo: {} devices on the outdoor course -> model {} (gRPC {grpc_addr})",
+            "exogate-lab demo: {} devices on the outdoor course -> model {} (gRPC {grpc_addr})",
             args.devices, model
         ),
         format!("dashboard: http://{http_addr}/    Ctrl-C stops and prints the fleet report"),
@@ -202,7 +202,7 @@ pub async fn run(
     })
 }
 
-/// The `exogate demo` command.
+/// The `exogate-lab demo` command.
 pub fn main(args: DemoArgs) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     let live = !args.quiet && std::io::stdout().is_terminal();
@@ -229,13 +229,13 @@ pub fn main(args: DemoArgs) -> anyhow::Result<()> {
 
 /// The demo's routing (`deploy/routing/default.toml`): the gait-phase ensemble gates, the other
 /// three architectures shadow it, so the dashboard shows the live comparison.
-pub fn demo_routing() -> crate::routing::RoutingConfig {
+pub fn demo_routing() -> exogate_core::routing::RoutingConfig {
     const TEXT: &str = include_str!("../../../deploy/routing/default.toml");
-    match toml::from_str::<crate::routing::RoutingConfig>(TEXT) {
+    match toml::from_str::<exogate_core::routing::RoutingConfig>(TEXT) {
         Ok(r) => r,
         Err(e) => {
             tracing::error!(%e, "the built-in demo routing does not parse; serving without groups");
-            crate::routing::RoutingConfig::default()
+            exogate_core::routing::RoutingConfig::default()
         }
     }
 }

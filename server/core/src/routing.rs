@@ -16,7 +16,6 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-use exogate_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -257,71 +256,6 @@ pub fn stable_hash(group: &str, device: &str) -> u64 {
     u64::from_be_bytes(b)
 }
 
-/// The wire form of the groups.
-pub fn groups_to_pb(groups: &BTreeMap<String, Group>) -> pb::Routing {
-    pb::Routing {
-        groups: groups
-            .iter()
-            .map(|(name, g)| pb::RouteGroup {
-                name: name.clone(),
-                primaries: g
-                    .primaries
-                    .iter()
-                    .map(|a| pb::RouteArm {
-                        model: a.model.clone(),
-                        version: a.version,
-                        weight: a.weight,
-                    })
-                    .collect(),
-                shadows: g
-                    .shadows
-                    .iter()
-                    .map(|s| pb::RouteShadow {
-                        model: s.model.clone(),
-                        version: s.version,
-                        hop: s.hop,
-                    })
-                    .collect(),
-            })
-            .collect(),
-    }
-}
-
-/// Groups from the wire form (duplicate names are refused).
-pub fn groups_from_pb(r: &pb::Routing) -> Result<BTreeMap<String, Group>, RoutingError> {
-    let mut out = BTreeMap::new();
-    for g in &r.groups {
-        let group = Group {
-            primaries: g
-                .primaries
-                .iter()
-                .map(|a| Arm {
-                    model: a.model.clone(),
-                    version: a.version,
-                    weight: a.weight,
-                })
-                .collect(),
-            shadows: g
-                .shadows
-                .iter()
-                .map(|s| Shadow {
-                    model: s.model.clone(),
-                    version: s.version,
-                    hop: s.hop,
-                })
-                .collect(),
-        };
-        if out.insert(g.name.clone(), group).is_some() {
-            return Err(RoutingError::Invalid(format!(
-                "group {:?} is given twice",
-                g.name
-            )));
-        }
-    }
-    check_groups(&out)?;
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -440,16 +374,5 @@ versions = "all"
         // Stable across builds and machines: the value Python's hashlib gives for the same bytes.
         assert_eq!(stable_hash("gait", "exo-0"), 5_933_805_978_181_275_876);
         assert_ne!(stable_hash("gait", "exo-0"), stable_hash("gait2", "exo-0"));
-    }
-
-    #[test]
-    fn wire_form_round_trips() {
-        let c = cfg(r#"
-[groups.gait]
-primaries = [ { model = "x", version = 2, weight = 5 } ]
-shadows = [ { model = "y", hop = 25 } ]
-"#);
-        let pb = groups_to_pb(&c.groups);
-        assert_eq!(groups_from_pb(&pb).expect("valid"), c.groups);
     }
 }

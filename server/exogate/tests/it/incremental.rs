@@ -3,18 +3,16 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::sync::Arc;
 
-use common::*;
 use exo_sim::{GenerateConfig, Split, generate_split};
-use exogate::registry::open_backend;
+use exogate_core::registry::open_backend;
 use exogate_gate::bundle::{GateModel, Incremental};
 use exogate_gate::infer::Backend;
 use exogate_gate::score::ensemble_variance;
 use exogate_gate::tcn::{TcnScratch, within_tolerance};
 use exogate_ort::SessionConfig;
+use exogate_testkit::*;
 
 const HOP: usize = 7;
 
@@ -141,12 +139,12 @@ fn corrupted_incremental_weights_fall_back_to_full_window_with_a_reason() {
 /// even when the advance window is long.
 #[test]
 fn advances_wait_for_company_and_windows_do_not() {
-    use exogate::batcher::{BatchConfig, Batcher};
+    use exogate_core::batcher::{BatchConfig, Batcher};
     use std::time::{Duration, Instant};
     init_ort();
     let model = Arc::new(GateModel::load(repository().join(MODEL).join("1")).unwrap());
     let backend = open_backend(&model, SessionConfig::default()).unwrap();
-    let metrics = exogate::metrics::Metrics::new();
+    let metrics = exogate_core::metrics::Metrics::new();
     let cfg = BatchConfig {
         max_batch: 64,
         max_wait: Duration::from_secs(2),

@@ -4,18 +4,16 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::sync::Arc;
 
-use common::*;
 use exo_sim::{GenerateConfig, Split, generate_split};
 use exogate::eval::run_trial;
-use exogate::registry::open_backend;
+use exogate_core::registry::open_backend;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::gate::GateDecision;
 use exogate_ort::SessionConfig;
 use exogate_proto::v1 as pb;
+use exogate_testkit::*;
 
 const HOP: usize = 5;
 /// Seconds of the course streamed (keeps the test quick in a debug build).

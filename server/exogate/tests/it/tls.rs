@@ -5,13 +5,11 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::*;
 use exogate::tls::TlsFiles;
 use exogate_proto::v1 as pb;
+use exogate_testkit::*;
 use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair, KeyUsagePurpose};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;

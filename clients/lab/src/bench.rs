@@ -1,4 +1,4 @@
-//! `exogate bench`: what one edge box serves, measured on this machine in one run.
+//! `exogate-lab bench`: what one edge box serves, measured on this machine in one run.
 //!
 //! 1. The ceiling: raw in-process ONNX Runtime throughput of every default model at batch 1, 8, 32
 //!    and 64, and of the incremental TCN step at several stream counts.
@@ -30,8 +30,8 @@ use serde::Serialize;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
-use crate::eval::default_bundles;
-use crate::registry::open_backend;
+use exogate::eval::default_bundles;
+use exogate_core::registry::open_backend;
 
 #[derive(Debug, Clone)]
 pub struct BenchConfig {
@@ -48,8 +48,9 @@ pub struct BenchConfig {
     pub only: Vec<String>,
     /// Extra arguments for every `exogate serve` under test.
     pub server_args: Vec<String>,
-    /// The `exogate` binary whose `serve` is under test (default: this one), e.g. an earlier
-    /// build, to compare servers under the same load side by side.
+    /// The `exogate` binary whose `serve` is under test (default: the `exogate` of this build,
+    /// beside this binary), e.g. an earlier build, to compare servers under the same load side by
+    /// side.
     pub server_exe: Option<PathBuf>,
 }
 
@@ -972,10 +973,22 @@ fn check_peer(cfg: &BenchConfig) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The `exogate` binary of this build: cargo puts every binary of the workspace in one directory.
+pub fn server_beside_this_binary() -> anyhow::Result<PathBuf> {
+    let me = std::env::current_exe().context("cannot locate this binary")?;
+    let exe = me.with_file_name("exogate");
+    anyhow::ensure!(
+        exe.is_file(),
+        "no exogate server beside {} (build it: cargo build --release -p exogate), or pass --server-exe",
+        me.display()
+    );
+    Ok(exe)
+}
+
 pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     let exe = match &cfg.server_exe {
         Some(p) => p.clone(),
-        None => std::env::current_exe()?,
+        None => server_beside_this_binary()?,
     };
     if !cfg.skip_peer && cfg.runs("peer") {
         check_peer(&cfg)?;

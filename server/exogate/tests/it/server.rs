@@ -3,12 +3,10 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::time::Duration;
 
-use common::*;
 use exogate_proto::v1 as pb;
+use exogate_testkit::*;
 use tonic::Code;
 
 fn reason(d: &pb::Decision) -> pb::Reason {

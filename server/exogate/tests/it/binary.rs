@@ -3,15 +3,13 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::*;
 use exo_sim::{GenerateConfig, Split, generate_split};
 use exogate_proto::v1 as pb;
+use exogate_testkit::*;
 
 const BIN: &str = env!("CARGO_BIN_EXE_exogate");
 

@@ -4,15 +4,13 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use common::*;
-use exogate::admin::AdminAuth;
-use exogate::routing::{Arm, Group, RoutingConfig, Shadow};
+use exogate::auth::AdminAuth;
+use exogate_core::routing::{Arm, Group, RoutingConfig, Shadow};
 use exogate_proto::v1 as pb;
+use exogate_testkit::*;
 use tonic::Code;
 
 const TOKEN: &str = "routing-test-token-0123456789abc";

@@ -1,4 +1,4 @@
-//! `exogate demo` in-process on loopback: the server comes up on the bundled models with the
+//! `exogate-lab demo` in-process on loopback: the server comes up on the bundled models with the
 //! dashboard on its HTTP port, the simulated fleet streams the course in real time and the report
 //! covers every device; a model that is not loaded and a non-loopback address are refused.
 //!
@@ -6,13 +6,11 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
-use common::*;
-use exogate::demo::{DemoArgs, run};
+use exogate_lab::demo::{DemoArgs, run};
+use exogate_testkit::*;
 use tokio_util::sync::CancellationToken;
 
 fn model() -> String {

@@ -4,15 +4,13 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::*;
-use exogate::admin::AdminAuth;
-use exogate::routing::{ModelPolicy, RoutingConfig, VersionPolicy};
+use exogate::auth::AdminAuth;
+use exogate_core::routing::{ModelPolicy, RoutingConfig, VersionPolicy};
 use exogate_proto::v1 as pb;
+use exogate_testkit::*;
 use tonic::Code;
 use tonic::metadata::MetadataValue;
 

@@ -1,20 +1,31 @@
-//! Shared scaffolding: the real server in-process on 127.0.0.1:0 with real bundles and ONNX
-//! Runtime, a gate client, and a minimal HTTP/1.1 GET.
+//! exogate's test kit: what every test of the server, the clients and the simulator needs, in
+//! one place. All of it is real: the real server in-process on 127.0.0.1:0 with the bundled
+//! models and ONNX Runtime, raw gate streams, a minimal HTTP/1.1 client, synthetic sensor
+//! samples, and [`eventually`] for conditions that hold after a while.
+//!
+//! - where things are: [`root`], [`repository`], [`MODEL`], [`RATE`], [`channels`];
+//! - the server: [`config`] (timings for a loaded test machine), [`start`], [`any_port`];
+//! - samples: [`synthetic_sample`], [`synthetic`];
+//! - gRPC: [`client`], [`open`], [`open_msg`], [`frames`], [`window`], [`GateStream`];
+//! - HTTP: [`http_get`], [`http_request`];
+//! - bundles: [`copy_bundle`]; decisions: [`assert_same_decisions`];
+//! - waiting: [`eventually`].
 
-#![allow(dead_code, clippy::unwrap_used)]
+#![allow(clippy::unwrap_used, clippy::missing_panics_doc)]
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use exogate::batcher::BatchConfig;
 use exogate::grpc::StreamConfig;
-use exogate::registry::LoadOptions;
 use exogate::server::{RunningServer, ServerConfig};
+use exogate_core::batcher::BatchConfig;
+use exogate_core::registry::LoadOptions;
 use exogate_proto::v1 as pb;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
+/// The repository root (this crate lives in `tests/kit`).
 pub fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
@@ -28,6 +39,9 @@ pub fn repository() -> PathBuf {
 
 /// The model the stream tests use.
 pub const MODEL: &str = "ensemble-gait-phase";
+
+/// The sample rate of the bundled models and of [`synthetic_sample`].
+pub const RATE: f64 = 175.0;
 
 /// The 16 standard channels.
 pub fn channels() -> Vec<String> {
@@ -54,14 +68,18 @@ pub fn synthetic_sample(t: u64) -> Vec<f32> {
         .collect()
 }
 
+/// Samples `from..from + n` of [`synthetic_sample`], interleaved (sample-major).
 pub fn synthetic(from: u64, n: u64) -> Vec<f32> {
     (from..from + n).flat_map(synthetic_sample).collect()
 }
 
+/// Loads ONNX Runtime once per process (discovered in the project's venvs).
 pub fn init_ort() {
     exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
 }
 
+/// A server on `repo` with loopback port 0 for gRPC and HTTP, no Zenoh, and timings that suit a
+/// loaded 2-core test machine: a 30 s decision deadline and no real-time intake budget.
 pub fn config(repo: &Path) -> ServerConfig {
     ServerConfig {
         repository: repo.to_path_buf(),
@@ -94,11 +112,18 @@ pub fn config(repo: &Path) -> ServerConfig {
     }
 }
 
+/// Starts the real server in-process (ONNX Runtime loaded first).
 pub async fn start(cfg: ServerConfig) -> RunningServer {
     init_ort();
     RunningServer::start(cfg).await.expect("server starts")
 }
 
+/// A loopback address with port 0 (any free port).
+pub fn any_port() -> std::net::SocketAddr {
+    "127.0.0.1:0".parse().unwrap()
+}
+
+/// A raw gRPC gate client connected to `server`.
 pub async fn client(
     server: &RunningServer,
 ) -> pb::gate_client::GateClient<tonic::transport::Channel> {
@@ -108,11 +133,13 @@ pub async fn client(
 }
 
 /// An open gate stream: send requests on `tx`, read decisions from `rx`.
+#[derive(Debug)]
 pub struct GateStream {
     pub tx: mpsc::Sender<pb::StreamRequest>,
     pub rx: tonic::Streaming<pb::Decision>,
 }
 
+/// The `Open` message of device `dev-1`.
 pub fn open_msg(model: &str, channels: Vec<String>, rate: f64, hop: u32) -> pb::StreamRequest {
     pb::StreamRequest {
         msg: Some(pb::stream_request::Msg::Open(pb::Open {
@@ -126,12 +153,14 @@ pub fn open_msg(model: &str, channels: Vec<String>, rate: f64, hop: u32) -> pb::
     }
 }
 
+/// A `Frames` message.
 pub fn frames(seq: u64, samples: Vec<f32>) -> pb::StreamRequest {
     pb::StreamRequest {
         msg: Some(pb::stream_request::Msg::Frames(pb::Frames { seq, samples })),
     }
 }
 
+/// A `Window` message (a whole window, full-window hop mode).
 pub fn window(seq: u64, data: Vec<f32>) -> pb::StreamRequest {
     pb::StreamRequest {
         msg: Some(pb::stream_request::Msg::Window(pb::Window { seq, data })),
@@ -153,6 +182,7 @@ pub async fn open(
 }
 
 impl GateStream {
+    /// The next decision, within 60 s; panics if the stream fails or ends.
     pub async fn next(&mut self) -> pb::Decision {
         tokio::time::timeout(Duration::from_secs(60), self.rx.message())
             .await
@@ -236,7 +266,7 @@ pub fn assert_same_decisions(
         assert_eq!(on.seq, off.seq, "{ctx}");
         assert_eq!(
             on.reason,
-            exogate::grpc::reason_to_pb(off.reason) as i32,
+            exogate::wire::reason_to_pb(off.reason) as i32,
             "{ctx}"
         );
         assert_eq!(on.assist, off.assist, "{ctx}");
@@ -251,5 +281,14 @@ pub fn assert_same_decisions(
                 || (on.p_ood.unwrap_or(0.0) - off.p_ood.unwrap_or(0.0)).abs() < 1e-5,
             "{ctx}"
         );
+    }
+}
+
+/// Polls `cond` every millisecond until it holds, within `limit`; panics naming `what` otherwise.
+pub async fn eventually(limit: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+    let start = std::time::Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < limit, "not within {limit:?}: {what}");
+        tokio::time::sleep(Duration::from_millis(1)).await;
     }
 }

@@ -3,17 +3,15 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use common::*;
-use exogate::admin::AdminAuth;
+use exogate::auth::AdminAuth;
 use exogate_gate::infer::{Backend, InferError, IoSpec, Tensor};
 use exogate_proto::v1 as pb;
+use exogate_testkit::*;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -717,7 +715,7 @@ async fn flooders_do_not_push_paced_devices_past_their_deadlines() {
     let flood_rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .on_thread_start(|| {
-            let _ = exogate::niceness::lower_current_thread();
+            let _ = exogate_core::niceness::lower_current_thread();
         })
         .enable_all()
         .build()
@@ -1269,7 +1267,7 @@ async fn a_routing_reload_that_fails_changes_nothing_at_all() {
     )
     .unwrap();
     let mut cfg = admin_config(repo.path());
-    cfg.routing = exogate::routing::RoutingConfig::from_file(&file).unwrap();
+    cfg.routing = exogate_core::routing::RoutingConfig::from_file(&file).unwrap();
     cfg.routing_file = Some(file.clone());
     let server = start(cfg).await;
     let state = || {

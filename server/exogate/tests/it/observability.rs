@@ -8,8 +8,6 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::SocketAddr;
@@ -17,9 +15,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::*;
 use exogate::telemetry::{DEFAULT_ZENOH_CONFIG, DecisionEncoding, TelemetryConfig, zenoh_config};
 use exogate_proto::v1 as pb;
+use exogate_testkit::*;
 use serde_json::{Value, json};
 
 const SERVER_ID: &str = "obs-test";
@@ -157,14 +155,14 @@ async fn stream_all(
 }
 
 /// A routing group: MODEL gates, `shadow` runs beside it at hop 25.
-fn shadowed_group(shadow: &str) -> exogate::routing::Group {
-    exogate::routing::Group {
-        primaries: vec![exogate::routing::Arm {
+fn shadowed_group(shadow: &str) -> exogate_core::routing::Group {
+    exogate_core::routing::Group {
+        primaries: vec![exogate_core::routing::Arm {
             model: MODEL.into(),
             version: 0,
             weight: 1,
         }],
-        shadows: vec![exogate::routing::Shadow {
+        shadows: vec![exogate_core::routing::Shadow {
             model: shadow.into(),
             version: 0,
             hop: 25,
@@ -486,11 +484,11 @@ async fn a_full_telemetry_queue_drops_and_counts_but_the_gate_goes_on() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_published_decision_arrives_or_is_counted_as_dropped() {
     let port = free_port();
-    let metrics = exogate::metrics::Metrics::new();
+    let metrics = exogate_core::metrics::Metrics::new();
     let facts = exogate::telemetry::ServerFacts {
         grpc_addr: "127.0.0.1:1".parse().unwrap(),
         http_addr: "127.0.0.1:2".parse().unwrap(),
-        registry: exogate::registry::Registry::empty(&metrics),
+        registry: exogate_core::registry::Registry::empty(&metrics),
     };
     let cfg = TelemetryConfig {
         zenoh: Some(server_zenoh(port)),
@@ -1170,11 +1168,11 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
 /// with a 10 ms period, decisions leave it after 0.6 s and the series goes away.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_ood_ratio_slides() {
-    let metrics = exogate::metrics::Metrics::new();
+    let metrics = exogate_core::metrics::Metrics::new();
     let facts = exogate::telemetry::ServerFacts {
         grpc_addr: "127.0.0.1:1".parse().unwrap(),
         http_addr: "127.0.0.1:2".parse().unwrap(),
-        registry: exogate::registry::Registry::empty(&metrics),
+        registry: exogate_core::registry::Registry::empty(&metrics),
     };
     let cfg = TelemetryConfig {
         stats_period: Duration::from_millis(10),

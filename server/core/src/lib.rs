@@ -1,0 +1,23 @@
+//! exogate's serving core: what the server does between a decoded window and its score, with no
+//! transport in it (no tonic, axum or zenoh: everything here is tested without a network).
+//!
+//! | module | what it holds | may import |
+//! |---|---|---|
+//! | [`routing`] | the routing config: groups of primaries and shadows, version policies, the sticky device hash | (leaf) |
+//! | [`metrics`] | every Prometheus metric of the server: names, help texts, buckets | (leaf) |
+//! | [`events`] | the typed lifecycle event and the sink trait the registry reports to | (leaf) |
+//! | [`niceness`] | thread priority for background (shadow) inference | (leaf) |
+//! | [`batcher`] | one model version's inference thread: the cross-stream batch in front of a [`Backend`](exogate_gate::infer::Backend) | `metrics`, `niceness` |
+//! | [`registry`] | the model repository: validated bundles, immutable snapshots swapped on change, resolution of a stream's model | all of the above |
+//!
+//! The scoring itself (windows, input checks, heads, filter, calibration, decisions) is the gate
+//! library, `exogate_gate`; ONNX Runtime is one `Backend`, in `exogate_ort`. The transports
+//! (gRPC streams, HTTP, admin, telemetry) are the `exogate` crate, which depends on this one and
+//! never the other way.
+
+pub mod batcher;
+pub mod events;
+pub mod metrics;
+pub mod niceness;
+pub mod registry;
+pub mod routing;
