@@ -661,7 +661,8 @@ impl Primary {
         hop: usize,
         mut gate: StreamGate,
     ) -> Result<Self, String> {
-        gate.rebind(loaded.model.clone(), svc.config.incremental)?;
+        gate.rebind(loaded.model.clone(), svc.config.incremental)
+            .map_err(|e| e.to_string())?;
         Ok(Self::with_gate(svc, loaded, hop, gate))
     }
 
@@ -1349,7 +1350,7 @@ impl<'s> StreamTask<'s> {
         let compatible = candidate.and_then(|l| match self.p.gate.same_input(&l.model) {
             Ok(()) => Some(l),
             Err(why) => {
-                self.stay(&l, &why);
+                self.stay(&l, &why.to_string());
                 None
             }
         });

@@ -3,17 +3,133 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::infer::{Backend, IoSpec};
-use crate::lof::LofReference;
-use crate::manifest::{Manifest, ScoreSpec};
-use crate::score::Scorer;
-use crate::tcn::TcnModel;
+use ndarray_npy::ReadNpyError;
 
+use crate::infer::{Backend, InferError, IoSpec};
+use crate::lof::{LofError, LofReference};
+use crate::manifest::{Manifest, ManifestError, ScoreSpec};
+use crate::score::{Scorer, ScorerError, ensemble_variance};
+use crate::tcn::{TcnModel, TcnScratch, within_tolerance};
+
+/// Why a bundle is refused. Every message starts with the bundle's directory.
 #[derive(Debug, thiserror::Error)]
 pub enum BundleError {
-    #[error("{dir}: {what}")]
-    Invalid { dir: PathBuf, what: String },
-    #[error("{dir}: golden vector {index} scored {got}, expected {expected} (tolerance {tol:.3e})")]
+    #[error("{}: cannot read manifest.json: {source}", dir.display())]
+    ReadManifest {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: manifest.json is malformed: {source}", dir.display())]
+    MalformedManifest {
+        dir: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{}: manifest.json: {source}", dir.display())]
+    Manifest {
+        dir: PathBuf,
+        #[source]
+        source: ManifestError,
+    },
+    #[error("{}: {file} is missing", dir.display())]
+    MissingOnnx { dir: PathBuf, file: String },
+    #[error("{}: LOF reference {file} is missing", dir.display())]
+    MissingLofReference { dir: PathBuf, file: String },
+    #[error("{}: LOF reference {file}: {source}", dir.display())]
+    LofReference {
+        dir: PathBuf,
+        file: String,
+        #[source]
+        source: Box<LofError>,
+    },
+    #[error("{}: {source}", dir.display())]
+    Scorer {
+        dir: PathBuf,
+        #[source]
+        source: ScorerError,
+    },
+    #[error("{}: golden inputs {file}: {source} (expected float32 [n, channels, window])", dir.display())]
+    ReadGoldenInputs {
+        dir: PathBuf,
+        file: String,
+        #[source]
+        source: ReadNpyError,
+    },
+    #[error("{}: golden scores {file}: {source} (expected float64 [n])", dir.display())]
+    ReadGoldenScores {
+        dir: PathBuf,
+        file: String,
+        #[source]
+        source: ReadNpyError,
+    },
+    #[error(
+        "{}: golden inputs have shape [{n}, {c}, {w}], the manifest says [n, {channels}, {window}]",
+        dir.display()
+    )]
+    GoldenShape {
+        dir: PathBuf,
+        n: usize,
+        c: usize,
+        w: usize,
+        channels: usize,
+        window: usize,
+    },
+    #[error("{}: {inputs} golden inputs but {scores} golden scores", dir.display())]
+    GoldenCount {
+        dir: PathBuf,
+        inputs: usize,
+        scores: usize,
+    },
+    #[error("{}: golden tolerances must be non-negative", dir.display())]
+    GoldenTolerance { dir: PathBuf, rtol: f64, atol: f64 },
+    #[error("{}: model.onnx has no input {input:?} (it has {inputs:?})", dir.display())]
+    NoInput {
+        dir: PathBuf,
+        input: String,
+        inputs: Vec<String>,
+    },
+    #[error(
+        "{}: model.onnx input {input:?} has shape {}, the manifest says [batch, {channels}, {window}]",
+        dir.display(),
+        fmt_shape(shape)
+    )]
+    InputShape {
+        dir: PathBuf,
+        input: String,
+        shape: Vec<Option<usize>>,
+        channels: usize,
+        window: usize,
+    },
+    #[error("{}: model.onnx has no output {output:?} (it has {outputs:?})", dir.display())]
+    NoOutput {
+        dir: PathBuf,
+        output: String,
+        outputs: Vec<String>,
+    },
+    #[error(
+        "{}: model.onnx output {output:?} has shape {}, the manifest implies {}",
+        dir.display(),
+        fmt_shape(shape),
+        fmt_shape(expected)
+    )]
+    OutputShape {
+        dir: PathBuf,
+        output: String,
+        shape: Vec<Option<usize>>,
+        expected: Vec<Option<usize>>,
+    },
+    /// The golden vectors did not run through the network and the score head.
+    #[error("{}: golden vectors: {source}", dir.display())]
+    GoldenRun {
+        dir: PathBuf,
+        #[source]
+        source: InferError,
+    },
+    #[error(
+        "{}: golden vector {index} scored {got}, expected {expected} (tolerance {tol:.3e})",
+        dir.display()
+    )]
     Golden {
         dir: PathBuf,
         index: usize,
@@ -23,11 +139,60 @@ pub enum BundleError {
     },
 }
 
-fn invalid(dir: &Path, what: impl Into<String>) -> BundleError {
-    BundleError::Invalid {
-        dir: dir.to_path_buf(),
-        what: what.into(),
+impl BundleError {
+    /// The bundle directory the error is about.
+    pub fn dir(&self) -> &Path {
+        match self {
+            Self::ReadManifest { dir, .. }
+            | Self::MalformedManifest { dir, .. }
+            | Self::Manifest { dir, .. }
+            | Self::MissingOnnx { dir, .. }
+            | Self::MissingLofReference { dir, .. }
+            | Self::LofReference { dir, .. }
+            | Self::Scorer { dir, .. }
+            | Self::ReadGoldenInputs { dir, .. }
+            | Self::ReadGoldenScores { dir, .. }
+            | Self::GoldenShape { dir, .. }
+            | Self::GoldenCount { dir, .. }
+            | Self::GoldenTolerance { dir, .. }
+            | Self::NoInput { dir, .. }
+            | Self::InputShape { dir, .. }
+            | Self::NoOutput { dir, .. }
+            | Self::OutputShape { dir, .. }
+            | Self::GoldenRun { dir, .. }
+            | Self::Golden { dir, .. } => dir,
+        }
     }
+}
+
+/// Why a bundle's incremental weights do not stand in for its network ([`TcnModel::verify`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TcnVerifyError {
+    #[error("incremental weights take {weights} channels, the model {model}")]
+    Channels { weights: usize, model: usize },
+    #[error(
+        "incremental weights have {weights_branches} x {weights_heads} outputs, the score head {branches} x {heads}"
+    )]
+    Outputs {
+        weights_branches: usize,
+        weights_heads: usize,
+        branches: usize,
+        heads: usize,
+    },
+    #[error("incremental mode needs the ensemble_variance head")]
+    Head,
+    #[error(
+        "receptive field {field} exceeds the window {window}: streaming would not equal the padded window"
+    )]
+    ReceptiveField { field: usize, window: usize },
+    #[error(
+        "golden window {index}: incremental score {got:.6e}, full-window {expected:.6e} (beyond 1e-4 relative)"
+    )]
+    Golden {
+        index: usize,
+        got: f64,
+        expected: f64,
+    },
 }
 
 /// Golden vectors: raw windows `[n, channels, window]` and their expected raw scores.
@@ -99,16 +264,26 @@ impl GateModel {
     pub fn load(dir: impl AsRef<Path>) -> Result<Self, BundleError> {
         let dir = dir.as_ref();
         let path = dir.join("manifest.json");
-        let text = std::fs::read_to_string(&path)
-            .map_err(|e| invalid(dir, format!("cannot read manifest.json: {e}")))?;
-        let manifest: Manifest = serde_json::from_str(&text)
-            .map_err(|e| invalid(dir, format!("manifest.json is malformed: {e}")))?;
-        manifest
-            .check()
-            .map_err(|e| invalid(dir, format!("manifest.json: {e}")))?;
+        let dir_buf = || dir.to_path_buf();
+        let text = std::fs::read_to_string(&path).map_err(|source| BundleError::ReadManifest {
+            dir: dir_buf(),
+            source,
+        })?;
+        let manifest: Manifest =
+            serde_json::from_str(&text).map_err(|source| BundleError::MalformedManifest {
+                dir: dir_buf(),
+                source,
+            })?;
+        manifest.check().map_err(|source| BundleError::Manifest {
+            dir: dir_buf(),
+            source,
+        })?;
         let onnx = dir.join(&manifest.onnx.file);
         if !onnx.is_file() {
-            return Err(invalid(dir, format!("{} is missing", manifest.onnx.file)));
+            return Err(BundleError::MissingOnnx {
+                dir: dir_buf(),
+                file: manifest.onnx.file.clone(),
+            });
         }
         let lof = match &manifest.score {
             ScoreSpec::Lof {
@@ -119,19 +294,27 @@ impl GateModel {
             } => {
                 let p = dir.join(reference);
                 if !p.is_file() {
-                    return Err(invalid(
-                        dir,
-                        format!("LOF reference {reference} is missing"),
-                    ));
+                    return Err(BundleError::MissingLofReference {
+                        dir: dir_buf(),
+                        file: reference.clone(),
+                    });
                 }
                 Some(Arc::new(
-                    LofReference::from_npy(&p, *latent_dim, *k)
-                        .map_err(|e| invalid(dir, format!("LOF reference {reference}: {e}")))?,
+                    LofReference::from_npy(&p, *latent_dim, *k).map_err(|source| {
+                        BundleError::LofReference {
+                            dir: dir_buf(),
+                            file: reference.clone(),
+                            source: Box::new(source),
+                        }
+                    })?,
                 ))
             }
             _ => None,
         };
-        let scorer = Scorer::new(&manifest.score, lof).map_err(|e| invalid(dir, e))?;
+        let scorer = Scorer::new(&manifest.score, lof).map_err(|source| BundleError::Scorer {
+            dir: dir_buf(),
+            source,
+        })?;
         let golden = load_golden(dir, &manifest)?;
         let mean = manifest.scaler.mean.iter().map(|&m| m as f32).collect();
         let inv_std = manifest
@@ -157,7 +340,7 @@ impl GateModel {
                         model: Arc::new(tcn),
                         max_deviation,
                     },
-                    Err(e) => Incremental::Refused(e),
+                    Err(e) => Incremental::Refused(e.to_string()),
                 },
             };
         }
@@ -169,48 +352,38 @@ impl GateModel {
         let m = &self.manifest;
         let want_in = [None, Some(self.channels()), Some(self.window())];
         let Some((_, shape)) = io.inputs.iter().find(|(n, _)| *n == m.onnx.input) else {
-            return Err(invalid(
-                &self.dir,
-                format!(
-                    "model.onnx has no input {:?} (it has {:?})",
-                    m.onnx.input,
-                    io.inputs.iter().map(|(n, _)| n).collect::<Vec<_>>()
-                ),
-            ));
+            return Err(BundleError::NoInput {
+                dir: self.dir.clone(),
+                input: m.onnx.input.clone(),
+                inputs: io.inputs.iter().map(|(n, _)| n.clone()).collect(),
+            });
         };
         if !shape_matches(shape, &want_in) {
-            return Err(invalid(
-                &self.dir,
-                format!(
-                    "model.onnx input {:?} has shape {}, the manifest says [batch, {}, {}]",
-                    m.onnx.input,
-                    fmt_shape(shape),
-                    self.channels(),
-                    self.window()
-                ),
-            ));
+            return Err(BundleError::InputShape {
+                dir: self.dir.clone(),
+                input: m.onnx.input.clone(),
+                shape: shape.clone(),
+                channels: self.channels(),
+                window: self.window(),
+            });
         }
         let out = m.score.output();
         let Some((_, shape)) = io.outputs.iter().find(|(n, _)| n == out) else {
-            return Err(invalid(
-                &self.dir,
-                format!(
-                    "model.onnx has no output {out:?} (it has {:?})",
-                    io.outputs.iter().map(|(n, _)| n).collect::<Vec<_>>()
-                ),
-            ));
+            return Err(BundleError::NoOutput {
+                dir: self.dir.clone(),
+                output: out.to_string(),
+                outputs: io.outputs.iter().map(|(n, _)| n.clone()).collect(),
+            });
         };
         let mut want: Vec<Option<usize>> = vec![None];
         want.extend(m.score.output_shape().into_iter().map(Some));
         if !shape_matches(shape, &want) {
-            return Err(invalid(
-                &self.dir,
-                format!(
-                    "model.onnx output {out:?} has shape {}, the manifest implies {}",
-                    fmt_shape(shape),
-                    fmt_shape(&want)
-                ),
-            ));
+            return Err(BundleError::OutputShape {
+                dir: self.dir.clone(),
+                output: out.to_string(),
+                shape: shape.clone(),
+                expected: want,
+            });
         }
         Ok(())
     }
@@ -258,13 +431,12 @@ impl GateModel {
         for w in input.chunks_exact_mut(self.window_len()) {
             self.standardise_channel_major(w);
         }
-        let outputs = backend
-            .run(&input, g.n)
-            .map_err(|e| invalid(&self.dir, format!("golden vectors: {e}")))?;
-        let got = self
-            .scorer
-            .scores(&outputs, g.n)
-            .map_err(|e| invalid(&self.dir, format!("golden vectors: {e}")))?;
+        let run_error = |source| BundleError::GoldenRun {
+            dir: self.dir.clone(),
+            source,
+        };
+        let outputs = backend.run(&input, g.n).map_err(run_error)?;
+        let got = self.scorer.scores(&outputs, g.n).map_err(run_error)?;
         let (rtol, atol) = (self.manifest.golden.rtol, self.manifest.golden.atol);
         let mut worst: f64 = 0.0;
         for (index, (&got, &expected)) in got.iter().zip(&g.scores).enumerate() {
@@ -281,6 +453,70 @@ impl GateModel {
                 });
             }
             worst = worst.max(dev);
+        }
+        Ok(worst)
+    }
+}
+
+/// The incremental check lives here, beside the golden check, so that `tcn` needs nothing of
+/// `bundle`.
+impl TcnModel {
+    /// Streams each golden window (raw, channel-major `[C, W]`) sample by sample through a fresh
+    /// state and compares the ensemble-variance score at its last sample with the golden
+    /// (full-window ONNX) score. Returns the largest relative deviation, or why it is refused.
+    pub fn verify(&self, model: &GateModel) -> Result<f64, TcnVerifyError> {
+        let m = &model.manifest;
+        let c = m.channels.len();
+        let w = m.window;
+        if self.spec.channels != c {
+            return Err(TcnVerifyError::Channels {
+                weights: self.spec.channels,
+                model: c,
+            });
+        }
+        match &m.score {
+            ScoreSpec::EnsembleVariance {
+                branches, heads, ..
+            } => {
+                if *branches != self.spec.branches || *heads != self.spec.heads {
+                    return Err(TcnVerifyError::Outputs {
+                        weights_branches: self.spec.branches,
+                        weights_heads: self.spec.heads,
+                        branches: *branches,
+                        heads: *heads,
+                    });
+                }
+            }
+            _ => return Err(TcnVerifyError::Head),
+        }
+        if self.spec.receptive_field() > w {
+            return Err(TcnVerifyError::ReceptiveField {
+                field: self.spec.receptive_field(),
+                window: w,
+            });
+        }
+        let g = &model.golden;
+        let mut scratch = TcnScratch::default();
+        let mut worst: f64 = 0.0;
+        for (i, win) in g.inputs.chunks_exact(c * w).enumerate() {
+            let mut state = self.new_state();
+            let mut samples = vec![0.0f32; c * w];
+            for t in 0..w {
+                for ch in 0..c {
+                    samples[t * c + ch] = model.standardise(ch, win[ch * w + t]);
+                }
+            }
+            let out = self.advance(&mut state, &samples, &mut scratch);
+            let got = ensemble_variance(&out, self.spec.branches, self.spec.heads);
+            let want = g.scores[i];
+            if !within_tolerance(got, want) {
+                return Err(TcnVerifyError::Golden {
+                    index: i,
+                    got,
+                    expected: want,
+                });
+            }
+            worst = worst.max((got - want).abs() / want.abs().max(1e-3));
         }
         Ok(worst)
     }
@@ -309,43 +545,40 @@ fn load_golden(dir: &Path, m: &Manifest) -> Result<Golden, BundleError> {
     use ndarray_npy::read_npy;
     let ip = dir.join(&m.golden.inputs);
     let sp = dir.join(&m.golden.scores);
-    let inputs: Array3<f32> = read_npy(&ip).map_err(|e| {
-        invalid(
-            dir,
-            format!(
-                "golden inputs {}: {e} (expected float32 [n, channels, window])",
-                m.golden.inputs
-            ),
-        )
+    let inputs: Array3<f32> = read_npy(&ip).map_err(|source| BundleError::ReadGoldenInputs {
+        dir: dir.to_path_buf(),
+        file: m.golden.inputs.clone(),
+        source,
     })?;
-    let scores: Array1<f64> = read_npy(&sp).map_err(|e| {
-        invalid(
-            dir,
-            format!(
-                "golden scores {}: {e} (expected float64 [n])",
-                m.golden.scores
-            ),
-        )
+    let scores: Array1<f64> = read_npy(&sp).map_err(|source| BundleError::ReadGoldenScores {
+        dir: dir.to_path_buf(),
+        file: m.golden.scores.clone(),
+        source,
     })?;
     let (n, c, w) = inputs.dim();
     if c != m.channels.len() || w != m.window {
-        return Err(invalid(
-            dir,
-            format!(
-                "golden inputs have shape [{n}, {c}, {w}], the manifest says [n, {}, {}]",
-                m.channels.len(),
-                m.window
-            ),
-        ));
+        return Err(BundleError::GoldenShape {
+            dir: dir.to_path_buf(),
+            n,
+            c,
+            w,
+            channels: m.channels.len(),
+            window: m.window,
+        });
     }
     if n == 0 || scores.len() != n {
-        return Err(invalid(
-            dir,
-            format!("{n} golden inputs but {} golden scores", scores.len()),
-        ));
+        return Err(BundleError::GoldenCount {
+            dir: dir.to_path_buf(),
+            inputs: n,
+            scores: scores.len(),
+        });
     }
     if !(m.golden.rtol >= 0.0 && m.golden.atol >= 0.0) {
-        return Err(invalid(dir, "golden tolerances must be non-negative"));
+        return Err(BundleError::GoldenTolerance {
+            dir: dir.to_path_buf(),
+            rtol: m.golden.rtol,
+            atol: m.golden.atol,
+        });
     }
     Ok(Golden {
         inputs: inputs.as_standard_layout().iter().copied().collect(),

@@ -12,6 +12,10 @@
 
 use serde::{Deserialize, Serialize};
 
+// Hold and ramp are what a bundle's manifest carries (`decision`); the type lives there.
+pub use crate::manifest::GateConfig;
+use crate::manifest::Manifest;
+
 /// Why a decision is what it is. Mirrors `exogate.v1.Reason`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -65,23 +69,6 @@ impl std::fmt::Display for Reason {
     }
 }
 
-/// Re-engagement timing. Defaults: hold 0.5 s (one filter length of clean scores after the filter
-/// itself is clean again), ramp 0.5 s.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct GateConfig {
-    pub hold_s: f64,
-    pub ramp_s: f64,
-}
-
-impl Default for GateConfig {
-    fn default() -> Self {
-        Self {
-            hold_s: 0.5,
-            ramp_s: 0.5,
-        }
-    }
-}
-
 /// The server's say over hold and ramp: a value given here (a `--hold-s` / `--ramp-s` flag) wins;
 /// otherwise the bundle's `decision` applies, and without one the defaults of [`GateConfig`].
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -98,7 +85,7 @@ impl GateOverrides {
     };
 
     /// The hold and ramp in force for streams of the model with this manifest.
-    pub fn resolve(&self, manifest: &crate::manifest::Manifest) -> GateConfig {
+    pub fn resolve(&self, manifest: &Manifest) -> GateConfig {
         let bundle = manifest.decision.unwrap_or_default();
         GateConfig {
             hold_s: self.hold_s.unwrap_or(bundle.hold_s),

@@ -20,6 +20,9 @@ pub struct IoSpec {
 pub enum InferError {
     #[error("inference failed: {0}")]
     Run(String),
+    /// The backend's own error (e.g. ONNX Runtime's), kept as the source.
+    #[error("inference failed: {0}")]
+    Backend(#[source] Box<dyn std::error::Error + Send + Sync>),
     #[error("output {name:?} has shape {got:?}, expected {expected:?}")]
     Shape {
         name: String,

@@ -37,12 +37,12 @@
 //! `|x|^2 - 2 x.y + |y|^2` expansion, so distances agree to rounding (relative ~1e-12 for
 //! latent-like data), not bit for bit.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
 /// Errors building a [`LofReference`].
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, thiserror::Error)]
 pub enum LofError {
     #[error("LOF reference: dim and k must be >= 1 (dim {dim}, k {k})")]
     ZeroParameter { dim: usize, k: usize },
@@ -74,8 +74,23 @@ pub enum LofError {
         recomputed: f64,
         k: usize,
     },
-    #[error("LOF reference {path}: {message}")]
-    File { path: String, message: String },
+    #[error("LOF reference {}: cannot read as a 2-D float64 .npy: {source}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: ndarray_npy::ReadNpyError,
+    },
+    #[error(
+        "LOF reference {}: shape [{m}, {cols}], expected [m, {}] (latent_dim {dim} + 2)",
+        path.display(),
+        dim + 2
+    )]
+    FileShape {
+        path: PathBuf,
+        m: usize,
+        cols: usize,
+        dim: usize,
+    },
 }
 
 /// The fitted LOF reference set; see the module documentation.
@@ -155,18 +170,19 @@ impl LofReference {
     /// Reads a bundle's `lof_reference.npy`: float64 `[m, dim + 2]`, columns `0..dim` the point,
     /// `dim` its k-distance, `dim + 1` its lrd (C or Fortran order), then validates as [`new`](Self::new).
     pub fn from_npy(path: &Path, dim: usize, k: usize) -> Result<Self, LofError> {
-        let file_err = |message: String| LofError::File {
-            path: path.display().to_string(),
-            message,
-        };
-        let arr: ndarray::Array2<f64> = ndarray_npy::read_npy(path)
-            .map_err(|e| file_err(format!("cannot read as a 2-D float64 .npy: {e}")))?;
+        let arr: ndarray::Array2<f64> =
+            ndarray_npy::read_npy(path).map_err(|source| LofError::Read {
+                path: path.to_path_buf(),
+                source,
+            })?;
         let (m, cols) = arr.dim();
         if cols != dim + 2 {
-            return Err(file_err(format!(
-                "shape [{m}, {cols}], expected [m, {}] (latent_dim {dim} + 2)",
-                dim + 2
-            )));
+            return Err(LofError::FileShape {
+                path: path.to_path_buf(),
+                m,
+                cols,
+                dim,
+            });
         }
         let mut points = Vec::with_capacity(m * dim);
         let mut k_distance = Vec::with_capacity(m);

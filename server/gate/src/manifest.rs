@@ -117,7 +117,34 @@ pub enum MedianSpec {
     Samples { length: usize, at_hop: usize },
 }
 
+/// Why a `median_filter` entry is refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MedianSpecError {
+    #[error("median_filter seconds must be positive and finite, got {0}")]
+    Seconds(f64),
+    #[error(
+        "median_filter length and at_hop must be positive (got length {length}, at_hop {at_hop})"
+    )]
+    Samples { length: usize, at_hop: usize },
+    #[error(
+        "median_filter needs either `seconds` (e.g. {{\"seconds\": 0.5}}) or, in older bundles, \
+         both `length` and `at_hop`"
+    )]
+    Form,
+}
+
 impl MedianSpec {
+    /// A positive, finite span: `seconds > 0`, or `length` and `at_hop` both at least 1.
+    pub fn validate(&self) -> Result<(), MedianSpecError> {
+        match *self {
+            Self::Seconds(s) if !(s.is_finite() && s > 0.0) => Err(MedianSpecError::Seconds(s)),
+            Self::Samples { length, at_hop } if length == 0 || at_hop == 0 => {
+                Err(MedianSpecError::Samples { length, at_hop })
+            }
+            _ => Ok(()),
+        }
+    }
+
     /// Filter length (scores, at least 1) for a stream evaluated every `hop` samples of a model
     /// sampled at `sample_rate_hz`.
     pub fn length_at(&self, hop: usize, sample_rate_hz: f64) -> usize {
@@ -161,24 +188,16 @@ struct MedianSpecJson {
 }
 
 impl TryFrom<MedianSpecJson> for MedianSpec {
-    type Error = String;
+    type Error = MedianSpecError;
 
-    fn try_from(j: MedianSpecJson) -> Result<Self, String> {
-        match (j.seconds, j.length, j.at_hop) {
-            (Some(s), None, None) if s.is_finite() && s > 0.0 => Ok(Self::Seconds(s)),
-            (Some(s), None, None) => Err(format!(
-                "median_filter seconds must be positive and finite, got {s}"
-            )),
-            (None, Some(length), Some(at_hop)) if length > 0 && at_hop > 0 => {
-                Ok(Self::Samples { length, at_hop })
-            }
-            (None, Some(_), Some(_)) => Err("median_filter length and at_hop must be positive".into()),
-            _ => Err(
-                "median_filter needs either `seconds` (e.g. {\"seconds\": 0.5}) or, in older bundles, \
-                 both `length` and `at_hop`"
-                    .into(),
-            ),
-        }
+    fn try_from(j: MedianSpecJson) -> Result<Self, MedianSpecError> {
+        let spec = match (j.seconds, j.length, j.at_hop) {
+            (Some(s), None, None) => Self::Seconds(s),
+            (None, Some(length), Some(at_hop)) => Self::Samples { length, at_hop },
+            _ => return Err(MedianSpecError::Form),
+        };
+        spec.validate()?;
+        Ok(spec)
     }
 }
 
@@ -228,6 +247,57 @@ pub struct GoldenSpec {
     pub atol: f64,
 }
 
+/// Re-engagement timing. Defaults: hold 0.5 s (one filter length of clean scores after the filter
+/// itself is clean again), ramp 0.5 s.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GateConfig {
+    pub hold_s: f64,
+    pub ramp_s: f64,
+}
+
+impl Default for GateConfig {
+    fn default() -> Self {
+        Self {
+            hold_s: 0.5,
+            ramp_s: 0.5,
+        }
+    }
+}
+
+/// The manifest's `incremental` entry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TcnSpec {
+    pub kind: String,
+    pub weights: String,
+    pub branches: usize,
+    pub heads: usize,
+    pub channels: usize,
+    pub filters: usize,
+    pub kernel: usize,
+    pub dilations: Vec<usize>,
+    pub order: String,
+    pub tanh: bool,
+}
+
+impl TcnSpec {
+    /// Samples one output at the last sample depends on.
+    pub fn receptive_field(&self) -> usize {
+        1 + (self.kernel - 1) * self.dilations.iter().sum::<usize>()
+    }
+
+    /// Weights in `tcn_weights.npy` that this architecture implies.
+    pub(crate) fn expected_len(&self) -> usize {
+        let (f, k, h) = (self.filters, self.kernel, self.heads);
+        let mut cin = self.channels;
+        let mut per = 0;
+        for _ in &self.dilations {
+            per += f * cin * k + 3 * f;
+            cin = f;
+        }
+        self.branches * (per + h * f + h)
+    }
+}
+
 /// The whole manifest. Unknown keys are ignored; `provenance` and `evaluation` are kept verbatim.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
@@ -251,12 +321,12 @@ pub struct Manifest {
     /// The hold and ramp the bundle was judged with (seconds of stream time); a server flag
     /// overrides them, and without either the gate's defaults (0.5 s, 0.5 s) apply.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub decision: Option<crate::gate::GateConfig>,
+    pub decision: Option<GateConfig>,
     pub calibration: Calibration,
     pub golden: GoldenSpec,
     /// Weights for incremental (sample-by-sample) evaluation of an ensemble; optional.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub incremental: Option<crate::tcn::TcnSpec>,
+    pub incremental: Option<TcnSpec>,
     #[serde(default)]
     pub provenance: serde_json::Value,
     #[serde(default)]
@@ -266,51 +336,96 @@ pub struct Manifest {
 pub const BUNDLE_FORMAT: &str = "exogate-bundle";
 pub const BUNDLE_FORMAT_VERSION: u32 = 1;
 
+/// Why a manifest is inconsistent ([`Manifest::check`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ManifestError {
+    #[error("format is {0:?}, expected {BUNDLE_FORMAT:?}")]
+    Format(String),
+    #[error("format_version {0} is not supported (this server reads {BUNDLE_FORMAT_VERSION})")]
+    FormatVersion(u32),
+    #[error("version must be a positive integer")]
+    ZeroVersion,
+    #[error("channels is empty")]
+    NoChannels,
+    #[error("window {0} is too short")]
+    WindowTooShort(usize),
+    #[error("sample_rate_hz {0} is not positive")]
+    SampleRate(f64),
+    #[error("channel {name} has an empty or non-finite valid range [{min}, {max}]")]
+    ChannelRange { name: String, min: f64, max: f64 },
+    #[error("scaler has {means} means and {stds} stds for {channels} channels")]
+    ScalerLength {
+        means: usize,
+        stds: usize,
+        channels: usize,
+    },
+    #[error("scaler std of channel {channel} is {std} (must be positive)")]
+    ScalerStd { channel: String, std: f64 },
+    #[error("scaler mean of channel {channel} is not finite")]
+    ScalerMean { channel: String },
+    #[error("threshold is not finite")]
+    Threshold(f64),
+    #[error(transparent)]
+    MedianFilter(#[from] MedianSpecError),
+    #[error("window_s {window_s} at {sample_rate_hz} Hz is not the window of {window} samples")]
+    WindowSeconds {
+        window_s: f64,
+        sample_rate_hz: f64,
+        window: usize,
+    },
+    #[error("decision hold_s {hold_s} and ramp_s {ramp_s} must be finite and non-negative")]
+    Decision { hold_s: f64, ramp_s: f64 },
+    #[error("calibration steepness {0} must be positive")]
+    Steepness(f64),
+    #[error("ensemble_variance needs >= 2 branches and >= 1 head, got {branches} x {heads}")]
+    EnsembleShape { branches: usize, heads: usize },
+    #[error("lof needs k >= 1 and latent_dim >= 1")]
+    LofShape { k: usize, latent_dim: usize },
+    #[error("architecture {architecture} cannot use the score head {output:?}")]
+    Head {
+        architecture: Architecture,
+        output: String,
+    },
+}
+
 impl Manifest {
     /// Internal consistency: everything that can be checked without the ONNX file.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), ManifestError> {
+        use ManifestError as E;
         if self.format != BUNDLE_FORMAT {
-            return Err(format!(
-                "format is {:?}, expected {BUNDLE_FORMAT:?}",
-                self.format
-            ));
+            return Err(E::Format(self.format.clone()));
         }
         if self.format_version != BUNDLE_FORMAT_VERSION {
-            return Err(format!(
-                "format_version {} is not supported (this server reads {BUNDLE_FORMAT_VERSION})",
-                self.format_version
-            ));
+            return Err(E::FormatVersion(self.format_version));
         }
         if self.version == 0 {
-            return Err("version must be a positive integer".into());
+            return Err(E::ZeroVersion);
         }
         let c = self.channels.len();
         if c == 0 {
-            return Err("channels is empty".into());
+            return Err(E::NoChannels);
         }
         if self.window < 2 {
-            return Err(format!("window {} is too short", self.window));
+            return Err(E::WindowTooShort(self.window));
         }
         if !(self.sample_rate_hz.is_finite() && self.sample_rate_hz > 0.0) {
-            return Err(format!(
-                "sample_rate_hz {} is not positive",
-                self.sample_rate_hz
-            ));
+            return Err(E::SampleRate(self.sample_rate_hz));
         }
         for ch in &self.channels {
             if !(ch.min.is_finite() && ch.max.is_finite() && ch.min < ch.max) {
-                return Err(format!(
-                    "channel {} has an empty or non-finite valid range [{}, {}]",
-                    ch.name, ch.min, ch.max
-                ));
+                return Err(E::ChannelRange {
+                    name: ch.name.clone(),
+                    min: ch.min,
+                    max: ch.max,
+                });
             }
         }
         if self.scaler.mean.len() != c || self.scaler.std.len() != c {
-            return Err(format!(
-                "scaler has {} means and {} stds for {c} channels",
-                self.scaler.mean.len(),
-                self.scaler.std.len()
-            ));
+            return Err(E::ScalerLength {
+                means: self.scaler.mean.len(),
+                stds: self.scaler.std.len(),
+                channels: c,
+            });
         }
         if let Some(i) = self
             .scaler
@@ -318,52 +433,41 @@ impl Manifest {
             .iter()
             .position(|s| !(s.is_finite() && *s > 0.0))
         {
-            return Err(format!(
-                "scaler std of channel {} is {} (must be positive)",
-                self.channels[i].name, self.scaler.std[i]
-            ));
+            return Err(E::ScalerStd {
+                channel: self.channels[i].name.clone(),
+                std: self.scaler.std[i],
+            });
         }
         if let Some(i) = self.scaler.mean.iter().position(|m| !m.is_finite()) {
-            return Err(format!(
-                "scaler mean of channel {} is not finite",
-                self.channels[i].name
-            ));
+            return Err(E::ScalerMean {
+                channel: self.channels[i].name.clone(),
+            });
         }
         if !self.threshold.is_finite() {
-            return Err("threshold is not finite".into());
+            return Err(E::Threshold(self.threshold));
         }
-        if let MedianSpec::Samples { length, at_hop } = self.median_filter
-            && (length == 0 || at_hop == 0)
-        {
-            return Err("median_filter length and at_hop must be positive".into());
-        }
-        if let MedianSpec::Seconds(s) = self.median_filter
-            && !(s.is_finite() && s > 0.0)
-        {
-            return Err(format!("median_filter seconds {s} must be positive"));
-        }
+        self.median_filter.validate()?;
         if let Some(ws) = self.window_s
             && !(ws.is_finite() && (ws * self.sample_rate_hz - self.window as f64).abs() <= 0.5)
         {
-            return Err(format!(
-                "window_s {ws} at {} Hz is not the window of {} samples",
-                self.sample_rate_hz, self.window
-            ));
+            return Err(E::WindowSeconds {
+                window_s: ws,
+                sample_rate_hz: self.sample_rate_hz,
+                window: self.window,
+            });
         }
         if let Some(d) = self.decision
             && !(d.hold_s.is_finite() && d.hold_s >= 0.0 && d.ramp_s.is_finite() && d.ramp_s >= 0.0)
         {
-            return Err(format!(
-                "decision hold_s {} and ramp_s {} must be finite and non-negative",
-                d.hold_s, d.ramp_s
-            ));
+            return Err(E::Decision {
+                hold_s: d.hold_s,
+                ramp_s: d.ramp_s,
+            });
         }
         if let Calibration::Logistic { steepness } = self.calibration
             && !(steepness.is_finite() && steepness > 0.0)
         {
-            return Err(format!(
-                "calibration steepness {steepness} must be positive"
-            ));
+            return Err(E::Steepness(steepness));
         }
         match (&self.architecture, &self.score) {
             (
@@ -373,9 +477,10 @@ impl Manifest {
                 },
             ) => {
                 if *branches < 2 || *heads == 0 {
-                    return Err(format!(
-                        "ensemble_variance needs >= 2 branches and >= 1 head, got {branches} x {heads}"
-                    ));
+                    return Err(E::EnsembleShape {
+                        branches: *branches,
+                        heads: *heads,
+                    });
                 }
             }
             (
@@ -383,15 +488,18 @@ impl Manifest {
                 ScoreSpec::Lof { k, latent_dim, .. },
             ) => {
                 if *k == 0 || *latent_dim == 0 {
-                    return Err("lof needs k >= 1 and latent_dim >= 1".into());
+                    return Err(E::LofShape {
+                        k: *k,
+                        latent_dim: *latent_dim,
+                    });
                 }
             }
             (Architecture::Gan, ScoreSpec::OneMinusD { .. }) => {}
             (a, s) => {
-                return Err(format!(
-                    "architecture {a} cannot use the score head {:?}",
-                    s.output()
-                ));
+                return Err(E::Head {
+                    architecture: *a,
+                    output: s.output().to_string(),
+                });
             }
         }
         Ok(())

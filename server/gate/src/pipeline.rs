@@ -14,6 +14,7 @@ use std::sync::Arc;
 
 use crate::bundle::GateModel;
 use crate::gate::{GateConfig, GateDecision, GateState, Reason};
+use crate::manifest::Manifest;
 use crate::median::MedianFilter;
 use crate::window::{Item, Problem, WindowBuffer};
 
@@ -44,6 +45,34 @@ impl Step {
             Self::Score { seq, .. } | Self::Advance { seq, .. } | Self::Problem { seq, .. } => *seq,
         }
     }
+}
+
+/// Why a stream cannot move to another model version without reopening
+/// ([`StreamGate::same_input`]): `model` v`version` is the candidate, `theirs` its value and
+/// `ours` the stream's.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InputMismatch {
+    #[error("{model} v{version} takes channels {theirs:?}, the stream was opened for {ours:?}")]
+    Channels {
+        model: String,
+        version: u32,
+        theirs: Vec<String>,
+        ours: Vec<String>,
+    },
+    #[error("{model} v{version} runs at {theirs} Hz, the stream at {ours} Hz")]
+    SampleRate {
+        model: String,
+        version: u32,
+        theirs: f64,
+        ours: f64,
+    },
+    #[error("{model} v{version} scores windows of {theirs} samples, the stream's model {ours}")]
+    Window {
+        model: String,
+        version: u32,
+        theirs: usize,
+        ours: usize,
+    },
 }
 
 /// Why a window that was sent to be scored has no score.
@@ -234,9 +263,11 @@ impl StreamGate {
 
     /// Whether `other` takes the same input as this gate's model: channel names, order and
     /// ranges, sample rate and window. Only then may a stream move to it without reopening.
-    pub fn same_input(&self, other: &GateModel) -> Result<(), String> {
+    pub fn same_input(&self, other: &GateModel) -> Result<(), InputMismatch> {
         let a = &self.model.manifest;
         let b = &other.manifest;
+        let names =
+            |m: &Manifest| -> Vec<String> { m.channels.iter().map(|c| c.name.clone()).collect() };
         if a.channels.len() != b.channels.len()
             || a.channels.iter().zip(&b.channels).any(|(x, y)| {
                 x.name != y.name
@@ -244,25 +275,28 @@ impl StreamGate {
                     || x.max.to_bits() != y.max.to_bits()
             })
         {
-            return Err(format!(
-                "{} v{} takes channels {:?}, the stream was opened for {:?}",
-                b.name,
-                b.version,
-                b.channel_names(),
-                a.channel_names()
-            ));
+            return Err(InputMismatch::Channels {
+                model: b.name.clone(),
+                version: b.version,
+                theirs: names(b),
+                ours: names(a),
+            });
         }
         if a.sample_rate_hz.to_bits() != b.sample_rate_hz.to_bits() {
-            return Err(format!(
-                "{} v{} runs at {} Hz, the stream at {} Hz",
-                b.name, b.version, b.sample_rate_hz, a.sample_rate_hz
-            ));
+            return Err(InputMismatch::SampleRate {
+                model: b.name.clone(),
+                version: b.version,
+                theirs: b.sample_rate_hz,
+                ours: a.sample_rate_hz,
+            });
         }
         if a.window != b.window {
-            return Err(format!(
-                "{} v{} scores windows of {} samples, the stream's model {}",
-                b.name, b.version, b.window, a.window
-            ));
+            return Err(InputMismatch::Window {
+                model: b.name.clone(),
+                version: b.version,
+                theirs: b.window,
+                ours: a.window,
+            });
         }
         Ok(())
     }
@@ -271,7 +305,11 @@ impl StreamGate {
     /// [`same_input`](Self::same_input)): the buffered raw samples stay, so windows keep coming at
     /// every hop, but the filter, the hold and the incremental state start over: every decision
     /// disengages until the new version's filter is full and the hold has passed.
-    pub fn rebind(&mut self, model: Arc<GateModel>, incremental: bool) -> Result<(), String> {
+    pub fn rebind(
+        &mut self,
+        model: Arc<GateModel>,
+        incremental: bool,
+    ) -> Result<(), InputMismatch> {
         self.same_input(&model)?;
         let rows = self.buffer.recent_rows();
         self.model = model;

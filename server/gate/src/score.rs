@@ -6,6 +6,22 @@ use crate::infer::{InferError, Tensor};
 use crate::lof::LofReference;
 use crate::manifest::ScoreSpec;
 
+/// Why a scoring head cannot be bound to its parameters.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScorerError {
+    #[error("the lof head needs its reference")]
+    MissingLofReference,
+    #[error(
+        "lof reference has dim {dim} and k {k}, the manifest says {latent_dim} and {manifest_k}"
+    )]
+    LofMismatch {
+        dim: usize,
+        k: usize,
+        latent_dim: usize,
+        manifest_k: usize,
+    },
+}
+
 /// A scoring head bound to its parameters (and, for LOF, its reference set).
 #[derive(Debug, Clone)]
 pub enum Scorer {
@@ -24,7 +40,7 @@ pub enum Scorer {
 }
 
 impl Scorer {
-    pub fn new(spec: &ScoreSpec, lof: Option<Arc<LofReference>>) -> Result<Self, String> {
+    pub fn new(spec: &ScoreSpec, lof: Option<Arc<LofReference>>) -> Result<Self, ScorerError> {
         Ok(match spec {
             ScoreSpec::EnsembleVariance {
                 output,
@@ -41,13 +57,14 @@ impl Scorer {
                 k,
                 ..
             } => {
-                let reference = lof.ok_or("the lof head needs its reference")?;
+                let reference = lof.ok_or(ScorerError::MissingLofReference)?;
                 if reference.dim() != *latent_dim || reference.k() != *k {
-                    return Err(format!(
-                        "lof reference has dim {} and k {}, the manifest says {latent_dim} and {k}",
-                        reference.dim(),
-                        reference.k()
-                    ));
+                    return Err(ScorerError::LofMismatch {
+                        dim: reference.dim(),
+                        k: reference.k(),
+                        latent_dim: *latent_dim,
+                        manifest_k: *k,
+                    });
                 }
                 Self::Lof {
                     output: output.clone(),

@@ -14,50 +14,21 @@
 //! Exactness: a branch's prediction at a window's last sample depends on the last
 //! `1 + (K-1) sum(d)` samples only (134 for K=20, d=1,2,4), fewer than the window (175), so it needs
 //! no padding and the incremental output equals the full-window output up to float summation order.
-//! [`TcnModel::verify`] checks that against the golden scores on load; a bundle that fails runs in
-//! full-window mode and says why.
+//! [`TcnModel::verify`] (defined in `bundle.rs`, beside the golden check) checks that against
+//! the golden scores on load; a bundle that fails runs in full-window mode and says why.
 //!
 //! Weights come from the bundle's `tcn_weights.npy` (layout in `models/BUNDLE.md` and
 //! `models/exogate_train/incremental.py`): per layer `y = scale * relu(conv(x) + bias) + shift`
 //! (Conv1d -> ReLU -> BatchNorm1d in eval mode), then a linear head on the last time step, tanh
 //! for the gait-phase ensemble.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-/// The manifest's `incremental` entry.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TcnSpec {
-    pub kind: String,
-    pub weights: String,
-    pub branches: usize,
-    pub heads: usize,
-    pub channels: usize,
-    pub filters: usize,
-    pub kernel: usize,
-    pub dilations: Vec<usize>,
-    pub order: String,
-    pub tanh: bool,
-}
-
-impl TcnSpec {
-    /// Samples one output at the last sample depends on.
-    pub fn receptive_field(&self) -> usize {
-        1 + (self.kernel - 1) * self.dilations.iter().sum::<usize>()
-    }
-
-    fn expected_len(&self) -> usize {
-        let (f, k, h) = (self.filters, self.kernel, self.heads);
-        let mut cin = self.channels;
-        let mut per = 0;
-        for _ in &self.dilations {
-            per += f * cin * k + 3 * f;
-            cin = f;
-        }
-        self.branches * (per + h * f + h)
-    }
-}
+/// The architecture a bundle's manifest describes (its `incremental` entry); it lives with the
+/// manifest, this module only reads it.
+pub use crate::manifest::TcnSpec;
 
 /// Output lanes of one weight panel: a step computes its outputs 32 at a time (two AVX-512
 /// vectors, four AVX2 vectors), zero-padded past the group's last output.
@@ -158,12 +129,32 @@ pub struct TcnModel {
     kernel: Kernel,
 }
 
+/// Why incremental weights cannot be used: the spec, the weights file, or the CPU.
 #[derive(Debug, thiserror::Error)]
 pub enum TcnError {
-    #[error("incremental spec: {0}")]
-    Spec(String),
-    #[error("{path}: {message}")]
-    Weights { path: String, message: String },
+    #[error("incremental spec: kind {kind:?} / order {order:?} not supported (tcn / conv_relu_bn)")]
+    UnsupportedKind { kind: String, order: String },
+    #[error("incremental spec: degenerate shape {0:?}")]
+    Degenerate(Box<TcnSpec>),
+    #[error("incremental spec: {got} weights, the spec implies {expected}")]
+    WeightCount { got: usize, expected: usize },
+    #[error("incremental spec: non-finite weight")]
+    NonFinite,
+    #[error("{}: {source}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: ndarray_npy::ReadNpyError,
+    },
+    #[error("{}: not contiguous", path.display())]
+    NotContiguous { path: PathBuf },
+    /// The weights file was read but does not fit its spec.
+    #[error("{}: {source}", path.display())]
+    Weights {
+        path: PathBuf,
+        #[source]
+        source: Box<TcnError>,
+    },
     #[error("the {0} kernel needs CPU features this machine lacks")]
     Unsupported(&'static str),
 }
@@ -206,27 +197,28 @@ pub struct TcnScratch {
 }
 
 impl TcnModel {
+    /// Reads the bundle's weights file (`spec.weights` in `dir`) and lays it out for the kernels.
     pub fn load(dir: &Path, spec: &TcnSpec) -> Result<Self, TcnError> {
         let path = dir.join(&spec.weights);
-        let err = |message: String| TcnError::Weights {
-            path: path.display().to_string(),
-            message,
+        let arr: ndarray::Array1<f32> = match ndarray_npy::read_npy(&path) {
+            Ok(arr) => arr,
+            Err(source) => return Err(TcnError::Read { path, source }),
         };
-        let arr: ndarray::Array1<f32> =
-            ndarray_npy::read_npy(&path).map_err(|e| err(e.to_string()))?;
-        Self::from_flat(
-            spec.clone(),
-            arr.as_slice().ok_or_else(|| err("not contiguous".into()))?,
-        )
-        .map_err(|e| err(e.to_string()))
+        let Some(w) = arr.as_slice() else {
+            return Err(TcnError::NotContiguous { path });
+        };
+        Self::from_flat(spec.clone(), w).map_err(|e| TcnError::Weights {
+            path,
+            source: Box::new(e),
+        })
     }
 
     pub fn from_flat(spec: TcnSpec, w: &[f32]) -> Result<Self, TcnError> {
         if spec.kind != "tcn" || spec.order != "conv_relu_bn" {
-            return Err(TcnError::Spec(format!(
-                "kind {:?} / order {:?} not supported (tcn / conv_relu_bn)",
-                spec.kind, spec.order
-            )));
+            return Err(TcnError::UnsupportedKind {
+                kind: spec.kind,
+                order: spec.order,
+            });
         }
         if spec.branches == 0
             || spec.heads == 0
@@ -236,17 +228,16 @@ impl TcnModel {
             || spec.dilations.is_empty()
             || spec.dilations.contains(&0)
         {
-            return Err(TcnError::Spec(format!("degenerate shape {spec:?}")));
+            return Err(TcnError::Degenerate(Box::new(spec)));
         }
         if w.len() != spec.expected_len() {
-            return Err(TcnError::Spec(format!(
-                "{} weights, the spec implies {}",
-                w.len(),
-                spec.expected_len()
-            )));
+            return Err(TcnError::WeightCount {
+                got: w.len(),
+                expected: spec.expected_len(),
+            });
         }
         if w.iter().any(|v| !v.is_finite()) {
-            return Err(TcnError::Spec("non-finite weight".into()));
+            return Err(TcnError::NonFinite);
         }
         let (b, f, k, h, c) = (
             spec.branches,
@@ -490,64 +481,6 @@ impl TcnModel {
 /// (scores near zero).
 pub fn within_tolerance(got: f64, want: f64) -> bool {
     (got - want).abs() <= 1e-4 * want.abs().max(1e-3)
-}
-
-impl TcnModel {
-    /// Streams each golden window (raw, channel-major `[C, W]`) sample by sample through a fresh
-    /// state and compares the ensemble-variance score at its last sample with the golden
-    /// (full-window ONNX) score. Returns the largest relative deviation, or why it is refused.
-    pub fn verify(&self, model: &crate::bundle::GateModel) -> Result<f64, String> {
-        let m = &model.manifest;
-        let c = m.channels.len();
-        let w = m.window;
-        if self.spec.channels != c {
-            return Err(format!(
-                "incremental weights take {} channels, the model {c}",
-                self.spec.channels
-            ));
-        }
-        match &m.score {
-            crate::manifest::ScoreSpec::EnsembleVariance {
-                branches, heads, ..
-            } => {
-                if *branches != self.spec.branches || *heads != self.spec.heads {
-                    return Err(format!(
-                        "incremental weights have {} x {} outputs, the score head {branches} x {heads}",
-                        self.spec.branches, self.spec.heads
-                    ));
-                }
-            }
-            _ => return Err("incremental mode needs the ensemble_variance head".into()),
-        }
-        if self.spec.receptive_field() > w {
-            return Err(format!(
-                "receptive field {} exceeds the window {w}: streaming would not equal the padded window",
-                self.spec.receptive_field()
-            ));
-        }
-        let g = &model.golden;
-        let mut scratch = TcnScratch::default();
-        let mut worst: f64 = 0.0;
-        for (i, win) in g.inputs.chunks_exact(c * w).enumerate() {
-            let mut state = self.new_state();
-            let mut samples = vec![0.0f32; c * w];
-            for t in 0..w {
-                for ch in 0..c {
-                    samples[t * c + ch] = model.standardise(ch, win[ch * w + t]);
-                }
-            }
-            let out = self.advance(&mut state, &samples, &mut scratch);
-            let got = crate::score::ensemble_variance(&out, self.spec.branches, self.spec.heads);
-            let want = g.scores[i];
-            if !within_tolerance(got, want) {
-                return Err(format!(
-                    "golden window {i}: incremental score {got:.6e}, full-window {want:.6e} (beyond 1e-4 relative)"
-                ));
-            }
-            worst = worst.max((got - want).abs() / want.abs().max(1e-3));
-        }
-        Ok(worst)
-    }
 }
 
 /// The step kernel: one panel of [`LANES`] outputs of a causal convolution for a batch of

@@ -7,7 +7,7 @@
 //! made by `models/setup-venv.sh`, what `make test` uses).
 
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use exogate_gate::infer::{Backend, InferError, IoSpec, Tensor};
 use ort::session::Session;
@@ -21,10 +21,53 @@ pub enum OrtError {
          or run `deploy/setup-ort.sh` to install onnxruntime==1.31.1 into .venv-ort/ (searched: {searched})"
     )]
     NotFound { searched: String },
-    #[error("cannot load ONNX Runtime from {path}: {message}")]
-    Load { path: PathBuf, message: String },
-    #[error("cannot open {path}: {message}")]
-    Session { path: PathBuf, message: String },
+    /// The library did not load, or its environment did not build. The first attempt's outcome is
+    /// kept for the process, so the source is shared.
+    #[error("cannot load ONNX Runtime from {}: {source}", path.display())]
+    Load {
+        path: PathBuf,
+        #[source]
+        source: Arc<RuntimeError>,
+    },
+    #[error("cannot open {}: ONNX Runtime is not initialised", path.display())]
+    NotInitialised { path: PathBuf },
+    #[error("cannot open {}: {source}", path.display())]
+    Session {
+        path: PathBuf,
+        #[source]
+        source: ort::Error,
+    },
+}
+
+/// Why the runtime did not start ([`OrtError::Load`]).
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    /// `dlopen` failed, the library lacks the ONNX Runtime API, or its version is too old.
+    #[error(transparent)]
+    Library(#[from] ort::LoadDynamicError),
+    /// The library loaded but the environment did not build.
+    #[error(transparent)]
+    Environment(#[from] ort::Error),
+}
+
+/// Why a batch did not run ([`InferError::Backend`] of [`OrtBackend`]'s `run`).
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("input has {got} values, expected {batch} x {channels} x {samples}")]
+    InputLength {
+        got: usize,
+        batch: usize,
+        channels: usize,
+        samples: usize,
+    },
+    #[error(transparent)]
+    Ort(#[from] ort::Error),
+    #[error("output {name}: {source}")]
+    Output {
+        name: String,
+        #[source]
+        source: ort::Error,
+    },
 }
 
 /// The library file name the project pins.
@@ -87,26 +130,24 @@ struct Runtime {
     path: PathBuf,
 }
 
-static RUNTIME: OnceLock<Result<Runtime, String>> = OnceLock::new();
+static RUNTIME: OnceLock<Result<Runtime, Arc<RuntimeError>>> = OnceLock::new();
 
 /// Loads the runtime (once per process). Later calls return the first outcome.
 pub fn init(path: &Path) -> Result<PathBuf, OrtError> {
     let r = RUNTIME.get_or_init(|| {
-        let env = ort::init_from(path)
-            .map_err(|e| e.to_string())?
-            .with_name("exogate")
-            .build()
-            .map_err(|e| e.to_string())?;
+        let start = || -> Result<ort::environment::Environment, RuntimeError> {
+            Ok(ort::init_from(path)?.with_name("exogate").build()?)
+        };
         Ok(Runtime {
-            env,
+            env: start().map_err(Arc::new)?,
             path: path.to_path_buf(),
         })
     });
     match r {
         Ok(rt) => Ok(rt.path.clone()),
-        Err(message) => Err(OrtError::Load {
+        Err(source) => Err(OrtError::Load {
             path: path.to_path_buf(),
-            message: message.clone(),
+            source: source.clone(),
         }),
     }
 }
@@ -182,24 +223,25 @@ impl OrtBackend {
         samples: usize,
         cfg: SessionConfig,
     ) -> Result<Self, OrtError> {
-        let err = |message: String| OrtError::Session {
-            path: model.to_path_buf(),
-            message,
-        };
         let rt = match RUNTIME.get() {
             Some(Ok(rt)) => rt,
-            _ => return Err(err("ONNX Runtime is not initialised".into())),
+            _ => {
+                return Err(OrtError::NotInitialised {
+                    path: model.to_path_buf(),
+                });
+            }
         };
-        let session = Session::builder(&rt.env)
-            .map_err(|e| err(e.to_string()))?
-            .with_optimization_level(GraphOptimizationLevel::Level3)
-            .map_err(|e| err(e.to_string()))?
-            .with_intra_threads(cfg.intra_threads.max(1))
-            .map_err(|e| err(e.to_string()))?
-            .with_inter_threads(1)
-            .map_err(|e| err(e.to_string()))?
-            .commit_from_file(model)
-            .map_err(|e| err(e.to_string()))?;
+        let build = || -> Result<Session, ort::Error> {
+            Session::builder(&rt.env)?
+                .with_optimization_level(GraphOptimizationLevel::Level3)?
+                .with_intra_threads(cfg.intra_threads.max(1))?
+                .with_inter_threads(1)?
+                .commit_from_file(model)
+        };
+        let session = build().map_err(|source| OrtError::Session {
+            path: model.to_path_buf(),
+            source,
+        })?;
         let io = IoSpec {
             inputs: session
                 .inputs()
@@ -224,24 +266,39 @@ impl OrtBackend {
 
 impl Backend for OrtBackend {
     fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<Tensor>, InferError> {
+        self.run_batch(input, batch)
+            .map_err(|e| InferError::Backend(Box::new(e)))
+    }
+
+    fn io(&self) -> &IoSpec {
+        &self.io
+    }
+}
+
+impl OrtBackend {
+    fn run_batch(&mut self, input: &[f32], batch: usize) -> Result<Vec<Tensor>, RunError> {
         let [c, w] = self.shape;
         if input.len() != batch * c * w {
-            return Err(InferError::Run(format!(
-                "input has {} values, expected {batch} x {c} x {w}",
-                input.len()
-            )));
+            return Err(RunError::InputLength {
+                got: input.len(),
+                batch,
+                channels: c,
+                samples: w,
+            });
         }
-        let tensor = TensorRef::from_array_view(([batch, c, w], input))
-            .map_err(|e| InferError::Run(e.to_string()))?;
+        let tensor = TensorRef::from_array_view(([batch, c, w], input))?;
         let outputs = self
             .session
-            .run(ort::inputs![self.input.as_str() => tensor])
-            .map_err(|e| InferError::Run(e.to_string()))?;
+            .run(ort::inputs![self.input.as_str() => tensor])?;
         let mut result = Vec::with_capacity(outputs.len());
         for (name, value) in &outputs {
-            let (shape, data) = value
-                .try_extract_tensor::<f32>()
-                .map_err(|e| InferError::Run(format!("output {name}: {e}")))?;
+            let (shape, data) =
+                value
+                    .try_extract_tensor::<f32>()
+                    .map_err(|source| RunError::Output {
+                        name: name.to_string(),
+                        source,
+                    })?;
             result.push(Tensor {
                 name: name.to_string(),
                 shape: shape.iter().map(|&d| d.max(0) as usize).collect(),
@@ -249,10 +306,6 @@ impl Backend for OrtBackend {
             });
         }
         Ok(result)
-    }
-
-    fn io(&self) -> &IoSpec {
-        &self.io
     }
 }
 
