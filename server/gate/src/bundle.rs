@@ -586,3 +586,294 @@ fn load_golden(dir: &Path, m: &Manifest) -> Result<Golden, BundleError> {
         scores: scores.to_vec(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use std::error::Error as _;
+
+    use super::*;
+    use crate::manifest::TcnSpec;
+
+    /// A copy of `models/repository/<name>/1` in a temporary directory, to break.
+    fn copy_bundle(name: &str) -> tempfile::TempDir {
+        let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../models/repository")
+            .join(name)
+            .join("1");
+        let dir = tempfile::tempdir().expect("tempdir");
+        for e in std::fs::read_dir(&src).expect("the bundle is in the repository") {
+            let e = e.expect("entry");
+            std::fs::copy(e.path(), dir.path().join(e.file_name())).expect("copy");
+        }
+        dir
+    }
+
+    fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+        let path = dir.join("manifest.json");
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
+        edit(&mut m);
+        std::fs::write(&path, m.to_string()).expect("write");
+    }
+
+    fn load_err(dir: &Path) -> BundleError {
+        GateModel::load(dir).expect_err("the bundle is broken")
+    }
+
+    #[test]
+    fn a_bad_manifest_gives_the_typed_error_with_its_source() {
+        let b = copy_bundle("gan");
+        assert!(GateModel::load(b.path()).is_ok(), "the copy loads");
+        edit_manifest(b.path(), |m| m["format_version"] = 2.into());
+        let e = load_err(b.path());
+        assert!(
+            matches!(
+                &e,
+                BundleError::Manifest {
+                    source: ManifestError::FormatVersion(2),
+                    ..
+                }
+            ),
+            "{e:?}"
+        );
+        assert_eq!(e.dir(), b.path());
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "{}: manifest.json: format_version 2 is not supported (this server reads 1)",
+                b.path().display()
+            )
+        );
+        let source = e.source().and_then(|s| s.downcast_ref::<ManifestError>());
+        assert_eq!(source, Some(&ManifestError::FormatVersion(2)));
+
+        edit_manifest(b.path(), |m| {
+            m["format_version"] = 1.into();
+            m["median_filter"] = serde_json::json!({"seconds": 0});
+        });
+        let e = load_err(b.path());
+        assert!(matches!(e, BundleError::MalformedManifest { .. }), "{e:?}");
+        assert!(e.to_string().contains("manifest.json is malformed"), "{e}");
+        assert!(e.to_string().contains("must be positive"), "{e}");
+        assert!(e.source().is_some_and(|s| s.is::<serde_json::Error>()));
+
+        std::fs::write(b.path().join("manifest.json"), "{ not json").expect("write");
+        assert!(matches!(
+            load_err(b.path()),
+            BundleError::MalformedManifest { .. }
+        ));
+        std::fs::remove_file(b.path().join("manifest.json")).expect("remove");
+        let e = load_err(b.path());
+        assert!(
+            matches!(&e, BundleError::ReadManifest { source, .. } if source.kind() == std::io::ErrorKind::NotFound),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn missing_and_mismatched_files_give_their_variants() {
+        let b = copy_bundle("gan");
+        std::fs::remove_file(b.path().join("model.onnx")).expect("remove");
+        let e = load_err(b.path());
+        assert!(
+            matches!(&e, BundleError::MissingOnnx { file, .. } if file == "model.onnx"),
+            "{e:?}"
+        );
+        assert!(e.to_string().ends_with(": model.onnx is missing"), "{e}");
+
+        let b = copy_bundle("gan");
+        let scores = ndarray::Array1::<f64>::zeros(3);
+        ndarray_npy::write_npy(b.path().join("golden_scores.npy"), &scores).expect("write");
+        let e = load_err(b.path());
+        assert!(
+            matches!(
+                e,
+                BundleError::GoldenCount {
+                    inputs: 32,
+                    scores: 3,
+                    ..
+                }
+            ),
+            "{e:?}"
+        );
+
+        std::fs::write(b.path().join("golden_inputs.npy"), b"not npy").expect("write");
+        let e = load_err(b.path());
+        assert!(matches!(e, BundleError::ReadGoldenInputs { .. }), "{e:?}");
+        assert!(e.source().is_some_and(|s| s.is::<ReadNpyError>()));
+        assert!(
+            e.to_string()
+                .contains("(expected float32 [n, channels, window])"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_bad_lof_reference_gives_its_variant() {
+        let b = copy_bundle("ae-lof");
+        let wide = ndarray::Array2::<f64>::zeros((40, 5));
+        ndarray_npy::write_npy(b.path().join("lof_reference.npy"), &wide).expect("write");
+        let e = load_err(b.path());
+        let BundleError::LofReference { file, source, .. } = &e else {
+            panic!("{e:?}")
+        };
+        assert_eq!(file, "lof_reference.npy");
+        assert!(
+            matches!(
+                **source,
+                LofError::FileShape {
+                    m: 40,
+                    cols: 5,
+                    dim: 28,
+                    ..
+                }
+            ),
+            "{source:?}"
+        );
+        assert!(
+            e.source()
+                .is_some_and(|s| s.to_string() == source.to_string())
+        );
+        assert!(
+            e.to_string().contains("shape [40, 5], expected [m, 30]"),
+            "{e}"
+        );
+        std::fs::remove_file(b.path().join("lof_reference.npy")).expect("remove");
+        assert!(matches!(
+            load_err(b.path()),
+            BundleError::MissingLofReference { .. }
+        ));
+    }
+
+    #[test]
+    fn check_io_names_the_mismatch() {
+        let b = copy_bundle("gan");
+        let model = GateModel::load(b.path()).expect("loads");
+        let input = model.manifest.onnx.input.clone();
+        let io = |inputs: Vec<(&str, Vec<Option<usize>>)>,
+                  outputs: Vec<(&str, Vec<Option<usize>>)>| {
+            let named = |v: Vec<(&str, Vec<Option<usize>>)>| {
+                v.into_iter().map(|(n, s)| (n.to_string(), s)).collect()
+            };
+            IoSpec {
+                inputs: named(inputs),
+                outputs: named(outputs),
+            }
+        };
+        let good_in = vec![None, Some(16), Some(175)];
+        let good = io(
+            vec![(&input, good_in.clone())],
+            vec![("d", vec![None, Some(1)])],
+        );
+        assert!(model.check_io(&good).is_ok());
+        let e = model
+            .check_io(&io(vec![("x", good_in.clone())], vec![]))
+            .expect_err("no such input");
+        assert!(
+            matches!(&e, BundleError::NoInput { inputs, .. } if inputs == &["x".to_string()]),
+            "{e:?}"
+        );
+        let e = model
+            .check_io(&io(vec![(&input, vec![None, Some(15), Some(175)])], vec![]))
+            .expect_err("wrong input shape");
+        assert!(matches!(e, BundleError::InputShape { .. }), "{e:?}");
+        assert!(
+            e.to_string()
+                .contains("has shape [?, 15, 175], the manifest says [batch, 16, 175]"),
+            "{e}"
+        );
+        let e = model
+            .check_io(&io(
+                vec![(&input, good_in)],
+                vec![("d", vec![None, Some(2)])],
+            ))
+            .expect_err("wrong output shape");
+        assert!(matches!(e, BundleError::OutputShape { .. }), "{e:?}");
+        assert!(
+            e.to_string()
+                .ends_with("model.onnx output \"d\" has shape [?, 2], the manifest implies [?, 1]"),
+            "{e}"
+        );
+    }
+
+    fn tcn(channels: usize, branches: usize, kernel: usize) -> TcnModel {
+        let spec = TcnSpec {
+            kind: "tcn".into(),
+            weights: "tcn_weights.npy".into(),
+            branches,
+            heads: 1,
+            channels,
+            filters: 2,
+            kernel,
+            dilations: vec![1, 2],
+            order: "conv_relu_bn".into(),
+            tanh: true,
+        };
+        let n = spec.expected_len();
+        TcnModel::from_flat(spec, &vec![0.01; n]).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    #[test]
+    fn incremental_verification_says_why_it_refuses() {
+        let b = copy_bundle("gan");
+        let mut model = GateModel::load(b.path()).expect("loads");
+        assert!(matches!(model.incremental, Incremental::Unavailable));
+        assert_eq!(
+            tcn(3, 2, 2).verify(&model),
+            Err(TcnVerifyError::Channels {
+                weights: 3,
+                model: 16
+            })
+        );
+        assert_eq!(tcn(16, 2, 2).verify(&model), Err(TcnVerifyError::Head));
+        model.manifest.score = ScoreSpec::EnsembleVariance {
+            output: "d".into(),
+            branches: 2,
+            heads: 1,
+        };
+        let e = tcn(16, 3, 2).verify(&model).expect_err("3 branches, not 2");
+        assert_eq!(
+            e.to_string(),
+            "incremental weights have 3 x 1 outputs, the score head 2 x 1"
+        );
+        assert_eq!(
+            tcn(16, 2, 60).verify(&model),
+            Err(TcnVerifyError::ReceptiveField {
+                field: 178,
+                window: 175
+            })
+        );
+        // Identical branches: variance 0, far from the discriminator's golden scores.
+        let e = tcn(16, 2, 2).verify(&model).expect_err("other scores");
+        assert!(
+            matches!(e, TcnVerifyError::Golden { index: 0, got, .. } if got == 0.0),
+            "{e:?}"
+        );
+        assert!(
+            e.to_string().contains("golden window 0: incremental score"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn unusable_incremental_weights_are_refused_with_the_reason() {
+        let b = copy_bundle("ensemble-gait-phase");
+        let w = ndarray::Array1::<f32>::zeros(10);
+        ndarray_npy::write_npy(b.path().join("tcn_weights.npy"), &w).expect("write");
+        let model = GateModel::load(b.path()).expect("loads in full-window mode");
+        let Incremental::Refused(why) = &model.incremental else {
+            panic!("{:?}", model.incremental)
+        };
+        assert!(
+            why.ends_with("tcn_weights.npy: incremental spec: 10 weights, the spec implies 321524"),
+            "{why}"
+        );
+        std::fs::remove_file(b.path().join("tcn_weights.npy")).expect("remove");
+        let model = GateModel::load(b.path()).expect("loads in full-window mode");
+        assert_eq!(model.incremental.mode(), "full-window");
+        let spec = model.manifest.incremental.clone().expect("spec");
+        let e = TcnModel::load(b.path(), &spec).expect_err("no file");
+        assert!(matches!(e, crate::tcn::TcnError::Read { .. }), "{e:?}");
+        assert!(e.source().is_some_and(|s| s.is::<ReadNpyError>()));
+    }
+}

@@ -579,4 +579,163 @@ mod tests {
             assert!(err.contains(needle), "{json}: {err}");
         }
     }
+
+    /// A consistent ensemble manifest; each test breaks one thing.
+    fn valid() -> Manifest {
+        Manifest {
+            format: BUNDLE_FORMAT.into(),
+            format_version: BUNDLE_FORMAT_VERSION,
+            name: "m".into(),
+            version: 1,
+            architecture: Architecture::EnsembleGaitPhase,
+            sample_rate_hz: 175.0,
+            window: 175,
+            channels: ["a", "b"]
+                .map(|name| ChannelSpec {
+                    name: name.into(),
+                    unit: "u".into(),
+                    min: -10.0,
+                    max: 10.0,
+                })
+                .to_vec(),
+            scaler: Scaler {
+                mean: vec![0.0, 1.0],
+                std: vec![1.0, 2.0],
+            },
+            onnx: OnnxSpec {
+                file: "model.onnx".into(),
+                input: "window".into(),
+            },
+            score: ScoreSpec::EnsembleVariance {
+                output: "branches".into(),
+                branches: 7,
+                heads: 2,
+            },
+            threshold: 0.01,
+            median_filter: MedianSpec::Seconds(0.5),
+            window_s: Some(1.0),
+            decision: None,
+            calibration: Calibration::Logistic { steepness: 100.0 },
+            golden: GoldenSpec {
+                inputs: "golden_inputs.npy".into(),
+                scores: "golden_scores.npy".into(),
+                rtol: 1e-4,
+                atol: 1e-6,
+            },
+            incremental: None,
+            provenance: serde_json::Value::Null,
+            evaluation: serde_json::Value::Null,
+        }
+    }
+
+    fn broken(edit: impl FnOnce(&mut Manifest)) -> ManifestError {
+        let mut m = valid();
+        edit(&mut m);
+        m.check()
+            .expect_err("the edit makes the manifest inconsistent")
+    }
+
+    #[test]
+    fn an_inconsistent_manifest_says_what_is_wrong() {
+        assert_eq!(valid().check(), Ok(()));
+        let e = broken(|m| m.format_version = 2);
+        assert_eq!(e, ManifestError::FormatVersion(2));
+        assert_eq!(
+            e.to_string(),
+            "format_version 2 is not supported (this server reads 1)"
+        );
+        let e = broken(|m| m.format = "other".into());
+        assert_eq!(
+            e.to_string(),
+            r#"format is "other", expected "exogate-bundle""#
+        );
+        assert_eq!(broken(|m| m.version = 0), ManifestError::ZeroVersion);
+        assert_eq!(broken(|m| m.channels.clear()), ManifestError::NoChannels);
+        assert_eq!(broken(|m| m.window = 1), ManifestError::WindowTooShort(1));
+        assert!(matches!(
+            broken(|m| m.channels[1].max = f64::NAN),
+            ManifestError::ChannelRange { ref name, .. } if name == "b"
+        ));
+        assert_eq!(
+            broken(|m| {
+                m.scaler.std.pop();
+            }),
+            ManifestError::ScalerLength {
+                means: 2,
+                stds: 1,
+                channels: 2
+            }
+        );
+        let e = broken(|m| m.scaler.std[1] = 0.0);
+        assert_eq!(
+            e,
+            ManifestError::ScalerStd {
+                channel: "b".into(),
+                std: 0.0
+            }
+        );
+        assert_eq!(
+            e.to_string(),
+            "scaler std of channel b is 0 (must be positive)"
+        );
+        assert!(matches!(
+            broken(|m| m.threshold = f64::INFINITY),
+            ManifestError::Threshold(_)
+        ));
+        assert!(matches!(
+            broken(|m| m.window_s = Some(0.5)),
+            ManifestError::WindowSeconds { window: 175, .. }
+        ));
+        assert_eq!(
+            broken(|m| m.calibration = Calibration::Logistic { steepness: -1.0 }),
+            ManifestError::Steepness(-1.0)
+        );
+        let e = broken(|m| {
+            m.score = ScoreSpec::EnsembleVariance {
+                output: "branches".into(),
+                branches: 1,
+                heads: 2,
+            }
+        });
+        assert_eq!(
+            e.to_string(),
+            "ensemble_variance needs >= 2 branches and >= 1 head, got 1 x 2"
+        );
+        let e = broken(|m| m.architecture = Architecture::Gan);
+        assert_eq!(
+            e,
+            ManifestError::Head {
+                architecture: Architecture::Gan,
+                output: "branches".into()
+            }
+        );
+        assert_eq!(
+            e.to_string(),
+            r#"architecture gan cannot use the score head "branches""#
+        );
+    }
+
+    /// A median filter built in code (not parsed) is checked by the same rule as a parsed one.
+    #[test]
+    fn check_refuses_a_median_filter_that_would_not_parse() {
+        let e = broken(|m| {
+            m.median_filter = MedianSpec::Samples {
+                length: 0,
+                at_hop: 1,
+            }
+        });
+        assert_eq!(
+            e,
+            ManifestError::MedianFilter(MedianSpecError::Samples {
+                length: 0,
+                at_hop: 1
+            })
+        );
+        let e = broken(|m| m.median_filter = MedianSpec::Seconds(f64::NAN));
+        assert!(matches!(
+            e,
+            ManifestError::MedianFilter(MedianSpecError::Seconds(s)) if s.is_nan()
+        ));
+        assert!(e.to_string().contains("must be positive"), "{e}");
+    }
 }

@@ -187,4 +187,35 @@ mod tests {
             Err(InferError::MissingOutput(_))
         ));
     }
+
+    #[test]
+    fn a_lof_head_without_its_reference_or_with_another_is_refused() {
+        let spec = ScoreSpec::Lof {
+            output: "latent".into(),
+            latent_dim: 2,
+            k: 3,
+            reference: "lof_reference.npy".into(),
+            subsample: None,
+        };
+        assert_eq!(
+            Scorer::new(&spec, None).err(),
+            Some(ScorerError::MissingLofReference)
+        );
+        let points: Vec<f64> = (0..12).map(|i| f64::from(i) * 0.37 % 1.0).collect();
+        let reference = Arc::new(LofReference::fit(points, 3, 2).unwrap_or_else(|e| panic!("{e}")));
+        let e = Scorer::new(&spec, Some(reference)).expect_err("dim 3 / k 2");
+        assert_eq!(
+            e,
+            ScorerError::LofMismatch {
+                dim: 3,
+                k: 2,
+                latent_dim: 2,
+                manifest_k: 3
+            }
+        );
+        assert_eq!(
+            e.to_string(),
+            "lof reference has dim 3 and k 2, the manifest says 2 and 3"
+        );
+    }
 }

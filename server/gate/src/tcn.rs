@@ -129,9 +129,9 @@ pub struct TcnModel {
     kernel: Kernel,
 }
 
-/// Why incremental weights cannot be used: the spec, the weights file, or the CPU.
-#[derive(Debug, thiserror::Error)]
-pub enum TcnError {
+/// Why a spec and its flat weights do not make a model ([`TcnModel::from_flat`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TcnSpecError {
     #[error("incremental spec: kind {kind:?} / order {order:?} not supported (tcn / conv_relu_bn)")]
     UnsupportedKind { kind: String, order: String },
     #[error("incremental spec: degenerate shape {0:?}")]
@@ -140,6 +140,13 @@ pub enum TcnError {
     WeightCount { got: usize, expected: usize },
     #[error("incremental spec: non-finite weight")]
     NonFinite,
+}
+
+/// Why incremental weights cannot be used: the spec, the weights file, or the CPU.
+#[derive(Debug, thiserror::Error)]
+pub enum TcnError {
+    #[error(transparent)]
+    Spec(#[from] TcnSpecError),
     #[error("{}: {source}", path.display())]
     Read {
         path: PathBuf,
@@ -153,7 +160,7 @@ pub enum TcnError {
     Weights {
         path: PathBuf,
         #[source]
-        source: Box<TcnError>,
+        source: TcnSpecError,
     },
     #[error("the {0} kernel needs CPU features this machine lacks")]
     Unsupported(&'static str),
@@ -207,15 +214,17 @@ impl TcnModel {
         let Some(w) = arr.as_slice() else {
             return Err(TcnError::NotContiguous { path });
         };
-        Self::from_flat(spec.clone(), w).map_err(|e| TcnError::Weights {
-            path,
-            source: Box::new(e),
-        })
+        Self::layout(spec.clone(), w).map_err(|source| TcnError::Weights { path, source })
     }
 
+    /// Lays out `w`, the flat weights in `tcn_weights.npy` order, for the kernels.
     pub fn from_flat(spec: TcnSpec, w: &[f32]) -> Result<Self, TcnError> {
+        Ok(Self::layout(spec, w)?)
+    }
+
+    fn layout(spec: TcnSpec, w: &[f32]) -> Result<Self, TcnSpecError> {
         if spec.kind != "tcn" || spec.order != "conv_relu_bn" {
-            return Err(TcnError::UnsupportedKind {
+            return Err(TcnSpecError::UnsupportedKind {
                 kind: spec.kind,
                 order: spec.order,
             });
@@ -228,16 +237,16 @@ impl TcnModel {
             || spec.dilations.is_empty()
             || spec.dilations.contains(&0)
         {
-            return Err(TcnError::Degenerate(Box::new(spec)));
+            return Err(TcnSpecError::Degenerate(Box::new(spec)));
         }
         if w.len() != spec.expected_len() {
-            return Err(TcnError::WeightCount {
+            return Err(TcnSpecError::WeightCount {
                 got: w.len(),
                 expected: spec.expected_len(),
             });
         }
         if w.iter().any(|v| !v.is_finite()) {
-            return Err(TcnError::NonFinite);
+            return Err(TcnSpecError::NonFinite);
         }
         let (b, f, k, h, c) = (
             spec.branches,
@@ -933,5 +942,61 @@ mod kernel_tests {
             assert_eq!(m.set_kernel(k).is_ok(), k.available(), "{k:?}");
         }
         assert!(Kernel::detect().available());
+    }
+
+    #[test]
+    fn bad_weights_give_their_variants() {
+        let sp = spec(2, 3, 4, 2, &[1, 2]);
+        let n = sp.expected_len();
+        let e = TcnModel::from_flat(sp.clone(), &vec![0.1; n - 1]).expect_err("short");
+        assert!(
+            matches!(e, TcnError::Spec(TcnSpecError::WeightCount { got, expected }) if got == n - 1 && expected == n),
+            "{e:?}"
+        );
+        let mut w = vec![0.1; n];
+        w[3] = f32::NAN;
+        assert!(matches!(
+            TcnModel::from_flat(sp.clone(), &w),
+            Err(TcnError::Spec(TcnSpecError::NonFinite))
+        ));
+        let mut other = sp.clone();
+        other.order = "bn_relu_conv".into();
+        let e = TcnModel::from_flat(other, &vec![0.1; n]).expect_err("order");
+        assert_eq!(
+            e.to_string(),
+            r#"incremental spec: kind "tcn" / order "bn_relu_conv" not supported (tcn / conv_relu_bn)"#
+        );
+        let mut other = sp.clone();
+        other.dilations = vec![1, 0];
+        assert!(matches!(
+            TcnModel::from_flat(other, &vec![0.1; n]),
+            Err(TcnError::Spec(TcnSpecError::Degenerate(_)))
+        ));
+        // From a file: the spec's error is the source, behind the file's path.
+        let dir = tempfile::tempdir().expect("tempdir");
+        let file = ndarray::Array1::<f32>::from_elem(n + 1, 0.1);
+        ndarray_npy::write_npy(dir.path().join("w.npy"), &file).expect("write");
+        let mut sp = sp;
+        sp.weights = "w.npy".into();
+        let e = TcnModel::load(dir.path(), &sp).expect_err("one weight too many");
+        let TcnError::Weights { path, source } = &e else {
+            panic!("{e:?}")
+        };
+        assert_eq!(path, &dir.path().join("w.npy"));
+        assert!(
+            matches!(source, TcnSpecError::WeightCount { .. }),
+            "{source:?}"
+        );
+        assert!(
+            std::error::Error::source(&e).is_some_and(|s| s.is::<TcnSpecError>()),
+            "the spec error is the source"
+        );
+        assert!(
+            e.to_string().ends_with(&format!(
+                "w.npy: incremental spec: {} weights, the spec implies {n}",
+                n + 1
+            )),
+            "{e}"
+        );
     }
 }

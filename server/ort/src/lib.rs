@@ -389,4 +389,41 @@ mod tests {
         }
         std::fs::remove_dir_all(&root).expect("cleanup");
     }
+
+    /// A library that does not load gives [`OrtError::Load`] with the loader's error as its
+    /// source, and sessions cannot open before the runtime does.
+    #[test]
+    fn a_runtime_that_does_not_load_keeps_the_reason() {
+        let root = temp_root("no-runtime");
+        let model = root.join("model.onnx");
+        let e = OrtBackend::open(&model, "window", 2, 10, SessionConfig::default())
+            .expect_err("no runtime");
+        assert!(
+            matches!(&e, OrtError::NotInitialised { path } if path == &model),
+            "{e:?}"
+        );
+        assert!(
+            e.to_string().ends_with("ONNX Runtime is not initialised"),
+            "{e}"
+        );
+        // Not a library: dlopen refuses it. (This process never loads a real runtime.)
+        let fake = fake_wheel(&root, ".venv", "python3.11");
+        let e = init(&fake).expect_err("an empty file is no library");
+        let OrtError::Load { path, source } = &e else {
+            panic!("{e:?}")
+        };
+        assert_eq!(path, &fake);
+        assert!(matches!(**source, RuntimeError::Library(_)), "{source:?}");
+        assert!(
+            e.to_string().starts_with(&format!(
+                "cannot load ONNX Runtime from {}: ",
+                fake.display()
+            )),
+            "{e}"
+        );
+        assert!(std::error::Error::source(&e).is_some());
+        // The first outcome stands for the process.
+        assert!(matches!(init(&fake), Err(OrtError::Load { .. })));
+        std::fs::remove_dir_all(&root).expect("cleanup");
+    }
 }
