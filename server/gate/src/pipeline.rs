@@ -974,9 +974,35 @@ mod tests {
         assert!(g.resolve_score(4, Ok(0.1)).assist);
         // Another layout is refused and changes nothing.
         let other = model_with(3, 2, |m| m.channels[1].name = "other".into());
-        assert!(g.rebind(other, false).is_err());
+        let e = g.rebind(other, false).expect_err("other channels");
+        assert!(
+            matches!(&e, InputMismatch::Channels { theirs, ours, .. }
+                if theirs[1] == "other" && ours[1] == "c1"),
+            "{e:?}"
+        );
+        assert_eq!(
+            e.to_string(),
+            r#"m v1 takes channels ["c0", "other"], the stream was opened for ["c0", "c1"]"#
+        );
         let faster = model_with(3, 2, |m| m.sample_rate_hz = 200.0);
-        assert!(g.rebind(faster, false).is_err());
+        assert_eq!(
+            g.rebind(faster, false),
+            Err(InputMismatch::SampleRate {
+                model: "m".into(),
+                version: 1,
+                theirs: 200.0,
+                ours: 100.0
+            })
+        );
+        let longer = model_with(4, 2, |_| {});
+        assert!(matches!(
+            g.rebind(longer, false),
+            Err(InputMismatch::Window {
+                theirs: 4,
+                ours: 3,
+                ..
+            })
+        ));
         assert!(g.resolve_score(5, Ok(0.1)).assist);
         // The same layout: the next frame gives a window at once (samples kept), warm-up first.
         let next = model_with(3, 2, |m| m.version = 2);
