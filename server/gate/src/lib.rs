@@ -11,17 +11,17 @@
 //! | layer | modules | may import |
 //! |---|---|---|
 //! | 0 | `median`, `lof`, `infer`, `stats`, `sync`, `metrics` | nothing of the crate |
-//! | 1 | `manifest`: the bundle's `manifest.json`, including the specs it carries ([`manifest::TcnSpec`], [`GateConfig`]) | `median` |
+//! | 1 | `manifest`: the bundle's `manifest.json`, including the specs it carries ([`manifest::TcnSpec`], [`GateConfig`]) | layer 0 (it uses `median`) |
 //! | 2 | `gate`, `window`, `score`, `tcn` | layers 0-1 |
 //! | 3 | `bundle`: loading a bundle and verifying it (golden vectors, [`tcn::TcnModel::verify`]) | layers 0-2 |
 //! | 4 | `pipeline` | layers 0-3 |
 //! | 5 | `intake` | layers 0-4 |
 //!
 //! Errors are typed per module ([`manifest::ManifestError`], [`score::ScorerError`],
-//! [`tcn::TcnError`], [`bundle::TcnVerifyError`], [`BundleError`], [`pipeline::InputMismatch`],
-//! [`lof::LofError`], [`infer::InferError`]); an error that wraps another keeps it as its
-//! [`source`](std::error::Error::source) and repeats its message, so `to_string()` alone says
-//! everything.
+//! [`tcn::TcnSpecError`], [`tcn::TcnError`], [`bundle::TcnVerifyError`], [`BundleError`],
+//! [`pipeline::InputMismatch`], [`lof::LofError`], [`infer::InferError`]); an error that wraps
+//! another keeps it as its [`source`](std::error::Error::source) and repeats its message, so
+//! `to_string()` alone says everything.
 
 pub mod lof;
 pub mod median;
