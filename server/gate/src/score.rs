@@ -6,6 +6,22 @@ use crate::infer::{InferError, Tensor};
 use crate::lof::LofReference;
 use crate::manifest::ScoreSpec;
 
+/// Why a scoring head cannot be bound to its parameters.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScorerError {
+    #[error("the lof head needs its reference")]
+    MissingLofReference,
+    #[error(
+        "lof reference has dim {dim} and k {k}, the manifest says {latent_dim} and {manifest_k}"
+    )]
+    LofMismatch {
+        dim: usize,
+        k: usize,
+        latent_dim: usize,
+        manifest_k: usize,
+    },
+}
+
 /// A scoring head bound to its parameters (and, for LOF, its reference set).
 #[derive(Debug, Clone)]
 pub enum Scorer {
@@ -24,7 +40,7 @@ pub enum Scorer {
 }
 
 impl Scorer {
-    pub fn new(spec: &ScoreSpec, lof: Option<Arc<LofReference>>) -> Result<Self, String> {
+    pub fn new(spec: &ScoreSpec, lof: Option<Arc<LofReference>>) -> Result<Self, ScorerError> {
         Ok(match spec {
             ScoreSpec::EnsembleVariance {
                 output,
@@ -41,13 +57,14 @@ impl Scorer {
                 k,
                 ..
             } => {
-                let reference = lof.ok_or("the lof head needs its reference")?;
+                let reference = lof.ok_or(ScorerError::MissingLofReference)?;
                 if reference.dim() != *latent_dim || reference.k() != *k {
-                    return Err(format!(
-                        "lof reference has dim {} and k {}, the manifest says {latent_dim} and {k}",
-                        reference.dim(),
-                        reference.k()
-                    ));
+                    return Err(ScorerError::LofMismatch {
+                        dim: reference.dim(),
+                        k: reference.k(),
+                        latent_dim: *latent_dim,
+                        manifest_k: *k,
+                    });
                 }
                 Self::Lof {
                     output: output.clone(),
@@ -169,5 +186,36 @@ mod tests {
             s.scores(&missing, 2),
             Err(InferError::MissingOutput(_))
         ));
+    }
+
+    #[test]
+    fn a_lof_head_without_its_reference_or_with_another_is_refused() {
+        let spec = ScoreSpec::Lof {
+            output: "latent".into(),
+            latent_dim: 2,
+            k: 3,
+            reference: "lof_reference.npy".into(),
+            subsample: None,
+        };
+        assert_eq!(
+            Scorer::new(&spec, None).err(),
+            Some(ScorerError::MissingLofReference)
+        );
+        let points: Vec<f64> = (0..12).map(|i| f64::from(i) * 0.37 % 1.0).collect();
+        let reference = Arc::new(LofReference::fit(points, 3, 2).unwrap_or_else(|e| panic!("{e}")));
+        let e = Scorer::new(&spec, Some(reference)).expect_err("dim 3 / k 2");
+        assert_eq!(
+            e,
+            ScorerError::LofMismatch {
+                dim: 3,
+                k: 2,
+                latent_dim: 2,
+                manifest_k: 3
+            }
+        );
+        assert_eq!(
+            e.to_string(),
+            "lof reference has dim 3 and k 2, the manifest says 2 and 3"
+        );
     }
 }
