@@ -1,6 +1,6 @@
 //! The handle the device code holds.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
@@ -8,7 +8,7 @@ use tokio_util::sync::CancellationToken;
 use crate::config::ClientConfig;
 use crate::error::{ClientError, PushError};
 use crate::state::{Counters, Decision, GateState, Shared, Stats};
-use crate::worker::{Batch, Worker};
+use crate::worker::{Batch, RouteState, Worker, lock};
 
 /// Where the connection stands.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -19,6 +19,18 @@ pub enum Connection {
     Open { stream: u64 },
     /// The client stopped for good.
     Failed(ClientError),
+}
+
+/// Which server a client is on and which it used (see [`GateClient::route`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Route {
+    /// The server of the open stream; `None` while connecting, failing over or stopped.
+    pub current: Option<String>,
+    /// The servers streams opened on, in order; a server appears again only when the device came
+    /// back to it from another (reconnecting to the same server adds nothing).
+    pub servers: Vec<String>,
+    /// Streams opened on another server than the stream before (fail-overs, and returns home).
+    pub failovers: u64,
 }
 
 /// One device's connection to the gate server. Cheap to clone; every clone drives the same
@@ -42,6 +54,7 @@ struct Inner {
     /// subscriptions end when it stops.
     events: broadcast::Receiver<Decision>,
     conn: watch::Receiver<Connection>,
+    route: Arc<Mutex<RouteState>>,
     close: CancellationToken,
     channels: usize,
 }
@@ -76,12 +89,14 @@ impl GateClient {
         let (conn_tx, conn_rx) = watch::channel(Connection::Connecting { failures: 0 });
         let close = CancellationToken::new();
         let channels = config.channels.len();
+        let route = Arc::new(Mutex::new(RouteState::default()));
         let worker = Worker::new(
             config,
             shared.clone(),
             queue_rx,
             events,
             conn_tx,
+            route.clone(),
             close.clone(),
         );
         runtime.spawn(worker.run());
@@ -91,6 +106,7 @@ impl GateClient {
                 queue: queue_tx,
                 events: events_rx,
                 conn: conn_rx,
+                route,
                 close,
                 channels,
             }),
@@ -151,6 +167,26 @@ impl GateClient {
     /// The connection's state.
     pub fn connection(&self) -> Connection {
         self.inner.conn.borrow().clone()
+    }
+
+    /// The server of the open stream (one of [`ClientConfig::endpoints`]); `None` while
+    /// connecting, failing over or stopped. Takes a short lock: not for the control loop's tick.
+    pub fn server(&self) -> Option<String> {
+        lock(&self.inner.route)
+            .current
+            .as_deref()
+            .map(str::to_owned)
+    }
+
+    /// The server of the open stream, the servers used in order, and the fail-over count.
+    /// Takes a short lock: not for the control loop's tick.
+    pub fn route(&self) -> Route {
+        let r = lock(&self.inner.route);
+        Route {
+            current: r.current.as_deref().map(str::to_owned),
+            servers: r.used.iter().map(|s| s.to_string()).collect(),
+            failovers: r.failovers,
+        }
     }
 
     /// Waits until a stream is open (`Ok`) or the client has stopped for good (`Err`: refused,

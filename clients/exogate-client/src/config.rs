@@ -7,8 +7,13 @@ use crate::error::ClientError;
 /// Configuration of one device's gate stream. Build with [`ClientConfig::new`] and adjust fields.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ClientConfig {
-    /// Server address, e.g. `http://127.0.0.1:50051`.
-    pub endpoint: String,
+    /// The gate servers of the fleet, e.g. `["http://127.0.0.1:50051"]`, or one address per box
+    /// (`http://exogate-0.exogate-headless.exogate.svc:50051`, ...). The device streams to one box
+    /// at a time: its home box, chosen by a stable hash of `device_id` over this list
+    /// ([`crate::rendezvous_order`]), and on a lost stream or a refusal that retrying elsewhere
+    /// can fix (UNAVAILABLE, RESOURCE_EXHAUSTED, ...) the next box of its order. The order of the
+    /// list does not matter; at least one.
+    pub endpoints: Vec<String>,
     /// The device's identity, echoed in every decision.
     pub device_id: String,
     /// Model name, e.g. `ensemble-gait-phase`.
@@ -120,7 +125,8 @@ impl ClientTls {
 }
 
 impl ClientConfig {
-    /// A configuration with the defaults: hop 1, default version, deadline of one control period.
+    /// A configuration for one server with the defaults: hop 1, default version, deadline of one
+    /// control period.
     pub fn new(
         endpoint: impl Into<String>,
         device_id: impl Into<String>,
@@ -128,8 +134,30 @@ impl ClientConfig {
         channels: Vec<String>,
         sample_rate_hz: f64,
     ) -> Self {
+        Self::fleet(
+            [endpoint.into()],
+            device_id,
+            model,
+            channels,
+            sample_rate_hz,
+        )
+    }
+
+    /// A configuration for a fleet of servers (see [`ClientConfig::endpoints`]) with the
+    /// defaults of [`ClientConfig::new`].
+    pub fn fleet<I, S>(
+        endpoints: I,
+        device_id: impl Into<String>,
+        model: impl Into<String>,
+        channels: Vec<String>,
+        sample_rate_hz: f64,
+    ) -> Self
+    where
+        I: IntoIterator<Item = S>,
+        S: Into<String>,
+    {
         Self {
-            endpoint: endpoint.into(),
+            endpoints: endpoints.into_iter().map(Into::into).collect(),
             device_id: device_id.into(),
             model: model.into(),
             version: 0,
@@ -156,6 +184,15 @@ impl ClientConfig {
     pub fn device_token(mut self, token: impl Into<String>) -> Self {
         self.device_token = Some(DeviceToken(token.into()));
         self
+    }
+
+    /// This device's order over [`endpoints`](Self::endpoints): its home box first, then the
+    /// boxes it fails over to (see [`crate::rendezvous_order`]).
+    pub fn server_order(&self) -> Vec<&str> {
+        crate::fleet::rendezvous_order(&self.device_id, &self.endpoints)
+            .into_iter()
+            .map(|i| self.endpoints[i].as_str())
+            .collect()
     }
 
     /// Whether a device token is set.
@@ -201,14 +238,22 @@ impl ClientConfig {
         if self.queue_capacity == 0 || self.max_frame_samples == 0 || self.decision_buffer == 0 {
             return bad("queue_capacity, max_frame_samples and decision_buffer must be > 0".into());
         }
-        if let Err(e) = tonic::transport::Endpoint::from_shared(self.endpoint.clone()) {
-            return bad(format!("endpoint {:?}: {e}", self.endpoint));
+        if self.endpoints.is_empty() {
+            return bad("no endpoints".into());
         }
-        if self.tls.is_some() && !self.endpoint.starts_with("https://") {
-            return bad(format!(
-                "TLS is configured but the endpoint {:?} is not https://",
-                self.endpoint
-            ));
+        let mut keys = std::collections::HashSet::new();
+        for e in &self.endpoints {
+            if let Err(err) = tonic::transport::Endpoint::from_shared(e.clone()) {
+                return bad(format!("endpoint {e:?}: {err}"));
+            }
+            if self.tls.is_some() && !e.starts_with("https://") {
+                return bad(format!(
+                    "TLS is configured but the endpoint {e:?} is not https://"
+                ));
+            }
+            if !keys.insert(crate::fleet::endpoint_key(e)) {
+                return bad(format!("endpoint {e:?} is listed twice"));
+            }
         }
         if let Some(t) = &self.device_token {
             t.metadata()?;
@@ -319,8 +364,20 @@ mod tests {
         c.deadline = Some(Duration::from_millis(7));
         assert_eq!(c.deadline(), Duration::from_millis(7));
         assert!(c.validate().is_ok());
-        c.endpoint = "not a uri".into();
+        c.endpoints = vec!["not a uri".into()];
         assert!(matches!(c.validate(), Err(ClientError::Config(_))));
+        c.endpoints = vec![];
+        assert!(matches!(c.validate(), Err(ClientError::Config(_))));
+        c.endpoints = vec!["http://127.0.0.1:1".into(), "http://127.0.0.1:1/".into()];
+        assert!(matches!(c.validate(), Err(ClientError::Config(m)) if m.contains("twice")));
+        c.endpoints = vec!["http://127.0.0.1:1".into(), "http://127.0.0.1:2".into()];
+        assert!(c.validate().is_ok());
+        c.tls = Some(ClientTls {
+            ca_pem: Vec::new(),
+            identity: None,
+            domain: None,
+        });
+        assert!(matches!(c.validate(), Err(ClientError::Config(m)) if m.contains("https")));
     }
 
     #[test]

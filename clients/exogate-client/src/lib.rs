@@ -40,6 +40,37 @@
 //! The watchdog is evaluated inside `current()` from the samples' push times, so it holds even if
 //! the client's task is starved.
 //!
+//! Several servers (a fleet of boxes): give the list with [`ClientConfig::fleet`] (or set
+//! [`ClientConfig::endpoints`]). The device streams to its home box, picked by a stable
+//! rendezvous hash of its device id over the list ([`rendezvous_order`]; the Python client
+//! computes the same), so each device lands on the same box while that box is up and removing a
+//! box moves only its devices. When the stream is lost (the box died, drained or answered
+//! UNAVAILABLE), the client disengages ([`Reason::Disconnected`]) and at once opens a fresh
+//! stream on the next box of its order; it backs off only once every box has failed in a row.
+//! The fresh stream is disengaged ([`Reason::Connecting`]) until the new box's first decision,
+//! and that box warms the stream up (a full filter, then the hold) before it assists: the
+//! client never reports an assist the new box has not sent. A working stream is not moved back
+//! when the home box returns (no fail-back: it would cost the wearer a second gap and warm-up);
+//! the device goes home at its next reconnection, whose attempt order puts the box just lost
+//! last. [`GateClient::route`] says which server the handle is on, the servers it used in order
+//! and how often it failed over; [`Decision::server`] names each decision's server.
+//!
+//! ```no_run
+//! # fn demo(channels: Vec<String>) -> exogate_client::ClientConfig {
+//! use exogate_client::ClientConfig;
+//! ClientConfig::fleet(
+//!     [
+//!         "http://exogate-0.exogate-headless.exogate.svc:50051",
+//!         "http://exogate-1.exogate-headless.exogate.svc:50051",
+//!     ],
+//!     "exo-7",
+//!     "ensemble-gait-phase",
+//!     channels,
+//!     175.0,
+//! )
+//! # }
+//! ```
+//!
 //! TLS: set [`ClientConfig::tls`] (a [`ClientTls`] with the CA that signed the server's
 //! certificate, and for mTLS this device's certificate and key) and use an `https://` endpoint.
 //! A server started with `--tls-client-ca` refuses a stream whose device id the certificate does
@@ -64,10 +95,12 @@
 mod client;
 mod config;
 mod error;
+mod fleet;
 mod state;
 mod worker;
 
-pub use client::{Connection, Decisions, GateClient};
+pub use client::{Connection, Decisions, GateClient, Route};
 pub use config::{Backoff, ClientConfig, ClientTls, DEVICE_TOKEN_METADATA_KEY};
 pub use error::{ClientError, PushError, is_permanent};
+pub use fleet::{endpoint_key, home_index, rendezvous_order, rendezvous_weight};
 pub use state::{Decision, GateState, Reason, ShadowResult, Stats};

@@ -6,6 +6,7 @@
 //! the samples, so it holds even when the worker task is late or starved: a decision for the window
 //! after the last answered one is due `deadline` after that window's last sample was pushed.
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering, fence};
 use std::time::{Duration, Instant};
 
@@ -199,6 +200,9 @@ pub struct Decision {
     pub received_at: Instant,
     /// Number of the stream it came on (1 = the first stream opened, +1 per reconnection).
     pub stream: u64,
+    /// The server (one of [`crate::ClientConfig::endpoints`]) the decision came from; for a
+    /// local decision the server it concerns (the one connecting, lost or refusing).
+    pub server: Arc<str>,
     /// The routing group the stream opened (empty when it named a model).
     pub group: String,
     /// Shadow models' verdicts on windows up to this one (they never gate).
@@ -223,7 +227,12 @@ pub struct ShadowResult {
 }
 
 impl Decision {
-    pub(crate) fn from_pb(d: pb::Decision, received_at: Instant, stream: u64) -> Self {
+    pub(crate) fn from_pb(
+        d: pb::Decision,
+        received_at: Instant,
+        stream: u64,
+        server: Arc<str>,
+    ) -> Self {
         Self {
             seq: d.seq,
             assist: d.assist,
@@ -239,6 +248,7 @@ impl Decision {
             server_latency: Duration::from_micros(d.server_latency_us),
             received_at,
             stream,
+            server,
             group: d.group,
             shadows: d
                 .shadows
@@ -266,6 +276,7 @@ impl Decision {
         detail: String,
         received_at: Instant,
         stream: u64,
+        server: Arc<str>,
     ) -> Self {
         Self {
             seq,
@@ -282,6 +293,7 @@ impl Decision {
             server_latency: Duration::ZERO,
             received_at,
             stream,
+            server,
             group: String::new(),
             shadows: Vec::new(),
         }
@@ -307,6 +319,8 @@ pub struct Stats {
     pub connect_attempts: u64,
     /// Streams opened.
     pub streams_opened: u64,
+    /// Streams opened on another server than the stream before (failing over, or back).
+    pub failovers: u64,
     /// Times the watchdog tripped (counted by the worker, one per overdue window).
     pub watchdog_trips: u64,
 }
@@ -321,6 +335,7 @@ pub(crate) struct Counters {
     pub decisions: AtomicU64,
     pub connect_attempts: AtomicU64,
     pub streams_opened: AtomicU64,
+    pub failovers: AtomicU64,
     pub watchdog_trips: AtomicU64,
 }
 
@@ -340,6 +355,7 @@ impl Counters {
             decisions: g(&self.decisions),
             connect_attempts: g(&self.connect_attempts),
             streams_opened: g(&self.streams_opened),
+            failovers: g(&self.failovers),
             watchdog_trips: g(&self.watchdog_trips),
         }
     }

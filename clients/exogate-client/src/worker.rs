@@ -1,8 +1,8 @@
 //! The worker task: connect, open, stream samples out and decisions in; on any loss publish a
 //! local disengage, back off and reconnect; stop for good on a permanent refusal.
 
-use std::sync::Arc;
 use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use exogate_proto::v1 as pb;
@@ -15,6 +15,7 @@ use tonic::transport::{Channel, Endpoint};
 use crate::client::Connection;
 use crate::config::ClientConfig;
 use crate::error::{ClientError, is_permanent};
+use crate::fleet;
 use crate::state::{Counters, Decision, Published, Reason, Shared};
 
 /// Samples queued by `push_samples`.
@@ -41,6 +42,19 @@ enum OpenError {
 /// Outbound messages buffered towards the transport.
 const OUTBOUND: usize = 64;
 
+/// Which server the handle is on and which it used: written by the worker, read by
+/// [`crate::GateClient::route`].
+#[derive(Debug, Default)]
+pub(crate) struct RouteState {
+    /// The server of the open stream; `None` while connecting or stopped.
+    pub current: Option<Arc<str>>,
+    /// The servers streams opened on, in order, a server repeated only when the device came back
+    /// to it from another.
+    pub used: Vec<Arc<str>>,
+    /// Streams opened on another server than the stream before.
+    pub failovers: u64,
+}
+
 #[derive(Debug)]
 pub(crate) struct Worker {
     cfg: ClientConfig,
@@ -48,7 +62,14 @@ pub(crate) struct Worker {
     queue: mpsc::Receiver<Batch>,
     events: broadcast::Sender<Decision>,
     conn: watch::Sender<Connection>,
+    route: Arc<Mutex<RouteState>>,
     close: CancellationToken,
+    /// The endpoints, shared with the decisions that name them.
+    servers: Vec<Arc<str>>,
+    /// The device's order over them (indices): its home box first.
+    order: Vec<usize>,
+    /// The server this worker is on, or trying, or last lost (index into `servers`).
+    at: usize,
     /// Streams opened so far.
     streams: u64,
     /// Seq of the last decision (server or local).
@@ -57,12 +78,14 @@ pub(crate) struct Worker {
 }
 
 impl Worker {
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         cfg: ClientConfig,
         shared: Arc<Shared>,
         queue: mpsc::Receiver<Batch>,
         events: broadcast::Sender<Decision>,
         conn: watch::Sender<Connection>,
+        route: Arc<Mutex<RouteState>>,
         close: CancellationToken,
     ) -> Self {
         // Jitter seed: distinct per device and start time (only used when jitter is on).
@@ -72,28 +95,55 @@ impl Worker {
         for b in cfg.device_id.bytes() {
             rng = rng.rotate_left(5) ^ u64::from(b);
         }
+        let servers: Vec<Arc<str>> = cfg
+            .endpoints
+            .iter()
+            .map(|e| Arc::from(e.as_str()))
+            .collect();
+        let order = fleet::rendezvous_order(&cfg.device_id, &cfg.endpoints);
+        let at = order.first().copied().unwrap_or(0);
         Self {
             cfg,
             shared,
             queue,
             events,
             conn,
+            route,
             close,
+            servers,
+            order,
+            at,
             streams: 0,
             last_seq: 0,
             rng,
         }
     }
 
+    /// Connects to the device's home box; on a lost stream or a transient failure tries the next
+    /// box of its attempt order at once, and backs off (exponentially, per round) only once every
+    /// box has failed in a row. After losing a stream on box X the attempt order is the device's
+    /// order with X last: its home box first when that is up again. A working stream is never
+    /// closed to move back home (no fail-back: that would cost the wearer a second gap and
+    /// warm-up); the device returns home at its next reconnection.
     pub async fn run(mut self) {
+        // Consecutive failed attempts (any box), and consecutive failed rounds (every box).
         let mut failures = 0u32;
+        let mut rounds = 0u32;
+        // The attempt order, the next position in it, and the failures of this round (a lost
+        // stream counts as its box's failure).
+        let mut plan = self.order.clone();
+        let mut pos = 0usize;
+        let mut failed = 0usize;
+        let n = plan.len().max(1);
         let error = loop {
             if self.close.is_cancelled() {
                 break ClientError::Closed;
             }
+            self.at = plan[pos % n];
+            let server = self.servers[self.at].clone();
             self.conn.send_replace(Connection::Connecting { failures });
             Counters::add(&self.shared.counters.connect_attempts, 1);
-            let open = open(self.cfg.clone());
+            let open = open(self.cfg.clone(), server.clone());
             let opened = match self.discard_until(open).await {
                 None => break ClientError::Closed,
                 Some(r) => r,
@@ -103,18 +153,21 @@ impl Worker {
                     let decided = self.shared.counters.decisions.load(Ordering::Relaxed);
                     self.streams += 1;
                     Counters::add(&self.shared.counters.streams_opened, 1);
+                    self.opened_on(&server);
                     self.conn.send_replace(Connection::Open {
                         stream: self.streams,
                     });
-                    tracing::info!(device = %self.cfg.device_id, stream = self.streams, "gate stream open");
+                    tracing::info!(device = %self.cfg.device_id, stream = self.streams, %server, "gate stream open");
                     self.local(
                         Reason::Connecting,
                         format!(
-                            "stream {} open; waiting for its first decision",
+                            "stream {} open on {server}; waiting for its first decision",
                             self.streams
                         ),
                     );
-                    match self.stream(tx, inbound).await {
+                    let end = self.stream(tx, inbound).await;
+                    lock(&self.route).current = None;
+                    match end {
                         End::Closed => break ClientError::Closed,
                         // A stream that decided something resets the backoff; one lost before
                         // its first decision counts as a failed attempt (no tight reconnect loop
@@ -122,9 +175,14 @@ impl Worker {
                         End::Lost(why) => {
                             if self.shared.counters.decisions.load(Ordering::Relaxed) > decided {
                                 failures = 0;
+                                rounds = 0;
                             } else {
                                 failures += 1;
                             }
+                            // Next: the first other box of the order; the lost one last.
+                            plan = fleet::after_loss(&self.order, self.at);
+                            pos = 0;
+                            failed = 1;
                             why
                         }
                     }
@@ -136,13 +194,15 @@ impl Worker {
                         model: self.cfg.model.clone(),
                         version: self.cfg.version,
                     };
-                    tracing::error!(device = %self.cfg.device_id, error = %e, "gate stream refused; not retrying");
+                    tracing::error!(device = %self.cfg.device_id, error = %e, %server, "gate stream refused; not retrying");
                     self.local(Reason::Refused, e.to_string());
                     self.conn.send_replace(Connection::Failed(e.clone()));
                     return;
                 }
                 Err(OpenError::Transient(why)) => {
                     failures += 1;
+                    failed += 1;
+                    pos += 1;
                     why
                 }
             };
@@ -154,25 +214,48 @@ impl Worker {
                     last: why,
                 };
             }
-            let delay = self
-                .cfg
-                .backoff
-                .delay(failures.saturating_sub(1), &mut self.rng);
-            tracing::warn!(device = %self.cfg.device_id, %why, ?delay, failures, "gate stream down; reconnecting");
-            self.local(
-                Reason::Disconnected,
-                format!("{why}; reconnecting in {delay:?}"),
-            );
-            if self
-                .discard_until(tokio::time::sleep(delay))
-                .await
-                .is_none()
+            // Every box of the round failed (one box: every failure): back off, start over.
+            let delay = if failed >= n {
+                failed = 0;
+                rounds += 1;
+                self.cfg
+                    .backoff
+                    .delay(rounds.saturating_sub(1), &mut self.rng)
+            } else {
+                Duration::ZERO
+            };
+            let next = &self.servers[plan[pos % n]];
+            tracing::warn!(device = %self.cfg.device_id, %why, %server, %next, ?delay, failures, "gate stream down; reconnecting");
+            let detail = if *next == server {
+                format!("{server}: {why}; reconnecting in {delay:?}")
+            } else {
+                format!("{server}: {why}; failing over to {next} in {delay:?}")
+            };
+            self.local(Reason::Disconnected, detail);
+            if !delay.is_zero()
+                && self
+                    .discard_until(tokio::time::sleep(delay))
+                    .await
+                    .is_none()
             {
                 break ClientError::Closed;
             }
         };
         self.local(Reason::Closed, error.to_string());
         self.conn.send_replace(Connection::Failed(error));
+    }
+
+    /// Records that a stream opened on `server`.
+    fn opened_on(&mut self, server: &Arc<str>) {
+        let mut r = lock(&self.route);
+        if r.used.last().is_some_and(|s| s != server) {
+            r.failovers += 1;
+            Counters::add(&self.shared.counters.failovers, 1);
+        }
+        if r.used.last() != Some(server) {
+            r.used.push(server.clone());
+        }
+        r.current = Some(server.clone());
     }
 
     /// Publishes and broadcasts a local (disengaging) decision.
@@ -191,6 +274,7 @@ impl Worker {
             detail,
             self.shared.instant(now),
             self.streams,
+            self.servers[self.at].clone(),
         ));
     }
 
@@ -236,7 +320,12 @@ impl Worker {
                 msg = inbound.message() => match msg {
                     Ok(Some(d)) => {
                         let now = self.shared.now_ns();
-                        let d = Decision::from_pb(d, self.shared.instant(now), self.streams);
+                        let d = Decision::from_pb(
+                            d,
+                            self.shared.instant(now),
+                            self.streams,
+                            self.servers[self.at].clone(),
+                        );
                         self.last_seq = d.seq;
                         self.shared.publish(Published {
                             assist: d.assist,
@@ -302,6 +391,7 @@ impl Worker {
                             ),
                             Instant::now(),
                             self.streams,
+                            self.servers[self.at].clone(),
                         ));
                     }
                     if sent_since_decision && quiet_since.elapsed() > self.cfg.silence_timeout {
@@ -345,6 +435,7 @@ impl Worker {
 /// Connects and opens the gate stream: `Ok` once the server has accepted the `Open`.
 async fn open(
     cfg: ClientConfig,
+    server: Arc<str>,
 ) -> Result<
     (
         mpsc::Sender<pb::StreamRequest>,
@@ -352,8 +443,8 @@ async fn open(
     ),
     OpenError,
 > {
-    let mut endpoint = Endpoint::from_shared(cfg.endpoint.clone())
-        .map_err(|e| OpenError::Transient(format!("endpoint {}: {e}", cfg.endpoint)))?;
+    let mut endpoint = Endpoint::from_shared(server.to_string())
+        .map_err(|e| OpenError::Transient(format!("endpoint {server}: {e}")))?;
     if let Some(tls) = &cfg.tls {
         endpoint = endpoint
             .tls_config(tls.tonic())
@@ -371,11 +462,7 @@ async fn open(
             OpenError::Transient(format!("connect timed out after {:?}", cfg.connect_timeout))
         })?
         .map_err(|e| {
-            OpenError::Transient(format!(
-                "cannot connect to {}: {}",
-                cfg.endpoint,
-                error_chain(&e)
-            ))
+            OpenError::Transient(format!("cannot connect to {server}: {}", error_chain(&e)))
         })?;
     let mut client = PbClient::new(channel);
     let (tx, rx) = mpsc::channel(OUTBOUND);
@@ -426,4 +513,9 @@ fn error_chain(e: &dyn std::error::Error) -> String {
         cur = c.source();
     }
     s
+}
+
+/// The route state, also after a panic elsewhere (it holds plain data).
+pub(crate) fn lock(m: &Mutex<RouteState>) -> MutexGuard<'_, RouteState> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }

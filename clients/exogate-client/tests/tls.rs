@@ -106,7 +106,7 @@ fn tls_config(
     device: &str,
 ) -> exogate_client::ClientConfig {
     let mut cfg = client_config(addr, 35);
-    cfg.endpoint = format!("https://127.0.0.1:{}", addr.port());
+    cfg.endpoints = vec![format!("https://127.0.0.1:{}", addr.port())];
     cfg.device_id = device.into();
     cfg.tls = Some(ClientTls {
         ca_pem: std::fs::read(dir.join("ca.pem")).unwrap(),
@@ -159,7 +159,7 @@ async fn a_device_streams_over_mtls_and_a_foreign_device_id_is_refused() {
 
     // TLS settings with a plaintext endpoint: refused before any connection.
     let mut cfg = tls_config(dir.path(), server.grpc_addr, "exo-rust-tls");
-    cfg.endpoint = format!("http://{}", server.grpc_addr);
+    cfg.endpoints = vec![format!("http://{}", server.grpc_addr)];
     assert!(matches!(
         GateClient::spawn(cfg),
         Err(ClientError::Config(_))
