@@ -204,3 +204,99 @@ pub async fn eventually(limit: Duration, what: &str, mut cond: impl FnMut() -> b
         tokio::time::sleep(Duration::from_millis(1)).await;
     }
 }
+
+/// `seconds` of generated treadmill walking (16 channels, 175 Hz, row-major): in distribution
+/// for the bundled gait model, so the gate assists on it once warmed up.
+pub fn walking(seconds: f64) -> Vec<f32> {
+    let s = exo_sim::Subject::from_seed("client-failover", 4242);
+    let t = exo_sim::synthesize_trial(
+        &s,
+        exo_sim::Activity::Walk,
+        exo_sim::Condition::new(exo_sim::Setting::Treadmill, true, 1.2, 0.0),
+        seconds,
+        17,
+    );
+    t.data
+}
+
+impl Pusher {
+    /// Pushes the rows of `data` (row-major, 16 channels) at `rate` from a plain thread until
+    /// stopped or the data ends.
+    pub fn start_data(client: GateClient, rate: f64, data: Arc<Vec<f32>>) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let handle = std::thread::spawn(move || {
+            let start = Instant::now();
+            let rows = (data.len() / 16) as u64;
+            let mut seq = 0u64;
+            while !flag.load(Ordering::Relaxed) && seq < rows {
+                let due = start + Duration::from_secs_f64(seq as f64 / rate);
+                if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(wait);
+                }
+                let i = (seq * 16) as usize;
+                let _ = client.push_samples(seq, &data[i..i + 16]);
+                seq += 1;
+            }
+            seq
+        });
+        Self {
+            stop,
+            handle: Some(handle),
+        }
+    }
+}
+
+/// A real server on its own runtime: [`GateBox::kill`] drops that runtime with every task on it,
+/// so its sockets close at once without a drain, as when the process dies (SIGKILL).
+pub struct GateBox {
+    pub addr: SocketAddr,
+    runtime: Option<tokio::runtime::Runtime>,
+    server: Option<RunningServer>,
+}
+
+impl GateBox {
+    /// Starts a server on `addr` (port 0: any). Call from outside any runtime.
+    pub fn start(addr: SocketAddr) -> Self {
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let server = runtime.block_on(start_server(addr));
+        Self {
+            addr: server.grpc_addr,
+            runtime: Some(runtime),
+            server: Some(server),
+        }
+    }
+
+    pub fn endpoint(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// The process dies: no drain, no last decision; connections reset.
+    pub fn kill(mut self) {
+        drop(self.server.take());
+        if let Some(rt) = self.runtime.take() {
+            rt.shutdown_background();
+        }
+    }
+
+    /// A graceful shutdown (SIGTERM): draining decisions, then the streams end.
+    pub fn stop(mut self) {
+        if let (Some(rt), Some(s)) = (self.runtime.take(), self.server.take()) {
+            rt.block_on(s.stop()).unwrap();
+            rt.shutdown_background();
+        }
+    }
+}
+
+impl Drop for GateBox {
+    fn drop(&mut self) {
+        drop(self.server.take());
+        if let Some(rt) = self.runtime.take() {
+            rt.shutdown_background();
+        }
+    }
+}
