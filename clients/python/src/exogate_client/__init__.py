@@ -12,13 +12,20 @@ from .client import (
     GateState,
     GaveUp,
     Reason,
+    Route,
     ShadowResult,
     Stats,
     StreamRefused,
     Tls,
 )
 
+from .fleet import endpoint_key, home_index, rendezvous_order, rendezvous_weight
+
 __all__ = [
+    "endpoint_key",
+    "home_index",
+    "rendezvous_order",
+    "rendezvous_weight",
     "CHANNELS",
     "DEVICE_TOKEN_METADATA_KEY",
     "PERMANENT_CODES",
@@ -30,6 +37,7 @@ __all__ = [
     "GateState",
     "GaveUp",
     "Reason",
+    "Route",
     "ShadowResult",
     "Stats",
     "StreamRefused",

@@ -9,6 +9,17 @@ The watchdog is evaluated inside ``current()`` from the samples' push times: the
 window after the last decided one is due ``deadline`` after that window's last sample was pushed
 (default: one control period, ``hop / sample_rate_hz``), and a decision older than one period plus
 the deadline is stale. So it holds even when the client's threads are starved.
+
+Several servers (a fleet of boxes): pass a list of targets. The device streams to its home box,
+picked by a stable rendezvous hash of its device id over the list (:mod:`exogate_client.fleet`,
+the same as the Rust client's), and on a lost stream fails over at once to the next box of its
+order, opening a fresh stream there; it backs off only once every box has failed in a row. The
+client is disengaged through the gap (``DISCONNECTED``, then ``CONNECTING`` until the new box's
+first decision), and the new box warms the fresh stream up (a full filter, then the hold) before
+it assists. A working stream is not moved back when the home box returns (no fail-back: that
+would cost the wearer a second gap and warm-up); after a loss the attempt order puts the box
+just lost last, so the device goes home at its next reconnection. :meth:`GateClient.route` says
+which box the client is on, the boxes it used in order and how often it failed over.
 """
 
 from __future__ import annotations
@@ -21,10 +32,11 @@ import random
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Iterator, List, Optional, Sequence, Tuple
+from typing import Iterator, List, Optional, Sequence, Tuple, Union
 
 import grpc
 
+from . import fleet
 from ._pb.exogate.v1 import gate_pb2 as pb
 from ._pb.exogate.v1 import gate_pb2_grpc as pb_grpc
 
@@ -204,6 +216,9 @@ class Decision:
     group: str = ""
     #: Shadow models' verdicts on windows up to this one (they never gate).
     shadows: Tuple["ShadowResult", ...] = ()
+    #: The server (one of the client's targets) it came from; for a local decision the server it
+    #: concerns (connecting to, lost, refusing).
+    server: str = ""
 
 
 @dataclass(frozen=True)
@@ -278,8 +293,23 @@ class Stats:
     decisions: int = 0
     connect_attempts: int = 0
     streams_opened: int = 0
+    #: Streams opened on another server than the stream before (failing over, or back home).
+    failovers: int = 0
     watchdog_trips: int = 0
     lagged_decisions: int = 0
+
+
+@dataclass(frozen=True)
+class Route:
+    """Which server a client is on and which it used."""
+
+    #: The server of the open stream; None while connecting, failing over or stopped.
+    current: Optional[str]
+    #: The servers streams opened on, in order; one appears again only when the device came back
+    #: to it from another (reconnecting to the same server adds nothing).
+    servers: Tuple[str, ...]
+    #: Streams opened on another server than the stream before.
+    failovers: int
 
 
 @dataclass(frozen=True)
@@ -318,7 +348,8 @@ _CLOSED = object()
 class GateClient:
     """One exoskeleton's connection to the gate server.
 
-    ``target`` is ``host:port`` (e.g. ``127.0.0.1:50051``). Call :meth:`start` (or use it as a
+    ``target`` is ``host:port`` (e.g. ``127.0.0.1:50051``), or a list of them for a fleet of
+    servers (see the module's documentation). Call :meth:`start` (or use it as a
     context manager), then :meth:`push_samples` every tick and read :meth:`current`.
 
     ``device_token``: this device's token for a server started with ``--device-tokens``, sent as
@@ -330,7 +361,7 @@ class GateClient:
 
     def __init__(
         self,
-        target: str,
+        target: Union[str, Sequence[str]],
         device_id: str,
         model: str,
         channels: Sequence[str],
@@ -372,7 +403,21 @@ class GateClient:
                     "device_token must be a non-empty str of printable ASCII without spaces at its ends"
                 )
             self._metadata = ((DEVICE_TOKEN_METADATA_KEY, device_token),)
-        self.target = target
+        targets = [target] if isinstance(target, str) else list(target)
+        if not targets or not all(isinstance(t, str) and t.strip() for t in targets):
+            raise ValueError("target must be a non-empty host:port or a non-empty list of them")
+        keys = [fleet.endpoint_key(t) for t in targets]
+        if len(set(keys)) != len(keys):
+            raise ValueError(f"a target is listed twice: {targets}")
+        #: Every server of the fleet, as given.
+        self.targets: List[str] = targets
+        #: The device's order over them: its home box first, then the boxes it fails over to.
+        self.order: List[str] = [targets[i] for i in fleet.rendezvous_order(device_id, targets)]
+        #: The server being used or tried (the home box before the first attempt).
+        self.target = self.order[0]
+        self._current: Optional[str] = None
+        self._used: List[str] = []
+        self._failovers = 0
         self.tls = tls
         self.device_id = device_id
         self.model = model
@@ -510,6 +555,15 @@ class GateClient:
         return self._error
 
     @property
+    def server(self) -> Optional[str]:
+        """The server of the open stream; None while connecting, failing over or stopped."""
+        return self._current
+
+    def route(self) -> Route:
+        """The server of the open stream, the servers used in order, the fail-over count."""
+        return Route(self._current, tuple(self._used), self._failovers)
+
+    @property
     def connected(self) -> bool:
         return self._ready.is_set() and self._error is None and not self._stopped
 
@@ -548,7 +602,7 @@ class GateClient:
             self._publish(False, 0.0, reason, seq)
         self._emit(
             Decision(seq, False, 0.0, reason, detail, None, None, None, float("nan"), "", 0, 0.0,
-                     time.monotonic(), self._streams)
+                     time.monotonic(), self._streams, server=self.target)
         )
 
     def _finish(self, error: ClientError) -> None:
@@ -559,31 +613,49 @@ class GateClient:
         self._emit(_CLOSED)
 
     def _run(self) -> None:
+        # Consecutive failed attempts (any box) and failed rounds (every box failed in a row).
         failures = 0
+        rounds = 0
+        # The attempt order, the next position in it, this round's failures (a lost stream
+        # counts as its box's failure).
+        home_first = list(self.order)
+        plan = list(home_first)
+        pos = 0
+        failed = 0
+        n = len(plan)
         error: ClientError = ClientClosed("the client is closed")
         try:
             while not self._closing.is_set():
                 self._discard()
+                self.target = plan[pos % n]
+                server = self.target
                 self._stats.connect_attempts += 1
                 try:
-                    call, channel, conn = self._open()
+                    call, channel, conn = self._open(server)
                 except _Permanent as e:
                     error = StreamRefused(e.code, e.details, self.model, self.version)
-                    log.error("%s: %s; not retrying", self.device_id, error)
+                    log.error("%s: %s (%s); not retrying", self.device_id, error, server)
                     break
                 except _Transient as e:
                     failures += 1
+                    failed += 1
+                    pos += 1
                     why = str(e)
                 else:
                     decided = self._stats.decisions
                     self._streams += 1
                     self._stats.streams_opened += 1
-                    log.info("%s: gate stream %d open", self.device_id, self._streams)
-                    self._local(Reason.CONNECTING, f"stream {self._streams} open; waiting for its first decision")
+                    self._opened_on(server)
+                    log.info("%s: gate stream %d open on %s", self.device_id, self._streams, server)
+                    self._local(
+                        Reason.CONNECTING,
+                        f"stream {self._streams} open on {server}; waiting for its first decision",
+                    )
                     self._ready.set()
                     try:
                         why = self._stream(call, conn)
                     finally:
+                        self._current = None
                         conn.stop.set()
                         call.cancel()
                         channel.close()
@@ -591,16 +663,35 @@ class GateClient:
                         break
                     # A stream that decided something resets the backoff; one lost before its
                     # first decision counts as a failed attempt.
-                    failures = 0 if self._stats.decisions > decided else failures + 1
+                    if self._stats.decisions > decided:
+                        failures = 0
+                        rounds = 0
+                    else:
+                        failures += 1
+                    # Next: the first other box of the order; the lost one last.
+                    plan = [home_first[i] for i in
+                            fleet.after_loss(range(n), home_first.index(server))]
+                    pos = 0
+                    failed = 1
                 limit = self.backoff.max_retries
                 if limit is not None and failures > limit:
                     error = GaveUp(f"gave up after {failures} failed connection attempts; last error: {why}")
                     break
-                delay = self.backoff.delay(max(failures - 1, 0), self._rng)
-                log.warning("%s: gate stream down (%s); reconnecting in %.3f s", self.device_id, why, delay)
-                self._local(Reason.DISCONNECTED, f"{why}; reconnecting in {delay:.3f} s")
+                delay = 0.0
+                if failed >= n:
+                    failed = 0
+                    rounds += 1
+                    delay = self.backoff.delay(max(rounds - 1, 0), self._rng)
+                nxt = plan[pos % n]
+                log.warning("%s: gate stream on %s down (%s); next %s in %.3f s",
+                            self.device_id, server, why, nxt, delay)
+                if nxt == server:
+                    self._local(Reason.DISCONNECTED, f"{server}: {why}; reconnecting in {delay:.3f} s")
+                else:
+                    self._local(Reason.DISCONNECTED,
+                                f"{server}: {why}; failing over to {nxt} in {delay:.3f} s")
                 end = time.monotonic() + delay
-                while not self._closing.wait(min(0.01, max(0.0, end - time.monotonic()))):
+                while delay > 0 and not self._closing.wait(min(0.01, max(0.0, end - time.monotonic()))):
                     self._discard()
                     if time.monotonic() >= end:
                         break
@@ -608,6 +699,14 @@ class GateClient:
             log.exception("%s: client thread failed", self.device_id)
             error = ClientClosed(f"client thread failed: {e!r}")
         self._finish(error)
+
+    def _opened_on(self, server: str) -> None:
+        if self._used and self._used[-1] != server:
+            self._failovers += 1
+            self._stats.failovers += 1
+        if not self._used or self._used[-1] != server:
+            self._used.append(server)
+        self._current = server
 
     def _discard(self) -> None:
         """Drops what was pushed while no stream was open."""
@@ -618,19 +717,19 @@ class GateClient:
                 return
             self._stats.discarded_samples += len(vals) // self._c
 
-    def _open(self):
+    def _open(self, target: str):
         options = [
             ("grpc.keepalive_time_ms", 10_000),
             ("grpc.keepalive_timeout_ms", 5_000),
         ]
         if self.tls is None:
-            channel = grpc.insecure_channel(self.target, options=options)
+            channel = grpc.insecure_channel(target, options=options)
         else:
             if self.tls.server_name:
                 options.append(("grpc.ssl_target_name_override", self.tls.server_name))
-            channel = grpc.secure_channel(self.target, self.tls.credentials(), options=options)
+            channel = grpc.secure_channel(target, self.tls.credentials(), options=options)
         try:
-            self._wait_connected(channel)
+            self._wait_connected(channel, target)
             conn = _Conn(quiet_since=time.monotonic())
             call = pb_grpc.GateStub(channel).Stream(self._requests(conn), metadata=self._metadata)
             # Headers (accepted) or the status (refused) arrive in one round trip.
@@ -650,7 +749,7 @@ class GateClient:
             channel.close()
             raise
 
-    def _wait_connected(self, channel) -> None:
+    def _wait_connected(self, channel, target: str) -> None:
         """READY within the connect timeout; a failed connection fails the attempt at once (our
         backoff, not gRPC's, spaces the retries)."""
         states: "queue.Queue" = queue.Queue()
@@ -660,7 +759,7 @@ class GateClient:
             while True:
                 left = end - time.monotonic()
                 if left <= 0:
-                    raise _Transient(f"cannot connect to {self.target} within {self.connect_timeout} s")
+                    raise _Transient(f"cannot connect to {target} within {self.connect_timeout} s")
                 try:
                     s = states.get(timeout=min(left, 0.05))
                 except queue.Empty:
@@ -670,7 +769,7 @@ class GateClient:
                 if s is grpc.ChannelConnectivity.READY:
                     return
                 if s in (grpc.ChannelConnectivity.TRANSIENT_FAILURE, grpc.ChannelConnectivity.SHUTDOWN):
-                    raise _Transient(f"cannot connect to {self.target} ({s.name.lower()})")
+                    raise _Transient(f"cannot connect to {target} ({s.name.lower()})")
         finally:
             channel.unsubscribe(states.put)
 
@@ -716,11 +815,12 @@ class GateClient:
     def _stream(self, call, conn: _Conn) -> Optional[str]:
         """Runs an open stream; returns why it was lost, or None when closing."""
         stream = self._streams
+        server = self.target
 
         def read():
             try:
                 for d in call:
-                    self._on_decision(d, stream, conn)
+                    self._on_decision(d, stream, conn, server)
                 conn.end = "the server ended the stream"
             except grpc.RpcError as e:
                 conn.end = f"stream failed ({e.code().name}): {e.details()}"
@@ -751,7 +851,7 @@ class GateClient:
             if conn.sent_since_decision and time.monotonic() - conn.quiet_since > self.silence_timeout:
                 return f"no decision for {self.silence_timeout} s while sending samples"
 
-    def _on_decision(self, d, stream: int, conn: _Conn) -> None:
+    def _on_decision(self, d, stream: int, conn: _Conn, server: str) -> None:
         now = time.monotonic()
         reason = _FROM_PB.get(d.reason, Reason.UNSPECIFIED)
         torque = d.torque_scale if d.assist else 0.0
@@ -776,6 +876,7 @@ class GateClient:
                 server_latency_s=d.server_latency_us / 1e6,
                 received_at=now,
                 stream=stream,
+                server=server,
                 group=d.group,
                 shadows=tuple(
                     ShadowResult(
