@@ -800,6 +800,10 @@ def test_zenoh_configs_parse():
 # Kubernetes
 
 
+# The server's workload: a StatefulSet of N boxes (a multi-box fleet, docs/DEPLOY.md).
+WORKLOAD = ("StatefulSet", "exogate")
+
+
 def k8s_docs() -> dict[str, list[dict]]:
     out = {}
     for f in sorted(K8S.glob("*.yaml")):
@@ -830,7 +834,7 @@ def test_k8s_manifests_parse_and_are_all_listed():
     assert listed == set(docs) - examples, "kustomization.yaml must list every manifest"
     assert not any(d["kind"] == "Secret" for n in listed for d in docs[n]), "no token in the repository"
     kinds = {d["kind"] for n in listed for d in docs[n]}
-    assert {"Namespace", "Deployment", "Service", "ConfigMap"} <= kinds
+    assert {"Namespace", "StatefulSet", "Service", "ConfigMap", "PodDisruptionBudget"} <= kinds
     ns = [d["metadata"]["name"] for n in listed for d in docs[n] if d["kind"] == "Namespace"]
     assert ns == [kust["namespace"]]
 
@@ -848,7 +852,7 @@ def example_secrets() -> dict[str, dict]:
 
 def test_k8s_deployment():
     objs = k8s_objects()
-    dep = objs[("Deployment", "exogate")]
+    dep = objs[WORKLOAD]
     pod = dep["spec"]["template"]["spec"]
     c = _container(pod, "exogate")
     env = {e["name"]: e.get("value") for e in c["env"]}
@@ -910,7 +914,7 @@ def test_k8s_deployment():
 def test_k8s_service():
     objs = k8s_objects()
     svc = objs[("Service", "exogate")]
-    pod = objs[("Deployment", "exogate")]["spec"]["template"]
+    pod = objs[WORKLOAD]["spec"]["template"]
     c = _container(pod["spec"], "exogate")
     cports = {p["name"]: p["containerPort"] for p in c["ports"]}
     ports = {p["name"]: p for p in svc["spec"]["ports"]}
@@ -984,7 +988,7 @@ def test_k8s_kustomize_build():
     for d in docs:
         if d["kind"] != "Namespace":
             assert d["metadata"]["namespace"] == kust["namespace"], d["kind"]
-    dep = [d for d in docs if d["kind"] == "Deployment"][0]
+    dep = [d for d in docs if d["kind"] == WORKLOAD[0]][0]
     image = kust["images"][0]
     want = f"{image['newName']}:{image['newTag']}"
     pod = dep["spec"]["template"]["spec"]
@@ -1029,7 +1033,7 @@ def _flag(var: str) -> str:
 
 def _k8s_pod() -> tuple[dict, dict, dict]:
     """(the pod template, its spec, the exogate container)."""
-    template = k8s_objects()[("Deployment", "exogate")]["spec"]["template"]
+    template = k8s_objects()[WORKLOAD]["spec"]["template"]
     return template, template["spec"], _container(template["spec"], "exogate")
 
 
@@ -1098,7 +1102,7 @@ def test_k8s_token_and_tls_come_from_read_only_secret_volumes():
 
 
 def pod_labels() -> dict:
-    return k8s_objects()[("Deployment", "exogate")]["spec"]["template"]["metadata"]["labels"]
+    return k8s_objects()[WORKLOAD]["spec"]["template"]["metadata"]["labels"]
 
 
 def _env_entries(doc) -> list[tuple[str, object]]:
@@ -1122,7 +1126,7 @@ def _env_entries(doc) -> list[tuple[str, object]]:
 
 def test_no_admin_token_literal_in_manifests_or_compose():
     files = [*sorted(K8S.glob("*.yaml")), *sorted(COMPOSE.glob("*.y*ml")), *sorted((DEPLOY / "prometheus").glob("*.yml"))]
-    assert K8S / "deployment.yaml" in files and COMPOSE / "compose.yaml" in files
+    assert K8S / "statefulset.yaml" in files and COMPOSE / "compose.yaml" in files
     for f in files:
         text = f.read_text()
         m = TOKEN_LITERAL.search(text)
@@ -1813,3 +1817,214 @@ def test_server_syscalls_stay_inside_the_unit_filter(tmp_path):
         assert not outside, f"system calls outside the unit's SystemCallFilter=: {outside}"
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------------
+# A multi-box fleet (docs/DEPLOY.md, "Multi-box fleet"): N boxes the devices address one by one,
+# one Zenoh router, Prometheus on every box, and a check that the boxes serve the same models.
+
+HEADLESS = ("Service", "exogate-headless")
+CHECK_MODELS = DEPLOY / "check-fleet-models.py"
+
+
+def _fleet_names() -> tuple[dict, dict, str, list[str]]:
+    """(the StatefulSet, the headless Service, the namespace, every box's DNS name)."""
+    objs = k8s_objects()
+    sts, svc = objs[WORKLOAD], objs[HEADLESS]
+    ns = yaml.safe_load((K8S / "kustomization.yaml").read_text())["namespace"]
+    names = [f"{sts['metadata']['name']}-{i}.{svc['metadata']['name']}.{ns}.svc.cluster.local"
+             for i in range(sts["spec"]["replicas"])]
+    return sts, svc, ns, names
+
+
+def test_k8s_statefulset_is_a_fleet_of_separately_addressable_boxes():
+    objs = k8s_objects()
+    sts, svc, ns, names = _fleet_names()
+    spec = sts["spec"]
+    labels = spec["template"]["metadata"]["labels"]
+    assert spec["replicas"] >= 2, "one box is no fleet"
+    # Addressable one by one: the pods' stable names under a headless Service that selects them.
+    assert spec["serviceName"] == svc["metadata"]["name"]
+    assert svc["spec"]["clusterIP"] == "None", "a virtual IP would balance the devices, not address them"
+    assert svc["spec"].get("publishNotReadyAddresses", False) is False, "an unready box must have no address"
+    assert svc["spec"]["selector"].items() <= labels.items()
+    assert spec["selector"]["matchLabels"].items() <= labels.items()
+    assert spec.get("podManagementPolicy") == "Parallel"
+    c = _container(spec["template"]["spec"], "exogate")
+    cports = {p["name"]: p["containerPort"] for p in c["ports"]}
+    ports = {p["name"]: p for p in svc["spec"]["ports"]}
+    assert ports["grpc"]["port"] == cports[ports["grpc"]["targetPort"]] == 50051
+    # The NetworkPolicy lets in what the per-box addresses serve.
+    np = [o for (kind, _), o in objs.items() if kind == "NetworkPolicy"][0]["spec"]
+    allowed = {p["port"] for rule in np["ingress"] for p in rule["ports"]}
+    assert {p["targetPort"] for p in svc["spec"]["ports"]} <= allowed
+    # One box per node.
+    terms = spec["template"]["spec"]["affinity"]["podAntiAffinity"]["requiredDuringSchedulingIgnoredDuringExecution"]
+    assert any(t["topologyKey"] == "kubernetes.io/hostname"
+               and t["labelSelector"]["matchLabels"].items() <= labels.items() for t in terms), terms
+    # Ready only with models loaded: the probe is the server's /ready (503 until a model is
+    # loaded, while draining, or when inference keeps failing: server/exogate/src/http.rs).
+    assert c["readinessProbe"]["httpGet"]["path"] == "/ready"
+    http_rs = (REPO / "server" / "exogate" / "src" / "http.rs").read_text()
+    assert '.route("/ready", get(ready))' in http_rs and "no model loaded" in http_rs
+    # Each box is its own server id (Zenoh keys, Prometheus' server_id): the pod name.
+    env = {e["name"]: e for e in c["env"]}
+    assert env["EXOGATE_SERVER_ID"]["valueFrom"]["fieldRef"]["fieldPath"] == "metadata.name"
+    # The same routing and models on every box: one ConfigMap and the image's models, mounted
+    # by the one pod template (no per-replica volumeClaimTemplates that could drift).
+    assert not spec.get("volumeClaimTemplates")
+    pod = spec["template"]["spec"]
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    mounts = {m["mountPath"]: m for m in c["volumeMounts"]}
+    settings = _k8s_settings(c)
+    routing_vol = volumes[mounts[str(Path(settings["EXOGATE_ROUTING"]).parent)]["name"]]
+    assert routing_vol["configMap"]["name"] in {n for (k, n) in objs if k == "ConfigMap"}
+    models_vol = volumes[mounts[settings["EXOGATE_REPOSITORY"]]["name"]]
+    seeded = any(i["image"] == c["image"] and any(m["name"] == models_vol["name"] for m in i["volumeMounts"])
+                 for i in pod.get("initContainers", []))
+    shared = models_vol.get("persistentVolumeClaim") or models_vol.get("nfs")
+    assert seeded or shared, "every box must get the same model repository"
+    # The server certificate must name the boxes; the docs give the devices those names.
+    secrets = (K8S / "secret.example.yaml").read_text()
+    assert f"*.{svc['metadata']['name']}.{ns}.svc.cluster.local" in secrets
+    docs = (REPO / "docs" / "DEPLOY.md").read_text()
+    for name in names:
+        assert name in docs, f"docs/DEPLOY.md does not give the devices {name}"
+
+
+def test_k8s_pod_disruption_budget_takes_one_box_at_a_time():
+    objs = k8s_objects()
+    sts = objs[WORKLOAD]
+    pdbs = [o for (kind, _), o in objs.items() if kind == "PodDisruptionBudget"]
+    assert len(pdbs) == 1
+    spec = pdbs[0]["spec"]
+    assert spec["selector"]["matchLabels"].items() <= sts["spec"]["template"]["metadata"]["labels"].items()
+    n = sts["spec"]["replicas"]
+    if "maxUnavailable" in spec:
+        down = spec["maxUnavailable"]
+    else:
+        down = n - spec["minAvailable"]
+    assert down == 1, f"{down} boxes may be evicted at once of {n}"
+    assert sts["spec"]["updateStrategy"]["rollingUpdate"]["maxUnavailable"] == 1
+
+
+def _tcp_endpoints(eps: list[str]) -> list[tuple[str, int]]:
+    out = []
+    for e in eps:
+        m = re.fullmatch(r"tcp/([0-9.]+|[A-Za-z0-9.-]+):(\d+)", e)
+        assert m, f"not an explicit tcp/<host>:<port> endpoint: {e}"
+        out.append((m.group(1), int(m.group(2))))
+    return out
+
+
+def test_zenoh_router_fits_a_fleet_every_box_connects_to():
+    router = json5_load((DEPLOY / "zenoh" / "router.json5").read_text())
+    client = json5_load((DEPLOY / "zenoh" / "exogate-fleet.json5").read_text())
+    assert router["mode"] == "router" and client["mode"] == "client"
+    for cfg in (router, client):
+        assert cfg["scouting"]["multicast"]["enabled"] is False
+        assert cfg["scouting"]["gossip"]["enabled"] is False
+    [(_, port)] = _tcp_endpoints(router["listen"]["endpoints"])
+    # The example box connects to a router on this machine, on the router's port.
+    assert _tcp_endpoints(client["connect"]["endpoints"]) == [("127.0.0.1", port)]
+    assert "listen" not in client, "a box of the fleet is the router's client, it listens on nothing"
+
+
+def test_prometheus_scrapes_every_box_and_the_fleet_rules_pass_promtool(tmp_path):
+    cfg = yaml.safe_load((DEPLOY / "prometheus" / "prometheus.yml").read_text())
+    job = _prometheus_job(cfg)
+    targets = [(t, sc.get("labels", {}).get("server_id")) for sc in job["static_configs"] for t in sc["targets"]]
+    assert len(targets) >= 2, "one target is not a fleet"
+    assert len({t for t, _ in targets}) == len(targets)
+    ids = [i for _, i in targets]
+    assert all(ids) and len(set(ids)) == len(ids), f"every box needs its own server_id: {ids}"
+    # On Kubernetes every pod is a target (pod discovery), labelled with its pod name.
+    kjob = _prometheus_job(yaml.safe_load(KUBE_PROM.read_text()))
+    assert [s["role"] for s in kjob["kubernetes_sd_configs"]] == ["pod"]
+    assert any(r.get("target_label") == "server_id" and r["source_labels"] == ["__meta_kubernetes_pod_name"]
+               for r in kjob["relabel_configs"])
+    rules = yaml.safe_load((DEPLOY / "prometheus" / "rules.yml").read_text())
+    alerts = {r["alert"]: r for g in rules["groups"] for r in g["rules"] if "alert" in r}
+    for a in ("ExogateBoxDownFleetServing", "ExogateFleetDown", "ExogateFleetOodRateHigh",
+              "ExogateFleetDisengageRateHigh", "ExogateFleetModelVersionsDiffer"):
+        assert a in alerts, a
+    tests = yaml.safe_load((DEPLOY / "prometheus" / "rules_test.yml").read_text())
+    tested = {t["alertname"] for case in tests["tests"] for t in case.get("alert_rule_test", [])
+              if t.get("exp_alerts")}
+    assert {a for a in alerts if "Fleet" in a} <= tested, "every fleet alert has a firing test case"
+    promtool = shutil.which("promtool")
+    need(promtool is not None, "promtool not installed")
+    for args in (["check", "config", DEPLOY / "prometheus" / "prometheus.yml"],
+                 ["check", "rules", DEPLOY / "prometheus" / "rules.yml"],
+                 ["test", "rules", DEPLOY / "prometheus" / "rules_test.yml"]):
+        r = subprocess.run([promtool, *map(str, args)], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, f"promtool {args}: {r.stdout}{r.stderr}"
+
+
+def _check_models(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(CHECK_MODELS), *args], capture_output=True, text=True,
+                          timeout=60)
+
+
+def test_check_fleet_models_compares_what_a_stream_depends_on():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("check_fleet_models", CHECK_MODELS)
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    m = {"name": "m", "version": 1, "threshold": 0.5, "window": 175, "path": "/a/m/1",
+         "golden_max_deviation": 1e-7, "default": True}
+    doc = {"models": [m], "statuses": [{"name": "m", "default_version": 1, "policy": "all"}], "routing": {}}
+    other_box = {**doc, "models": [{**m, "path": "/b/m/1", "golden_max_deviation": 3e-7}]}
+    assert check.compare({"a": check.fingerprint(doc), "b": check.fingerprint(other_box)}) == []
+    retrained = {**doc, "models": [{**m, "threshold": 0.6}]}
+    diff = check.compare({"a": check.fingerprint(doc), "b": check.fingerprint(retrained)})
+    assert diff and diff[0] == "model m v1:", diff
+    extra = {**doc, "models": [m, {**m, "version": 2}]}
+    diff = check.compare({"a": check.fingerprint(doc), "b": check.fingerprint(extra)})
+    assert "model m v2:" in diff and any("a: not loaded" in line for line in diff), diff
+
+
+def test_check_fleet_models_on_real_boxes(tmp_path):
+    token = tmp_path / "admin-token"
+    token.write_text("f" * 64 + "\n")
+    token.chmod(0o600)
+    boxes = []
+    try:
+        for i in range(2):
+            d = tmp_path / f"box{i}"
+            d.mkdir()
+            boxes.append(Server(d, extra_args=["--admin-token-file", str(token), "--protect-read"]))
+        for b in boxes:
+            b.wait_ready()
+        urls = [f"http://{b.http}" for b in boxes]
+        r = _check_models(*urls, "--token-file", str(token))
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "all 2 boxes serve the same models" in r.stdout and "ensemble-gait-phase v1" in r.stdout
+        # Without the token a protected box cannot be asked: 2.
+        r = _check_models(*urls)
+        assert r.returncode == 2 and "401" in r.stderr, r.stdout + r.stderr
+        # One box unloads a model: they disagree, and the output says which model and box.
+        host, port = boxes[1].http.rsplit(":", 1)
+        conn = http.client.HTTPConnection(host, int(port), timeout=10)
+        conn.request("POST", "/v1/models/gan/unload", body=b"",
+                     headers={"authorization": f"Bearer {'f' * 64}"})
+        status = conn.getresponse().status
+        conn.close()
+        assert status == 200, status
+        r = _check_models(*urls, "--token-file", str(token))
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert "model gan v1:" in r.stdout and f"{urls[1]}: not loaded" in r.stdout, r.stdout
+        # A box that is not there: 2.
+        dead = socket_free_port()
+        r = _check_models(urls[0], f"http://127.0.0.1:{dead}", "--token-file", str(token))
+        assert r.returncode == 2 and f"127.0.0.1:{dead}" in r.stderr, r.stdout + r.stderr
+    finally:
+        for b in boxes:
+            b.stop()
+
+
+def socket_free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

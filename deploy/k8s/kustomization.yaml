@@ -6,8 +6,10 @@ namespace: exogate
 resources:
   - namespace.yaml
   - configmap.yaml
-  - deployment.yaml
+  - statefulset.yaml
   - service.yaml
+  - service-headless.yaml
+  - poddisruptionbudget.yaml
   - networkpolicy.yaml
 # Point at your registry: kustomize edit set image exogate=registry.example.com/exogate:0.1.0
 images:

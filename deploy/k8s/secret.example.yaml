@@ -1,4 +1,4 @@
-# EXAMPLE ONLY: the three Secrets the Deployment mounts, with placeholder values. They are not in
+# EXAMPLE ONLY: the three Secrets the StatefulSet mounts, with placeholder values. They are not in
 # kustomization.yaml, and a real token or key must never be committed. Create the real ones with
 # kubectl from files (docs/DEPLOY.md, "Kubernetes"):
 #
@@ -8,8 +8,9 @@
 #   kubectl -n exogate create secret generic exogate-devices-ca --from-file=ca.crt=./devices-ca.crt
 #
 # server.crt must name what clients connect to (subjectAltName: the Service's DNS names
-# exogate.exogate.svc and exogate.exogate.svc.cluster.local, and the name or address the devices
-# use); devices-ca.crt is the CA that signed the devices' client certificates (CN or SAN = the
+# exogate.exogate.svc and exogate.exogate.svc.cluster.local; every box's own name,
+# *.exogate-headless.exogate.svc and *.exogate-headless.exogate.svc.cluster.local, which the
+# devices of a multi-box fleet connect to; and any other name or address the devices use); devices-ca.crt is the CA that signed the devices' client certificates (CN or SAN = the
 # device id). cert-manager can keep exogate-tls current instead (restart the pod after a renewal).
 # Applying this file as it is gives a pod that refuses to start (the placeholders are not PEM).
 apiVersion: v1

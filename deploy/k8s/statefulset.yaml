@@ -1,11 +1,29 @@
+# The fleet: N gate servers ("boxes"), one per node, each addressable on its own through the
+# headless Service (service-headless.yaml):
+#   exogate-0.exogate-headless.exogate.svc.cluster.local:50051, exogate-1..., ...
+# Devices get the whole list and pick their box by a sticky hash of their device id; when a box
+# goes, its devices fail over to the next box of their order (docs/DEPLOY.md, "Multi-box fleet").
+# Every replica runs the same image (the same bundled models, seeded below) and mounts the same
+# routing ConfigMap; `deploy/check-fleet-models.py` says when the boxes disagree anyway.
 apiVersion: apps/v1
-kind: Deployment
+kind: StatefulSet
 metadata:
   name: exogate
   labels:
     app.kubernetes.io/name: exogate
 spec:
-  replicas: 1
+  replicas: 3
+  # The stable pod names (exogate-0, -1, ...) are the addresses the devices are given.
+  serviceName: exogate-headless
+  # The boxes are independent: start and replace them in parallel, not one after the other.
+  podManagementPolicy: Parallel
+  updateStrategy:
+    type: RollingUpdate
+    rollingUpdate:
+      # One box at a time: its devices fail over to the others meanwhile.
+      maxUnavailable: 1
+  # A box only counts as up after its readiness (models loaded) held this long.
+  minReadySeconds: 10
   selector:
     matchLabels:
       app.kubernetes.io/name: exogate
@@ -21,6 +39,15 @@ spec:
         prometheus.io/port: "8080"
         prometheus.io/path: /metrics
     spec:
+      # One box per node: two replicas on one node would fail together. With fewer schedulable
+      # nodes than replicas the rest stay Pending (say so rather than share a node).
+      affinity:
+        podAntiAffinity:
+          requiredDuringSchedulingIgnoredDuringExecution:
+            - labelSelector:
+                matchLabels:
+                  app.kubernetes.io/name: exogate
+              topologyKey: kubernetes.io/hostname
       # SIGTERM drains the streams (--drain-s, 5 s by default) before the pod goes.
       terminationGracePeriodSeconds: 20
       automountServiceAccountToken: false
@@ -33,8 +60,10 @@ spec:
         seccompProfile:
           type: RuntimeDefault
       initContainers:
-        # Seeds the model repository volume with the image's bundled models. Replace the emptyDir
-        # below with a volume you publish bundles to (a ReadOnlyMany PVC, NFS...) and drop this.
+        # Seeds the model repository volume with the image's bundled models: every replica runs
+        # the same image (pin it by digest), so every box loads the same bundles. To publish
+        # bundles without a new image, replace the emptyDir below with one ReadOnlyMany volume
+        # that every replica mounts (NFS, a ReadOnlyMany PVC, ...) and drop this container.
         - name: seed-models
           image: exogate
           imagePullPolicy: IfNotPresent
@@ -66,6 +95,8 @@ spec:
               value: 0.0.0.0:50051
             - name: EXOGATE_HTTP_ADDR
               value: 0.0.0.0:8080
+            # The pod name (exogate-0, ...): each box's Zenoh keys (exogate/<server-id>/...) and
+            # Prometheus' server_id label.
             - name: EXOGATE_SERVER_ID
               valueFrom:
                 fieldRef:
@@ -104,7 +135,9 @@ spec:
               containerPort: 7447
               protocol: TCP
           # The HTTP port speaks TLS (the kubelet does not verify the certificate); /live and /ready
-          # need no token.
+          # need no token. /ready is 503 until the models are loaded (and while draining or when a
+          # model's inference keeps failing): an unready box leaves the headless Service's DNS, so
+          # devices fail over from it and the rolling update waits for it.
           readinessProbe:
             httpGet:
               path: /ready
@@ -163,7 +196,7 @@ spec:
         # The Secrets are not part of the kustomization: create them first (docs/DEPLOY.md,
         # secret.example.yaml). Without one the pod does not start (no optional: true): the server
         # never comes up in plaintext or without its token by accident. The server reads the
-        # files at start: after rotating one, `kubectl -n exogate rollout restart deploy/exogate`.
+        # files at start: after rotating one, `kubectl -n exogate rollout restart statefulset/exogate`.
         #   kubectl -n exogate create secret generic exogate-admin-token --from-file=admin-token=./admin-token
         - name: admin-token
           secret:
