@@ -52,7 +52,7 @@ use std::time::{Duration, Instant};
 
 use exogate_gate::gate::{GateDecision, GateOverrides, Reason};
 use exogate_gate::intake::{Admitted, Intake, IntakeLimits, Message};
-use exogate_gate::pipeline::{ScoreFailure, Step, StreamGate};
+use exogate_gate::pipeline::{Outcome, ScoreFailure, Step, StreamGate};
 use exogate_gate::sync::lock;
 use exogate_proto::v1 as pb;
 use futures::stream::FuturesOrdered;
@@ -528,10 +528,10 @@ impl pb::gate_server::Gate for GateService {
                     Instant::now() + limits.window_deadline,
                 ));
             }
-            let Some((step, score)) = queued.next().await else {
+            let Some(outcome) = queued.next().await else {
                 break;
             };
-            let d = gate.resolve(step, score);
+            let d = gate.resolve(outcome);
             resp.scores.push(d.score.unwrap_or(f64::NAN));
             resp.decisions.push(ctx.decision(d, started.elapsed()));
         }
@@ -539,17 +539,14 @@ impl pb::gate_server::Gate for GateService {
     }
 }
 
-type StepOutcome = (Step, Option<Result<f64, ScoreFailure>>);
+type StepFuture = Pin<Box<dyn std::future::Future<Output = Outcome> + Send>>;
 
-type StepFuture = Pin<Box<dyn std::future::Future<Output = StepOutcome> + Send>>;
+type Pending = Pin<Box<dyn std::future::Future<Output = (Outcome, Instant)> + Send>>;
 
-type Pending = Pin<Box<dyn std::future::Future<Output = (StepOutcome, Instant)> + Send>>;
+type ShadowPending = Pin<Box<dyn std::future::Future<Output = (usize, Outcome, Instant)> + Send>>;
 
-type ShadowPending =
-    Pin<Box<dyn std::future::Future<Output = (usize, StepOutcome, Instant)> + Send>>;
-
-/// Submits one step of a gate to its model: a scoring job, an incremental advance, or (for a
-/// problem) nothing.
+/// Submits one step of a gate to its model (a scoring job or an incremental advance, its input
+/// moved into the job) and yields what came of it; a problem step is its own outcome.
 fn submit_step(
     batcher: &exogate_core::batcher::Batcher,
     tcn_state: Option<&exogate_core::batcher::SharedState>,
@@ -557,43 +554,37 @@ fn submit_step(
     deadline: Instant,
 ) -> StepFuture {
     let stopped = || Err(ScoreFailure::Model("inference thread stopped".into()));
+    let scored = move |seq, score| Outcome::Scored { seq, score };
     match step {
         Step::Score { seq, input } => {
             let rx = batcher.submit(input, deadline);
-            Box::pin(rx.map(move |r| {
-                (
-                    Step::Score {
-                        seq,
-                        input: Vec::new(),
-                    },
-                    Some(r.unwrap_or_else(|_| stopped())),
-                )
-            }))
+            Box::pin(rx.map(move |r| scored(seq, r.unwrap_or_else(|_| stopped()))))
         }
         Step::Advance {
             seq,
             reset,
             samples,
-        } => {
-            let done = Step::Advance {
-                seq,
-                reset,
-                samples: Vec::new(),
-            };
-            match tcn_state {
-                Some(state) => {
-                    let rx = batcher.submit_advance(state.clone(), reset, samples, deadline);
-                    Box::pin(rx.map(move |r| (done, Some(r.unwrap_or_else(|_| stopped())))))
-                }
-                None => Box::pin(futures::future::ready((
-                    done,
-                    Some(Err(ScoreFailure::Model(
-                        "no incremental state for this stream".into(),
-                    ))),
-                ))),
+        } => match tcn_state {
+            Some(state) => {
+                let rx = batcher.submit_advance(state.clone(), reset, samples, deadline);
+                Box::pin(rx.map(move |r| scored(seq, r.unwrap_or_else(|_| stopped()))))
             }
-        }
-        problem => Box::pin(futures::future::ready((problem, None))),
+            None => Box::pin(futures::future::ready(scored(
+                seq,
+                Err(ScoreFailure::Model(
+                    "no incremental state for this stream".into(),
+                )),
+            ))),
+        },
+        Step::Problem {
+            seq,
+            reason,
+            detail,
+        } => Box::pin(futures::future::ready(Outcome::Problem {
+            seq,
+            reason,
+            detail,
+        })),
     }
 }
 
@@ -1213,23 +1204,29 @@ impl<'s> StreamTask<'s> {
 
     /// One primary result (in stream order): the decision goes out. False when the client is
     /// gone.
-    async fn on_result(&mut self, outcome: StepOutcome, received: Instant) -> bool {
-        let (step, mut score) = outcome;
-        if let Some(Err(ScoreFailure::Overload(detail))) = &score {
+    async fn on_result(&mut self, mut outcome: Outcome, received: Instant) -> bool {
+        if let Outcome::Scored {
+            score: Err(ScoreFailure::Overload(detail)),
+            ..
+        } = &outcome
+        {
             // The inference queue was full: counted by the batcher; logged here with the client.
             self.log_overload(detail);
         }
         let elapsed = received.elapsed();
         // Every decision is fresh or disengaging: a result past its deadline is not used.
-        if elapsed > self.p.deadline && matches!(score, Some(Ok(_))) {
+        if let Outcome::Scored { score, .. } = &mut outcome
+            && score.is_ok()
+            && elapsed > self.p.deadline
+        {
             self.late.inc();
-            score = Some(Err(ScoreFailure::Late(format!(
+            *score = Err(ScoreFailure::Late(format!(
                 "result after {} us, past the {} us deadline",
                 elapsed.as_micros(),
                 self.p.deadline.as_micros()
-            ))));
+            )));
         }
-        let d = self.p.gate.resolve(step, score);
+        let d = self.p.gate.resolve(outcome);
         if d.assist != self.was_assisting {
             let dir = if d.assist { "engage" } else { "disengage" };
             self.svc
@@ -1260,11 +1257,16 @@ impl<'s> StreamTask<'s> {
     }
 
     /// One shadow result: kept to ride on the next primary decision.
-    fn on_shadow(&mut self, lane: usize, outcome: StepOutcome, received: Instant) {
-        let (step, score) = outcome;
+    fn on_shadow(&mut self, lane: usize, outcome: Outcome, received: Instant) {
         let l = &mut self.lanes[lane];
-        let skipped = matches!(score, Some(Err(ScoreFailure::Deadline(_))));
-        let d = l.gate.resolve(step, score);
+        let skipped = matches!(
+            outcome,
+            Outcome::Scored {
+                score: Err(ScoreFailure::Deadline(_)),
+                ..
+            }
+        );
+        let d = l.gate.resolve(outcome);
         if skipped {
             l.skipped.inc();
             return;

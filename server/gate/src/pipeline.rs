@@ -45,6 +45,51 @@ impl Step {
             Self::Score { seq, .. } | Self::Advance { seq, .. } | Self::Problem { seq, .. } => *seq,
         }
     }
+
+    /// The outcome of this step given its score (`None`: it was not scored), for callers that
+    /// score a step where it is made (offline evaluation, tests).
+    pub fn outcome(self, score: Option<Result<f64, ScoreFailure>>) -> Outcome {
+        match self {
+            Self::Score { seq, .. } | Self::Advance { seq, .. } => Outcome::Scored {
+                seq,
+                score: score
+                    .unwrap_or_else(|| Err(ScoreFailure::Model("window was not scored".into()))),
+            },
+            Self::Problem {
+                seq,
+                reason,
+                detail,
+            } => Outcome::Problem {
+                seq,
+                reason,
+                detail,
+            },
+        }
+    }
+}
+
+/// What came of a [`Step`], for [`StreamGate::resolve`]: a scored step's raw score (or why it has
+/// none), or the problem a step was. The input of a scored step is gone by then (consumed by the
+/// model); only its sequence number comes back.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    Scored {
+        seq: u64,
+        score: Result<f64, ScoreFailure>,
+    },
+    Problem {
+        seq: u64,
+        reason: Reason,
+        detail: String,
+    },
+}
+
+impl Outcome {
+    pub fn seq(&self) -> u64 {
+        match self {
+            Self::Scored { seq, .. } | Self::Problem { seq, .. } => *seq,
+        }
+    }
 }
 
 /// Why a stream cannot move to another model version without reopening
@@ -510,18 +555,11 @@ impl StreamGate {
         }
     }
 
-    /// Resolves any step given the raw score for `Score` steps.
-    pub fn resolve(
-        &mut self,
-        step: Step,
-        score: Option<Result<f64, ScoreFailure>>,
-    ) -> GateDecision {
-        match step {
-            Step::Score { seq, .. } | Step::Advance { seq, .. } => self.resolve_score(
-                seq,
-                score.unwrap_or_else(|| Err(ScoreFailure::Model("window was not scored".into()))),
-            ),
-            Step::Problem {
+    /// Resolves what came of a step (call in stream order).
+    pub fn resolve(&mut self, outcome: Outcome) -> GateDecision {
+        match outcome {
+            Outcome::Scored { seq, score } => self.resolve_score(seq, score),
+            Outcome::Problem {
                 seq,
                 reason,
                 detail,
@@ -969,7 +1007,10 @@ mod tests {
         let mut steps = Vec::new();
         g.push_frames(0, &samples(0, 4), &mut steps);
         for s in steps.drain(..) {
-            g.resolve(s, Some(Ok(0.1)));
+            g.resolve(Outcome::Scored {
+                seq: s.seq(),
+                score: Ok(0.1),
+            });
         }
         assert!(g.resolve_score(4, Ok(0.1)).assist);
         // Another layout is refused and changes nothing.
@@ -1009,7 +1050,7 @@ mod tests {
         g.rebind(next, false).unwrap_or_else(|e| panic!("{e}"));
         g.push_frames(4, &samples(4, 1), &mut steps);
         assert_eq!(steps.len(), 1);
-        let d = g.resolve(steps.remove(0), Some(Ok(0.1)));
+        let d = g.resolve(steps.remove(0).outcome(Some(Ok(0.1))));
         assert_eq!((d.assist, d.reason), (false, Reason::WarmUp));
         assert_eq!(g.model().manifest.version, 2);
     }

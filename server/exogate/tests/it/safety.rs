@@ -403,7 +403,7 @@ fn gate_decisions(
                 }
                 Step::Problem { .. } => None,
             };
-            decisions.push(gate.resolve(step, score));
+            decisions.push(gate.resolve(step.outcome(score)));
         }
     }
     decisions

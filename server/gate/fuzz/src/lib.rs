@@ -599,7 +599,7 @@ impl Driver {
             Step::Problem { .. } => None,
             _ => choice.result(self.model().manifest.threshold),
         };
-        let d = self.gate.resolve(step.clone(), score.clone());
+        let d = self.gate.resolve(step.clone().outcome(score.clone()));
         if trace() {
             let what = match &step {
                 Step::Problem { reason, detail, .. } => format!("problem {reason} ({detail})"),
