@@ -1,0 +1,214 @@
+//! The report as text: markdown tables in the layout of the paper's Tables II and III, the A/B
+//! comparison, the sensor faults and the latency figures. (The JSON is the report's `Serialize`
+//! form, see `fleet::write_json`.)
+
+use std::fmt::Write;
+
+use exogate_gate::metrics::MeanStd;
+
+use super::{AbReport, FleetReport, LatencyReport, ModelReport};
+
+fn pct(m: &MeanStd) -> String {
+    if m.mean.is_nan() {
+        return "-".into();
+    }
+    format!("{:.1} ± {:.1}", 100.0 * m.mean, 100.0 * m.std)
+}
+
+fn frac(m: &MeanStd) -> String {
+    if m.mean.is_nan() {
+        return "-".into();
+    }
+    format!("{:.3} ± {:.3}", m.mean, m.std)
+}
+
+fn f2(x: f64) -> String {
+    if x.is_nan() {
+        "-".into()
+    } else {
+        format!("{x:.2}")
+    }
+}
+
+/// The report as text (markdown tables).
+pub fn render(r: &FleetReport) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\n# Fleet report: {} devices, {}, {}, {:.1} s ({} Hz, hop {}, seed {}{})",
+        r.devices,
+        r.source,
+        r.pacing,
+        r.elapsed_s,
+        r.rate_hz,
+        r.hop,
+        r.seed,
+        if r.faults_injected { ", faults" } else { "" }
+    );
+    let _ = writeln!(
+        s,
+        "{} samples sent ({:.0}/s), {} decisions ({:.1}/s)",
+        r.samples_pushed, r.samples_per_s, r.decisions, r.decisions_per_s
+    );
+    if !r.ab.is_empty() {
+        render_ab(&mut s, &r.ab);
+    }
+    for m in &r.models {
+        render_model(&mut s, m);
+    }
+    if r.faults_injected {
+        render_faults(&mut s, r);
+    }
+    if r.models.len() > 1 {
+        let _ = writeln!(s, "\n## All models");
+        latency_line(&mut s, &r.latency);
+    }
+    for e in &r.errors {
+        let _ = writeln!(s, "error: {e}");
+    }
+    s
+}
+
+fn latency_line(s: &mut String, l: &LatencyReport) {
+    let _ = writeln!(
+        s,
+        "latency (client send to decision received, {} decisions): p50 {} ms, p90 {} ms, p99 {} ms, max {} ms; server p50 {} ms, p99 {} ms",
+        l.decisions,
+        f2(l.p50_ms),
+        f2(l.p90_ms),
+        f2(l.p99_ms),
+        f2(l.max_ms),
+        f2(l.server_p50_ms),
+        f2(l.server_p99_ms)
+    );
+    let _ = writeln!(
+        s,
+        "deadline {} ms: {} server deadline decisions, {} client watchdog disengagements, {} decisions later than the deadline",
+        f2(l.deadline_ms),
+        l.server_deadline,
+        l.watchdog,
+        l.late
+    );
+}
+
+/// The A/B table: each primary against each of its shadows.
+fn render_ab(s: &mut String, ab: &[AbReport]) {
+    let _ = writeln!(
+        s,
+        "\n## A/B: primary vs shadow on the same windows (pooled over devices, OOD positive)\n"
+    );
+    let _ = writeln!(
+        s,
+        "| primary | shadow | windows | agreement (%) | OOD rate p/s (%) | accuracy p/s (%) | F1 p/s (%) | AUROC p/s | shadow p99 ms |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for a in ab {
+        let (p, q) = (&a.primary_metrics, &a.shadow_metrics);
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {} / {} | {:.2} |",
+            a.primary,
+            a.shadow,
+            a.windows,
+            100.0 * a.agreement,
+            100.0 * a.primary_ood_rate,
+            100.0 * a.shadow_ood_rate,
+            100.0 * p.accuracy,
+            100.0 * q.accuracy,
+            100.0 * p.f1,
+            100.0 * q.f1,
+            f2(p.auroc),
+            f2(q.auroc),
+            a.shadow_latency_p99_ms
+        );
+    }
+}
+
+/// One model's section: Tables II and III, the reasons, the latency.
+fn render_model(s: &mut String, m: &ModelReport) {
+    let _ = writeln!(
+        s,
+        "\n## {} v{} (threshold {:.4}): {} devices, {} windows, {:.1} % OOD, {} left out (warm-up, draining)",
+        m.model,
+        m.version,
+        m.threshold,
+        m.devices,
+        m.windows,
+        100.0 * m.ood_fraction,
+        m.excluded
+    );
+    let _ = writeln!(
+        s,
+        "\nTable II: online evaluation, mean ± std across devices (OOD positive)\n"
+    );
+    let _ = writeln!(
+        s,
+        "| set | windows | accuracy (%) | precision (%) | recall (%) | F1 (%) | J (%) | AUROC |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+    for x in &m.sets {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} |",
+            x.title,
+            x.windows,
+            pct(&x.summary.accuracy),
+            pct(&x.summary.precision),
+            pct(&x.summary.recall),
+            pct(&x.summary.f1),
+            pct(&x.summary.j),
+            frac(&x.summary.auroc)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nTable III: accuracy by action group, mean ± std across devices\n"
+    );
+    let _ = writeln!(s, "| group | windows | OOD | accuracy (%) |");
+    let _ = writeln!(s, "|---|---|---|---|");
+    for g in &m.groups {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} |",
+            g.title,
+            g.windows,
+            g.ood,
+            pct(&g.accuracy)
+        );
+    }
+    let reasons: Vec<String> = m.reasons.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    let _ = writeln!(s, "\nreasons: {}", reasons.join(", "));
+    latency_line(s, &m.latency);
+}
+
+/// The sensor-fault table.
+fn render_faults(s: &mut String, r: &FleetReport) {
+    let _ = writeln!(
+        s,
+        "\n## Sensor faults: every window the gate's checks must refuse {}\n",
+        if r.faults_all_disengaged {
+            "was disengaged"
+        } else {
+            "was NOT disengaged"
+        }
+    );
+    let _ = writeln!(
+        s,
+        "| fault | injected | faulty windows | disengaged | reasons | other overlapping windows | disengaged |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    for f in &r.faults {
+        let reasons: Vec<String> = f.reasons.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} |",
+            f.kind,
+            f.injected,
+            f.required_windows,
+            f.required_disengaged,
+            reasons.join(", "),
+            f.overlapping_windows,
+            f.overlapping_disengaged
+        );
+    }
+}
