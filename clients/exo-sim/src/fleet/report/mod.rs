@@ -302,3 +302,6 @@ fn source_name(cfg: &FleetConfig) -> String {
         None => "mixed ID/OOD session".into(),
     }
 }
+
+#[cfg(test)]
+mod tests;
