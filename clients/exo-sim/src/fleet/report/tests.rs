@@ -62,9 +62,9 @@ fn truth(r: &mut Lcg) -> TruthLog {
         activity: 0,
     };
     for s in 0..SAMPLES {
-        if s % 400 == 0 {
+        if s.is_multiple_of(400) {
             let group = Group::ALL[(r.next() as usize) % Group::ALL.len()];
-            let ood = r.next() % 2 == 0;
+            let ood = r.next().is_multiple_of(2);
             if s > 0 && ood != cur.ood {
                 changes.push(s);
             }
@@ -95,8 +95,8 @@ fn shadow(seq: u64, score: Option<f64>, r: &mut Lcg) -> ShadowResult {
         filtered_score: score.map(|x| x * 0.8),
         p_ood: score.map(|x| (x / 2.0).min(1.0)),
         threshold: 0.9,
-        would_assist: r.next() % 2 == 0,
-        reason: if r.next() % 7 == 0 {
+        would_assist: r.next().is_multiple_of(2),
+        reason: if r.next().is_multiple_of(7) {
             Reason::SensorFault
         } else {
             Reason::OutOfDistribution
@@ -118,22 +118,22 @@ fn decisions(i: usize, model: &str, base: Instant, r: &mut Lcg) -> Vec<Decision>
         let scored = matches!(
             reason,
             Reason::InDistribution | Reason::OutOfDistribution | Reason::Hold
-        ) || r.next() % 5 == 0;
+        ) || r.next().is_multiple_of(5);
         let score = scored.then(|| r.unit() * 2.0);
-        let shadows = if model == "m1" && seq % 30 == 0 {
+        let shadows = if model == "m1" && seq.is_multiple_of(30) {
             vec![shadow(seq, score, r)]
         } else {
             Vec::new()
         };
         out.push(Decision {
             seq,
-            assist: r.next() % 3 != 0,
+            assist: !r.next().is_multiple_of(3),
             torque_scale: r.unit(),
             reason,
             detail: String::new(),
             score,
             filtered_score: score.map(|x| x * 1.01),
-            p_ood: if r.next() % 4 == 0 {
+            p_ood: if r.next().is_multiple_of(4) {
                 None
             } else {
                 score.map(|x| (x / 2.0).min(1.0))
