@@ -608,18 +608,50 @@ struct LevelSamples {
 }
 
 #[allow(clippy::too_many_arguments)]
-async fn sweep(
-    server: &str,
-    mode: &str,
-    start_server: &dyn Fn() -> anyhow::Result<ServerProc>,
-    model: &str,
+/// One sweep: which server, in which mode, at which rate and hop, over which device counts.
+#[derive(Debug, Clone, Copy)]
+struct SweepSpec<'a> {
+    server: &'a str,
+    mode: &'a str,
+    model: &'a str,
     rate: f64,
     hop: usize,
-    counts: &[usize],
+    counts: &'a [usize],
+    load: Load,
+}
+
+/// What every sweep of a run shares: how to start servers, the load data, the level length.
+struct Bench<'a> {
+    exe: &'a Path,
+    cfg: &'a BenchConfig,
+    data: Vec<Arc<Vec<f32>>>,
+}
+
+impl Bench<'_> {
+    async fn sweep(
+        &self,
+        spec: SweepSpec<'_>,
+        start_server: &dyn Fn() -> anyhow::Result<ServerProc>,
+    ) -> anyhow::Result<Sweep> {
+        sweep(spec, start_server, self.cfg.seconds, &self.data).await
+    }
+}
+
+async fn sweep(
+    spec: SweepSpec<'_>,
+    start_server: &dyn Fn() -> anyhow::Result<ServerProc>,
     seconds: f64,
     data: &[Arc<Vec<f32>>],
-    load: Load,
 ) -> anyhow::Result<Sweep> {
+    let SweepSpec {
+        server,
+        mode,
+        model,
+        rate,
+        hop,
+        counts,
+        load,
+    } = spec;
     let period_ms = 1000.0 / rate;
     let mut levels = Vec::new();
     let (mut best, mut best_server) = (0, 0);
@@ -985,6 +1017,41 @@ pub fn server_beside_this_binary() -> anyhow::Result<PathBuf> {
     Ok(exe)
 }
 
+/// The gait ensemble: every sweep's primary.
+const BENCH_MODEL: &str = "ensemble-gait-phase";
+
+/// Device counts per sweep, ascending (a sweep stops at the first level past the period): the
+/// full run's, or `--quick`'s two.
+struct Counts {
+    incremental: &'static [usize],
+    full_hop1: &'static [usize],
+    full_hop5: &'static [usize],
+    peer_hop1: &'static [usize],
+    peer_hop5: &'static [usize],
+}
+
+impl Counts {
+    fn of(quick: bool) -> Self {
+        if quick {
+            Self {
+                incremental: &[8, 32],
+                full_hop1: &[2, 4],
+                full_hop5: &[4, 16],
+                peer_hop1: &[1, 2],
+                peer_hop5: &[2, 4],
+            }
+        } else {
+            Self {
+                incremental: &[16, 32, 64, 128, 192, 256, 320, 384, 512],
+                full_hop1: &[1, 2, 4, 6, 8, 10, 11, 12, 14],
+                full_hop5: &[4, 8, 16, 24, 32, 40, 48, 54, 60, 64],
+                peer_hop1: &[1, 2, 3, 4, 6],
+                peer_hop5: &[2, 4, 6, 8, 12, 16],
+            }
+        }
+    }
+}
+
 pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     let exe = match &cfg.server_exe {
         Some(p) => p.clone(),
@@ -993,189 +1060,24 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     if !cfg.skip_peer && cfg.runs("peer") {
         check_peer(&cfg)?;
     }
-    eprintln!("ceiling: raw ONNX Runtime and incremental step throughput");
-    let ceiling = tokio::task::block_in_place(|| ceilings(&cfg))?;
-    for c in &ceiling {
-        eprintln!(
-            "  {:22} {:12} batch {:>3}: {:>10.0}/s",
-            c.model, c.mode, c.batch, c.per_second
-        );
-    }
-    let data = tokio::task::block_in_place(|| walking_data(8));
-    let s = cfg.seconds;
-    let model = "ensemble-gait-phase";
-    let mut sweeps = Vec::new();
-    let inc = || exogate_proc(&exe, &cfg, true);
-    let full = || exogate_proc(&exe, &cfg, false);
-    // Device counts per sweep, ascending; a sweep stops at the first level past the period.
-    let quick = cfg.quick;
-    let counts = |full: &'static [usize], short: &'static [usize]| if quick { short } else { full };
-    let inc_counts = counts(&[16, 32, 64, 128, 192, 256, 320, 384, 512], &[8, 32]);
-    let full1 = counts(&[1, 2, 4, 6, 8, 10, 11, 12, 14], &[2, 4]);
-    let full5 = counts(&[4, 8, 16, 24, 32, 40, 48, 54, 60, 64], &[4, 16]);
-    let peer1 = counts(&[1, 2, 3, 4, 6], &[1, 2]);
-    let peer5 = counts(&[2, 4, 6, 8, 12, 16], &[2, 4]);
-    for rate in [175.0, 105.0] {
-        if cfg.runs("incremental") {
-            sweeps.push(
-                sweep(
-                    "exogate",
-                    "incremental",
-                    &inc,
-                    model,
-                    rate,
-                    1,
-                    inc_counts,
-                    s,
-                    &data,
-                    FLEET,
-                )
-                .await?,
-            );
-        }
-        if cfg.runs("incremental") && rate == 175.0 {
-            // The same load over one shared HTTP/2 connection (what per-connection costs), and
-            // with every device sending on the same tick (the worst case of tail latency).
-            let variants = [
-                (
-                    SHARED_CONNECTION,
-                    Load {
-                        connections: Connections::Shared,
-                        pacing: Pacing::Staggered,
-                    },
-                ),
-                (
-                    PHASE_LOCKED,
-                    Load {
-                        connections: Connections::PerDevice,
-                        pacing: Pacing::Locked,
-                    },
-                ),
-            ];
-            for (mode, load) in variants {
-                sweeps.push(
-                    sweep(
-                        "exogate", mode, &inc, model, rate, 1, inc_counts, s, &data, load,
-                    )
-                    .await?,
-                );
-            }
-        }
-        if !cfg.runs("full-window") {
-            continue;
-        }
-        sweeps.push(
-            sweep(
-                "exogate",
-                "full-window",
-                &full,
-                model,
-                rate,
-                1,
-                full1,
-                s,
-                &data,
-                FLEET,
-            )
-            .await?,
-        );
-        sweeps.push(
-            sweep(
-                "exogate",
-                "full-window",
-                &full,
-                model,
-                rate,
-                5,
-                full5,
-                s,
-                &data,
-                FLEET,
-            )
-            .await?,
-        );
-    }
-    // The same incremental load with the other three architectures as shadows (issue 7's A/B),
-    // at coarser hops: full-window shadows score one window per `hop` samples.
-    std::fs::create_dir_all(&cfg.out)?;
-    let routing = cfg.out.join("bench-routing.toml");
-    std::fs::write(&routing, BENCH_ROUTING)?;
-    let shadowed = || exogate_proc_with(&exe, &cfg, true, Some(&routing));
-    if cfg.runs("shadows") {
-        sweeps.push(
-            sweep(
-                "exogate",
-                "incremental+shadows",
-                &shadowed,
-                "bench-shadows",
-                175.0,
-                1,
-                inc_counts,
-                s,
-                &data,
-                FLEET,
-            )
-            .await?,
-        );
-    }
-    let mut overhead = Vec::new();
-    let batches: &[usize] = if cfg.runs("overhead") {
-        &[8, 32, 64]
-    } else {
-        &[]
+    let ceiling = measure_ceiling(&cfg)?;
+    let bench = Bench {
+        exe: &exe,
+        cfg: &cfg,
+        data: tokio::task::block_in_place(|| walking_data(8)),
     };
-    for &batch in batches {
-        let Some(c) = ceiling
-            .iter()
-            .find(|c| c.model == model && c.mode == "full-window" && c.batch == batch)
-        else {
-            continue;
-        };
-        match overhead_at(&exe, &cfg, batch, c.per_second, &data).await {
-            Ok(o) => {
-                eprintln!(
-                    "overhead batch {batch}: {:.0} windows/s (mean batch {:.1}) vs ceiling {:.0}: {:.2}",
-                    o.windows_per_s, o.mean_batch, o.ceiling_per_s, o.ratio
-                );
-                overhead.push(o);
-            }
-            Err(e) => eprintln!("overhead at batch {batch} failed: {e:#}"),
-        }
+    let counts = Counts::of(cfg.quick);
+    let mut sweeps = bench.server_sweeps(&counts).await?;
+    if cfg.runs("shadows") {
+        sweeps.push(bench.shadow_sweep(&counts).await?);
     }
+    let overhead = if cfg.runs("overhead") {
+        bench.overhead(&ceiling).await
+    } else {
+        Vec::new()
+    };
     if !cfg.skip_peer && cfg.runs("peer") {
-        let peer = || {
-            let mut cmd = Command::new(&cfg.python);
-            cmd.arg(&cfg.peer_script)
-                .arg("--repository")
-                .arg(&cfg.repository)
-                .args(["--port", "0"]);
-            ServerProc::spawn(cmd)
-        };
-        // A failing peer loses its own figures, not the run's.
-        'peer: for rate in [175.0, 105.0] {
-            for (hop, counts) in [(1, peer1), (5, peer5)] {
-                match sweep(
-                    "peer",
-                    "full-window",
-                    &peer,
-                    model,
-                    rate,
-                    hop,
-                    counts,
-                    s,
-                    &data,
-                    FLEET,
-                )
-                .await
-                {
-                    Ok(w) => sweeps.push(w),
-                    Err(e) => {
-                        eprintln!("the peer failed: {e:#}");
-                        break 'peer;
-                    }
-                }
-            }
-        }
+        sweeps.extend(bench.peer_sweeps(&counts).await);
     }
     let memory = if cfg.runs("memory") {
         match memory_check(&exe, &cfg, if cfg.quick { 100 } else { 1000 }).await {
@@ -1188,6 +1090,163 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     } else {
         None
     };
+    let ratios = ratios(&sweeps, &ceiling, &overhead);
+    Ok(Report {
+        date: chrono_now(),
+        machine: machine(),
+        seconds_per_level: cfg.seconds,
+        server_exe: exe.display().to_string(),
+        ceiling,
+        sweeps,
+        ratios,
+        memory,
+        overhead,
+    })
+}
+
+/// The in-process ceiling (raw ONNX Runtime and the incremental step), printed as it goes.
+fn measure_ceiling(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
+    eprintln!("ceiling: raw ONNX Runtime and incremental step throughput");
+    let ceiling = tokio::task::block_in_place(|| ceilings(cfg))?;
+    for c in &ceiling {
+        eprintln!(
+            "  {:22} {:12} batch {:>3}: {:>10.0}/s",
+            c.model, c.mode, c.batch, c.per_second
+        );
+    }
+    Ok(ceiling)
+}
+
+impl Bench<'_> {
+    /// The server alone at 175 and 105 Hz: incremental hop 1 (at 175 Hz also over one shared
+    /// connection and phase-locked), full-window hop 1 and 5.
+    async fn server_sweeps(&self, counts: &Counts) -> anyhow::Result<Vec<Sweep>> {
+        let inc = || exogate_proc(self.exe, self.cfg, true);
+        let full = || exogate_proc(self.exe, self.cfg, false);
+        let spec = |mode, rate, hop, counts, load| SweepSpec {
+            server: "exogate",
+            mode,
+            model: BENCH_MODEL,
+            rate,
+            hop,
+            counts,
+            load,
+        };
+        let mut sweeps = Vec::new();
+        for rate in [175.0, 105.0] {
+            if self.cfg.runs("incremental") {
+                let s = spec("incremental", rate, 1, counts.incremental, FLEET);
+                sweeps.push(self.sweep(s, &inc).await?);
+            }
+            if self.cfg.runs("incremental") && rate == 175.0 {
+                // The same load over one shared HTTP/2 connection (what per-connection costs),
+                // and with every device sending on the same tick (the worst case of tail latency).
+                let shared = Load {
+                    connections: Connections::Shared,
+                    pacing: Pacing::Staggered,
+                };
+                let locked = Load {
+                    connections: Connections::PerDevice,
+                    pacing: Pacing::Locked,
+                };
+                for (mode, load) in [(SHARED_CONNECTION, shared), (PHASE_LOCKED, locked)] {
+                    let s = spec(mode, rate, 1, counts.incremental, load);
+                    sweeps.push(self.sweep(s, &inc).await?);
+                }
+            }
+            if self.cfg.runs("full-window") {
+                for (hop, c) in [(1, counts.full_hop1), (5, counts.full_hop5)] {
+                    let s = spec("full-window", rate, hop, c, FLEET);
+                    sweeps.push(self.sweep(s, &full).await?);
+                }
+            }
+        }
+        Ok(sweeps)
+    }
+
+    /// The same incremental load with the other three architectures as shadows (the live A/B),
+    /// at coarser hops: full-window shadows score one window per `hop` samples.
+    async fn shadow_sweep(&self, counts: &Counts) -> anyhow::Result<Sweep> {
+        std::fs::create_dir_all(&self.cfg.out)?;
+        let routing = self.cfg.out.join("bench-routing.toml");
+        std::fs::write(&routing, BENCH_ROUTING)?;
+        let shadowed = || exogate_proc_with(self.exe, self.cfg, true, Some(&routing));
+        let spec = SweepSpec {
+            server: "exogate",
+            mode: "incremental+shadows",
+            model: "bench-shadows",
+            rate: 175.0,
+            hop: 1,
+            counts: counts.incremental,
+            load: FLEET,
+        };
+        self.sweep(spec, &shadowed).await
+    }
+
+    /// Server windows/s against the raw ONNX Runtime ceiling at batch 8, 32 and 64.
+    async fn overhead(&self, ceiling: &[Ceiling]) -> Vec<Overhead> {
+        let mut overhead = Vec::new();
+        for batch in [8, 32, 64] {
+            let Some(c) = ceiling
+                .iter()
+                .find(|c| c.model == BENCH_MODEL && c.mode == "full-window" && c.batch == batch)
+            else {
+                continue;
+            };
+            match overhead_at(self.exe, self.cfg, batch, c.per_second, &self.data).await {
+                Ok(o) => {
+                    eprintln!(
+                        "overhead batch {batch}: {:.0} windows/s (mean batch {:.1}) vs ceiling {:.0}: {:.2}",
+                        o.windows_per_s, o.mean_batch, o.ceiling_per_s, o.ratio
+                    );
+                    overhead.push(o);
+                }
+                Err(e) => eprintln!("overhead at batch {batch} failed: {e:#}"),
+            }
+        }
+        overhead
+    }
+
+    /// The Python peer under the full-window loads. A failing peer loses its own figures, not
+    /// the run's.
+    async fn peer_sweeps(&self, counts: &Counts) -> Vec<Sweep> {
+        let cfg = self.cfg;
+        let peer = || {
+            let mut cmd = Command::new(&cfg.python);
+            cmd.arg(&cfg.peer_script)
+                .arg("--repository")
+                .arg(&cfg.repository)
+                .args(["--port", "0"]);
+            ServerProc::spawn(cmd)
+        };
+        let mut sweeps = Vec::new();
+        for rate in [175.0, 105.0] {
+            for (hop, c) in [(1, counts.peer_hop1), (5, counts.peer_hop5)] {
+                let spec = SweepSpec {
+                    server: "peer",
+                    mode: "full-window",
+                    model: BENCH_MODEL,
+                    rate,
+                    hop,
+                    counts: c,
+                    load: FLEET,
+                };
+                match self.sweep(spec, &peer).await {
+                    Ok(w) => sweeps.push(w),
+                    Err(e) => {
+                        eprintln!("the peer failed: {e:#}");
+                        return sweeps;
+                    }
+                }
+            }
+        }
+        sweeps
+    }
+}
+
+/// The run's ratios: exogate against the peer and against the ceiling, per-connection against
+/// shared, with shadows against without.
+fn ratios(sweeps: &[Sweep], ceiling: &[Ceiling], overhead: &[Overhead]) -> BTreeMap<String, f64> {
     let mut ratios = BTreeMap::new();
     let best = |server: &str, mode: &str, rate: f64, hop: usize, by_server: bool| {
         sweeps
@@ -1203,7 +1262,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     };
     let full_ceiling = ceiling
         .iter()
-        .filter(|c| c.model == model && c.mode == "full-window")
+        .filter(|c| c.model == BENCH_MODEL && c.mode == "full-window")
         .map(|c| c.per_second)
         .fold(0.0f64, f64::max);
     for (by_server, what) in [(false, "end to end"), (true, "server latency")] {
@@ -1237,7 +1296,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
             }
         }
     }
-    for o in &overhead {
+    for o in overhead {
         ratios.insert(
             format!(
                 "server windows/s / raw ONNX Runtime at batch {} (full-window)",
@@ -1264,17 +1323,7 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
             with as f64 / without.max(1) as f64,
         );
     }
-    Ok(Report {
-        date: chrono_now(),
-        machine: machine(),
-        seconds_per_level: s,
-        server_exe: exe.display().to_string(),
-        ceiling,
-        sweeps,
-        ratios,
-        memory,
-        overhead,
-    })
+    ratios
 }
 
 fn chrono_now() -> String {
