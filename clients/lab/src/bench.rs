@@ -44,7 +44,8 @@ pub struct BenchConfig {
     pub quick: bool,
     /// Threads for the ceiling runs and the server's ONNX Runtime sessions.
     pub intra_threads: usize,
-    /// Parts to run (empty: all): incremental, full-window, shadows, overhead, peer, memory.
+    /// Parts to run (empty: all): incremental, full-window, shadows, overhead, peer, memory,
+    /// client.
     pub only: Vec<String>,
     /// Extra arguments for every `exogate serve` under test.
     pub server_args: Vec<String>,
@@ -126,6 +127,20 @@ pub struct Report {
     pub memory: Option<MemoryCheck>,
     /// Server windows/s against the raw ceiling at the same batch size.
     pub overhead: Vec<Overhead>,
+    /// The Rust client's own cost per message, one device against the server.
+    pub client: Option<ClientCost>,
+}
+
+/// One device through the Rust client (`exogate-client`, as on the exoskeleton's computer) at
+/// 175 Hz, hop 1, against an `exogate serve` child: this process's CPU (the client's runtime and
+/// the device loop pushing samples) per message sent, beside the server's CPU per decision.
+#[derive(Debug, Clone, Serialize)]
+pub struct ClientCost {
+    pub seconds: f64,
+    pub messages: u64,
+    pub decisions: u64,
+    pub client_cpu_us_per_message: f64,
+    pub server_cpu_us_per_decision: f64,
 }
 
 /// The server's throughput at a fixed batch size (full-window, `streams` streams each keeping
@@ -1090,8 +1105,26 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     } else {
         None
     };
-    let ratios = ratios(&sweeps, &ceiling, &overhead);
+    let client = if cfg.runs("client") {
+        match client_cost(&exe, &cfg).await {
+            Ok(c) => Some(c),
+            Err(e) => {
+                eprintln!("client cost failed: {e:#}");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let mut ratios = ratios(&sweeps, &ceiling, &overhead);
+    if let Some(c) = &client {
+        ratios.insert(
+            "client CPU per message / server CPU per decision (one device, 175 Hz hop 1)".into(),
+            c.client_cpu_us_per_message / c.server_cpu_us_per_decision,
+        );
+    }
     Ok(Report {
+        client,
         date: chrono_now(),
         machine: machine(),
         seconds_per_level: cfg.seconds,
@@ -1102,6 +1135,93 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
         memory,
         overhead,
     })
+}
+
+/// [`ClientCost`]: one device streams for `--seconds` (after 1.5 s of warm-up) through the Rust
+/// client; the samples are pushed from a plain thread at the device rate, as a control loop would.
+async fn client_cost(exe: &Path, cfg: &BenchConfig) -> anyhow::Result<ClientCost> {
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    let proc = exogate_proc(exe, cfg, true)?;
+    let channels = exo_data::exoboot_channels()
+        .into_iter()
+        .map(|c| c.name)
+        .collect();
+    let mut config = exogate_client::ClientConfig::new(
+        format!("http://{}", proc.addr),
+        "bench-client",
+        BENCH_MODEL,
+        channels,
+        SAMPLE_RATE,
+    );
+    config.hop = 1;
+    let client = exogate_client::GateClient::spawn(config)?;
+    client.ready().await?;
+    let data = walking_data(1).remove(0);
+    let stop = Arc::new(AtomicBool::new(false));
+    let sent = Arc::new(AtomicU64::new(0));
+    let pusher = {
+        let (client, stop, sent) = (client.clone(), stop.clone(), sent.clone());
+        std::thread::spawn(move || {
+            let width = exo_data::exoboot_channels().len();
+            let rows = data.len() / width;
+            let start = Instant::now();
+            let mut seq = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                let due = start + Duration::from_secs_f64(seq as f64 / SAMPLE_RATE);
+                if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(wait);
+                }
+                let row = (seq as usize) % rows;
+                if client
+                    .push_samples(seq, &data[row * width..(row + 1) * width])
+                    .is_ok()
+                {
+                    sent.fetch_add(1, Ordering::Relaxed);
+                }
+                seq += 1;
+            }
+        })
+    };
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let (server0, _) = proc.usage();
+    let (me0, sent0, got0) = (
+        cpu_seconds("/proc/self/stat"),
+        sent.load(Ordering::Relaxed),
+        client.stats().decisions,
+    );
+    let t0 = Instant::now();
+    tokio::time::sleep(Duration::from_secs_f64(cfg.seconds)).await;
+    let (server1, _) = proc.usage();
+    let (me1, sent1, got1) = (
+        cpu_seconds("/proc/self/stat"),
+        sent.load(Ordering::Relaxed),
+        client.stats().decisions,
+    );
+    let seconds = t0.elapsed().as_secs_f64();
+    stop.store(true, Ordering::Relaxed);
+    let _ = pusher.join();
+    client.close();
+    let (messages, decisions) = (sent1 - sent0, got1 - got0);
+    anyhow::ensure!(
+        messages > 0 && decisions > 0,
+        "the client sent {messages} messages and got {decisions} decisions"
+    );
+    let c = ClientCost {
+        seconds,
+        messages,
+        decisions,
+        client_cpu_us_per_message: (me1 - me0) * 1e6 / messages as f64,
+        server_cpu_us_per_decision: (server1 - server0) * 1e6 / decisions as f64,
+    };
+    eprintln!(
+        "client: {} messages, {} decisions in {:.1} s: client {:.1} us CPU per message, server {:.1} us per decision",
+        c.messages,
+        c.decisions,
+        c.seconds,
+        c.client_cpu_us_per_message,
+        c.server_cpu_us_per_decision
+    );
+    Ok(c)
 }
 
 /// The in-process ceiling (raw ONNX Runtime and the incremental step), printed as it goes.
@@ -1420,6 +1540,17 @@ pub fn markdown(r: &Report) -> String {
             s,
             "\n### Memory\n\n{} open incremental streams: server RSS {:.0} MB (idle {:.0} MB); incremental state {} bytes per stream.",
             m.streams, m.rss_open_mb, m.rss_idle_mb, m.state_bytes_per_stream
+        );
+    }
+    if let Some(c) = &r.client {
+        let _ = writeln!(
+            s,
+            "\n### The Rust client\n\nOne device, 175 Hz, hop 1, {:.1} s: {} messages, {} decisions; client CPU {:.1} us per message, server CPU {:.1} us per decision.",
+            c.seconds,
+            c.messages,
+            c.decisions,
+            c.client_cpu_us_per_message,
+            c.server_cpu_us_per_decision
         );
     }
     let _ = writeln!(

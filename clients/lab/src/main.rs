@@ -58,7 +58,7 @@ struct BenchArgs {
     #[arg(long, default_value_t = 1)]
     intra_threads: usize,
     /// Run only these parts (comma-separated): ceiling is always measured; then incremental,
-    /// full-window, shadows, overhead, peer, memory. Default: all.
+    /// full-window, shadows, overhead, peer, memory, client. Default: all.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
     /// Extra arguments for every `exogate serve` under test (e.g. `--server-arg=--max-wait-us=1500`).

@@ -1,19 +1,16 @@
 //! Cross-stream batching in front of one model version.
 //!
-//! The model lives on its own OS thread, fed by a bounded channel. The thread takes the first
-//! waiting job and whatever else is queued; it waits for more only while the batch window is
-//! open (`max_wait` for incremental advances, `window_max_wait` for whole windows) and never past
-//! the earliest deadline in the batch minus the recent inference time: batching never holds a
-//! window past its deadline.
-//!
-//! Why two waits: waiting pays only where a bigger batch is cheaper per item. An incremental step
-//! is (batch 16 costs about a third per stream of batch 1), so advances wait up to 500 us for
-//! company. A full-window ONNX Runtime call is compute-bound (the gait ensemble runs ~2,000
-//! windows/s on a core at batch 1 or 64), so a window is run at once with whatever is queued: an
-//! idle wait there only lowers throughput (a 0.5 ms wait before each 0.55 ms call halves it when
-//! windows arrive one at a time), and under load the windows that queue during a call form the
-//! next batch by themselves. Submitting never blocks: a full queue is answered at once (the
-//! stream disengages with reason overload) instead of stalling the gate.
+//! The model lives on its own OS thread, fed by a bounded channel. Batching is continuous: the
+//! thread runs as soon as it is idle, with the first waiting job and whatever else is queued, and
+//! what arrives while a batch runs forms the next batch. So a job on an idle model waits for
+//! nothing (light load pays no batching delay), and under load the batches fill by themselves
+//! (a bigger batch is cheaper per item, so the thread catches up instead of falling behind). A
+//! fixed wait for company can be configured (`max_wait` for incremental advances,
+//! `window_max_wait` for whole windows; both 0 by default): it trades latency for fewer, larger
+//! batches at medium load, and never runs past the earliest deadline in the batch minus the
+//! recent inference time, so batching never holds a window past its deadline. Submitting never
+//! blocks: a full queue is answered at once (the stream disengages with reason overload) instead
+//! of stalling the gate.
 //!
 //! A panic in inference (the backend or the score head) costs the batch it happened in, not the
 //! thread: its jobs are answered `model_error` (their reply channels close) and the thread takes
@@ -52,9 +49,10 @@ use crate::metrics::Metrics;
 #[derive(Debug, Clone, Copy)]
 pub struct BatchConfig {
     pub max_batch: usize,
-    /// Longest wait for more jobs when the batch holds incremental advances.
+    /// Longest wait for more jobs when the batch holds incremental advances (0: continuous
+    /// batching, run at once with what is queued).
     pub max_wait: Duration,
-    /// Longest wait for more jobs when the batch holds only whole windows.
+    /// Longest wait for more jobs when the batch holds only whole windows (0: continuous).
     pub window_max_wait: Duration,
     pub queue: usize,
 }
@@ -63,7 +61,7 @@ impl Default for BatchConfig {
     fn default() -> Self {
         Self {
             max_batch: 64,
-            max_wait: Duration::from_micros(500),
+            max_wait: Duration::ZERO,
             window_max_wait: Duration::ZERO,
             queue: 4096,
         }
