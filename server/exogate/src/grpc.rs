@@ -1532,4 +1532,63 @@ mod tests {
         assert_eq!(server.metrics.active_streams.get(), 0);
         server.stop().await.unwrap();
     }
+
+    #[test]
+    fn device_ids_are_printable_bounded_and_trimmed() {
+        assert!(check_device_id("exo-7 left").is_ok());
+        assert!(check_device_id(&"x".repeat(MAX_DEVICE_ID_BYTES)).is_ok());
+        for (bad, why) in [
+            ("", "empty"),
+            ("   ", "empty"),
+            (
+                &"x".repeat(MAX_DEVICE_ID_BYTES + 1) as &str,
+                "bytes, at most",
+            ),
+            ("exo\n7", "non-printable"),
+            ("exo\t7", "non-printable"),
+            ("exo\u{7}", "non-printable"),
+            (" exo", "leading or trailing"),
+            ("exo ", "leading or trailing"),
+        ] {
+            let e = check_device_id(bad).expect_err(bad);
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad:?}");
+            assert!(e.message().contains(why), "{bad:?}: {}", e.message());
+        }
+    }
+
+    #[test]
+    fn open_fields_need_a_finite_positive_rate() {
+        let open = |rate: f64| pb::Open {
+            device_id: "exo-1".into(),
+            sample_rate_hz: rate,
+            ..Default::default()
+        };
+        assert!(check_open_fields(&open(175.0)).is_ok());
+        for rate in [0.0, -175.0, f64::NAN, f64::INFINITY] {
+            let e = check_open_fields(&open(rate)).expect_err("refused");
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(e.message().contains("sample_rate_hz"), "{}", e.message());
+        }
+    }
+
+    #[test]
+    fn a_shadow_is_compared_with_the_primary_verdict_in_force_at_its_window() {
+        let mut v = Verdicts::default();
+        assert_eq!(v.at(5), None, "no primary decision yet");
+        v.push(10, false);
+        v.push(20, true);
+        v.push(30, false);
+        assert_eq!(v.at(9), None);
+        assert_eq!(v.at(10), Some(false));
+        assert_eq!(v.at(19), Some(false));
+        assert_eq!(v.at(20), Some(true));
+        assert_eq!(v.at(29), Some(true));
+        assert_eq!(v.at(1_000), Some(false));
+        // Bounded: the oldest verdicts go first.
+        for s in 0..(Verdicts::KEEP as u64 + 10) {
+            v.push(100 + s, s % 2 == 0);
+        }
+        assert_eq!(v.0.len(), Verdicts::KEEP);
+        assert_eq!(v.at(50), None, "older than what is kept");
+    }
 }
