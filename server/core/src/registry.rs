@@ -14,16 +14,17 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock, RwLock};
 use std::time::SystemTime;
 
-use exogate_gate::bundle::GateModel;
+use exogate_gate::bundle::{BundleError, GateModel};
 use exogate_gate::infer::Backend;
 use exogate_gate::sync::lock;
-use exogate_ort::{OrtBackend, SessionConfig};
-use serde::Serialize;
+use exogate_ort::{OrtBackend, OrtError, SessionConfig};
+use serde::{Serialize, Serializer};
 
 use crate::batcher::{BatchConfig, Batcher};
 use crate::events::{EventSink, LifecycleEvent};
 use crate::metrics::Metrics;
 use crate::routing::{Group, ModelPolicy, RoutingConfig, RoutingError, VersionPolicy};
+
 #[derive(Debug)]
 pub struct LoadedModel {
     pub model: Arc<GateModel>,
@@ -32,10 +33,10 @@ pub struct LoadedModel {
     pub golden_max_deviation: f64,
     /// The model's second inference thread, at background priority, for its shadow work (made on
     /// first use: its own ONNX Runtime session).
-    shadow: OnceLock<Result<Batcher, String>>,
+    shadow: OnceLock<Result<Batcher, BackgroundError>>,
     /// A third, for `Gate/Score` calls: their own bounded queue at background priority, so that
     /// batch scoring never queues in front of a stream's window.
-    score: OnceLock<Result<Batcher, String>>,
+    score: OnceLock<Result<Batcher, BackgroundError>>,
     opts: LoadOptions,
     metrics: Metrics,
 }
@@ -59,7 +60,7 @@ impl LoadedModel {
         self.background_batcher(&self.score, cfg, "score windows", || self.shadow_batcher())
     }
 
-    fn spawn_background(&self, cfg: BatchConfig) -> Result<Batcher, String> {
+    fn spawn_background(&self, cfg: BatchConfig) -> Result<Batcher, BackgroundError> {
         let backend = open_backend(&self.model, self.opts.session)?;
         Batcher::spawn_background(
             self.model.clone(),
@@ -67,14 +68,14 @@ impl LoadedModel {
             cfg,
             self.metrics.clone(),
         )
-        .map_err(|e| format!("cannot start a background inference thread: {e}"))
+        .map_err(BackgroundError::Thread)
     }
 
     /// The background batcher in `slot`, started on first use; `fallback` (with a warning) if it
     /// cannot start.
     fn background_batcher<'a>(
         &'a self,
-        slot: &'a OnceLock<Result<Batcher, String>>,
+        slot: &'a OnceLock<Result<Batcher, BackgroundError>>,
         cfg: BatchConfig,
         what: &str,
         fallback: impl FnOnce() -> &'a Batcher,
@@ -115,11 +116,50 @@ impl ModelVersions {
     }
 }
 
-/// A bundle that was not loaded, and why.
+/// A bundle that was not loaded, and why (serialised as its message).
 #[derive(Debug, Clone, Serialize)]
 pub struct Refusal {
     pub path: PathBuf,
-    pub reason: String,
+    #[serde(serialize_with = "as_message")]
+    pub reason: Arc<LoadError>,
+}
+
+fn as_message<S: Serializer>(e: &Arc<LoadError>, s: S) -> Result<S::Ok, S::Error> {
+    s.collect_str(e)
+}
+
+/// Why a bundle was refused: it does not validate, or its inference could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The bundle's files (manifest, LOF reference, golden vectors, the network's inputs and
+    /// outputs) or its golden scores against the backend.
+    #[error(transparent)]
+    Bundle(#[from] BundleError),
+    /// The manifest names another model or version than the directory it sits in.
+    #[error(
+        "manifest says {manifest_name} version {manifest_version}, but the bundle sits at {name}/{version}"
+    )]
+    Misplaced {
+        name: String,
+        version: u32,
+        manifest_name: String,
+        manifest_version: u32,
+    },
+    /// ONNX Runtime could not open the network.
+    #[error(transparent)]
+    Backend(#[from] OrtError),
+    #[error("cannot start the inference thread: {0}")]
+    Thread(#[source] std::io::Error),
+}
+
+/// Why a model's background (shadow or score) inference thread did not start; its work then
+/// falls back to another of its threads.
+#[derive(Debug, thiserror::Error)]
+pub enum BackgroundError {
+    #[error(transparent)]
+    Backend(#[from] OrtError),
+    #[error("cannot start a background inference thread: {0}")]
+    Thread(#[source] std::io::Error),
 }
 
 /// One immutable state of the registry.
@@ -139,26 +179,76 @@ pub enum ResolveError {
     UnknownVersion(String, u32),
 }
 
-/// Why a lifecycle operation changed nothing.
+/// Why a lifecycle operation changed nothing. [`LifecycleError::kind`] sorts the variants into
+/// the three answers a transport gives (not found, refused, invalid request).
 #[derive(Debug, thiserror::Error)]
 pub enum LifecycleError {
-    #[error("{0}")]
-    NotFound(String),
-    #[error("{0}")]
-    Refused(String),
-    #[error("{0}")]
-    Invalid(String),
+    /// The model or version is not loaded.
+    #[error(transparent)]
+    Unknown(#[from] ResolveError),
+    /// A load of "the newest version" found none on disk.
+    #[error("no version of {name:?} in the repository {}", repo.display())]
+    NotInRepository { name: String, repo: PathBuf },
+    /// A load found no bundle directory.
+    #[error("no bundle at {}", .0.display())]
+    NoBundle(PathBuf),
+    /// The bundle failed validation (recorded among the refusals; serving is unchanged).
+    #[error("{name} v{version} refused: {reason}")]
+    Refused {
+        name: String,
+        version: u32,
+        #[source]
+        reason: Arc<LoadError>,
+    },
+    #[error("cannot read the repository: {0}")]
+    Repository(#[source] std::io::Error),
+    #[error("model name {0:?}: use letters, digits, '-', '_' and '.' only")]
+    BadName(String),
+    /// The routing file does not read or parse, or its groups or policies are malformed.
+    #[error(transparent)]
+    Routing(#[from] RoutingError),
+    /// A group names a model version that is not loaded.
+    #[error("group {group:?}: {role} {source}")]
+    GroupArm {
+        group: String,
+        role: &'static str,
+        source: ResolveError,
+    },
+    /// A group mixes models that take different inputs.
+    #[error("group {group:?}: {model} takes other channels or another sample rate than {first}")]
+    GroupLayout {
+        group: String,
+        model: String,
+        first: String,
+    },
+    #[error("the server was started without --routing")]
+    NoRoutingFile,
 }
 
-impl From<ResolveError> for LifecycleError {
-    fn from(e: ResolveError) -> Self {
-        Self::NotFound(e.to_string())
-    }
+/// The class of a [`LifecycleError`]: what the admin API answers (gRPC and HTTP codes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LifecycleErrorKind {
+    /// No such model, version or bundle.
+    NotFound,
+    /// The bundle or the repository could not be used.
+    Refused,
+    /// The request itself is malformed or does not fit the loaded models.
+    Invalid,
 }
 
-impl From<RoutingError> for LifecycleError {
-    fn from(e: RoutingError) -> Self {
-        Self::Invalid(e.to_string())
+impl LifecycleError {
+    pub fn kind(&self) -> LifecycleErrorKind {
+        match self {
+            Self::Unknown(_) | Self::NotInRepository { .. } | Self::NoBundle(_) => {
+                LifecycleErrorKind::NotFound
+            }
+            Self::Refused { .. } | Self::Repository(_) => LifecycleErrorKind::Refused,
+            Self::BadName(_)
+            | Self::Routing(_)
+            | Self::GroupArm { .. }
+            | Self::GroupLayout { .. }
+            | Self::NoRoutingFile => LifecycleErrorKind::Invalid,
+        }
     }
 }
 
@@ -301,7 +391,11 @@ impl Snapshot {
             let shadows = g.shadows.iter().map(|s| (&s.model, s.version, "shadow"));
             for (model, version, role) in arms.chain(shadows) {
                 self.resolve(model, version)
-                    .map_err(|e| LifecycleError::Invalid(format!("group {name:?}: {role} {e}")))?;
+                    .map_err(|source| LifecycleError::GroupArm {
+                        group: name.clone(),
+                        role,
+                        source,
+                    })?;
             }
             let first = self.resolve(&g.primaries[0].model, g.primaries[0].version)?;
             let layout = |l: &LoadedModel| {
@@ -320,10 +414,11 @@ impl Snapshot {
             for (model, version) in arms.chain(shadows) {
                 let l = self.resolve(model, version)?;
                 if layout(&l) != want {
-                    return Err(LifecycleError::Invalid(format!(
-                        "group {name:?}: {model} takes other channels or another sample rate than {}",
-                        g.primaries[0].model
-                    )));
+                    return Err(LifecycleError::GroupLayout {
+                        group: name.clone(),
+                        model: model.clone(),
+                        first: g.primaries[0].model.clone(),
+                    });
                 }
             }
         }
@@ -554,7 +649,7 @@ impl Registry {
     }
 
     /// Validates and opens one bundle (no registry change).
-    fn open_bundle(&self, name: &str, version: u32) -> Result<LoadedModel, String> {
+    fn open_bundle(&self, name: &str, version: u32) -> Result<LoadedModel, LoadError> {
         load_one(
             &self.bundle_dir(name, version),
             name,
@@ -586,7 +681,14 @@ impl Registry {
         });
     }
 
-    fn note_refused(&self, books: &mut Books, name: &str, version: u32, reason: &str) -> Refusal {
+    fn note_refused(
+        &self,
+        books: &mut Books,
+        name: &str,
+        version: u32,
+        reason: LoadError,
+    ) -> Refusal {
+        let reason = Arc::new(reason);
         let path = self.bundle_dir(name, version);
         tracing::error!(path = %path.display(), %reason, "model bundle refused");
         self.metrics
@@ -600,10 +702,7 @@ impl Registry {
             path: path.clone(),
             reason: reason.to_string(),
         });
-        Refusal {
-            path,
-            reason: reason.to_string(),
-        }
+        Refusal { path, reason }
     }
 
     fn note_unloaded(&self, name: &str, version: u32, arch: &str, why: &str) {
@@ -700,7 +799,7 @@ impl Registry {
                         report.loaded.push((name.clone(), v));
                     }
                     Err(reason) => {
-                        let r = self.note_refused(books, name, v, &reason);
+                        let r = self.note_refused(books, name, v, reason);
                         next.refused.retain(|x| x.path != dir);
                         next.refused.push(r.clone());
                         report.refused.push(r);
@@ -743,25 +842,19 @@ impl Registry {
         check_name(name)?;
         let mut books = lock(&self.books);
         let version = if version == 0 {
-            let disk = scan_disk(&self.repo)
-                .map_err(|e| LifecycleError::Refused(format!("cannot read the repository: {e}")))?;
+            let disk = scan_disk(&self.repo).map_err(LifecycleError::Repository)?;
             disk.get(name)
                 .and_then(|v| v.last().copied())
-                .ok_or_else(|| {
-                    LifecycleError::NotFound(format!(
-                        "no version of {name:?} in the repository {}",
-                        self.repo.display()
-                    ))
+                .ok_or_else(|| LifecycleError::NotInRepository {
+                    name: name.to_string(),
+                    repo: self.repo.clone(),
                 })?
         } else {
             version
         };
         let dir = self.bundle_dir(name, version);
         if !dir.is_dir() {
-            return Err(LifecycleError::NotFound(format!(
-                "no bundle at {}",
-                dir.display()
-            )));
+            return Err(LifecycleError::NoBundle(dir));
         }
         let mut next = (*self.snapshot()).clone();
         if next
@@ -771,7 +864,7 @@ impl Registry {
         {
             return next
                 .status(name)
-                .ok_or_else(|| LifecycleError::NotFound(name.to_string()));
+                .ok_or_else(|| ResolveError::UnknownModel(name.to_string()).into());
         }
         match self.open_bundle(name, version) {
             Ok(loaded) => {
@@ -787,17 +880,20 @@ impl Registry {
                 mv.settle_default();
                 let status = next.status(name);
                 self.publish(next);
-                status.ok_or_else(|| LifecycleError::NotFound(name.to_string()))
+                status.ok_or_else(|| ResolveError::UnknownModel(name.to_string()).into())
             }
             Err(reason) => {
-                let r = self.note_refused(&mut books, name, version, &reason);
+                let r = self.note_refused(&mut books, name, version, reason);
+                let reason = r.reason.clone();
                 next.refused.retain(|x| x.path != dir);
                 next.refused.push(r);
                 // The refusal is recorded for List; the serving state is unchanged.
                 self.publish(next);
-                Err(LifecycleError::Refused(format!(
-                    "{name} v{version} refused: {reason}"
-                )))
+                Err(LifecycleError::Refused {
+                    name: name.to_string(),
+                    version,
+                    reason,
+                })
             }
         }
     }
@@ -858,7 +954,7 @@ impl Registry {
             from: before,
             to: after,
         });
-        status.ok_or_else(|| LifecycleError::NotFound(name.to_string()))
+        status.ok_or_else(|| ResolveError::UnknownModel(name.to_string()).into())
     }
 
     /// Replaces the routing groups, after checking them against the loaded models.
@@ -881,13 +977,10 @@ impl Registry {
     /// nothing (versions the candidate loaded are dropped again).
     pub fn reload_routing(&self) -> Result<ScanReport, LifecycleError> {
         let Some(path) = &self.routing_file else {
-            return Err(LifecycleError::Invalid(
-                "the server was started without --routing".into(),
-            ));
+            return Err(LifecycleError::NoRoutingFile);
         };
         let cfg = RoutingConfig::from_file(path)?;
-        let disk = scan_disk(&self.repo)
-            .map_err(|e| LifecycleError::Refused(format!("cannot read the repository: {e}")))?;
+        let disk = scan_disk(&self.repo).map_err(LifecycleError::Repository)?;
         let mut books = lock(&self.books);
         let saved = books.clone();
         let mut next = (*self.snapshot()).clone();
@@ -925,14 +1018,12 @@ fn check_name(name: &str) -> Result<(), LifecycleError> {
     if ok {
         Ok(())
     } else {
-        Err(LifecycleError::Invalid(format!(
-            "model name {name:?}: use letters, digits, '-', '_' and '.' only"
-        )))
+        Err(LifecycleError::BadName(name.to_string()))
     }
 }
 
 /// Opens the ONNX Runtime session of a bundle.
-pub fn open_backend(model: &GateModel, session: SessionConfig) -> Result<OrtBackend, String> {
+pub fn open_backend(model: &GateModel, session: SessionConfig) -> Result<OrtBackend, OrtError> {
     OrtBackend::open(
         &model.onnx_path(),
         &model.manifest.onnx.input,
@@ -940,7 +1031,6 @@ pub fn open_backend(model: &GateModel, session: SessionConfig) -> Result<OrtBack
         model.window(),
         session,
     )
-    .map_err(|e| e.to_string())
 }
 
 fn load_one(
@@ -949,19 +1039,19 @@ fn load_one(
     version: u32,
     opts: &LoadOptions,
     metrics: &Metrics,
-) -> Result<LoadedModel, String> {
-    let model = GateModel::load(dir).map_err(|e| e.to_string())?;
+) -> Result<LoadedModel, LoadError> {
+    let model = GateModel::load(dir)?;
     let m = &model.manifest;
     if m.name != name || m.version != version {
-        return Err(format!(
-            "manifest says {} version {}, but the bundle sits at {name}/{version}",
-            m.name, m.version
-        ));
+        return Err(LoadError::Misplaced {
+            name: name.to_string(),
+            version,
+            manifest_name: m.name.clone(),
+            manifest_version: m.version,
+        });
     }
     let mut backend = open_backend(&model, opts.session)?;
-    let golden_max_deviation = model
-        .verify_golden(&mut backend)
-        .map_err(|e| e.to_string())?;
+    let golden_max_deviation = model.verify_golden(&mut backend)?;
     let model = Arc::new(model);
     let batcher = Batcher::spawn(
         model.clone(),
@@ -969,7 +1059,7 @@ fn load_one(
         opts.batch,
         metrics.clone(),
     )
-    .map_err(|e| format!("cannot start the inference thread: {e}"))?;
+    .map_err(LoadError::Thread)?;
     Ok(LoadedModel {
         model,
         batcher,

@@ -144,8 +144,29 @@ pub enum RoutingError {
         path: String,
         source: Box<toml::de::Error>,
     },
-    #[error("routing: {0}")]
-    Invalid(String),
+    #[error("routing: model {model:?}: latest = 0 would serve nothing")]
+    LatestZero { model: String },
+    #[error("routing: model {model:?}: the version list must name versions >= 1")]
+    NoVersions { model: String },
+    #[error("routing: model {model:?}: default = 0 is not a version")]
+    DefaultZero { model: String },
+    #[error("routing: a group has an empty name")]
+    EmptyGroupName,
+    #[error("routing: group {group:?} has no primary")]
+    NoPrimary { group: String },
+    #[error("routing: group {group:?}: primary {model} has weight 0")]
+    ZeroWeight { group: String, model: String },
+    #[error("routing: group {group:?}: weights sum past {}", u32::MAX)]
+    WeightOverflow { group: String },
+    #[error("routing: group {group:?}: shadow {model} v{version} is listed twice")]
+    DuplicateShadow {
+        group: String,
+        model: String,
+        version: u32,
+    },
+    /// A routing message names a group twice.
+    #[error("routing: group {group:?} is given twice")]
+    DuplicateGroup { group: String },
 }
 
 impl RoutingConfig {
@@ -167,21 +188,21 @@ impl RoutingConfig {
         check_groups(&self.groups)?;
         for (name, p) in &self.models {
             if let VersionPolicy::Latest { latest: 0 } = p.versions {
-                return Err(RoutingError::Invalid(format!(
-                    "model {name:?}: latest = 0 would serve nothing"
-                )));
+                return Err(RoutingError::LatestZero {
+                    model: name.clone(),
+                });
             }
             if let VersionPolicy::Specific(v) = &p.versions
                 && (v.is_empty() || v.contains(&0))
             {
-                return Err(RoutingError::Invalid(format!(
-                    "model {name:?}: the version list must name versions >= 1"
-                )));
+                return Err(RoutingError::NoVersions {
+                    model: name.clone(),
+                });
             }
             if p.default == Some(0) {
-                return Err(RoutingError::Invalid(format!(
-                    "model {name:?}: default = 0 is not a version"
-                )));
+                return Err(RoutingError::DefaultZero {
+                    model: name.clone(),
+                });
             }
         }
         Ok(())
@@ -192,35 +213,35 @@ impl RoutingConfig {
 pub fn check_groups(groups: &BTreeMap<String, Group>) -> Result<(), RoutingError> {
     for (name, g) in groups {
         if name.trim().is_empty() {
-            return Err(RoutingError::Invalid("a group has an empty name".into()));
+            return Err(RoutingError::EmptyGroupName);
         }
         if g.primaries.is_empty() {
-            return Err(RoutingError::Invalid(format!(
-                "group {name:?} has no primary"
-            )));
+            return Err(RoutingError::NoPrimary {
+                group: name.clone(),
+            });
         }
         for a in &g.primaries {
             if a.weight == 0 {
-                return Err(RoutingError::Invalid(format!(
-                    "group {name:?}: primary {} has weight 0",
-                    a.model
-                )));
+                return Err(RoutingError::ZeroWeight {
+                    group: name.clone(),
+                    model: a.model.clone(),
+                });
             }
         }
         let total: u64 = g.primaries.iter().map(|a| u64::from(a.weight)).sum();
         if total > u64::from(u32::MAX) {
-            return Err(RoutingError::Invalid(format!(
-                "group {name:?}: weights sum past {}",
-                u32::MAX
-            )));
+            return Err(RoutingError::WeightOverflow {
+                group: name.clone(),
+            });
         }
         let mut seen = BTreeSet::new();
         for s in &g.shadows {
             if !seen.insert((&s.model, s.version)) {
-                return Err(RoutingError::Invalid(format!(
-                    "group {name:?}: shadow {} v{} is listed twice",
-                    s.model, s.version
-                )));
+                return Err(RoutingError::DuplicateShadow {
+                    group: name.clone(),
+                    model: s.model.clone(),
+                    version: s.version,
+                });
             }
         }
     }

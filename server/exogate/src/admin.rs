@@ -31,7 +31,7 @@ use tonic::{Request, Status};
 use crate::auth::{AdminAuth, Denied};
 use crate::http_state::HttpState;
 use exogate_core::metrics::Metrics;
-use exogate_core::registry::{LifecycleError, ModelStatus, Registry};
+use exogate_core::registry::{LifecycleError, LifecycleErrorKind, ModelStatus, Registry};
 use exogate_core::routing::Group;
 
 use crate::wire::{groups_from_pb, groups_to_pb};
@@ -48,10 +48,11 @@ fn denied_status(d: Denied) -> Status {
 }
 
 fn lifecycle_status(e: LifecycleError) -> Status {
-    match e {
-        LifecycleError::NotFound(m) => Status::not_found(m),
-        LifecycleError::Refused(m) => Status::failed_precondition(m),
-        LifecycleError::Invalid(m) => Status::invalid_argument(m),
+    let m = e.to_string();
+    match e.kind() {
+        LifecycleErrorKind::NotFound => Status::not_found(m),
+        LifecycleErrorKind::Refused => Status::failed_precondition(m),
+        LifecycleErrorKind::Invalid => Status::invalid_argument(m),
     }
 }
 
@@ -146,7 +147,7 @@ impl pb::models_server::Models for ModelsService {
                 .iter()
                 .map(|r| pb::Refusal {
                     path: r.path.display().to_string(),
-                    reason: r.reason.clone(),
+                    reason: r.reason.to_string(),
                 })
                 .collect(),
             routing: Some(groups_to_pb(&s.groups)),
@@ -290,10 +291,10 @@ fn lifecycle_http(s: &HttpState, op: &str, e: LifecycleError) -> Response {
         .admin_requests
         .with_label_values(&[op, "error"])
         .inc();
-    let code = match e {
-        LifecycleError::NotFound(_) => StatusCode::NOT_FOUND,
-        LifecycleError::Refused(_) => StatusCode::UNPROCESSABLE_ENTITY,
-        LifecycleError::Invalid(_) => StatusCode::BAD_REQUEST,
+    let code = match e.kind() {
+        LifecycleErrorKind::NotFound => StatusCode::NOT_FOUND,
+        LifecycleErrorKind::Refused => StatusCode::UNPROCESSABLE_ENTITY,
+        LifecycleErrorKind::Invalid => StatusCode::BAD_REQUEST,
     };
     http_error(code, e.to_string())
 }

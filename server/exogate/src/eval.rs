@@ -219,7 +219,7 @@ pub fn evaluate_model(
         );
     }
     let map = channel_map(&model, ds)?;
-    let mut backend = open_backend(&model, cfg.session).map_err(anyhow::Error::msg)?;
+    let mut backend = open_backend(&model, cfg.session)?;
     model.verify_golden(&mut backend)?;
     let mut rows = Vec::new();
     let (mut raw_scores, mut raw_labels) = (Vec::new(), Vec::new());

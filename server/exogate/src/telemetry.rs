@@ -738,7 +738,7 @@ impl Worker {
                 .await;
         }
         for r in snapshot.refused.clone() {
-            self.event(json!({"kind": "model_refused", "path": r.path, "reason": r.reason}))
+            self.event(json!({"kind": "model_refused", "path": r.path, "reason": r.reason.to_string()}))
                 .await;
         }
         let mut stats_tick = tokio::time::interval(stats_period);

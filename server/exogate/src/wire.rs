@@ -78,10 +78,9 @@ pub fn groups_from_pb(r: &pb::Routing) -> Result<BTreeMap<String, Group>, Routin
                 .collect(),
         };
         if out.insert(g.name.clone(), group).is_some() {
-            return Err(RoutingError::Invalid(format!(
-                "group {:?} is given twice",
-                g.name
-            )));
+            return Err(RoutingError::DuplicateGroup {
+                group: g.name.clone(),
+            });
         }
     }
     check_groups(&out)?;

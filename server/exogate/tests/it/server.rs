@@ -354,7 +354,7 @@ async fn a_bundle_failing_its_golden_vectors_is_refused_and_the_rest_serve() {
     let repo = repo_with_corrupted_version();
     let server = start(config(repo.path())).await;
     assert_eq!(server.registry.snapshot().refused.len(), 1);
-    let why = &server.registry.snapshot().refused[0].reason;
+    let why = server.registry.snapshot().refused[0].reason.to_string();
     assert!(why.contains("golden vector 0"), "{why}");
     let infos = server.registry.snapshot().infos();
     assert_eq!(infos.len(), 1);
@@ -404,7 +404,11 @@ async fn a_malformed_bundle_is_refused_with_a_message() {
     std::fs::write(v4.join("manifest.json"), serde_json::to_string(&m).unwrap()).unwrap();
     let server = start(config(repo.path())).await;
     let snapshot = server.registry.snapshot();
-    let reasons: Vec<&str> = snapshot.refused.iter().map(|r| r.reason.as_str()).collect();
+    let reasons: Vec<String> = snapshot
+        .refused
+        .iter()
+        .map(|r| r.reason.to_string())
+        .collect();
     assert!(
         reasons
             .iter()
