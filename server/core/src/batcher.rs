@@ -817,7 +817,11 @@ mod tests {
         // Beside a live window, behind a call in progress: only the live one runs.
         let first = r.submit(0.5);
         let c = r.call();
-        assert_eq!(c.firsts, [0.5], "the expired window never reached the backend");
+        assert_eq!(
+            c.firsts,
+            [0.5],
+            "the expired window never reached the backend"
+        );
         let expired = r.submit_by(7.0, Instant::now());
         let live = r.submit(1.5);
         r.act(Act::Answer);
@@ -884,7 +888,11 @@ mod tests {
         r.call();
         let b = r.submit(1.0);
         r.act(Act::Panic);
-        assert_eq!(r.reply(a), None, "the panicked batch's reply closes (model_error)");
+        assert_eq!(
+            r.reply(a),
+            None,
+            "the panicked batch's reply closes (model_error)"
+        );
         let c = r.call();
         assert_eq!(c.firsts, [1.0]);
         // The thread finished the panicked batch before it took this one.
@@ -920,7 +928,10 @@ mod tests {
         assert_eq!(r.reply(rx), None);
         let rx = r.submit(2.0);
         r.call();
-        assert!(!r.batcher.healthy(), "{UNHEALTHY_AFTER_PANICS} panics in a row");
+        assert!(
+            !r.batcher.healthy(),
+            "{UNHEALTHY_AFTER_PANICS} panics in a row"
+        );
         r.act(Act::Answer);
         assert_score(r.score(rx), 2.0);
         let rx = r.submit(3.0);
@@ -959,7 +970,11 @@ mod tests {
         let primary = rig(cfg(64, 64));
         let c = one_call(&primary, 1.5);
         assert_eq!(c.thread, "infer-ensemble-gait-phase-v1");
-        assert_eq!(c.nice, thread_nice(), "a primary keeps the caller's priority");
+        assert_eq!(
+            c.nice,
+            thread_nice(),
+            "a primary keeps the caller's priority"
+        );
     }
 
     /// Standardised-looking samples (`n x channels`), different for each `seed`.
@@ -987,7 +1002,10 @@ mod tests {
         let r = rig(cfg(64, 64));
         let tcn = r.model.incremental.model().expect("incremental").clone();
         let c = tcn.spec.channels;
-        let (sa, sb) = (r.batcher.new_state().unwrap(), r.batcher.new_state().unwrap());
+        let (sa, sb) = (
+            r.batcher.new_state().unwrap(),
+            r.batcher.new_state().unwrap(),
+        );
         assert_eq!(r.batcher.state_bytes(), tcn.state_bytes());
         let (a1, a2, b1) = (samples(1, 5, c), samples(2, 2, c), samples(3, 3, c));
         let due = || Instant::now() + LIMIT;
@@ -995,9 +1013,15 @@ mod tests {
         // with two jobs that must run in order.
         let w = r.submit(0.5);
         r.call();
-        let ra1 = r.batcher.submit_advance(sa.clone(), false, a1.clone(), due());
-        let rb1 = r.batcher.submit_advance(sb.clone(), false, b1.clone(), due());
-        let ra2 = r.batcher.submit_advance(sa.clone(), false, a2.clone(), due());
+        let ra1 = r
+            .batcher
+            .submit_advance(sa.clone(), false, a1.clone(), due());
+        let rb1 = r
+            .batcher
+            .submit_advance(sb.clone(), false, b1.clone(), due());
+        let ra2 = r
+            .batcher
+            .submit_advance(sa.clone(), false, a2.clone(), due());
         r.act(Act::Answer);
         assert_score(r.score(w), 0.5);
         let (mut ref_a, mut ref_b) = (tcn.new_state(), tcn.new_state());
@@ -1023,7 +1047,10 @@ mod tests {
 
         // An expired advance is still computed (the state must not lose samples), answered Late.
         let b2 = samples(4, 4, c);
-        match r.reply(r.batcher.submit_advance(sb.clone(), false, b2.clone(), Instant::now())) {
+        match r.reply(
+            r.batcher
+                .submit_advance(sb.clone(), false, b2.clone(), Instant::now()),
+        ) {
             Some(Err(ScoreFailure::Late(_))) => {}
             other => panic!("expected Late, got {other:?}"),
         }
@@ -1031,12 +1058,18 @@ mod tests {
         let b3 = samples(5, 1, c);
         advanced(&tcn, &mut ref_b, &b2);
         assert_close(
-            r.score(r.batcher.submit_advance(sb.clone(), false, b3.clone(), due())),
+            r.score(
+                r.batcher
+                    .submit_advance(sb.clone(), false, b3.clone(), due()),
+            ),
             advanced(&tcn, &mut ref_b, &b3),
         );
 
         // A reset starts the state afresh.
-        let again = r.score(r.batcher.submit_advance(sa.clone(), true, a1.clone(), due()));
+        let again = r.score(
+            r.batcher
+                .submit_advance(sa.clone(), true, a1.clone(), due()),
+        );
         assert_close(again, advanced(&tcn, &mut tcn.new_state(), &a1));
         assert_eq!(lock(&sa).samples_seen(), 5);
 

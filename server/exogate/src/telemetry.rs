@@ -738,8 +738,10 @@ impl Worker {
                 .await;
         }
         for r in snapshot.refused.clone() {
-            self.event(json!({"kind": "model_refused", "path": r.path, "reason": r.reason.to_string()}))
-                .await;
+            self.event(
+                json!({"kind": "model_refused", "path": r.path, "reason": r.reason.to_string()}),
+            )
+            .await;
         }
         let mut stats_tick = tokio::time::interval(stats_period);
         stats_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
