@@ -8,9 +8,7 @@
 
 mod common;
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use common::*;
@@ -19,25 +17,6 @@ use tonic::Code;
 
 const TOKEN_A: &str = "9f2c1e7a-device-a-token-0001";
 const TOKEN_B: &str = "4b8d0c33-device-b-token-0002";
-
-/// SHA-256 (hex) of `token`'s bytes, by the coreutils command.
-fn sha256_hex(token: &str) -> String {
-    let mut child = Command::new("sha256sum")
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("sha256sum runs");
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(token.as_bytes())
-        .unwrap();
-    let out = child.wait_with_output().unwrap();
-    assert!(out.status.success());
-    let hex = String::from_utf8(out.stdout).unwrap();
-    hex.split_whitespace().next().unwrap().to_string()
-}
 
 /// The server's token file for exo-tok-a and exo-tok-b.
 fn token_file(dir: &Path) -> PathBuf {

@@ -8,7 +8,7 @@
 //! - samples: [`synthetic_sample`], [`synthetic`];
 //! - gRPC: [`client`], [`open`], [`open_msg`], [`frames`], [`window`], [`GateStream`];
 //! - HTTP: [`http_get`], [`http_request`];
-//! - bundles: [`copy_bundle`]; decisions: [`assert_same_decisions`];
+//! - bundles: [`copy_bundle`]; decisions: [`assert_same_decisions`]; device tokens: [`sha256_hex`];
 //! - waiting: [`eventually`].
 
 #![allow(clippy::unwrap_used, clippy::missing_panics_doc)]
@@ -282,6 +282,27 @@ pub fn assert_same_decisions(
             "{ctx}"
         );
     }
+}
+
+/// SHA-256 (hex) of `token`'s bytes, by the coreutils command, as docs/DEPLOY.md makes the
+/// server's device token file (`<device_id> <sha256 hex>` lines).
+pub fn sha256_hex(token: &str) -> String {
+    use std::io::Write;
+    let mut child = std::process::Command::new("sha256sum")
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("sha256sum runs");
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(token.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "sha256sum failed");
+    let text = String::from_utf8(out.stdout).unwrap();
+    text.split_whitespace().next().unwrap().to_string()
 }
 
 /// Polls `cond` every millisecond until it holds, within `limit`; panics naming `what` otherwise.

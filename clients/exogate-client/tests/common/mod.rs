@@ -1,69 +1,25 @@
-//! Scaffolding: the real server in-process on 127.0.0.1 with the bundled models and ONNX
-//! Runtime, synthetic samples, and a thread that pushes them at the device rate like a control
-//! loop would.
+//! The client tests' own scaffolding on top of the test kit (`exogate_testkit`: the real server
+//! in-process on 127.0.0.1 with the bundled models and ONNX Runtime, synthetic samples,
+//! `eventually`): the client's configuration, a thread that pushes samples at the device rate
+//! like a control loop would, waiting for a decision, and servers that can be killed (failover).
 
-#![allow(dead_code, clippy::unwrap_used)]
+// Each test binary uses a part of this module.
+#![allow(dead_code, unused_imports, clippy::unwrap_used)]
 
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use exogate::grpc::StreamConfig;
-use exogate::server::{RunningServer, ServerConfig};
+use exogate::server::RunningServer;
 use exogate_client::{Backoff, ClientConfig, Decision, Decisions, GateClient};
-use exogate_core::registry::LoadOptions;
-
-/// The bundled default repository (`EXOGATE_TEST_REPOSITORY` points the tests at another one).
-pub fn repository() -> PathBuf {
-    std::env::var_os("EXOGATE_TEST_REPOSITORY")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/repository"))
-}
-
-pub const MODEL: &str = "ensemble-gait-phase";
-pub const RATE: f64 = 175.0;
+pub use exogate_testkit::{
+    MODEL, RATE, any_port, channels, eventually, repository, sha256_hex, synthetic_sample,
+};
 
 /// Bound for anything a test waits on.
 pub const LONG: Duration = Duration::from_secs(60);
-
-/// The 16 standard channels.
-pub fn channels() -> Vec<String> {
-    let mut v = Vec::new();
-    for side in ["l", "r"] {
-        for k in [
-            "accel_x",
-            "accel_y",
-            "accel_z",
-            "gyro_x",
-            "gyro_y",
-            "gyro_z",
-            "ankle_angle",
-            "ankle_velocity",
-        ] {
-            v.push(format!("{side}_{k}"));
-        }
-    }
-    v
-}
-
-/// A smooth, valid, never-constant 16-channel sample at step `t` (175 Hz).
-pub fn synthetic_sample(t: u64) -> Vec<f32> {
-    let x = t as f32 / 175.0;
-    (0..16)
-        .map(|ch| {
-            let amp = match ch % 8 {
-                0..=2 => 0.8,
-                3..=5 => 120.0,
-                6 => 15.0,
-                _ => 90.0,
-            };
-            amp * (std::f32::consts::TAU * 1.8 * x + ch as f32).sin()
-                + if ch % 8 == 1 { 1.0 } else { 0.0 }
-        })
-        .collect()
-}
 
 /// The real server on `addr` (port 0 = any free port).
 pub async fn start_server(addr: SocketAddr) -> RunningServer {
@@ -78,44 +34,18 @@ pub async fn start_server_with(
     start_server_full(addr, tls, None).await
 }
 
-/// The real server on `addr`, with TLS and a device token file (`--device-tokens`) when given.
+/// The real server on `addr` (the kit's configuration for a loaded test machine), with TLS and a
+/// device token file (`--device-tokens`) when given.
 pub async fn start_server_full(
     addr: SocketAddr,
     tls: Option<exogate::tls::TlsFiles>,
     device_tokens: Option<PathBuf>,
 ) -> RunningServer {
-    exogate_ort::init_default(None).expect("ONNX Runtime (run models/setup-venv.sh)");
-    let cfg = ServerConfig {
-        repository: repository(),
-        grpc_addr: addr,
-        http_addr: "127.0.0.1:0".parse().unwrap(),
-        load: LoadOptions::default(),
-        stream: StreamConfig {
-            // Generous: a loaded 2-core machine; the client's own deadline is what is tested.
-            deadline: Some(Duration::from_secs(30)),
-            // Streams here replay recordings faster than real time: no real-time budget.
-            intake: exogate_gate::intake::IntakeLimits {
-                burst_s: None,
-                ..Default::default()
-            },
-            ..StreamConfig::default()
-        },
-        max_message_bytes: 1 << 20,
-        drain: Duration::from_secs(5),
-        telemetry: Default::default(),
-        routing: Default::default(),
-        routing_file: None,
-        admin: Default::default(),
-        tls,
-        watch_interval: None,
-        device_tokens,
-        limits: Default::default(),
-    };
-    RunningServer::start(cfg).await.expect("server starts")
-}
-
-pub fn any_port() -> SocketAddr {
-    "127.0.0.1:0".parse().unwrap()
+    let mut cfg = exogate_testkit::config(&repository());
+    cfg.grpc_addr = addr;
+    cfg.tls = tls;
+    cfg.device_tokens = device_tokens;
+    exogate_testkit::start(cfg).await
 }
 
 /// A client configuration for `addr` with timings that suit a loaded test machine.
@@ -194,15 +124,6 @@ pub async fn next_matching(
     })
     .await
     .unwrap_or_else(|_| panic!("no decision ({what}) within {limit:?}"))
-}
-
-/// Polls `cond` every millisecond until it holds, within `limit`.
-pub async fn eventually(limit: Duration, what: &str, mut cond: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !cond() {
-        assert!(start.elapsed() < limit, "not within {limit:?}: {what}");
-        tokio::time::sleep(Duration::from_millis(1)).await;
-    }
 }
 
 /// `seconds` of generated treadmill walking (16 channels, 175 Hz, row-major): in distribution
