@@ -1,11 +1,14 @@
 // exogate live dashboard: draws what /v1/events pushes (Server-Sent Events); no page reloads,
 // no external libraries. Every value goes in through textContent (device ids are untrusted).
+// Devices are grouped by the box (server id) they stream to: this box only, or with the fleet
+// view (`exogate serve --dashboard-fleet`) every box on the Zenoh bus.
 "use strict";
 
 const TRACE_POINTS = 400;
 const state = {
   server: "",
-  devices: new Map(), // device id -> {info, trace: [], el}
+  fleet: null, // the boxes, with the fleet view on
+  devices: new Map(), // box + "\n" + device id -> {info, trace: [], el}
   models: new Map(), // "model/version" -> stats
   updates: 0,
   connected: false,
@@ -33,11 +36,26 @@ function setConn(cls, text) {
 
 // ---- devices ----
 
-function deviceCard(id) {
+// The group of a box's devices (this box first, the others by name).
+function boxGroup(box) {
+  const devices = $("#devices");
+  for (const g of devices.children) if (g.dataset.box === box) return g.querySelector(".box-devices");
+  const g = el("div", "box-group");
+  g.dataset.box = box;
+  g.append(el("h3", "", box), el("div", "box-devices"));
+  const after = [...devices.children].find((o) => o.dataset.box !== state.server && (box === state.server || o.dataset.box > box));
+  devices.insertBefore(g, after || null);
+  return g.querySelector(".box-devices");
+}
+
+function deviceCard(id, box) {
   const card = el("div", "device");
   card.dataset.device = id;
+  card.dataset.box = box;
   const top = el("div", "top");
-  top.append(el("span", "name", id), el("span", "decision", "–"));
+  const who = el("span");
+  who.append(el("span", "name", id), el("span", "box", box));
+  top.append(who, el("span", "decision", "–"));
   const row1 = el("div", "row");
   row1.append(el("span", "model"), el("span", "reason"), el("span", "seq"));
   const row2 = el("div", "row");
@@ -51,12 +69,18 @@ function deviceCard(id) {
   return card;
 }
 
+function deviceKey(d) {
+  return (d.server || state.server) + "\n" + d.device;
+}
+
 function applyDevice(d) {
-  let dev = state.devices.get(d.device);
+  const key = deviceKey(d);
+  let dev = state.devices.get(key);
   if (!dev) {
-    dev = { info: d, trace: [], el: deviceCard(d.device) };
-    state.devices.set(d.device, dev);
-    $("#devices").append(dev.el);
+    const box = d.server || state.server;
+    dev = { info: d, trace: [], el: deviceCard(d.device, box) };
+    state.devices.set(key, dev);
+    boxGroup(box).append(dev.el);
   }
   dev.info = d;
   if (d.full) {
@@ -216,6 +240,51 @@ function renderCompare() {
   $("#no-compare").hidden = n > 0;
 }
 
+// ---- the fleet ----
+
+function applyFleet(f) {
+  state.fleet = f || null;
+  $("#fleet").hidden = !f;
+  if (!f) return;
+  const body = $("#boxes tbody");
+  const seen = new Set();
+  for (const b of f.boxes) {
+    seen.add(b.server);
+    let row = [...body.children].find((r) => r.dataset.box === b.server);
+    if (!row) {
+      row = el("tr");
+      row.dataset.box = b.server;
+      for (let i = 0; i < 8; i++) row.append(el("td"));
+      body.append(row);
+    }
+    row.classList.toggle("local", !!b.local);
+    row.classList.toggle("quiet", b.heard_ms_ago > 5000);
+    const models = b.models || [];
+    let rate = 0, judged = 0, ood = 0, p99 = null;
+    for (const s of models) {
+      rate += s.windows_per_s || 0;
+      if (s.ood_rate !== null && s.ood_rate !== undefined) { judged += s.judged || 0; ood += (s.judged || 0) * s.ood_rate; }
+      const q = s.latency_ms && s.latency_ms.p99;
+      if (q !== null && q !== undefined) p99 = p99 === null ? q : Math.max(p99, q);
+    }
+    const cells = [
+      b.server,
+      String(b.devices),
+      String(b.streaming),
+      String(models.length),
+      fmt(rate, 1),
+      judged > 0 ? pct(ood / judged) : "–",
+      fmt(p99, 3),
+      b.local ? "now" : fmt(b.heard_ms_ago / 1000, 1) + " s ago",
+    ];
+    cells.forEach((t, i) => { row.children[i].textContent = t; });
+  }
+  for (const r of [...body.children]) if (!seen.has(r.dataset.box)) r.remove();
+  $("#untracked").textContent = f.untracked > 0
+    ? f.untracked + " samples past the caps (" + f.limits.boxes + " boxes, " + f.limits.devices + " devices) not shown"
+    : "";
+}
+
 // ---- events ----
 
 function applyEvent(ev) {
@@ -231,6 +300,11 @@ function applyEvent(ev) {
 function refreshEmpty() {
   $("#no-devices").hidden = state.devices.size > 0;
   $("#device-count").textContent = String(state.devices.size);
+  for (const g of [...$("#devices").children]) {
+    const n = g.querySelector(".box-devices").children.length;
+    if (n === 0) { g.remove(); continue; }
+    g.querySelector("h3").textContent = g.dataset.box + " · " + n + (n === 1 ? " device" : " devices");
+  }
 }
 
 // ---- the feed ----
@@ -248,11 +322,12 @@ function connect() {
     state.server = snap.server;
     $("#server").textContent = snap.server;
     const seen = new Set();
-    for (const d of snap.devices) { applyDevice(d); seen.add(d.device); }
+    for (const d of snap.devices) { applyDevice(d); seen.add(deviceKey(d)); }
     for (const [id, dev] of state.devices) {
       if (!seen.has(id)) { dev.el.remove(); state.devices.delete(id); }
     }
     applyStats(snap.models);
+    applyFleet(snap.fleet);
     $("#events").replaceChildren();
     for (const ev of snap.events || []) applyEvent(ev);
     refreshEmpty();
@@ -267,6 +342,7 @@ function connect() {
   });
   source.addEventListener("stats", (m) => { applyStats(JSON.parse(m.data)); state.updates++; });
   source.addEventListener("event", (m) => { applyEvent(JSON.parse(m.data)); });
+  source.addEventListener("fleet", (m) => { applyFleet(JSON.parse(m.data)); state.updates++; });
 }
 
 refreshEmpty();

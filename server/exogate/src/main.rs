@@ -146,6 +146,10 @@ struct ServeArgs {
     /// Encoding of the decisions on Zenoh: json or protobuf (exogate.v1.Decision).
     #[arg(long, env = "EXOGATE_DECISION_ENCODING", default_value = "json")]
     decision_encoding: exogate::telemetry::DecisionEncoding,
+    /// Fleet view on the dashboard: also subscribe to the other servers' decisions and stats on
+    /// the Zenoh bus (exogate/*/decision/**, exogate/*/stats) and show every box's devices.
+    #[arg(long, env = "EXOGATE_DASHBOARD_FLEET", conflicts_with = "no_zenoh")]
+    dashboard_fleet: bool,
     /// Capacity of the telemetry queue; past it, telemetry drops (the gate never waits).
     #[arg(long, env = "EXOGATE_TELEMETRY_QUEUE", default_value_t = 8192)]
     telemetry_queue: usize,
@@ -404,6 +408,7 @@ fn telemetry_config(a: &ServeArgs) -> anyhow::Result<exogate::telemetry::Telemet
         server_id: a.server_id.clone(),
         queue: a.telemetry_queue,
         encoding: a.decision_encoding,
+        fleet: a.dashboard_fleet,
         ..TelemetryConfig::default()
     })
 }

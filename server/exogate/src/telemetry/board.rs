@@ -1,7 +1,14 @@
 //! The dashboard's state: the [`Board`] (devices with their score traces, per-model one-second
-//! buckets, the live primary/shadow comparisons, the latest events), which the worker writes and
-//! the dashboard and the status queryable read, and the read side of it, the [`Feed`] (the board
-//! plus the broadcast of [`Push`]es). Uses `keys` (a decision's JSON, the clock).
+//! buckets, the live primary/shadow comparisons, the latest events and, with the fleet view, the
+//! other boxes' devices and stats), which the worker writes and the dashboard and the status
+//! queryable read, and the read side of it, the [`Feed`] (the board plus the broadcast of
+//! [`Push`]es). Uses `keys` (a decision's JSON, the clock).
+//!
+//! The fleet view's memory is bounded: at most [`FLEET_BOXES`] other boxes and [`FLEET_DEVICES`]
+//! of their devices (in all) are tracked, each like a local device (a trace of [`TRACE_POINTS`]);
+//! what comes from past the caps is counted (`untracked`), not kept. A remote device without a
+//! decision for 5 s counts as closed, and like a closed local device it is forgotten 30 s later; a
+//! box goes when it has no device left and has been silent for 30 s.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -24,8 +31,18 @@ const PUSH_POINTS: usize = 200;
 const LATENCY_SAMPLES_PER_S: usize = 4096;
 /// Events kept for the dashboard's snapshot.
 const RECENT_EVENTS: usize = 50;
-/// How long a device whose streams all closed stays on the dashboard.
+/// How long a device whose streams all closed stays on the dashboard (and a silent box with no
+/// device left, in the fleet view).
 const CLOSED_LINGER: Duration = Duration::from_secs(30);
+/// Other boxes the fleet view tracks at most.
+pub const FLEET_BOXES: usize = 64;
+/// Devices of other boxes the fleet view tracks at most, over all boxes.
+pub const FLEET_DEVICES: usize = 1024;
+/// Models of one other box whose stats the fleet view keeps at most.
+const FLEET_BOX_MODELS: usize = 64;
+/// A device of another box without a decision this long counts as closed; a model of another box
+/// without a stats sample this long is no longer shown.
+const REMOTE_QUIET: Duration = Duration::from_secs(5);
 
 /// One point of a device's score trace.
 #[derive(Debug, Clone, Copy, Serialize)]
@@ -53,6 +70,15 @@ pub(super) struct DeviceState {
 }
 
 impl DeviceState {
+    /// Whether the device stays on the board at `now`: streaming, or closed less than
+    /// [`CLOSED_LINGER`] ago.
+    fn lingers(&self, now: Instant) -> bool {
+        self.open > 0
+            || self
+                .closed_at
+                .is_none_or(|t| now.saturating_duration_since(t) < CLOSED_LINGER)
+    }
+
     fn new(model: &str, version: u32) -> Self {
         Self {
             model: model.into(),
@@ -90,8 +116,10 @@ impl DeviceState {
         self.last = Some(d);
     }
 
-    fn json(&self, device: &str, points: &[TracePoint], full: bool) -> Value {
+    /// The device on box `server` as the dashboard draws it.
+    fn json(&self, server: &str, device: &str, points: &[TracePoint], full: bool) -> Value {
         json!({
+            "server": server,
             "device": device,
             "model": self.model,
             "version": self.version,
@@ -233,18 +261,29 @@ impl PairState {
 /// What the dashboard and the status queryable read; the worker writes it.
 #[derive(Debug)]
 pub struct Board {
+    /// This box's server id.
+    server: String,
     pub(super) devices: BTreeMap<String, DeviceState>,
     pub(super) models: BTreeMap<(String, u32), ModelState>,
     /// Live comparisons, by (primary, shadow) as `model@version`.
     pub(super) pairs: BTreeMap<(String, String), PairState>,
     /// The latest events, oldest first (for the dashboard's snapshot).
     events: VecDeque<Value>,
+    /// The other boxes, with the fleet view on.
+    fleet: Option<Fleet>,
 }
 
 impl Board {
-    /// A board with these models (by name and version, with their architecture) and nothing else.
-    pub(super) fn new(models: impl IntoIterator<Item = ((String, u32), String)>) -> Self {
+    /// The board of box `server` with these models (by name and version, with their
+    /// architecture) and nothing else; with `fleet`, it tracks the other boxes too.
+    pub(super) fn new(
+        server: &str,
+        models: impl IntoIterator<Item = ((String, u32), String)>,
+        fleet: bool,
+    ) -> Self {
         Self {
+            server: server.to_string(),
+            fleet: fleet.then(Fleet::default),
             devices: BTreeMap::new(),
             models: models
                 .into_iter()
@@ -341,23 +380,243 @@ impl Board {
         self.events.push_back(ev);
     }
 
-    /// Forgets the devices whose streams all closed more than [`CLOSED_LINGER`] ago.
-    pub(super) fn expire(&mut self) {
-        self.devices
-            .retain(|_, d| d.open > 0 || d.closed_at.is_none_or(|t| t.elapsed() < CLOSED_LINGER));
+    /// Forgets the devices whose streams all closed more than [`CLOSED_LINGER`] ago (and, in the
+    /// fleet view, closes the other boxes' silent devices and forgets the silent boxes).
+    pub(super) fn expire(&mut self, now: Instant) {
+        self.devices.retain(|_, d| d.lingers(now));
+        if let Some(f) = &mut self.fleet {
+            f.expire(now);
+        }
     }
 
     /// The devices that changed since the last call, with their new trace points (as JSON).
     pub(super) fn take_changed(&mut self) -> Vec<Value> {
-        self.devices
-            .iter_mut()
-            .filter(|(_, d)| d.dirty)
-            .map(|(id, d)| {
-                d.dirty = false;
-                let pts = std::mem::take(&mut d.fresh);
-                d.json(id, &pts, false)
-            })
-            .collect()
+        let mut out: Vec<Value> = take_changed(&self.server, self.devices.iter_mut());
+        if let Some(f) = &mut self.fleet {
+            for (server, b) in f.boxes.iter_mut() {
+                out.extend(take_changed(
+                    server,
+                    b.devices.iter_mut().map(|(id, d)| (id, &mut d.state)),
+                ));
+            }
+        }
+        out
+    }
+
+    /// A decision `server` (another box) published, for the fleet view.
+    pub(super) fn remote_decision(&mut self, server: &str, d: pb::Decision, now: Instant) {
+        if let Some(f) = &mut self.fleet {
+            f.decision(server, d, now);
+        }
+    }
+
+    /// A stats sample `server` (another box) published, for the fleet view.
+    pub(super) fn remote_stats(&mut self, server: &str, stats: Value, now: Instant) {
+        if let Some(f) = &mut self.fleet {
+            f.stats(server, stats, now);
+        }
+    }
+
+    /// Every box (this one first) with its device counts and model stats, and what the caps
+    /// left out; `None` without the fleet view.
+    pub(super) fn boxes_json(&self, now: Instant) -> Option<Value> {
+        let f = self.fleet.as_ref()?;
+        let streaming = self.devices.values().filter(|d| d.open > 0).count();
+        let mut boxes = vec![json!({
+            "server": self.server,
+            "local": true,
+            "heard_ms_ago": 0,
+            "devices": self.devices.len(),
+            "streaming": streaming,
+            "models": self.models.values().map(|m| &m.last_stats).filter(|s| !s.is_null()).collect::<Vec<_>>(),
+        })];
+        boxes.extend(f.boxes.iter().map(|(server, b)| b.json(server, now)));
+        Some(json!({
+            "boxes": boxes,
+            "untracked": f.untracked,
+            "limits": {"boxes": FLEET_BOXES, "devices": FLEET_DEVICES},
+        }))
+    }
+
+    /// Everything the page needs to draw itself: every device (this box's and, in the fleet
+    /// view, the others') with its full trace, the model stats, the latest events, the boxes.
+    fn snapshot_json(&self, now: Instant) -> Value {
+        let full = |server: &str, id: &str, d: &DeviceState| {
+            let pts: Vec<TracePoint> = d.trace.iter().copied().collect();
+            d.json(server, id, &pts, true)
+        };
+        let mut devices: Vec<Value> = self
+            .devices
+            .iter()
+            .map(|(id, d)| full(&self.server, id, d))
+            .collect();
+        if let Some(f) = &self.fleet {
+            for (server, b) in &f.boxes {
+                devices.extend(b.devices.iter().map(|(id, d)| full(server, id, &d.state)));
+            }
+        }
+        let models: Vec<Value> = self.models.values().map(|m| m.last_stats.clone()).collect();
+        json!({
+            "server": self.server,
+            "time_ms": unix_ms(),
+            "devices": devices,
+            "models": models,
+            "events": self.events,
+            "fleet": self.boxes_json(now),
+        })
+    }
+}
+
+/// The changed ones of `devices` (on box `server`), with their new trace points.
+fn take_changed<'a>(
+    server: &str,
+    devices: impl Iterator<Item = (&'a String, &'a mut DeviceState)>,
+) -> Vec<Value> {
+    devices
+        .filter(|(_, d)| d.dirty)
+        .map(|(id, d)| {
+            d.dirty = false;
+            let pts = std::mem::take(&mut d.fresh);
+            d.json(server, id, &pts, false)
+        })
+        .collect()
+}
+
+/// The other boxes on the bus (the fleet view), within the caps.
+#[derive(Debug, Default)]
+struct Fleet {
+    boxes: BTreeMap<String, RemoteBox>,
+    /// Devices tracked, over all boxes.
+    devices: usize,
+    /// Samples from boxes, devices or models past the caps (not kept).
+    untracked: u64,
+}
+
+#[derive(Debug)]
+struct RemoteBox {
+    /// When its last sample came.
+    heard: Instant,
+    /// The last stats sample of each of its models, and when it came.
+    stats: BTreeMap<(String, u64), (Value, Instant)>,
+    devices: BTreeMap<String, RemoteDevice>,
+}
+
+#[derive(Debug)]
+struct RemoteDevice {
+    state: DeviceState,
+    /// When its last decision came.
+    heard: Instant,
+}
+
+impl Fleet {
+    /// The box `server`, added if new and the cap allows; `None` (counted) past the cap.
+    fn box_mut(&mut self, server: &str, now: Instant) -> Option<&mut RemoteBox> {
+        if !self.boxes.contains_key(server) {
+            if self.boxes.len() >= FLEET_BOXES {
+                self.refuse(server, "boxes");
+                return None;
+            }
+            self.boxes.insert(
+                server.to_string(),
+                RemoteBox {
+                    heard: now,
+                    stats: BTreeMap::new(),
+                    devices: BTreeMap::new(),
+                },
+            );
+        }
+        let b = self.boxes.get_mut(server)?;
+        b.heard = now;
+        Some(b)
+    }
+
+    fn refuse(&mut self, server: &str, cap: &str) {
+        if self.untracked == 0 {
+            tracing::warn!(%server, cap, boxes = FLEET_BOXES, devices = FLEET_DEVICES, models = FLEET_BOX_MODELS, "dashboard fleet view full: samples past the cap are not shown");
+        }
+        self.untracked += 1;
+    }
+
+    fn decision(&mut self, server: &str, d: pb::Decision, now: Instant) {
+        let known = self
+            .boxes
+            .get(server)
+            .is_some_and(|b| b.devices.contains_key(&d.device_id));
+        if !known && self.devices >= FLEET_DEVICES {
+            self.refuse(server, "devices");
+            return;
+        }
+        let Some(b) = self.box_mut(server, now) else {
+            return;
+        };
+        let dev = b
+            .devices
+            .entry(d.device_id.clone())
+            .or_insert_with(|| RemoteDevice {
+                state: DeviceState::new(&d.model, d.version),
+                heard: now,
+            });
+        dev.heard = now;
+        let s = &mut dev.state;
+        s.model.clone_from(&d.model);
+        s.version = d.version;
+        s.open = 1;
+        s.closed_at = None;
+        s.record(d);
+        if !known {
+            self.devices += 1;
+        }
+    }
+
+    fn stats(&mut self, server: &str, stats: Value, now: Instant) {
+        let (Some(model), Some(version)) = (stats["model"].as_str(), stats["version"].as_u64())
+        else {
+            return;
+        };
+        let key = (model.to_string(), version);
+        let Some(b) = self.box_mut(server, now) else {
+            return;
+        };
+        if !b.stats.contains_key(&key) && b.stats.len() >= FLEET_BOX_MODELS {
+            self.refuse(server, "models");
+            return;
+        }
+        b.stats.insert(key, (stats, now));
+    }
+
+    fn expire(&mut self, now: Instant) {
+        for b in self.boxes.values_mut() {
+            for d in b.devices.values_mut() {
+                let s = &mut d.state;
+                if s.open > 0 && now.saturating_duration_since(d.heard) >= REMOTE_QUIET {
+                    s.open = 0;
+                    // Closed when it fell silent, whenever this pass notices.
+                    s.closed_at = Some(d.heard + REMOTE_QUIET);
+                    s.dirty = true;
+                }
+            }
+            b.devices.retain(|_, d| d.state.lingers(now));
+            b.stats
+                .retain(|_, (_, t)| now.saturating_duration_since(*t) < REMOTE_QUIET);
+        }
+        self.boxes.retain(|_, b| {
+            !b.devices.is_empty() || now.saturating_duration_since(b.heard) < CLOSED_LINGER
+        });
+        self.devices = self.boxes.values().map(|b| b.devices.len()).sum();
+    }
+}
+
+impl RemoteBox {
+    fn json(&self, server: &str, now: Instant) -> Value {
+        let streaming = self.devices.values().filter(|d| d.state.open > 0).count();
+        json!({
+            "server": server,
+            "local": false,
+            "heard_ms_ago": now.saturating_duration_since(self.heard).as_millis() as u64,
+            "devices": self.devices.len(),
+            "streaming": streaming,
+            "models": self.stats.values().map(|(s, _)| s).collect::<Vec<_>>(),
+        })
     }
 }
 
@@ -397,28 +656,12 @@ impl Feed {
         self.updates.subscribe()
     }
 
-    /// Everything the page needs to draw itself: devices with their full traces, model stats.
+    /// Everything the page needs to draw itself: devices with their full traces, model stats,
+    /// the latest events and, in the fleet view, the boxes.
     pub fn snapshot(&self) -> Push {
-        let b = lock(&self.board);
-        let devices: Vec<Value> = b
-            .devices
-            .iter()
-            .map(|(id, d)| {
-                let pts: Vec<TracePoint> = d.trace.iter().copied().collect();
-                d.json(id, &pts, true)
-            })
-            .collect();
-        let models: Vec<Value> = b.models.values().map(|m| m.last_stats.clone()).collect();
         Push {
             event: "snapshot",
-            data: json!({
-                "server": self.server_id,
-                "time_ms": unix_ms(),
-                "devices": devices,
-                "models": models,
-                "events": b.events,
-            })
-            .to_string(),
+            data: lock(&self.board).snapshot_json(Instant::now()).to_string(),
         }
     }
 }
@@ -436,5 +679,163 @@ mod tests {
         assert_eq!(quantile(&lat, 0.99), Some(99.01));
         assert_eq!(lat.last(), Some(&100.0));
         assert_eq!(quantile(&sorted_ms(std::iter::empty()), 0.5), None);
+    }
+
+    fn decision(device: &str, seq: u64) -> pb::Decision {
+        pb::Decision {
+            seq,
+            device_id: device.into(),
+            model: "m".into(),
+            version: 1,
+            threshold: 1.0,
+            assist: true,
+            torque_scale: 1.0,
+            ..Default::default()
+        }
+    }
+
+    /// (server, device, streaming) of every device in the snapshot.
+    fn shown(b: &Board, now: Instant) -> Vec<(String, String, bool)> {
+        let snap = b.snapshot_json(now);
+        snap["devices"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|d| {
+                (
+                    d["server"].as_str().unwrap_or_default().to_string(),
+                    d["device"].as_str().unwrap_or_default().to_string(),
+                    d["streaming"].as_bool().unwrap_or_default(),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_fleet_view_shows_every_boxs_devices_and_expires_silent_ones() {
+        let t0 = Instant::now();
+        let mut b = Board::new("box-a", [], true);
+        b.stream_opened("exo-1", "m", 1);
+        b.record(decision("exo-1", 1));
+        // The same device id on another box is another device.
+        b.remote_decision("box-b", decision("exo-1", 7), t0);
+        b.remote_decision("box-b", decision("exo-2", 3), t0);
+        b.remote_stats(
+            "box-b",
+            json!({"model": "m", "version": 1, "windows_per_s": 5.0}),
+            t0,
+        );
+        let s = |a: &str, d: &str, on| (a.to_string(), d.to_string(), on);
+        assert_eq!(
+            shown(&b, t0),
+            [
+                s("box-a", "exo-1", true),
+                s("box-b", "exo-1", true),
+                s("box-b", "exo-2", true)
+            ]
+        );
+        let boxes = b.boxes_json(t0).expect("fleet view");
+        assert_eq!(boxes["boxes"][0]["server"], "box-a");
+        assert_eq!(boxes["boxes"][0]["local"], true);
+        assert_eq!(boxes["boxes"][1]["server"], "box-b");
+        assert_eq!(boxes["boxes"][1]["devices"], 2);
+        assert_eq!(boxes["boxes"][1]["models"][0]["windows_per_s"], 5.0);
+        // The pushes carry the box of each changed device.
+        let changed = b.take_changed();
+        assert_eq!(changed.len(), 3);
+        assert!(
+            changed
+                .iter()
+                .all(|d| d["full"] == false && d["trace"].as_array().is_some_and(|t| t.len() == 1))
+        );
+
+        // exo-2 goes on; exo-1 of box-b falls silent: closed after 5 s, gone 30 s later.
+        let t1 = t0 + REMOTE_QUIET;
+        b.remote_decision("box-b", decision("exo-2", 4), t1 - Duration::from_millis(1));
+        b.expire(t1);
+        assert_eq!(
+            shown(&b, t1),
+            [
+                s("box-a", "exo-1", true),
+                s("box-b", "exo-1", false),
+                s("box-b", "exo-2", true)
+            ]
+        );
+        assert!(
+            b.boxes_json(t1).expect("fleet")["boxes"][1]["models"]
+                .as_array()
+                .is_some_and(|m| m.is_empty()),
+            "stale stats go"
+        );
+        let t2 = t1 + CLOSED_LINGER;
+        b.expire(t2);
+        // exo-2 stopped at t1 too: closed at t2, still shown; exo-1 of box-b is gone.
+        assert_eq!(
+            shown(&b, t2),
+            [s("box-a", "exo-1", true), s("box-b", "exo-2", false)]
+        );
+        b.expire(t2 + CLOSED_LINGER);
+        assert_eq!(shown(&b, t2 + CLOSED_LINGER), [s("box-a", "exo-1", true)]);
+        // The box itself goes once it has no device and has been silent.
+        assert_eq!(
+            b.boxes_json(t2 + CLOSED_LINGER).expect("fleet")["boxes"]
+                .as_array()
+                .map(Vec::len),
+            Some(1)
+        );
+    }
+
+    #[test]
+    fn the_fleet_view_is_bounded() {
+        let t0 = Instant::now();
+        let mut b = Board::new("box-a", [], true);
+        for i in 0..FLEET_DEVICES + 10 {
+            b.remote_decision(
+                &format!("box-{}", i % 8),
+                decision(&format!("exo-{i}"), 1),
+                t0,
+            );
+        }
+        let f = b.fleet.as_ref().expect("fleet view");
+        assert_eq!(f.devices, FLEET_DEVICES);
+        assert_eq!(
+            f.boxes.values().map(|b| b.devices.len()).sum::<usize>(),
+            FLEET_DEVICES
+        );
+        assert_eq!(f.untracked, 10);
+        // A tracked device goes on; a new box past the cap is not taken.
+        b.remote_decision("box-0", decision("exo-0", 2), t0);
+        for i in 0..FLEET_BOXES + 5 {
+            b.remote_stats(
+                &format!("stats-only-{i}"),
+                json!({"model": "m", "version": 1}),
+                t0,
+            );
+        }
+        let f = b.fleet.as_ref().expect("fleet view");
+        assert_eq!(f.boxes.len(), FLEET_BOXES);
+        assert_eq!(f.untracked, 10 + 8 + 5);
+        assert_eq!(f.boxes["box-0"].devices["exo-0"].state.decisions, 2);
+        // Once they expire, room is made again.
+        b.expire(t0 + REMOTE_QUIET + CLOSED_LINGER);
+        let f = b.fleet.as_ref().expect("fleet view");
+        assert_eq!((f.devices, f.boxes.len()), (0, 0));
+        b.remote_decision(
+            "box-new",
+            decision("exo-new", 1),
+            t0 + REMOTE_QUIET + CLOSED_LINGER,
+        );
+        assert_eq!(b.fleet.as_ref().map(|f| f.devices), Some(1));
+    }
+
+    #[test]
+    fn without_the_fleet_view_other_boxes_are_ignored() {
+        let t0 = Instant::now();
+        let mut b = Board::new("box-a", [], false);
+        b.remote_decision("box-b", decision("exo-1", 1), t0);
+        b.remote_stats("box-b", json!({"model": "m", "version": 1}), t0);
+        assert!(shown(&b, t0).is_empty());
+        assert!(b.boxes_json(t0).is_none());
+        assert!(b.snapshot_json(t0)["fleet"].is_null());
     }
 }

@@ -52,6 +52,10 @@ pub struct TelemetryConfig {
     pub stats_period: Duration,
     /// Period of the dashboard pushes.
     pub push_period: Duration,
+    /// The dashboard's fleet view (`--dashboard-fleet`): the session also subscribes to the
+    /// other boxes' decisions and stats on the bus (`exogate/*/decision/**`, `exogate/*/stats`)
+    /// and the dashboard shows every box's devices. Needs a Zenoh session.
+    pub fleet: bool,
 }
 
 impl Default for TelemetryConfig {
@@ -64,6 +68,7 @@ impl Default for TelemetryConfig {
             encoding: DecisionEncoding::Json,
             stats_period: Duration::from_secs(1),
             push_period: Duration::from_millis(250),
+            fleet: false,
         }
     }
 }

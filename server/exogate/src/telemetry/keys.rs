@@ -1,7 +1,8 @@
-//! The wire names of telemetry: the Zenoh key expressions of a server ([`Keys`], [`key_chunk`]),
-//! the snake-case reason names ([`reason_name`], as in `exogate_decisions_total`), a decision's
-//! JSON form ([`decision_json`], on Zenoh and on the dashboard) and the clock of every `time_ms`.
-//! A leaf: nothing else of `telemetry` is used here.
+//! The wire names of telemetry: the Zenoh key expressions of a server ([`Keys`], [`key_chunk`],
+//! and the fleet-wide ones the dashboard's fleet view subscribes to), the snake-case reason names
+//! ([`reason_name`], as in `exogate_decisions_total`), a decision's JSON form ([`decision_json`],
+//! on Zenoh and on the dashboard, and back: [`decision_from_json`]) and the clock of every
+//! `time_ms`. A leaf: nothing else of `telemetry` is used here.
 
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -48,6 +49,16 @@ impl Keys {
     }
 }
 
+/// Every box's decisions (the fleet view's subscription).
+pub const FLEET_DECISIONS: &str = "exogate/*/decision/**";
+/// Every box's stats (the fleet view's subscription).
+pub const FLEET_STATS: &str = "exogate/*/stats";
+
+/// The box (`<server_id>` chunk) of a key `exogate/<server_id>/...`.
+pub fn key_server(key: &str) -> Option<&str> {
+    key.strip_prefix("exogate/")?.split('/').next()
+}
+
 /// The snake-case name of a wire reason (the `reason` label of `exogate_decisions_total`): the
 /// gate's [`Reason::as_str`] of the reason it is the wire form of, `unspecified` for none.
 pub fn reason_name(r: i32) -> &'static str {
@@ -87,6 +98,61 @@ pub fn decision_json(d: &pb::Decision) -> Value {
             "latency_us": s.latency_us,
             "agrees_with_primary": s.agrees_with_primary,
         })).collect::<Vec<_>>(),
+    })
+}
+
+/// The wire reason of a [`reason_name`] (`unspecified` for a name it does not know).
+pub fn reason_from_name(name: &str) -> i32 {
+    (0..64)
+        .find(|&i| pb::Reason::try_from(i).is_ok() && reason_name(i) == name)
+        .unwrap_or(pb::Reason::Unspecified as i32)
+}
+
+/// A decision from its [`decision_json`] form (what another box published); `None` when it is
+/// not one.
+pub fn decision_from_json(v: &Value) -> Option<pb::Decision> {
+    let f = |k: &str| v[k].as_f64();
+    let s = |k: &str| v[k].as_str().unwrap_or_default().to_string();
+    let shadows = match v["shadows"].as_array() {
+        Some(list) => list
+            .iter()
+            .map(shadow_from_json)
+            .collect::<Option<Vec<_>>>()?,
+        None => Vec::new(),
+    };
+    Some(pb::Decision {
+        seq: v["seq"].as_u64()?,
+        device_id: v["device"].as_str()?.to_string(),
+        model: v["model"].as_str()?.to_string(),
+        version: u32::try_from(v["version"].as_u64()?).ok()?,
+        score: f("score"),
+        filtered_score: f("filtered_score"),
+        threshold: f("threshold")?,
+        p_ood: f("p_ood"),
+        assist: v["assist"].as_bool()?,
+        torque_scale: f("torque_scale")?,
+        reason: reason_from_name(v["reason"].as_str()?),
+        server_latency_us: v["latency_us"].as_u64().unwrap_or(0),
+        detail: s("detail"),
+        group: s("group"),
+        shadows,
+    })
+}
+
+fn shadow_from_json(v: &Value) -> Option<pb::ShadowResult> {
+    let f = |k: &str| v[k].as_f64();
+    Some(pb::ShadowResult {
+        model: v["model"].as_str()?.to_string(),
+        version: u32::try_from(v["version"].as_u64()?).ok()?,
+        seq: v["seq"].as_u64()?,
+        score: f("score"),
+        filtered_score: f("filtered_score"),
+        p_ood: f("p_ood"),
+        threshold: f("threshold")?,
+        would_assist: v["would_assist"].as_bool()?,
+        reason: reason_from_name(v["reason"].as_str()?),
+        latency_us: v["latency_us"].as_u64().unwrap_or(0),
+        agrees_with_primary: v["agrees_with_primary"].as_bool().unwrap_or(false),
     })
 }
 
@@ -131,5 +197,53 @@ mod tests {
         }
         assert_eq!(reason_name(-1), "unspecified");
         assert_eq!(reason_name(1000), "unspecified");
+        for i in 0..64 {
+            if pb::Reason::try_from(i).is_ok() {
+                assert_eq!(reason_from_name(reason_name(i)), i);
+            }
+        }
+        assert_eq!(reason_from_name("no such reason"), 0);
+    }
+
+    #[test]
+    fn a_decisions_json_reads_back_as_the_decision() {
+        let d = pb::Decision {
+            seq: 1774,
+            device_id: "exo/right 2".into(),
+            model: "ensemble-gait-phase".into(),
+            version: 3,
+            score: Some(0.031),
+            filtered_score: None,
+            threshold: 0.064,
+            p_ood: Some(0.12),
+            assist: true,
+            torque_scale: 0.5,
+            reason: crate::wire::reason_to_pb(Reason::ALL[0]) as i32,
+            server_latency_us: 812,
+            detail: "d".into(),
+            group: "g".into(),
+            shadows: vec![pb::ShadowResult {
+                model: "ae-lof".into(),
+                version: 1,
+                seq: 1770,
+                score: Some(1.02),
+                filtered_score: Some(1.01),
+                p_ood: None,
+                threshold: 1.31,
+                would_assist: false,
+                reason: crate::wire::reason_to_pb(Reason::ALL[1]) as i32,
+                latency_us: 2400,
+                agrees_with_primary: false,
+            }],
+        };
+        let back = decision_from_json(&decision_json(&d)).expect("a decision");
+        assert_eq!(back, d);
+        // Through text, as on the bus.
+        let text = decision_json(&d).to_string();
+        let v: Value = serde_json::from_str(&text).expect("JSON");
+        assert_eq!(decision_from_json(&v), Some(d));
+        assert_eq!(decision_from_json(&json!({"kind": "stream_open"})), None);
+        assert_eq!(key_server("exogate/lab_3/decision/x"), Some("lab_3"));
+        assert_eq!(key_server("other/lab_3/stats"), None);
     }
 }

@@ -163,6 +163,9 @@ pub async fn spawn(
     facts: ServerFacts,
     shutdown: CancellationToken,
 ) -> anyhow::Result<Started> {
+    if cfg.fleet && cfg.zenoh.is_none() {
+        anyhow::bail!("the dashboard's fleet view needs a Zenoh session (no --no-zenoh)");
+    }
     let keys = Keys::new(&cfg.server_id);
     let published = Arc::new(AtomicU64::new(0));
     let bus = Bus::open(cfg, &keys, published.clone()).await?;
@@ -174,7 +177,7 @@ pub async fn spawn(
         .infos()
         .into_iter()
         .map(|m| ((m.name, m.version), m.architecture));
-    let board = Arc::new(Mutex::new(Board::new(models)));
+    let board = Arc::new(Mutex::new(Board::new(&cfg.server_id, models, cfg.fleet)));
     let (updates, _) = broadcast::channel(64);
     let feed = Feed::new(
         cfg.server_id.clone(),

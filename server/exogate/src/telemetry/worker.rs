@@ -1,8 +1,9 @@
 //! The telemetry worker: one task that drains the handles' queue of [`Event`]s, writes the
 //! [`Board`], once a second rolls the statistics (publishing them and setting
 //! `exogate_ood_ratio` and `exogate_shadow_agreement_ratio`), a few times a second pushes the
-//! changed devices to the dashboard, answers the status queryable, and hands what goes on Zenoh
-//! to the bus's publishing task. Uses `config`, `keys`, `board` and `bus`.
+//! changed devices to the dashboard, answers the status queryable, folds the other boxes'
+//! samples into the board (fleet view), and hands what goes on Zenoh to the bus's publishing
+//! task. Uses `config`, `keys`, `board` and `bus`.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -18,7 +19,7 @@ use tokio::sync::{broadcast, mpsc};
 use zenoh::bytes::Encoding;
 
 use super::board::{Board, ModelState, PairBucket, PairState, Push, sorted_ms};
-use super::bus::{Bus, Out, next_query};
+use super::bus::{Bus, Out, Remote, next_query, next_remote};
 use super::config::{DecisionEncoding, ServerFacts};
 use super::keys::{Keys, decision_json, unix_ms};
 
@@ -107,6 +108,7 @@ impl Worker {
                 _ = stats_tick.tick() => self.stats().await,
                 _ = push_tick.tick() => self.push(),
                 Some(q) = next_query(&self.bus) => self.status(q).await,
+                Some(r) = next_remote(&self.bus) => self.remote(r),
             }
         }
         self.push();
@@ -253,7 +255,7 @@ impl Worker {
                 m.last_stats = self.model_stats(name, *version, m, &tick);
                 out.push(m.last_stats.clone());
             }
-            b.expire();
+            b.expire(Instant::now());
         }
         for s in &out {
             self.send_out(Out::Json {
@@ -265,6 +267,23 @@ impl Worker {
             event: "stats",
             data: Value::Array(out).to_string(),
         }));
+        let fleet = lock(&self.board).boxes_json(Instant::now());
+        if let Some(f) = fleet {
+            let _ = self.updates.send(Arc::new(Push {
+                event: "fleet",
+                data: f.to_string(),
+            }));
+        }
+    }
+
+    /// A sample of another box (fleet view) goes on the board.
+    fn remote(&mut self, r: Remote) {
+        let now = Instant::now();
+        let mut b = lock(&self.board);
+        match r {
+            Remote::Decision { server, decision } => b.remote_decision(&server, decision, now),
+            Remote::Stats { server, stats } => b.remote_stats(&server, stats, now),
+        }
     }
 
     /// Rolls one model's second, sets its `exogate_ood_ratio` and returns its stats sample.

@@ -6,6 +6,7 @@
 
 mod binary;
 mod equivalence;
+mod fleet_view;
 mod hardening;
 mod incremental;
 mod lifecycle;

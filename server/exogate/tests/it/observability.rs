@@ -23,7 +23,7 @@ use serde_json::{Value, json};
 const SERVER_ID: &str = "obs-test";
 
 /// A free loopback port (bound then released).
-fn free_port() -> u16 {
+pub(crate) fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -67,7 +67,7 @@ fn obs_config(zenoh: Option<zenoh::Config>, encoding: DecisionEncoding) -> exoga
     cfg
 }
 
-fn open_device(device: &str, hop: u32) -> pb::StreamRequest {
+pub(crate) fn open_device(device: &str, hop: u32) -> pb::StreamRequest {
     let mut m = open_msg(MODEL, channels(), 175.0, hop);
     if let Some(pb::stream_request::Msg::Open(o)) = &mut m.msg {
         o.device_id = device.into();
@@ -175,7 +175,11 @@ fn expected_json(d: &pb::Decision) -> Value {
     exogate::telemetry::decision_json(d)
 }
 
-async fn until<T>(what: &str, limit: Duration, mut f: impl AsyncFnMut() -> Option<T>) -> T {
+pub(crate) async fn until<T>(
+    what: &str,
+    limit: Duration,
+    mut f: impl AsyncFnMut() -> Option<T>,
+) -> T {
     let t0 = Instant::now();
     loop {
         if let Some(x) = f().await {
@@ -834,7 +838,7 @@ async fn prometheus_scrapes_the_server_and_answers_the_ood_rate() {
 
 /// A DevTools-protocol connection on the pipe of `--remote-debugging-pipe`: JSON messages ended
 /// by NUL, commands on the browser's fd 3 (our stdin pipe), replies and events on fd 4.
-struct Cdp {
+pub(crate) struct Cdp {
     _child: Guard,
     to: std::process::ChildStdin,
     from: std::sync::mpsc::Receiver<Value>,
@@ -843,7 +847,7 @@ struct Cdp {
 }
 
 impl Cdp {
-    fn launch(profile: &Path, log: &Path) -> Self {
+    pub(crate) fn launch(profile: &Path, log: &Path) -> Self {
         let chromium = need("chromium");
         // fds 3 and 4 are the debugging pipe; the browser's own stdout goes to stderr.
         let mut child = Command::new("bash")
@@ -902,7 +906,7 @@ impl Cdp {
         }
     }
 
-    fn call(&mut self, session: Option<&str>, method: &str, params: Value) -> Value {
+    pub(crate) fn call(&mut self, session: Option<&str>, method: &str, params: Value) -> Value {
         self.next += 1;
         let id = self.next;
         let mut msg = json!({"id": id, "method": method, "params": params});
@@ -928,14 +932,59 @@ impl Cdp {
         }
     }
 
-    fn drain_events(&mut self) {
+    /// A new tab at 1280×900 on `url`, with the runtime, log and page domains on; returns its
+    /// session id.
+    pub(crate) fn open_page(&mut self, url: &str) -> String {
+        let target = self.call(None, "Target.createTarget", json!({"url": "about:blank"}));
+        let target = target["targetId"].as_str().unwrap().to_string();
+        let attached = self.call(
+            None,
+            "Target.attachToTarget",
+            json!({"targetId": target, "flatten": true}),
+        );
+        let sid = attached["sessionId"].as_str().unwrap().to_string();
+        let s = Some(sid.as_str());
+        for m in ["Runtime.enable", "Log.enable", "Page.enable"] {
+            self.call(s, m, json!({}));
+        }
+        self.call(
+            s,
+            "Emulation.setDeviceMetricsOverride",
+            json!({"width": 1280, "height": 900, "deviceScaleFactor": 1, "mobile": false}),
+        );
+        self.call(s, "Page.navigate", json!({"url": url}));
+        sid
+    }
+
+    /// Evaluates `expression` (which returns a JSON string) in the page and parses the result
+    /// (`null` while the page cannot answer).
+    pub(crate) fn eval_json(&mut self, session: &str, expression: &str) -> Value {
+        let r = self.call(
+            Some(session),
+            "Runtime.evaluate",
+            json!({"expression": expression, "returnByValue": true}),
+        );
+        serde_json::from_str(r["result"]["value"].as_str().unwrap_or("null")).unwrap_or(Value::Null)
+    }
+
+    /// A PNG screenshot of the page, written to `path`.
+    pub(crate) fn screenshot(&mut self, session: &str, path: &Path) {
+        let png = self.call(
+            Some(session),
+            "Page.captureScreenshot",
+            json!({"format": "png"}),
+        );
+        std::fs::write(path, base64_decode(png["data"].as_str().unwrap())).unwrap();
+    }
+
+    pub(crate) fn drain_events(&mut self) {
         while let Ok(v) = self.from.try_recv() {
             self.events.push(v);
         }
     }
 
     /// Console errors, uncaught exceptions and failed loads seen so far.
-    fn errors(&self) -> Vec<String> {
+    pub(crate) fn errors(&self) -> Vec<String> {
         self.events
             .iter()
             .filter_map(|e| match e["method"].as_str()? {
@@ -956,7 +1005,7 @@ impl Cdp {
     }
 }
 
-fn base64_decode(s: &str) -> Vec<u8> {
+pub(crate) fn base64_decode(s: &str) -> Vec<u8> {
     let val = |c: u8| -> u32 {
         match c {
             b'A'..=b'Z' => (c - b'A') as u32,
@@ -984,7 +1033,7 @@ fn base64_decode(s: &str) -> Vec<u8> {
 }
 
 /// Streams `device` in real time-ish (25 samples every 40 ms) until `stop` fires.
-async fn keep_streaming(
+pub(crate) async fn keep_streaming(
     server_grpc: SocketAddr,
     device: String,
     start_s: u64,
@@ -1040,23 +1089,17 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
     let shot = screenshot.clone();
     let result = tokio::task::spawn_blocking(move || {
         let mut cdp = Cdp::launch(profile.path(), &log);
-        let target = cdp.call(None, "Target.createTarget", json!({"url": "about:blank"}));
-        let target = target["targetId"].as_str().unwrap().to_string();
-        let attached = cdp.call(None, "Target.attachToTarget", json!({"targetId": target, "flatten": true}));
-        let sid = attached["sessionId"].as_str().unwrap().to_string();
-        let s = Some(sid.as_str());
-        for m in ["Runtime.enable", "Log.enable", "Page.enable"] {
-            cdp.call(s, m, json!({}));
-        }
-        cdp.call(s, "Emulation.setDeviceMetricsOverride", json!({"width": 1280, "height": 900, "deviceScaleFactor": 1, "mobile": false}));
-        cdp.call(s, "Page.navigate", json!({"url": url}));
+        let sid = cdp.open_page(&url);
         let read = |cdp: &mut Cdp| -> Value {
-            let r = cdp.call(s, "Runtime.evaluate", json!({
-                "expression": r#"JSON.stringify({
+            cdp.eval_json(&sid, r#"JSON.stringify({
                     conn: document.querySelector('#conn')?.textContent,
                     updates: window.exogateDashboard ? window.exogateDashboard.updates : -1,
+                    fleet_hidden: document.querySelector('#fleet').hidden,
                     devices: [...document.querySelectorAll('#devices .device')].map(e => ({
                         id: e.dataset.device,
+                        box: e.dataset.box,
+                        box_shown: e.querySelector('.box').textContent,
+                        group: e.closest('.box-group')?.dataset.box,
                         seq: Number((e.querySelector('.seq').textContent || '').replace('seq ', '')),
                         decision: e.querySelector('.decision').textContent,
                         model: e.querySelector('.model').textContent,
@@ -1065,10 +1108,7 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
                     models: [...document.querySelectorAll('#models tbody tr')].map(r => [...r.children].map(c => c.textContent)),
                     compare: [...document.querySelectorAll('#compare tbody tr')].map(r => [...r.children].map(c => c.textContent)),
                     no_compare_hidden: document.querySelector('#no-compare').hidden,
-                })"#,
-                "returnByValue": true,
-            }));
-            serde_json::from_str(r["result"]["value"].as_str().unwrap_or("{}")).unwrap_or(Value::Null)
+                })"#)
         };
         let t0 = Instant::now();
         let first = loop {
@@ -1084,8 +1124,7 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
         };
         std::thread::sleep(Duration::from_secs(2));
         let second = read(&mut cdp);
-        let png = cdp.call(s, "Page.captureScreenshot", json!({"format": "png"}));
-        std::fs::write(&shot, base64_decode(png["data"].as_str().unwrap())).unwrap();
+        cdp.screenshot(&sid, &shot);
         cdp.drain_events();
         let errors = cdp.errors();
         (first, second, errors, cdp)
@@ -1114,6 +1153,13 @@ async fn the_dashboard_shows_live_devices_in_headless_chromium() {
             seq(&second) > seq(&first),
             "{d} did not update: {first} then {second}"
         );
+    }
+    // One box (the fleet view is off): every card on this box, in its group.
+    assert_eq!(second["fleet_hidden"], true, "{second}");
+    for dev in second["devices"].as_array().unwrap() {
+        assert_eq!(dev["box"], SERVER_ID, "{dev}");
+        assert_eq!(dev["box_shown"], SERVER_ID, "{dev}");
+        assert_eq!(dev["group"], SERVER_ID, "{dev}");
     }
     let dev = &second["devices"][0];
     assert!(dev["model"].as_str().unwrap().starts_with(MODEL), "{dev}");
