@@ -18,14 +18,18 @@
 //! - `exogate/<server_id>/event`: stream open/close, model load/unload/refusal, server start/stop;
 //! - `exogate/<server_id>/status` (queryable): the server's state as JSON.
 //!
+//! With the dashboard's fleet view ([`TelemetryConfig::fleet`], `--dashboard-fleet`) the session
+//! also subscribes to `exogate/*/decision/**` and `exogate/*/stats` of the other sessions: the
+//! other boxes' devices and stats go on the board, within caps, and the dashboard shows every box.
+//!
 //! The module's map, leaves first (each uses only those above it):
 //!
 //! | module | what it holds | uses |
 //! |---|---|---|
 //! | `config` | [`TelemetryConfig`], [`DecisionEncoding`], [`zenoh_config`], [`ServerFacts`] | — |
 //! | `keys` | the wire names: [`Keys`], [`key_chunk`], [`reason_name`], [`decision_json`] | — |
-//! | `board` | the dashboard's state: [`Board`], [`TracePoint`]; its read side [`Feed`], [`Push`] | `keys` |
-//! | `bus` | the Zenoh session, the status queryable, the publishing task | `config`, `keys` |
+//! | `board` | the dashboard's state (the other boxes' too, in the fleet view): [`Board`], [`TracePoint`]; its read side [`Feed`], [`Push`] | `keys` |
+//! | `bus` | the Zenoh session, the status queryable, the fleet view's subscriptions, the publishing task | `config`, `keys` |
 //! | `worker` | the worker loop and its handlers; `Event`, what the handles queue for it | `config`, `keys`, `board`, `bus` |
 //! | this file | the handles ([`Telemetry`], [`WeakTelemetry`]) and [`spawn`] | all of the above |
 //!
@@ -52,11 +56,14 @@ mod config;
 mod keys;
 mod worker;
 
-pub use board::{Board, Feed, Push, TRACE_POINTS, TracePoint};
+pub use board::{Board, FLEET_BOXES, FLEET_DEVICES, Feed, Push, TRACE_POINTS, TracePoint};
 pub use config::{
     DEFAULT_ZENOH_CONFIG, DecisionEncoding, ServerFacts, TelemetryConfig, zenoh_config,
 };
-pub use keys::{Keys, decision_json, key_chunk, reason_name};
+pub use keys::{
+    FLEET_DECISIONS, FLEET_STATS, Keys, decision_from_json, decision_json, key_chunk, key_server,
+    reason_from_name, reason_name,
+};
 
 use bus::Bus;
 use keys::unix_ms;
