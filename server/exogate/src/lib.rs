@@ -44,7 +44,7 @@
 //! | 5 | `grpc.rs` `submit_step` → `core/src/batcher.rs` `Batcher::submit_advance` / `submit` | the step goes on the model's bounded queue with its deadline (a full queue answers `overload` at once); the shadows' gates take the same samples (step 4 for each) |
 //! | 6 | `core/src/batcher.rs` inference thread | the step runs batched with other streams': the native incremental TCN (`gate/src/tcn.rs`) or ONNX Runtime (`ort/src/lib.rs`) and the score head (`gate/src/score.rs`, `gate/src/lof.rs`); the score returns on the step's reply channel |
 //! | 7 | `grpc.rs` `StreamTask::on_result` → `gate/src/pipeline.rs` `StreamGate::resolve` | a result past its deadline becomes a `deadline` decision; otherwise the median filter, threshold, calibration and hold-and-ramp gate (`gate/src/gate.rs`) decide |
-//! | 8 | `grpc.rs` `StreamCtx::decision` → `telemetry.rs` | the `Decision` message, with shadow results that are ready riding along; a copy to telemetry (`try_send`, never blocking) |
+//! | 8 | `grpc.rs` `StreamCtx::decision` → `telemetry/` | the `Decision` message, with shadow results that are ready riding along; a copy to telemetry (`try_send`, never blocking) |
 //! | 9 | the stream's bounded outbound queue → tonic / hyper | encoded and written to the socket |
 //!
 //! Model changes reach the stream at step 2 (the registry's watch channel), and act at a window

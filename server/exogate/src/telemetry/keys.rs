@@ -1,0 +1,249 @@
+//! The wire names of telemetry: the Zenoh key expressions of a server ([`Keys`], [`key_chunk`],
+//! and the fleet-wide ones the dashboard's fleet view subscribes to), the snake-case reason names
+//! ([`reason_name`], as in `exogate_decisions_total`), a decision's JSON form ([`decision_json`],
+//! on Zenoh and on the dashboard, and back: [`decision_from_json`]) and the clock of every
+//! `time_ms`. A leaf: nothing else of `telemetry` is used here.
+
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use exogate_gate::Reason;
+use exogate_proto::v1 as pb;
+use serde_json::{Value, json};
+
+/// Replaces the characters a key-expression chunk cannot hold.
+pub fn key_chunk(s: &str) -> String {
+    let out: String = s
+        .chars()
+        .map(|c| match c {
+            '/' | '*' | '$' | '?' | '#' => '_',
+            c if c.is_whitespace() => '_',
+            c => c,
+        })
+        .collect();
+    if out.is_empty() { "_".into() } else { out }
+}
+
+/// The key expressions of one server.
+#[derive(Debug, Clone)]
+pub struct Keys {
+    pub prefix: String,
+}
+
+impl Keys {
+    pub fn new(server_id: &str) -> Self {
+        Self {
+            prefix: format!("exogate/{}", key_chunk(server_id)),
+        }
+    }
+    pub fn decision(&self, device: &str) -> String {
+        format!("{}/decision/{}", self.prefix, key_chunk(device))
+    }
+    pub fn stats(&self) -> String {
+        format!("{}/stats", self.prefix)
+    }
+    pub fn event(&self) -> String {
+        format!("{}/event", self.prefix)
+    }
+    pub fn status(&self) -> String {
+        format!("{}/status", self.prefix)
+    }
+}
+
+/// Every box's decisions (the fleet view's subscription).
+pub const FLEET_DECISIONS: &str = "exogate/*/decision/**";
+/// Every box's stats (the fleet view's subscription).
+pub const FLEET_STATS: &str = "exogate/*/stats";
+
+/// The box (`<server_id>` chunk) of a key `exogate/<server_id>/...`.
+pub fn key_server(key: &str) -> Option<&str> {
+    key.strip_prefix("exogate/")?.split('/').next()
+}
+
+/// The snake-case name of a wire reason (the `reason` label of `exogate_decisions_total`): the
+/// gate's [`Reason::as_str`] of the reason it is the wire form of, `unspecified` for none.
+pub fn reason_name(r: i32) -> &'static str {
+    Reason::ALL
+        .into_iter()
+        .find(|&g| crate::wire::reason_to_pb(g) as i32 == r)
+        .map_or("unspecified", Reason::as_str)
+}
+
+/// A decision as JSON (the Zenoh payload and the dashboard's `last`).
+pub fn decision_json(d: &pb::Decision) -> Value {
+    json!({
+        "device": d.device_id,
+        "model": d.model,
+        "version": d.version,
+        "seq": d.seq,
+        "score": d.score.filter(|x| x.is_finite()),
+        "filtered_score": d.filtered_score.filter(|x| x.is_finite()),
+        "threshold": d.threshold,
+        "p_ood": d.p_ood.filter(|x| x.is_finite()),
+        "assist": d.assist,
+        "torque_scale": d.torque_scale,
+        "reason": reason_name(d.reason),
+        "latency_us": d.server_latency_us,
+        "detail": d.detail,
+        "group": d.group,
+        "shadows": d.shadows.iter().map(|s| json!({
+            "model": s.model,
+            "version": s.version,
+            "seq": s.seq,
+            "score": s.score.filter(|x| x.is_finite()),
+            "filtered_score": s.filtered_score.filter(|x| x.is_finite()),
+            "threshold": s.threshold,
+            "p_ood": s.p_ood.filter(|x| x.is_finite()),
+            "would_assist": s.would_assist,
+            "reason": reason_name(s.reason),
+            "latency_us": s.latency_us,
+            "agrees_with_primary": s.agrees_with_primary,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+/// The wire reason of a [`reason_name`] (`unspecified` for a name it does not know).
+pub fn reason_from_name(name: &str) -> i32 {
+    (0..64)
+        .find(|&i| pb::Reason::try_from(i).is_ok() && reason_name(i) == name)
+        .unwrap_or(pb::Reason::Unspecified as i32)
+}
+
+/// A decision from its [`decision_json`] form (what another box published); `None` when it is
+/// not one.
+pub fn decision_from_json(v: &Value) -> Option<pb::Decision> {
+    let f = |k: &str| v[k].as_f64();
+    let s = |k: &str| v[k].as_str().unwrap_or_default().to_string();
+    let shadows = match v["shadows"].as_array() {
+        Some(list) => list
+            .iter()
+            .map(shadow_from_json)
+            .collect::<Option<Vec<_>>>()?,
+        None => Vec::new(),
+    };
+    Some(pb::Decision {
+        seq: v["seq"].as_u64()?,
+        device_id: v["device"].as_str()?.to_string(),
+        model: v["model"].as_str()?.to_string(),
+        version: u32::try_from(v["version"].as_u64()?).ok()?,
+        score: f("score"),
+        filtered_score: f("filtered_score"),
+        threshold: f("threshold")?,
+        p_ood: f("p_ood"),
+        assist: v["assist"].as_bool()?,
+        torque_scale: f("torque_scale")?,
+        reason: reason_from_name(v["reason"].as_str()?),
+        server_latency_us: v["latency_us"].as_u64().unwrap_or(0),
+        detail: s("detail"),
+        group: s("group"),
+        shadows,
+    })
+}
+
+fn shadow_from_json(v: &Value) -> Option<pb::ShadowResult> {
+    let f = |k: &str| v[k].as_f64();
+    Some(pb::ShadowResult {
+        model: v["model"].as_str()?.to_string(),
+        version: u32::try_from(v["version"].as_u64()?).ok()?,
+        seq: v["seq"].as_u64()?,
+        score: f("score"),
+        filtered_score: f("filtered_score"),
+        p_ood: f("p_ood"),
+        threshold: f("threshold")?,
+        would_assist: v["would_assist"].as_bool()?,
+        reason: reason_from_name(v["reason"].as_str()?),
+        latency_us: v["latency_us"].as_u64().unwrap_or(0),
+        agrees_with_primary: v["agrees_with_primary"].as_bool().unwrap_or(false),
+    })
+}
+
+/// Milliseconds since the Unix epoch: the `time_ms` of stats, events and pushes.
+pub(super) fn unix_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn key_chunks_are_valid() {
+        assert_eq!(key_chunk("dev-1"), "dev-1");
+        assert_eq!(key_chunk("a/b*c$d?e#f g"), "a_b_c_d_e_f_g");
+        assert_eq!(key_chunk(""), "_");
+        let k = Keys::new("lab 3");
+        assert_eq!(
+            k.decision("left/ankle"),
+            "exogate/lab_3/decision/left_ankle"
+        );
+        for s in [k.decision("x"), k.stats(), k.event(), k.status()] {
+            zenoh::key_expr::KeyExpr::try_from(s.clone()).expect("valid key expression");
+        }
+    }
+
+    #[test]
+    fn reason_names_are_the_gates_and_the_protos() {
+        for g in Reason::ALL {
+            assert_eq!(reason_name(crate::wire::reason_to_pb(g) as i32), g.as_str());
+        }
+        // Every wire reason has its proto name in snake case (REASON_WARM_UP: warm_up).
+        for i in 0..64 {
+            if let Ok(r) = pb::Reason::try_from(i) {
+                let want = r.as_str_name().trim_start_matches("REASON_").to_lowercase();
+                assert_eq!(reason_name(i), want);
+            }
+        }
+        assert_eq!(reason_name(-1), "unspecified");
+        assert_eq!(reason_name(1000), "unspecified");
+        for i in 0..64 {
+            if pb::Reason::try_from(i).is_ok() {
+                assert_eq!(reason_from_name(reason_name(i)), i);
+            }
+        }
+        assert_eq!(reason_from_name("no such reason"), 0);
+    }
+
+    #[test]
+    fn a_decisions_json_reads_back_as_the_decision() {
+        let d = pb::Decision {
+            seq: 1774,
+            device_id: "exo/right 2".into(),
+            model: "ensemble-gait-phase".into(),
+            version: 3,
+            score: Some(0.031),
+            filtered_score: None,
+            threshold: 0.064,
+            p_ood: Some(0.12),
+            assist: true,
+            torque_scale: 0.5,
+            reason: crate::wire::reason_to_pb(Reason::ALL[0]) as i32,
+            server_latency_us: 812,
+            detail: "d".into(),
+            group: "g".into(),
+            shadows: vec![pb::ShadowResult {
+                model: "ae-lof".into(),
+                version: 1,
+                seq: 1770,
+                score: Some(1.02),
+                filtered_score: Some(1.01),
+                p_ood: None,
+                threshold: 1.31,
+                would_assist: false,
+                reason: crate::wire::reason_to_pb(Reason::ALL[1]) as i32,
+                latency_us: 2400,
+                agrees_with_primary: false,
+            }],
+        };
+        let back = decision_from_json(&decision_json(&d)).expect("a decision");
+        assert_eq!(back, d);
+        // Through text, as on the bus.
+        let text = decision_json(&d).to_string();
+        let v: Value = serde_json::from_str(&text).expect("JSON");
+        assert_eq!(decision_from_json(&v), Some(d));
+        assert_eq!(decision_from_json(&json!({"kind": "stream_open"})), None);
+        assert_eq!(key_server("exogate/lab_3/decision/x"), Some("lab_3"));
+        assert_eq!(key_server("other/lab_3/stats"), None);
+    }
+}
