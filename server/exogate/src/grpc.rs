@@ -9,17 +9,17 @@
 //!
 //! # Life of a frame
 //! 1. tonic decodes a `StreamRequest` from the stream's HTTP/2 buffer; the stream task takes it
-//!    ([`StreamTask::on_message`]) and reads the clock: **the decision's deadline counts from
+//!    (`StreamTask::on_message`) and reads the clock: **the decision's deadline counts from
 //!    here** (bytes that waited in the socket or in hyper's buffers while the task was busy are
 //!    not seen; the real-time budget below bounds how much a device can make wait).
 //! 2. The [`Intake`] admits it or refuses it (second `Open`, oversized, faster than real time:
 //!    a disengaging decision, never queued).
 //! 3. The primary's [`StreamGate`] turns it into steps (window checks, standardisation); each
-//!    step goes to the model's batcher ([`submit_step`]) with its deadline, and the shadows'
+//!    step goes to the model's batcher (`submit_step`) with its deadline, and the shadows'
 //!    gates take the same samples.
 //! 4. The batcher's thread runs the step with other streams' (ONNX Runtime, or the native
 //!    incremental TCN) and answers on the step's oneshot.
-//! 5. [`StreamTask::on_result`]: a result past its deadline becomes a `deadline` decision (the
+//! 5. `StreamTask::on_result`: a result past its deadline becomes a `deadline` decision (the
 //!    filter empties); otherwise the gate filters, thresholds and decides; shadow results ride
 //!    along; the decision goes to the stream's outbound queue and to telemetry.
 //!

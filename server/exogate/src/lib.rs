@@ -24,7 +24,7 @@
 //! | [`admin`] | `exogate.v1.Models` and `/v1/` over HTTP: model lifecycle, routing | `auth`, `http_state`, `wire` |
 //! | [`http`] | the HTTP router: probes, `/metrics`, `/v1/`, the dashboard | `http_state`, `admin`, `dashboard` |
 //! | [`dashboard`] | the built-in live page and its event feed | `http_state`, `telemetry` |
-//! | [`telemetry`] | decisions, stats and events on Zenoh, and the dashboard's feed | (core only) |
+//! | [`telemetry`] | decisions, stats and events on Zenoh, and the dashboard's feed (and, with `--dashboard-fleet`, the other boxes') | `wire` |
 //! | [`http_state`] | what every HTTP handler shares | `auth`, `telemetry` |
 //! | [`auth`] | the admin bearer token (leaf) | |
 //! | [`wire`] | conversions between core types and `exogate.v1` (leaf) | |

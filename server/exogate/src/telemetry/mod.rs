@@ -4,7 +4,8 @@
 //!
 //! The gate path only calls [`Telemetry::decision`], a `try_send` of a copy of the decision into a
 //! bounded queue; when the queue is full the decision is dropped from telemetry (never from the
-//! stream) and `exogate_telemetry_dropped_total` counts it. A worker task drains the queue,
+//! stream) and `exogate_telemetry_dropped_total` counts it. A worker task drains the queue every
+//! 5 ms (so a decision's `try_send` wakes no thread: one wake-up per tick, not per decision),
 //! keeps the statistics and the dashboard's board, answers the status queryable, and hands what
 //! goes on Zenoh to a publishing task through a second bounded queue (drops counted the same
 //! way). The publishing task puts with `CongestionControl::Block`, so Zenoh never drops silently:

@@ -65,6 +65,12 @@ struct Tick<'a> {
     comparisons: &'a BTreeMap<String, Vec<Value>>,
 }
 
+/// How often the worker takes what is queued.
+const DRAIN_PERIOD: Duration = Duration::from_millis(5);
+
+/// Events handled per pass while draining.
+const DRAIN_BATCH: usize = 256;
+
 /// The worker's state; [`Worker::run`] consumes it.
 pub(super) struct Worker {
     pub(super) keys: Keys,
@@ -99,12 +105,19 @@ impl Worker {
         stats_tick.tick().await;
         let mut push_tick = tokio::time::interval(push_period);
         push_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        // The queue is drained on a tick, not per event: a decision's `try_send` then wakes no
+        // one (one wake-up per tick instead of one per decision on the gate path's threads), and
+        // telemetry is at most a tick late.
+        let mut drain_tick = tokio::time::interval(DRAIN_PERIOD);
+        drain_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut batch = Vec::with_capacity(DRAIN_BATCH);
         loop {
             tokio::select! {
-                ev = rx.recv() => match ev {
-                    Some(ev) => self.handle(ev).await,
-                    None => break,
-                },
+                _ = drain_tick.tick() => {
+                    if !self.drain(&mut rx, &mut batch).await {
+                        break;
+                    }
+                }
                 _ = stats_tick.tick() => self.stats().await,
                 _ = push_tick.tick() => self.push(),
                 Some(q) = next_query(&self.bus) => self.status(q).await,
@@ -117,6 +130,31 @@ impl Worker {
             bus.close().await?;
         }
         Ok(())
+    }
+
+    /// Handles every queued event; false once every handle is gone and the queue is empty.
+    async fn drain(&mut self, rx: &mut mpsc::Receiver<Event>, batch: &mut Vec<Event>) -> bool {
+        loop {
+            match rx.try_recv() {
+                Ok(ev) => batch.push(ev),
+                Err(mpsc::error::TryRecvError::Empty) => break,
+                Err(mpsc::error::TryRecvError::Disconnected) => {
+                    for ev in batch.drain(..) {
+                        self.handle(ev).await;
+                    }
+                    return false;
+                }
+            }
+            if batch.len() == DRAIN_BATCH {
+                for ev in batch.drain(..) {
+                    self.handle(ev).await;
+                }
+            }
+        }
+        for ev in batch.drain(..) {
+            self.handle(ev).await;
+        }
+        true
     }
 
     /// `server_start`, then a `model_load` per loaded model and a `model_refused` per refusal.
