@@ -1,7 +1,9 @@
 //! `exo-sim generate --out DIR --seed N --split train|val|test|course [--subjects N]
 //! [--duration SECS] [--faults] [--gzip]`
-//! `exo-sim fleet --server ADDR --devices N --duration SECS [--model NAME] [--course]
-//! [--realtime | --max-speed] [--replay DIR] [--faults] [--json FILE]`
+//! `exo-sim fleet --server ADDR[,ADDR...] --devices N --duration SECS [--model NAME] [--course]
+//! [--realtime | --max-speed] [--replay DIR] [--faults] [--hold-s SECS] [--json FILE]`
+//! (several `--server` boxes: each device streams to its home box and fails over to the next;
+//! the report then adds the fail-over figures)
 
 use std::path::PathBuf;
 use std::time::Instant;

@@ -26,7 +26,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use exogate_client::{ClientConfig, Decision, GateClient, Reason, Stats};
+use exogate_client::{ClientConfig, Decision, GateClient, Reason, Route, Stats};
 use exogate_gate::sync::lock;
 use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
@@ -73,8 +73,11 @@ pub enum View {
 /// Everything a fleet run needs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FleetConfig {
-    /// Gate server, `http://127.0.0.1:50051` (a bare `host:port` gets `http://`).
-    pub server: String,
+    /// The gate servers (boxes), each `http://127.0.0.1:50051` or a bare `host:port` (which gets
+    /// `http://`, or `https://` with TLS). Every device's client is given the whole list: it
+    /// streams to its home box (a rendezvous hash of its device id, `exogate_client::home_index`)
+    /// and fails over to the next on a lost stream (see `exogate_client`). One entry: one box.
+    pub servers: Vec<String>,
     pub devices: usize,
     /// Wall-clock length of the run.
     pub duration: Duration,
@@ -101,6 +104,11 @@ pub struct FleetConfig {
     /// Per-device tokens (a server with `--device-tokens`): `DIR/<device-id>.token` per device,
     /// its content trimmed. Every file is read before any device connects.
     pub device_token_dir: Option<PathBuf>,
+    /// The gate's hold in seconds (the servers' `--hold-s`, else the bundle's `decision.hold_s`),
+    /// for the failover check of a run on several boxes: an assist on a failover stream counts
+    /// as premature when less than this much stream time has passed since its in-distribution
+    /// run began (see `report::failover`). `None`: only the order of the reasons is checked.
+    pub hold_s: Option<f64>,
 }
 
 /// Each device's token from `dir/<id>.token` (the file's content, trimmed), in the order of
@@ -184,10 +192,19 @@ impl FleetTls {
 }
 
 impl FleetConfig {
-    /// Defaults: 175 Hz, hop 10, mixed session, realtime, frames of 5 samples, no view.
+    /// One box. Defaults: 175 Hz, hop 10, mixed session, realtime, frames of 5 samples, no view.
     pub fn new(server: impl Into<String>, devices: usize, duration: Duration) -> Self {
+        Self::fleet([server.into()], devices, duration)
+    }
+
+    /// Several boxes (see [`FleetConfig::servers`]), with the defaults of [`FleetConfig::new`].
+    pub fn fleet<I, S>(servers: I, devices: usize, duration: Duration) -> Self
+    where
+        I: IntoIterator<Item = S>,
+        S: Into<String>,
+    {
         Self {
-            server: server.into(),
+            servers: servers.into_iter().map(Into::into).collect(),
             devices,
             duration,
             models: vec![DEFAULT_MODEL.to_string()],
@@ -203,21 +220,48 @@ impl FleetConfig {
             view: View::Off,
             tls: None,
             device_token_dir: None,
+            hold_s: None,
         }
     }
 
-    /// `server` with its scheme: `https://` with TLS, else `http://` (a bare `host:port` gets it).
-    fn endpoint(&self) -> String {
-        if self.server.contains("://") {
-            self.server.clone()
-        } else if self.tls.is_some() {
-            format!("https://{}", self.server)
-        } else {
-            format!("http://{}", self.server)
-        }
+    /// Whether the fleet spans several boxes (the report then adds the failover figures).
+    pub fn multibox(&self) -> bool {
+        self.servers.len() > 1
+    }
+
+    /// The servers with their scheme: `https://` with TLS, else `http://` (a bare `host:port`
+    /// gets it), in the order given.
+    pub fn endpoints(&self) -> Vec<String> {
+        self.servers
+            .iter()
+            .map(|s| {
+                let s = s.trim();
+                if s.contains("://") {
+                    s.to_string()
+                } else if self.tls.is_some() {
+                    format!("https://{s}")
+                } else {
+                    format!("http://{s}")
+                }
+            })
+            .collect()
     }
 
     fn validate(&self) -> anyhow::Result<()> {
+        if self.servers.is_empty() || self.servers.iter().any(|s| s.trim().is_empty()) {
+            bail!("--server must name at least one gate server (host:port[,host:port...])");
+        }
+        let mut keys = std::collections::HashSet::new();
+        for s in &self.servers {
+            if !keys.insert(exogate_client::endpoint_key(s)) {
+                bail!("--server names {s} twice");
+            }
+        }
+        if let Some(h) = self.hold_s
+            && !(h.is_finite() && h >= 0.0)
+        {
+            bail!("--hold-s must be a non-negative number of seconds");
+        }
         if self.devices == 0 {
             bail!("--devices must be at least 1");
         }
@@ -269,9 +313,12 @@ pub(crate) struct DeviceShared {
     pub client: Mutex<Option<GateClient>>,
     /// One past the seq of the last server decision (0: none yet).
     decided: AtomicU64,
-    /// The server's window buffer is (re)filling: no decision yet, or the last one was a sensor
-    /// fault or invalid input (the buffer restarts).
+    /// The server's window buffer is (re)filling: no decision yet, the last one was a sensor
+    /// fault or invalid input (the buffer restarts), or the stream was lost or reopened.
     refill: AtomicBool,
+    /// A stream (re)opened since the pusher last looked: what was pushed before it was
+    /// discarded or decided on the old stream, so the in-flight bound counts from here.
+    reopened: AtomicBool,
     notify: Notify,
 }
 
@@ -288,6 +335,10 @@ pub(crate) struct DeviceRun {
     pub truth: TruthLog,
     pub faults: Vec<StreamFault>,
     pub stats: Stats,
+    /// The servers the client used, in order, and its fail-overs.
+    pub route: Route,
+    /// When the fleet started (the zero of the report's times).
+    pub started: Instant,
     pub lagged: u64,
     pub push_errors: u64,
     pub error: Option<String>,
@@ -423,8 +474,8 @@ async fn device(
         .into_iter()
         .map(|c| c.name)
         .collect();
-    let mut ccfg = ClientConfig::new(
-        cfg.endpoint(),
+    let mut ccfg = ClientConfig::fleet(
+        cfg.endpoints(),
         id.clone(),
         model.clone(),
         channels,
@@ -456,6 +507,8 @@ async fn device(
         truth: TruthLog::default(),
         faults,
         stats: Stats::default(),
+        route: Route::default(),
+        started: t0,
         lagged: 0,
         push_errors: 0,
         error: None,
@@ -486,6 +539,13 @@ async fn device(
                 l.reason = Some(d.reason);
                 drop(l);
                 sh.notify.notify_one();
+            } else if matches!(d.reason, Reason::Connecting | Reason::Disconnected) {
+                // Lost, or a fresh stream (on this box or the next): its buffer starts empty.
+                sh.refill.store(true, Ordering::Release);
+                if d.reason == Reason::Connecting {
+                    sh.reopened.store(true, Ordering::Release);
+                }
+                sh.notify.notify_one();
             }
             got.push(d);
         }
@@ -507,6 +567,7 @@ async fn device(
         Err(_) => out.error = Some(format!("{id}: the stream did not open within 15 s")),
     }
     out.stats = client.stats();
+    out.route = client.route();
     client.close();
     *lock(&shared.client) = None;
     drop(client);
@@ -597,7 +658,11 @@ async fn push_loop(
             }
             Pacing::MaxSpeed { max_in_flight } => {
                 // Samples in flight: pushed past the last decided one (a gap in the stream
-                // counts from its end: nothing before it will be decided).
+                // counts from its end: nothing before it will be decided; so does a reopened
+                // stream: what was pushed before it was discarded or decided on the old one).
+                if shared.reopened.swap(false, Ordering::AcqRel) {
+                    floor = floor.max(next_seq);
+                }
                 let decided = shared.decided.load(Ordering::Acquire).max(floor);
                 let mut bound = max_in_flight * u64::from(cfg.hop);
                 if decided == 0 || shared.refill.load(Ordering::Acquire) {
@@ -699,9 +764,11 @@ async fn drain(shared: &DeviceShared, pushes: &[(u64, u32, Instant)], hop: u32) 
 /// `exo-sim fleet` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct FleetArgs {
-    /// Gate server address (host:port or http://host:port).
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    pub server: String,
+    /// Gate server address (host:port or http://host:port); several boxes as a comma-separated
+    /// list (or the flag repeated): each device streams to its home box by a rendezvous hash of
+    /// its id and fails over to the next box when its box is lost.
+    #[arg(long = "server", value_delimiter = ',', default_value = "127.0.0.1:50051")]
+    pub servers: Vec<String>,
     /// Number of virtual exoskeletons.
     #[arg(long, default_value_t = 4)]
     pub devices: usize,
@@ -771,6 +838,12 @@ pub struct FleetArgs {
     /// metadata x-exogate-device-token. Use with TLS: tokens travel in the clear without it.
     #[arg(long)]
     pub device_token_dir: Option<PathBuf>,
+    /// The servers' gate hold, s (their --hold-s, else the bundle's decision.hold_s), for the
+    /// failover check on several boxes: an assist on a failover stream less than this much stream
+    /// time into its in-distribution run counts as premature. Default: only the order of the
+    /// reasons (warm-up, then hold, then assist) is checked.
+    #[arg(long)]
+    pub hold_s: Option<f64>,
 }
 
 impl FleetArgs {
@@ -778,8 +851,8 @@ impl FleetArgs {
         if !(self.duration.is_finite() && self.duration > 0.0) {
             bail!("--duration must be a positive number of seconds");
         }
-        let mut cfg = FleetConfig::new(
-            self.server.clone(),
+        let mut cfg = FleetConfig::fleet(
+            self.servers.iter().map(|s| s.trim().to_string()),
             self.devices,
             Duration::from_secs_f64(self.duration),
         );
@@ -816,12 +889,13 @@ impl FleetArgs {
             },
         });
         cfg.device_token_dir = self.device_token_dir.clone();
+        cfg.hold_s = self.hold_s;
         use std::io::IsTerminal;
         cfg.view = if self.quiet || !std::io::stdout().is_terminal() {
             View::Off
         } else {
             View::Live {
-                header: vec![format!("exo-sim fleet -> {}", cfg.server)],
+                header: vec![format!("exo-sim fleet -> {}", cfg.servers.join(", "))],
             }
         };
         Ok(cfg)

@@ -27,6 +27,17 @@ pub(super) fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
+/// p50, p90, p99 and max of sorted values in ms.
+pub(super) fn quantiles_ms(sorted: &[f64]) -> super::QuantilesMs {
+    super::QuantilesMs {
+        n: sorted.len(),
+        p50: quantile(sorted, 0.5),
+        p90: quantile(sorted, 0.9),
+        p99: quantile(sorted, 0.99),
+        max: sorted.last().copied().unwrap_or(f64::NAN),
+    }
+}
+
 pub(super) fn latency_report(recs: &[&Record], deadline: Duration, watchdog: u64) -> LatencyReport {
     let mut lat: Vec<f64> = recs.iter().filter_map(|r| r.latency.map(ms)).collect();
     lat.sort_by(f64::total_cmp);

@@ -22,6 +22,7 @@
 //! = key order).
 
 mod aggregate;
+mod failover;
 mod record;
 mod render;
 
@@ -35,6 +36,7 @@ use super::groups::Group;
 use super::{DeviceRun, FleetConfig, Pacing};
 use crate::faults::FaultKind;
 
+pub use failover::FailoverEvent;
 pub use record::{Record, Verdict, verdict};
 pub use render::render;
 
@@ -183,6 +185,50 @@ pub struct DeviceSummary {
     pub lagged: u64,
     pub faults: usize,
     pub error: Option<String>,
+    /// With several boxes: the servers the device's streams opened on, in order (a server
+    /// again only when the device came back to it from another).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub servers: Option<Vec<String>>,
+    /// With several boxes: streams opened on another server than the stream before.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub failovers: Option<u64>,
+    /// With several boxes: the client's local `disconnected` decisions (streams lost, and
+    /// attempts to open one that failed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub disconnects: Option<u64>,
+}
+
+/// Quantiles of a duration over events, ms (null in the JSON when there were none).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct QuantilesMs {
+    /// Events with a value.
+    pub n: usize,
+    pub p50: f64,
+    pub p90: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// The figures of a fleet on several boxes (their keys are in the report's JSON only then).
+#[derive(Debug, Clone, Serialize)]
+pub struct BoxesReport {
+    /// Every box given to the clients (endpoints as the clients were given them).
+    pub servers: Vec<String>,
+    /// Devices whose home box (the rendezvous hash of their id) each box is.
+    pub home_devices: BTreeMap<String, usize>,
+    /// Server decisions received from each box.
+    pub decisions_by_server: BTreeMap<String, usize>,
+    /// Fail-overs over the fleet (streams opened on another box than the stream before).
+    pub failovers: usize,
+    /// Loss to the first decision of the next box, over the fail-overs.
+    pub failover_first_decision_ms: QuantilesMs,
+    /// Loss to the first assist of the next box, over the fail-overs that assisted again.
+    pub failover_first_assist_ms: QuantilesMs,
+    /// Assists on a failover stream before the new box's warm-up and hold (must be 0; see
+    /// `report::failover`).
+    pub assists_before_warmup_after_failover: u64,
+    /// Every fail-over, by device, in order.
+    pub failover_events: Vec<FailoverEvent>,
 }
 
 /// The whole run.
@@ -215,6 +261,9 @@ pub struct FleetReport {
     pub faults_all_disengaged: bool,
     pub per_device: Vec<DeviceSummary>,
     pub errors: Vec<String>,
+    /// With several boxes: fail-overs and decisions per box (flattened into the JSON).
+    #[serde(flatten)]
+    pub boxes: Option<BoxesReport>,
     /// Every server decision with its ground truth (not in the JSON).
     #[serde(skip)]
     pub records: Vec<Record>,
@@ -232,13 +281,24 @@ pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) 
     let mut samples_pushed = 0;
     let mut watchdog_by_model: BTreeMap<String, u64> = BTreeMap::new();
     let mut ab_all = Vec::new();
+    let multibox = cfg.multibox();
+    let mut events = Vec::new();
     for (i, run) in runs.iter().enumerate() {
         let recs = record::records_of(i, run, cfg.rate_hz);
         ab_all.extend(record::ab_rows(i, run, cfg.rate_hz));
         aggregate::count_faults(&mut faults, run, &recs);
         *watchdog_by_model.entry(run.model.clone()).or_insert(0) += aggregate::watchdog_count(run);
         samples_pushed += run.stats.pushed_samples;
-        per_device.push(record::device_summary(run, &recs));
+        per_device.push(record::device_summary(run, &recs, multibox));
+        if multibox {
+            events.extend(failover::events(
+                &run.id,
+                &run.decisions,
+                run.started,
+                cfg.rate_hz,
+                cfg.hold_s,
+            ));
+        }
         if let Some(e) = &run.error {
             errors.push(e.clone());
         }
@@ -257,9 +317,10 @@ pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) 
     let faults_all_disengaged = faults
         .iter()
         .all(|f| f.required_disengaged == f.required_windows);
+    let boxes = multibox.then(|| boxes_report(cfg, &runs, events));
     let secs = elapsed.as_secs_f64().max(1e-9);
     FleetReport {
-        server: cfg.server.clone(),
+        server: cfg.servers.join(","),
         devices: cfg.devices,
         duration_s: cfg.duration.as_secs_f64(),
         elapsed_s: elapsed.as_secs_f64(),
@@ -280,7 +341,40 @@ pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) 
         faults_all_disengaged,
         per_device,
         errors,
+        boxes,
         records,
+    }
+}
+
+/// The figures of a run on several boxes from its devices' runs and fail-overs.
+fn boxes_report(cfg: &FleetConfig, runs: &[DeviceRun], events: Vec<FailoverEvent>) -> BoxesReport {
+    let servers = cfg.endpoints();
+    let mut home_devices: BTreeMap<String, usize> =
+        servers.iter().map(|s| (s.clone(), 0)).collect();
+    let mut decisions_by_server: BTreeMap<String, usize> =
+        servers.iter().map(|s| (s.clone(), 0)).collect();
+    for run in runs {
+        if let Some(h) = exogate_client::home_index(&run.id, &servers) {
+            *home_devices.entry(servers[h].clone()).or_insert(0) += 1;
+        }
+        for d in run.decisions.iter().filter(|d| !d.reason.is_local()) {
+            *decisions_by_server.entry(d.server.to_string()).or_insert(0) += 1;
+        }
+    }
+    let quantiles = |f: fn(&FailoverEvent) -> Option<f64>| {
+        let mut v: Vec<f64> = events.iter().filter_map(f).collect();
+        v.sort_by(f64::total_cmp);
+        aggregate::quantiles_ms(&v)
+    };
+    BoxesReport {
+        servers,
+        home_devices,
+        decisions_by_server,
+        failovers: events.len(),
+        failover_first_decision_ms: quantiles(|e| e.first_decision_ms),
+        failover_first_assist_ms: quantiles(|e| e.first_assist_ms),
+        assists_before_warmup_after_failover: events.iter().map(|e| e.premature_assists).sum(),
+        failover_events: events,
     }
 }
 

@@ -219,8 +219,9 @@ pub(super) fn ab_rows(
     out
 }
 
-/// The summary of device `run` whose server decisions are `recs`.
-pub(super) fn device_summary(run: &DeviceRun, recs: &[Record]) -> DeviceSummary {
+/// The summary of device `run` whose server decisions are `recs`; `multibox`: the fleet has
+/// several boxes (the summary then names the device's servers).
+pub(super) fn device_summary(run: &DeviceRun, recs: &[Record], multibox: bool) -> DeviceSummary {
     DeviceSummary {
         id: run.id.clone(),
         model: run.model.clone(),
@@ -235,6 +236,14 @@ pub(super) fn device_summary(run: &DeviceRun, recs: &[Record]) -> DeviceSummary 
         lagged: run.lagged,
         faults: run.faults.len(),
         error: run.error.clone(),
+        servers: multibox.then(|| run.route.servers.clone()),
+        failovers: multibox.then_some(run.route.failovers),
+        disconnects: multibox.then(|| {
+            run.decisions
+                .iter()
+                .filter(|d| d.reason == Reason::Disconnected)
+                .count() as u64
+        }),
     }
 }
 

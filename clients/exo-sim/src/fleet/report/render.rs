@@ -6,7 +6,7 @@ use std::fmt::Write;
 
 use exogate_gate::metrics::MeanStd;
 
-use super::{AbReport, FleetReport, LatencyReport, ModelReport};
+use super::{AbReport, BoxesReport, FleetReport, LatencyReport, ModelReport, QuantilesMs};
 
 fn pct(m: &MeanStd) -> String {
     if m.mean.is_nan() {
@@ -62,6 +62,9 @@ pub fn render(r: &FleetReport) -> String {
     if r.models.len() > 1 {
         let _ = writeln!(s, "\n## All models");
         latency_line(&mut s, &r.latency);
+    }
+    if let Some(b) = &r.boxes {
+        render_boxes(&mut s, b, r);
     }
     for e in &r.errors {
         let _ = writeln!(s, "error: {e}");
@@ -210,5 +213,88 @@ fn render_faults(s: &mut String, r: &FleetReport) {
             f.overlapping_windows,
             f.overlapping_disengaged
         );
+    }
+}
+
+fn quantiles(q: &QuantilesMs) -> String {
+    format!(
+        "max {} ms, p50 {} ms, p90 {} ms, p99 {} ms",
+        f2(q.max),
+        f2(q.p50),
+        f2(q.p90),
+        f2(q.p99)
+    )
+}
+
+fn opt_ms(x: Option<f64>) -> String {
+    x.map_or_else(|| "-".into(), |v| format!("{v:.1}"))
+}
+
+/// The boxes: devices and decisions per box, the fail-overs and the warm-up check.
+fn render_boxes(s: &mut String, b: &BoxesReport, r: &FleetReport) {
+    let _ = writeln!(s, "\n## Boxes: {}\n", b.servers.len());
+    let _ = writeln!(s, "| box | home devices | decisions |");
+    let _ = writeln!(s, "|---|---|---|");
+    for srv in &b.servers {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} |",
+            srv,
+            b.home_devices.get(srv).copied().unwrap_or(0),
+            b.decisions_by_server.get(srv).copied().unwrap_or(0)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nfailovers: {}; loss to the next box's first decision ({} failovers): {}",
+        b.failovers,
+        b.failover_first_decision_ms.n,
+        quantiles(&b.failover_first_decision_ms)
+    );
+    let _ = writeln!(
+        s,
+        "loss to the next box's first assist ({} failovers): {}",
+        b.failover_first_assist_ms.n,
+        quantiles(&b.failover_first_assist_ms)
+    );
+    let _ = writeln!(
+        s,
+        "assists before the new box's warm-up and hold after a failover: {}",
+        b.assists_before_warmup_after_failover
+    );
+    if !b.failover_events.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n| device | from | to | lost at (s) | open (ms) | first decision (ms) | first assist (ms) | gap (ms) | warm-up / hold decisions | premature assists |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+        for e in &b.failover_events {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {:.2} | {} | {} | {} | {} | {} / {} | {} |",
+                e.device,
+                e.from,
+                e.to,
+                e.lost_at_s,
+                opt_ms(e.open_ms),
+                opt_ms(e.first_decision_ms),
+                opt_ms(e.first_assist_ms),
+                opt_ms(e.gap_ms),
+                e.warm_up_decisions,
+                e.hold_decisions,
+                e.premature_assists
+            );
+        }
+    }
+    let moved: Vec<String> = r
+        .per_device
+        .iter()
+        .filter_map(|d| {
+            let servers = d.servers.as_ref()?;
+            (servers.len() > 1).then(|| format!("{} {}", d.id, servers.join(" -> ")))
+        })
+        .collect();
+    if !moved.is_empty() {
+        let _ = writeln!(s, "\ndevices that changed box: {}", moved.join("; "));
     }
 }

@@ -144,6 +144,7 @@ fn decisions(i: usize, model: &str, base: Instant, r: &mut Lcg) -> Vec<Decision>
             server_latency: Duration::from_micros(r.next() % 9000),
             received_at: base + Duration::from_micros(seq * 5714 + r.next() % 80_000),
             stream: 1,
+            server: "http://127.0.0.1:1".into(),
             group: String::new(),
             shadows,
         });
@@ -192,6 +193,8 @@ fn device(i: usize, model: &str, base: Instant, r: &mut Lcg) -> DeviceRun {
             watchdog_trips: i as u64,
             ..Stats::default()
         },
+        route: exogate_client::Route::default(),
+        started: base,
         lagged: if i == 2 { 3 } else { 0 },
         push_errors: 0,
         error: (i == 1).then(|| "boom".to_string()),
@@ -244,4 +247,67 @@ fn a_synthetic_run_keeps_its_recorded_report() {
         got == want,
         "the report changed: (json, text, records) digests now {got:#x?}"
     );
+}
+
+/// The keys a run on several boxes adds to the report's JSON, at the top and per device.
+const BOX_KEYS: [&str; 8] = [
+    "servers",
+    "home_devices",
+    "decisions_by_server",
+    "failovers",
+    "failover_first_decision_ms",
+    "failover_first_assist_ms",
+    "assists_before_warmup_after_failover",
+    "failover_events",
+];
+const DEVICE_BOX_KEYS: [&str; 3] = ["servers", "failovers", "disconnects"];
+
+#[test]
+fn several_boxes_only_add_keys_to_the_one_box_report() {
+    let base = Instant::now();
+    let runs = |n: usize| -> Vec<DeviceRun> {
+        (0..n)
+            .map(|i| device(i, ["m1", "m2"][i % 2], base, &mut Lcg(10 + i as u64)))
+            .collect()
+    };
+    let mut cfg = FleetConfig::new("127.0.0.1:1", 3, Duration::from_secs(17));
+    cfg.models = vec!["m1".into(), "m2".into()];
+    let one = build(&cfg, runs(3), Duration::from_millis(17_345));
+    assert!(one.boxes.is_none());
+    cfg.servers = vec!["127.0.0.1:1".into(), "127.0.0.1:2".into()];
+    let two = build(&cfg, runs(3), Duration::from_millis(17_345));
+    let b = two.boxes.as_ref().unwrap_or_else(|| panic!("no boxes report"));
+    assert_eq!(b.servers, ["http://127.0.0.1:1", "http://127.0.0.1:2"]);
+    assert_eq!(b.home_devices.values().sum::<usize>(), 3);
+    // Every synthetic decision names box 1; one stream per device: no failover.
+    assert_eq!(b.decisions_by_server["http://127.0.0.1:1"], two.decisions);
+    assert_eq!(b.decisions_by_server["http://127.0.0.1:2"], 0);
+    assert_eq!((b.failovers, b.assists_before_warmup_after_failover), (0, 0));
+
+    let json = |r: &FleetReport| serde_json::to_value(r).unwrap_or_else(|e| panic!("{e}"));
+    let (want, mut got) = (json(&one), json(&two));
+    for k in BOX_KEYS {
+        assert!(want.get(k).is_none(), "{k} in the one-box report");
+        assert!(got.get(k).is_some(), "{k} missing");
+        if let Some(o) = got.as_object_mut() {
+            o.remove(k);
+        }
+    }
+    assert_eq!(got["server"], "127.0.0.1:1,127.0.0.1:2");
+    got["server"] = want["server"].clone();
+    if let Some(devices) = got["per_device"].as_array_mut() {
+        for d in devices {
+            for k in DEVICE_BOX_KEYS {
+                assert!(d.get(k).is_some(), "per_device {k} missing");
+                if let Some(o) = d.as_object_mut() {
+                    o.remove(k);
+                }
+            }
+        }
+    }
+    assert_eq!(got, want);
+    assert!(!render(&one).contains("## Boxes"));
+    let text = render(&two);
+    assert!(text.contains("## Boxes: 2"), "{text}");
+    assert!(text.contains("assists before the new box's warm-up and hold after a failover: 0"));
 }
