@@ -111,6 +111,11 @@ pub struct FleetConfig {
     pub hold_s: Option<f64>,
 }
 
+/// The id of device `i` (0-based) of a fleet: `exo-001`, `exo-002`, ...
+pub fn device_id(i: usize) -> String {
+    format!("exo-{:03}", i + 1)
+}
+
 /// Each device's token from `dir/<id>.token` (the file's content, trimmed), in the order of
 /// `ids`. A missing, unreadable or empty file fails, naming it.
 fn read_device_tokens<'a>(
@@ -222,6 +227,16 @@ impl FleetConfig {
             device_token_dir: None,
             hold_s: None,
         }
+    }
+
+    /// Device `i`'s box order over [`FleetConfig::endpoints`] (the client's rendezvous order,
+    /// `exogate_client::rendezvous_order`): its home box first, then the boxes it fails over to.
+    pub fn server_order(&self, i: usize) -> Vec<String> {
+        let endpoints = self.endpoints();
+        exogate_client::rendezvous_order(&device_id(i), &endpoints)
+            .into_iter()
+            .map(|k| endpoints[k].clone())
+            .collect()
     }
 
     /// Whether the fleet spans several boxes (the report then adds the failover figures).
@@ -358,7 +373,7 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
     let mut sources = Vec::with_capacity(cfg.devices);
     let mut nth_faulty = 0;
     for i in 0..cfg.devices {
-        let id = format!("exo-{:03}", i + 1);
+        let id = device_id(i);
         let mut src = match &dataset {
             Some(ds) => source::replay(ds, i, cfg.rate_hz)?,
             None => {

@@ -9,6 +9,7 @@ mod equivalence;
 mod hardening;
 mod incremental;
 mod lifecycle;
+mod multibox;
 mod observability;
 mod routing;
 mod safety;

@@ -353,9 +353,9 @@ fn boxes_report(cfg: &FleetConfig, runs: &[DeviceRun], events: Vec<FailoverEvent
         servers.iter().map(|s| (s.clone(), 0)).collect();
     let mut decisions_by_server: BTreeMap<String, usize> =
         servers.iter().map(|s| (s.clone(), 0)).collect();
-    for run in runs {
-        if let Some(h) = exogate_client::home_index(&run.id, &servers) {
-            *home_devices.entry(servers[h].clone()).or_insert(0) += 1;
+    for (i, run) in runs.iter().enumerate() {
+        if let Some(home) = cfg.server_order(i).into_iter().next() {
+            *home_devices.entry(home).or_insert(0) += 1;
         }
         for d in run.decisions.iter().filter(|d| !d.reason.is_local()) {
             *decisions_by_server.entry(d.server.to_string()).or_insert(0) += 1;
