@@ -782,7 +782,11 @@ pub struct FleetArgs {
     /// Gate server address (host:port or http://host:port); several boxes as a comma-separated
     /// list (or the flag repeated): each device streams to its home box by a rendezvous hash of
     /// its id and fails over to the next box when its box is lost.
-    #[arg(long = "server", value_delimiter = ',', default_value = "127.0.0.1:50051")]
+    #[arg(
+        long = "server",
+        value_delimiter = ',',
+        default_value = "127.0.0.1:50051"
+    )]
     pub servers: Vec<String>,
     /// Number of virtual exoskeletons.
     #[arg(long, default_value_t = 4)]

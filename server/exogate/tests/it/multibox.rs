@@ -200,7 +200,10 @@ async fn until<T>(what: &str, limit: Duration, mut f: impl AsyncFnMut() -> Optio
         if let Some(x) = f().await {
             return x;
         }
-        assert!(t0.elapsed() < limit, "timed out after {limit:?} waiting for {what}");
+        assert!(
+            t0.elapsed() < limit,
+            "timed out after {limit:?} waiting for {what}"
+        );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
 }
@@ -268,8 +271,8 @@ async fn a_fleet_on_three_boxes_survives_the_sigkill_of_one() {
                     bus.stats.insert(srv.clone());
                 }
                 [_, srv, kind, device] if kind == "decision" => {
-                    let v: Value = serde_json::from_slice(&s.payload().to_bytes())
-                        .unwrap_or(Value::Null);
+                    let v: Value =
+                        serde_json::from_slice(&s.payload().to_bytes()).unwrap_or(Value::Null);
                     let e = bus
                         .decisions
                         .entry(srv.clone())
@@ -360,18 +363,29 @@ async fn a_fleet_on_three_boxes_survives_the_sigkill_of_one() {
     let doomed_id = boxes[doomed].id.clone();
 
     // Before the kill: every box on the bus and scraped by Prometheus (`up == 1`).
-    until("every box's stats on the router", Duration::from_secs(20), async || {
-        let bus = bus.lock().unwrap();
-        boxes.iter().all(|b| bus.stats.contains(&b.id)).then_some(())
-    })
+    until(
+        "every box's stats on the router",
+        Duration::from_secs(20),
+        async || {
+            let bus = bus.lock().unwrap();
+            boxes
+                .iter()
+                .all(|b| bus.stats.contains(&b.id))
+                .then_some(())
+        },
+    )
     .await;
-    let up = until("Prometheus to scrape every box", Duration::from_secs(30), async || {
-        let up = prom_up(prom).await?;
-        boxes
-            .iter()
-            .all(|b| up.get(&b.http.to_string()).is_some_and(|v| v == "1"))
-            .then_some(up)
-    })
+    let up = until(
+        "Prometheus to scrape every box",
+        Duration::from_secs(30),
+        async || {
+            let up = prom_up(prom).await?;
+            boxes
+                .iter()
+                .all(|b| up.get(&b.http.to_string()).is_some_and(|v| v == "1"))
+                .then_some(up)
+        },
+    )
     .await;
     assert_eq!(up.len(), BOXES, "{up:?}");
     let t_ready = t_start.elapsed();
@@ -456,7 +470,10 @@ async fn a_fleet_on_three_boxes_survives_the_sigkill_of_one() {
         assisted_again += usize::from(e.first_assist_ms.is_some());
     }
     // The check above is not vacuous: devices assisted again on their new box.
-    assert!(assisted_again > 0, "no moved device assisted again: {failover_log}");
+    assert!(
+        assisted_again > 0,
+        "no moved device assisted again: {failover_log}"
+    );
 
     // Every other device: undisturbed.
     for i in (0..cfg.devices).filter(|&i| home[i] != doomed) {
@@ -467,7 +484,12 @@ async fn a_fleet_on_three_boxes_survives_the_sigkill_of_one() {
             "{d:?}"
         );
         assert_eq!(
-            (d.streams_opened, d.failovers, d.disconnects, d.watchdog_trips),
+            (
+                d.streams_opened,
+                d.failovers,
+                d.disconnects,
+                d.watchdog_trips
+            ),
             (1, Some(0), Some(0), 0),
             "{d:?}"
         );
@@ -499,17 +521,21 @@ async fn a_fleet_on_three_boxes_survives_the_sigkill_of_one() {
         assert!(b.decisions_by_server[e] > 0, "{failover_log}");
     }
     // Prometheus sees the killed box down, the others up.
-    until("Prometheus to see the killed box down", Duration::from_secs(15), async || {
-        let up = prom_up(prom).await?;
-        boxes
-            .iter()
-            .enumerate()
-            .all(|(k, bx)| {
-                let want = if k == doomed { "0" } else { "1" };
-                up.get(&bx.http.to_string()).is_some_and(|v| v == want)
-            })
-            .then_some(())
-    })
+    until(
+        "Prometheus to see the killed box down",
+        Duration::from_secs(15),
+        async || {
+            let up = prom_up(prom).await?;
+            boxes
+                .iter()
+                .enumerate()
+                .all(|(k, bx)| {
+                    let want = if k == doomed { "0" } else { "1" };
+                    up.get(&bx.http.to_string()).is_some_and(|v| v == want)
+                })
+                .then_some(())
+        },
+    )
     .await;
     for bx in &boxes {
         let log = std::fs::read_to_string(&bx.log).unwrap_or_default();

@@ -121,7 +121,9 @@ pub(super) fn events(
             first_decision_ms: first.and_then(|d| since(d.received_at)),
             first_assist_ms: first_assist.and_then(|d| since(d.received_at)),
             gap_ms: match (last_old, first) {
-                (Some(a), Some(b)) => Some(ms(b.received_at.saturating_duration_since(a.received_at))),
+                (Some(a), Some(b)) => {
+                    Some(ms(b.received_at.saturating_duration_since(a.received_at)))
+                }
                 _ => None,
             },
             warm_up_decisions: fresh.iter().filter(|d| d.reason == Reason::WarmUp).count() as u64,
@@ -222,7 +224,15 @@ mod tests {
     fn a_failover_is_timed_from_the_loss_and_a_proper_warm_up_is_not_premature() {
         let t0 = Instant::now();
         use Reason::*;
-        let tail = [WarmUp, WarmUp, Hold, Hold, Hold, InDistribution, InDistribution];
+        let tail = [
+            WarmUp,
+            WarmUp,
+            Hold,
+            Hold,
+            Hold,
+            InDistribution,
+            InDistribution,
+        ];
         let d = run(t0, &tail);
         let ev = events("exo-001", &d, t0, 100.0, Some(0.3));
         assert_eq!(ev.len(), 1);
@@ -240,8 +250,14 @@ mod tests {
         // Without the hold known only the order of the reasons counts.
         assert_eq!(events("x", &d, t0, 100.0, None)[0].premature_assists, 0);
         // A longer hold: the assist 0.3 s into the run is premature, the one 0.4 s in is not.
-        assert_eq!(events("x", &d, t0, 100.0, Some(0.35))[0].premature_assists, 1);
-        assert_eq!(events("x", &d, t0, 100.0, Some(0.45))[0].premature_assists, 2);
+        assert_eq!(
+            events("x", &d, t0, 100.0, Some(0.35))[0].premature_assists,
+            1
+        );
+        assert_eq!(
+            events("x", &d, t0, 100.0, Some(0.45))[0].premature_assists,
+            2
+        );
     }
 
     #[test]
@@ -258,7 +274,14 @@ mod tests {
         // An out-of-distribution verdict restarts the run: its hold must be served again.
         let d = run(
             t0,
-            &[WarmUp, Hold, Hold, InDistribution, OutOfDistribution, InDistribution],
+            &[
+                WarmUp,
+                Hold,
+                Hold,
+                InDistribution,
+                OutOfDistribution,
+                InDistribution,
+            ],
         );
         assert_eq!(events("x", &d, t0, 175.0, None)[0].premature_assists, 1);
         // An assist that is not in distribution (no gate sends one) is premature too.
@@ -281,7 +304,10 @@ mod tests {
         d.push(dec(t0, 3210, 4, A, 400, Reason::Connecting));
         let ev = events("x", &d, t0, 175.0, None);
         assert_eq!(ev.len(), 2, "{ev:?}");
-        assert_eq!((ev[1].from.as_str(), ev[1].to.as_str(), ev[1].stream), (B, A, 4));
+        assert_eq!(
+            (ev[1].from.as_str(), ev[1].to.as_str(), ev[1].stream),
+            (B, A, 4)
+        );
         assert_eq!(ev[1].open_ms, Some(10.0));
         // Nothing decided on the last stream before the run ended.
         assert_eq!((ev[1].first_decision_ms, ev[1].gap_ms), (None, None));

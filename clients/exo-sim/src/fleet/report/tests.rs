@@ -276,13 +276,19 @@ fn several_boxes_only_add_keys_to_the_one_box_report() {
     assert!(one.boxes.is_none());
     cfg.servers = vec!["127.0.0.1:1".into(), "127.0.0.1:2".into()];
     let two = build(&cfg, runs(3), Duration::from_millis(17_345));
-    let b = two.boxes.as_ref().unwrap_or_else(|| panic!("no boxes report"));
+    let b = two
+        .boxes
+        .as_ref()
+        .unwrap_or_else(|| panic!("no boxes report"));
     assert_eq!(b.servers, ["http://127.0.0.1:1", "http://127.0.0.1:2"]);
     assert_eq!(b.home_devices.values().sum::<usize>(), 3);
     // Every synthetic decision names box 1; one stream per device: no failover.
     assert_eq!(b.decisions_by_server["http://127.0.0.1:1"], two.decisions);
     assert_eq!(b.decisions_by_server["http://127.0.0.1:2"], 0);
-    assert_eq!((b.failovers, b.assists_before_warmup_after_failover), (0, 0));
+    assert_eq!(
+        (b.failovers, b.assists_before_warmup_after_failover),
+        (0, 0)
+    );
 
     let json = |r: &FleetReport| serde_json::to_value(r).unwrap_or_else(|e| panic!("{e}"));
     let (want, mut got) = (json(&one), json(&two));
