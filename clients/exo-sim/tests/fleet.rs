@@ -2,7 +2,8 @@
 //! the report is complete, its metrics are what the gate library's metric functions give on the
 //! recorded decisions, fault windows are all disengaged, the JSON has every figure, realtime
 //! pacing follows the device rate, an unknown model fails clearly, the fleet streams over
-//! mTLS with a certificate per device, and with a token per device (`--device-token-dir`).
+//! mTLS with a certificate per device, and with a token per device (`--device-token-dir`); on two
+//! boxes at max speed, the devices of a stopped box fail over and keep streaming.
 //!
 //! `EXOGATE_TEST_REPOSITORY` points the tests at another model repository (default
 //! `models/repository`), `EXOGATE_TEST_MODEL` at another model (default `ensemble-gait-phase`).
@@ -822,4 +823,85 @@ async fn the_fleet_streams_with_a_token_per_device() {
     let stderr = String::from_utf8_lossy(&missing.stderr);
     assert!(stderr.contains("exo-003.token"), "{stderr}");
     server.stop().await.unwrap();
+}
+
+/// Two boxes in-process; the one with more home devices is stopped mid-run (it drains: its
+/// streams end). At max speed its devices fail over, refill the new box's window (the pacing
+/// counts in-flight samples from the reopened stream, else it would wait forever on samples
+/// the client discarded) and keep streaming there; the report has the multi-box figures.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_max_speed_fleet_fails_over_when_a_box_stops_and_reports_it() {
+    let boxes = [start_server().await, start_server().await];
+    let addrs: Vec<String> = boxes
+        .iter()
+        .map(|b| format!("127.0.0.1:{}", b.grpc_addr.port()))
+        .collect();
+    let mut cfg = FleetConfig::fleet(addrs.clone(), 4, Duration::from_secs(6));
+    cfg.models = vec![model()];
+    cfg.course = true;
+    cfg.pacing = Pacing::MaxSpeed { max_in_flight: 4 };
+    let endpoints = cfg.endpoints();
+    let home = |cfg: &FleetConfig, i: usize| {
+        let h = cfg.server_order(i).remove(0);
+        endpoints.iter().position(|e| *e == h).unwrap()
+    };
+    while (0..2).any(|b| (0..cfg.devices).all(|i| home(&cfg, i) != b)) {
+        cfg.devices += 1;
+        assert!(cfg.devices <= 16);
+    }
+    let on = |b: usize| (0..cfg.devices).filter(|&i| home(&cfg, i) == b).count();
+    let stopped = usize::from(on(1) > on(0));
+    let run_cfg = cfg.clone();
+    let run = tokio::spawn(async move {
+        tokio::time::timeout(
+            Duration::from_secs(60),
+            fleet::run(&run_cfg, CancellationToken::new()),
+        )
+        .await
+    });
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let [a, b] = boxes;
+    let (gone, _kept) = if stopped == 0 { (a, b) } else { (b, a) };
+    gone.stop().await.unwrap();
+    let report = run.await.unwrap().expect("in time").expect("runs");
+    let text = fleet::render(&report);
+    let bx = report.boxes.as_ref().expect("several boxes");
+    let moved: Vec<usize> = (0..cfg.devices)
+        .filter(|&i| home(&cfg, i) == stopped)
+        .collect();
+    assert_eq!(bx.failovers, moved.len(), "{text}");
+    assert_eq!(bx.assists_before_warmup_after_failover, 0, "{text}");
+    assert_eq!(bx.failover_first_decision_ms.n, moved.len(), "{text}");
+    assert!(text.contains("## Boxes: 2"), "{text}");
+    for &i in &moved {
+        let d = &report.per_device[i];
+        assert_eq!(
+            d.servers.as_deref(),
+            Some(&cfg.server_order(i)[..]),
+            "{text}"
+        );
+        let e = bx
+            .failover_events
+            .iter()
+            .find(|e| e.device == d.id)
+            .unwrap();
+        assert!(
+            e.warm_up_decisions > 0 && e.first_decision_ms.is_some(),
+            "{e:?}"
+        );
+    }
+    // The other devices stayed on the other box, so what else it decided is the moved
+    // devices': at max speed, for seconds, far more than the handful a stalled pacing gets.
+    let mut theirs = 0;
+    for i in (0..cfg.devices).filter(|&i| home(&cfg, i) != stopped) {
+        let d = &report.per_device[i];
+        assert_eq!(
+            (d.streams_opened, d.failovers, d.disconnects),
+            (1, Some(0), Some(0)),
+            "{d:?}"
+        );
+        theirs += d.decisions;
+    }
+    let moved_there = bx.decisions_by_server[&endpoints[1 - stopped]] - theirs;
+    assert!(moved_there >= 20 * moved.len(), "{moved_there}: {text}");
 }

@@ -377,7 +377,7 @@ async fn a_fleet_on_three_boxes_survives_the_sigkill_of_one() {
     .await;
     let up = until(
         "Prometheus to scrape every box",
-        Duration::from_secs(30),
+        Duration::from_secs(40),
         async || {
             let up = prom_up(prom).await?;
             boxes
