@@ -10,6 +10,7 @@ mod fleet_view;
 mod hardening;
 mod incremental;
 mod lifecycle;
+mod multibox;
 mod observability;
 mod routing;
 mod safety;
