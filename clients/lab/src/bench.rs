@@ -437,6 +437,12 @@ const FLEET: Load = Load {
 /// Phase slots of a staggered load.
 const PHASE_SLOTS: usize = 32;
 
+/// Longest wait for one stream of a load level to open.
+const OPEN_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The server's default `--max-streams-per-connection`: the shared-connection sweep stops there.
+const STREAMS_PER_CONNECTION: usize = 64;
+
 /// N devices streaming one sample per frame at `rate` to `addr` for `seconds`; latency from the
 /// send of each window's last sample to its decision.
 #[allow(clippy::too_many_arguments)]
@@ -491,9 +497,10 @@ async fn run_level(
                 .with_context(|| format!("connecting device {d}"))?,
         };
         let mut client = pb::gate_client::GateClient::new(channel);
-        let resp = client
-            .stream(ReceiverStream::new(rx))
+        // Bounded: a stream past the server's per-connection limit would wait for a slot forever.
+        let resp = tokio::time::timeout(OPEN_TIMEOUT, client.stream(ReceiverStream::new(rx)))
             .await
+            .map_err(|_| anyhow::anyhow!("stream {d} did not open within {OPEN_TIMEOUT:?}"))?
             .with_context(|| format!("opening stream {d}"))?;
         senders.push(tx);
         receivers.push(resp.into_inner());
@@ -1269,8 +1276,17 @@ impl Bench<'_> {
                     connections: Connections::PerDevice,
                     pacing: Pacing::Locked,
                 };
-                for (mode, load) in [(SHARED_CONNECTION, shared), (PHASE_LOCKED, locked)] {
-                    let s = spec(mode, rate, 1, counts.incremental, load);
+                // One connection carries at most the server's per-connection stream limit.
+                let shared_counts = counts
+                    .incremental
+                    .iter()
+                    .position(|&n| n > STREAMS_PER_CONNECTION)
+                    .map_or(counts.incremental, |i| &counts.incremental[..i]);
+                for (mode, load, c) in [
+                    (SHARED_CONNECTION, shared, shared_counts),
+                    (PHASE_LOCKED, locked, counts.incremental),
+                ] {
+                    let s = spec(mode, rate, 1, c, load);
                     sweeps.push(self.sweep(s, &inc).await?);
                 }
             }

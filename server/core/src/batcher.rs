@@ -2,15 +2,19 @@
 //!
 //! The model lives on its own OS thread, fed by a bounded channel. Batching is continuous: the
 //! thread runs as soon as it is idle, with the first waiting job and whatever else is queued, and
-//! what arrives while a batch runs forms the next batch. So a job on an idle model waits for
-//! nothing (light load pays no batching delay), and under load the batches fill by themselves
-//! (a bigger batch is cheaper per item, so the thread catches up instead of falling behind). A
-//! fixed wait for company can be configured (`max_wait` for incremental advances,
-//! `window_max_wait` for whole windows; both 0 by default): it trades latency for fewer, larger
-//! batches at medium load, and never runs past the earliest deadline in the batch minus the
-//! recent inference time, so batching never holds a window past its deadline. Submitting never
-//! blocks: a full queue is answered at once (the stream disengages with reason overload) instead
-//! of stalling the gate.
+//! what arrives while a batch runs forms the next batch. Under load the batches fill by
+//! themselves (a bigger batch is cheaper per item, so the thread catches up instead of falling
+//! behind). Between the two, a short wait for company pays: an incremental step at batch 16
+//! costs about a third per stream of batch 1, and one wake-up of the thread serves the whole
+//! batch. So a batch waits up to `max_wait` (incremental advances; `window_max_wait` for whole
+//! windows) **only when the recent arrival rate is expected to bring at least [`COMPANY`] more
+//! jobs in that time**: a job on a lightly loaded model runs at once (no batching delay at light
+//! load), at medium load the wait gathers a batch, and it never runs past the earliest deadline
+//! in the batch minus the recent inference time, so batching never holds a window past its
+//! deadline. Whole windows do not wait by default (`window_max_wait` 0): a full-window ONNX
+//! Runtime call is compute-bound and costs the same per window at batch 1 or 64. Submitting
+//! never blocks: a full queue is answered at once (the stream disengages with reason overload)
+//! instead of stalling the gate.
 //!
 //! A panic in inference (the backend or the score head) costs the batch it happened in, not the
 //! thread: its jobs are answered `model_error` (their reply channels close) and the thread takes
@@ -49,10 +53,10 @@ use crate::metrics::Metrics;
 #[derive(Debug, Clone, Copy)]
 pub struct BatchConfig {
     pub max_batch: usize,
-    /// Longest wait for more jobs when the batch holds incremental advances (0: continuous
-    /// batching, run at once with what is queued).
+    /// Longest wait for more jobs when the batch holds incremental advances, taken only when
+    /// the recent arrival rate is expected to bring [`COMPANY`] more within it (0: never wait).
     pub max_wait: Duration,
-    /// Longest wait for more jobs when the batch holds only whole windows (0: continuous).
+    /// The same for a batch of whole windows only (default 0: never wait).
     pub window_max_wait: Duration,
     pub queue: usize,
 }
@@ -61,7 +65,7 @@ impl Default for BatchConfig {
     fn default() -> Self {
         Self {
             max_batch: 64,
-            max_wait: Duration::ZERO,
+            max_wait: Duration::from_micros(500),
             window_max_wait: Duration::ZERO,
             queue: 4096,
         }
@@ -268,6 +272,42 @@ struct Lane {
     pos: usize,
 }
 
+/// Jobs a batching wait must be expected to gather (at the recent arrival rate) to be taken.
+pub const COMPANY: f64 = 2.0;
+
+/// The recent arrival rate of jobs, from the batches: the jobs of a batch arrived over the time
+/// since the batch before it opened. An exponential moving average over batches (1/8).
+#[derive(Debug, Default)]
+struct ArrivalRate {
+    last_open: Option<Instant>,
+    /// Seconds since the previous batch opened, at this batch's open.
+    interval: f64,
+    /// Jobs per second.
+    rate: f64,
+}
+
+impl ArrivalRate {
+    fn batch_opened(&mut self, now: Instant) {
+        self.interval = self
+            .last_open
+            .map_or(0.0, |t| now.duration_since(t).as_secs_f64());
+        self.last_open = Some(now);
+    }
+
+    /// The batch that opened last held `jobs` jobs.
+    fn batch_ran(&mut self, jobs: usize) {
+        if self.interval > 0.0 {
+            let sample = jobs as f64 / self.interval;
+            self.rate += (sample - self.rate) / 8.0;
+        }
+    }
+
+    /// Jobs expected to arrive within `wait`.
+    fn expected_within(&self, wait: Duration) -> f64 {
+        self.rate * wait.as_secs_f64()
+    }
+}
+
 /// Longest sleep of the inference thread while it gathers a batch.
 const SLICE: Duration = Duration::from_micros(200);
 
@@ -297,8 +337,10 @@ fn run(
     let mut step_out: Vec<f32> = Vec::new();
     // Recent cost of one batch, to leave room before the earliest deadline.
     let mut recent = Duration::from_micros(200);
+    let mut arrivals = ArrivalRate::default();
     while let Ok(first) = rx.recv() {
         let opened = Instant::now();
+        arrivals.batch_opened(opened);
         let mut earliest = first.deadline();
         batch.push(first);
         // Gather more jobs until the batch is full or its window closes. The thread sleeps
@@ -325,6 +367,12 @@ fn run(
             } else {
                 cfg.window_max_wait
             };
+            // Wait only where company is coming: at light load a job runs at once.
+            let wait = if arrivals.expected_within(wait) >= COMPANY {
+                wait
+            } else {
+                Duration::ZERO
+            };
             let until = (opened + wait).min(earliest.checked_sub(recent).unwrap_or(opened));
             let now = Instant::now();
             if until <= now {
@@ -334,6 +382,7 @@ fn run(
         }
         let now = Instant::now();
         let started = Instant::now();
+        let jobs = batch.len();
         // One batch, with a panic contained to it: the jobs' reply senders are dropped while
         // unwinding, so their streams hear "inference thread stopped" (model_error), and the
         // thread goes on with the next batch.
@@ -434,6 +483,7 @@ fn run(
         };
         let took = started.elapsed();
         recent = (recent * 3 + took) / 4;
+        arrivals.batch_ran(jobs);
         duration.observe(took.as_secs_f64());
         sizes.observe(items as f64);
     }
@@ -535,6 +585,39 @@ mod tests {
     #![allow(clippy::unwrap_used)]
 
     use super::*;
+
+    #[test]
+    fn the_batching_wait_is_taken_only_when_company_is_coming() {
+        let wait = Duration::from_micros(500);
+        let mut a = ArrivalRate::default();
+        assert_eq!(a.expected_within(wait), 0.0, "no history: run at once");
+        // 16 devices at 175 Hz: a job every 357 us, each batch one job.
+        let t0 = Instant::now();
+        let light = Duration::from_micros(357);
+        for k in 0..64 {
+            a.batch_opened(t0 + light * k);
+            a.batch_ran(1);
+        }
+        let e = a.expected_within(wait);
+        assert!((e - 1.4).abs() < 0.05, "{e}");
+        assert!(e < COMPANY, "light load runs at once");
+        // 64 devices: a job every 89 us; batches of 6 every 534 us.
+        let t1 = t0 + light * 64;
+        for k in 0..64 {
+            a.batch_opened(t1 + Duration::from_micros(534) * k);
+            a.batch_ran(6);
+        }
+        let e = a.expected_within(wait);
+        assert!((e - 5.6).abs() < 0.1, "{e}");
+        assert!(e >= COMPANY, "medium load waits for company");
+        // Idle again: one job after a second's pause brings the estimate down within batches.
+        let t2 = t1 + Duration::from_micros(534) * 64;
+        for k in 1..=24 {
+            a.batch_opened(t2 + Duration::from_secs(k));
+            a.batch_ran(1);
+        }
+        assert!(a.expected_within(wait) < COMPANY);
+    }
     use std::sync::OnceLock;
     use std::sync::mpsc::{Receiver, Sender, channel};
 

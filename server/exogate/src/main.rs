@@ -50,10 +50,10 @@ struct ServeArgs {
     /// Most windows in one inference call.
     #[arg(long, env = "EXOGATE_MAX_BATCH", default_value_t = 64)]
     max_batch: usize,
-    /// Longest wait for more incremental advances before a batched step, in microseconds (0:
-    /// continuous batching: run at once with what is queued; advances that queue during a step
-    /// form the next batch).
-    #[arg(long, env = "EXOGATE_MAX_WAIT_US", default_value_t = 0)]
+    /// Longest wait for more incremental advances before a batched step, in microseconds, taken
+    /// only when the recent arrival rate brings at least two more within it (at light load a step
+    /// runs at once; 0: never wait, run with what is queued).
+    #[arg(long, env = "EXOGATE_MAX_WAIT_US", default_value_t = 500)]
     max_wait_us: u64,
     /// Longest wait for more whole windows before a full-window inference call, in microseconds
     /// (0: run at once with what is queued; windows that queue during a call form the next batch).

@@ -385,6 +385,35 @@ impl TcnModel {
         out: &mut Vec<f32>,
         scratch: &mut TcnScratch,
     ) {
+        let c = self.spec.channels;
+        assert_eq!(
+            inputs.len(),
+            states.len() * c,
+            "one {c}-channel sample per state"
+        );
+        // Streams go through the layers in blocks of STEP_BLOCK: each weight panel is applied to
+        // a block's taps while they are in L1 instead of re-reading all the batch's taps for
+        // every panel. Measured on AMD EPYC (AVX2): batch 256 +33 % (31k -> 42k samples/s); batch
+        // 64 unchanged (50k, against 77-84k at 16): there the limit is the ~21 KB of state each
+        // stream's step touches, which 64 streams evict from L2 between two steps of one stream.
+        // Each stream's arithmetic is the same in any block.
+        out.clear();
+        for (block, rows) in states
+            .chunks_mut(STEP_BLOCK)
+            .zip(inputs.chunks(STEP_BLOCK * c))
+        {
+            self.step_block(block, rows, out, scratch);
+        }
+    }
+
+    /// One block of streams through every layer; appends their outputs to `out`.
+    fn step_block(
+        &self,
+        states: &mut [&mut TcnState],
+        inputs: &[f32],
+        out: &mut Vec<f32>,
+        scratch: &mut TcnScratch,
+    ) {
         let n = states.len();
         let (b, f, k, h, c) = (
             self.spec.branches,
@@ -449,7 +478,6 @@ impl TcnModel {
                 }
             }
         }
-        out.clear();
         out.reserve(n * b * h);
         for s in 0..n {
             let y = &scratch.out[s * bf..(s + 1) * bf];
@@ -485,6 +513,11 @@ impl TcnModel {
         out
     }
 }
+
+/// Streams per block of [`TcnModel::step`]: the batch size where the step kernel is fastest per
+/// stream on AMD EPYC (AVX2). AVX2's register blocks (2 streams) divide it; AVX-512's (12) run a
+/// block as 12 + 4.
+pub const STEP_BLOCK: usize = 16;
 
 /// Tolerance of the incremental-vs-full-window check: relative 1e-4 with an absolute floor of 1e-7
 /// (scores near zero).
