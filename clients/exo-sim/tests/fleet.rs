@@ -18,7 +18,7 @@ use exo_sim::fleet::{self, FleetConfig, FleetReport, Group, Pacing, Record};
 use exogate::server::RunningServer;
 use exogate_client::Reason;
 use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
-use exogate_testkit::{config, repository, start};
+use exogate_testkit::{config, repository, sha256_hex, start};
 use tokio_util::sync::CancellationToken;
 
 fn model() -> String {
@@ -667,26 +667,6 @@ async fn the_fleet_streams_over_mtls_with_a_certificate_per_device() {
         .unwrap();
     assert!(ok.decisions > 0, "{ok:?}");
     server.stop().await.unwrap();
-}
-
-/// SHA-256 (hex) of `token`'s bytes, by the coreutils command (as docs/DEPLOY.md makes the file).
-fn sha256_hex(token: &str) -> String {
-    use std::io::Write;
-    let mut child = std::process::Command::new("sha256sum")
-        .stdin(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("sha256sum runs");
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(token.as_bytes())
-        .unwrap();
-    let out = child.wait_with_output().unwrap();
-    assert!(out.status.success());
-    let text = String::from_utf8(out.stdout).unwrap();
-    text.split_whitespace().next().unwrap().to_string()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -313,3 +313,42 @@ pub async fn eventually(limit: Duration, what: &str, mut cond: impl FnMut() -> b
         tokio::time::sleep(Duration::from_millis(1)).await;
     }
 }
+
+/// A free loopback port (bound, then released for the caller to bind).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The path of a system tool the test needs (tests/run.sh installs them); panics naming it when
+/// it is not installed.
+pub fn need(tool: &str) -> PathBuf {
+    let out = std::process::Command::new("sh")
+        .args(["-c", &format!("command -v {tool}")])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{tool} is not installed (tests/run.sh installs it: apt-get install -y prometheus chromium)"
+    );
+    PathBuf::from(String::from_utf8(out.stdout).unwrap().trim())
+}
+
+/// A shipped deployment file, `deploy/<p>`.
+pub fn deploy(p: &str) -> PathBuf {
+    root().join("deploy").join(p)
+}
+
+/// A child process killed (SIGKILL) and reaped when the guard goes.
+#[derive(Debug)]
+pub struct Guard(pub std::process::Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}

@@ -17,7 +17,7 @@ use exogate_testkit::*;
 use serde_json::{Value, json};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-use crate::observability::{Cdp, free_port, keep_streaming, until};
+use crate::observability::{Cdp, keep_streaming, until};
 
 fn zenoh_cfg(pairs: &[(&str, String)]) -> zenoh::Config {
     let mut c = zenoh::Config::default();

@@ -19,7 +19,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -46,41 +46,6 @@ const DEADLINE: Duration = Duration::from_millis(750);
 /// stream's first decision then needs one window of new samples (175 at 175 Hz, 1 s, realtime),
 /// plus inference and scheduling on a loaded machine: 1 s of window + 2 s of slack.
 const FIRST_DECISION_BOUND: Duration = Duration::from_secs(3);
-
-/// A child process killed (SIGKILL) and reaped when the guard goes.
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// A free loopback port (bound then released).
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn need(tool: &str) -> PathBuf {
-    let out = Command::new("sh")
-        .args(["-c", &format!("command -v {tool}")])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{tool} is not installed (tests/run.sh installs it: apt-get install -y prometheus)"
-    );
-    PathBuf::from(String::from_utf8(out.stdout).unwrap().trim())
-}
-
-fn deploy(p: &str) -> PathBuf {
-    root().join("deploy").join(p)
-}
 
 /// A shipped Zenoh config with its one endpoint (`from`) replaced by `to`.
 fn shipped_zenoh(file: &str, from: &str, to: &str) -> String {

@@ -11,8 +11,8 @@
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use exogate::telemetry::{DEFAULT_ZENOH_CONFIG, DecisionEncoding, TelemetryConfig, zenoh_config};
@@ -21,15 +21,6 @@ use exogate_testkit::*;
 use serde_json::{Value, json};
 
 const SERVER_ID: &str = "obs-test";
-
-/// A free loopback port (bound then released).
-pub(crate) fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 /// The shipped default Zenoh config, listening on `port` instead of 7447.
 fn server_zenoh(port: u16) -> zenoh::Config {
@@ -581,32 +572,6 @@ async fn every_published_decision_arrives_or_is_counted_as_dropped() {
     drop(started.telemetry);
     started.task.await.unwrap().unwrap();
     session.close().await.unwrap();
-}
-
-/// A child process killed when the guard goes.
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn need(tool: &str) -> PathBuf {
-    let out = Command::new("sh")
-        .args(["-c", &format!("command -v {tool}")])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{tool} is not installed (tests/run.sh installs it: apt-get install -y prometheus chromium)"
-    );
-    PathBuf::from(String::from_utf8(out.stdout).unwrap().trim())
-}
-
-fn deploy(p: &str) -> PathBuf {
-    root().join("deploy").join(p)
 }
 
 #[test]
