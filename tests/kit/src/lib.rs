@@ -352,3 +352,27 @@ impl Drop for Guard {
         let _ = self.0.wait();
     }
 }
+
+/// A real Prometheus (the binary tests/run.sh installs) serving `config` (prometheus.yml text)
+/// from `dir` on a free loopback port; its log is `dir/prometheus.log`. Killed with the guard.
+pub fn prometheus(config: &str, dir: &Path) -> (Guard, std::net::SocketAddr) {
+    let bin = need("prometheus");
+    let web = free_port();
+    std::fs::write(dir.join("prometheus.yml"), config).unwrap();
+    let child = std::process::Command::new(bin)
+        .arg(format!(
+            "--config.file={}",
+            dir.join("prometheus.yml").display()
+        ))
+        .arg(format!(
+            "--storage.tsdb.path={}",
+            dir.join("data").display()
+        ))
+        .arg(format!("--web.listen-address=127.0.0.1:{web}"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(dir.join("prometheus.log")).unwrap())
+        .spawn()
+        .unwrap();
+    let addr = format!("127.0.0.1:{web}").parse().unwrap();
+    (Guard(child), addr)
+}

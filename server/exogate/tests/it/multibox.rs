@@ -183,7 +183,7 @@ struct Bus {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_fleet_on_three_boxes_survives_the_sigkill_of_one() {
-    let prometheus = need("prometheus");
+    need("prometheus");
     let dir = tempfile::tempdir().unwrap();
 
     // The router, in-process: the shipped router config on a loopback port.
@@ -276,30 +276,12 @@ async fn a_fleet_on_three_boxes_survives_the_sigkill_of_one() {
         .collect();
 
     // Prometheus, scraping all of them every second.
-    let web = free_port();
     let targets: Vec<String> = boxes.iter().map(|b| format!("\"{}\"", b.http)).collect();
     let prom_cfg = format!(
         "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nscrape_configs:\n  - job_name: exogate\n    static_configs:\n      - targets: [{}]\n",
         targets.join(", ")
     );
-    std::fs::write(dir.path().join("prometheus.yml"), prom_cfg).unwrap();
-    let _prom = Guard(
-        Command::new(prometheus)
-            .arg(format!(
-                "--config.file={}",
-                dir.path().join("prometheus.yml").display()
-            ))
-            .arg(format!(
-                "--storage.tsdb.path={}",
-                dir.path().join("data").display()
-            ))
-            .arg(format!("--web.listen-address=127.0.0.1:{web}"))
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(dir.path().join("prometheus.log")).unwrap())
-            .spawn()
-            .unwrap(),
-    );
-    let prom: SocketAddr = format!("127.0.0.1:{web}").parse().unwrap();
+    let (_prom, prom) = prometheus(&prom_cfg, dir.path());
 
     // The fleet: enough devices that every box is some device's home (the rendezvous hash of
     // the ids over the boxes' random ports decides), realtime on the course's opening walk.

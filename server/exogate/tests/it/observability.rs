@@ -650,34 +650,15 @@ async fn prom_query(addr: SocketAddr, q: &str) -> Option<Vec<Value>> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn prometheus_scrapes_the_server_and_answers_the_ood_rate() {
-    let prometheus = need("prometheus");
+    need("prometheus");
     let server = start(obs_config(None, DecisionEncoding::Json)).await;
     let dir = tempfile::tempdir().unwrap();
-    let web = free_port();
     let cfg = format!(
         "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nrule_files:\n  - {rules}\nscrape_configs:\n  - job_name: exogate\n    static_configs:\n      - targets: [\"{target}\"]\n",
         rules = deploy("prometheus/rules.yml").display(),
         target = server.http_addr
     );
-    std::fs::write(dir.path().join("prometheus.yml"), cfg).unwrap();
-    let log = std::fs::File::create(dir.path().join("prometheus.log")).unwrap();
-    let _prom = Guard(
-        Command::new(prometheus)
-            .arg(format!(
-                "--config.file={}",
-                dir.path().join("prometheus.yml").display()
-            ))
-            .arg(format!(
-                "--storage.tsdb.path={}",
-                dir.path().join("data").display()
-            ))
-            .arg(format!("--web.listen-address=127.0.0.1:{web}"))
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .unwrap(),
-    );
-    let prom: SocketAddr = format!("127.0.0.1:{web}").parse().unwrap();
+    let (_prom, prom) = prometheus(&cfg, dir.path());
     let limit = Duration::from_secs(90);
     until("Prometheus to scrape the server", limit, async || {
         let r = prom_query(prom, "up").await?;
