@@ -1863,10 +1863,12 @@ def test_k8s_statefulset_is_a_fleet_of_separately_addressable_boxes():
     assert any(t["topologyKey"] == "kubernetes.io/hostname"
                and t["labelSelector"]["matchLabels"].items() <= labels.items() for t in terms), terms
     # Ready only with models loaded: the probe is the server's /ready (503 until a model is
-    # loaded, while draining, or when inference keeps failing: server/exogate/src/http.rs).
+    # loaded, while draining, or when inference keeps failing: server/exogate/src/http.rs and
+    # http_state.rs).
     assert c["readinessProbe"]["httpGet"]["path"] == "/ready"
     http_rs = (REPO / "server" / "exogate" / "src" / "http.rs").read_text()
-    assert '.route("/ready", get(ready))' in http_rs and "no model loaded" in http_rs
+    state_rs = (REPO / "server" / "exogate" / "src" / "http_state.rs").read_text()
+    assert '.route("/ready", get(ready))' in http_rs and "no model loaded" in state_rs
     # Each box is its own server id (Zenoh keys, Prometheus' server_id): the pod name.
     env = {e["name"]: e for e in c["env"]}
     assert env["EXOGATE_SERVER_ID"]["valueFrom"]["fieldRef"]["fieldPath"] == "metadata.name"
