@@ -576,15 +576,7 @@ fn submit_step(
                 )),
             ))),
         },
-        Step::Problem {
-            seq,
-            reason,
-            detail,
-        } => Box::pin(futures::future::ready(Outcome::Problem {
-            seq,
-            reason,
-            detail,
-        })),
+        problem @ Step::Problem { .. } => Box::pin(futures::future::ready(problem.outcome(None))),
     }
 }
 

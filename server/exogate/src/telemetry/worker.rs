@@ -68,9 +68,6 @@ struct Tick<'a> {
 /// How often the worker takes what is queued.
 const DRAIN_PERIOD: Duration = Duration::from_millis(5);
 
-/// Events handled per pass while draining.
-const DRAIN_BATCH: usize = 256;
-
 /// The worker's state; [`Worker::run`] consumes it.
 pub(super) struct Worker {
     pub(super) keys: Keys,
@@ -110,11 +107,10 @@ impl Worker {
         // telemetry is at most a tick late.
         let mut drain_tick = tokio::time::interval(DRAIN_PERIOD);
         drain_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let mut batch = Vec::with_capacity(DRAIN_BATCH);
         loop {
             tokio::select! {
                 _ = drain_tick.tick() => {
-                    if !self.drain(&mut rx, &mut batch).await {
+                    if !self.drain(&mut rx).await {
                         break;
                     }
                 }
@@ -132,27 +128,16 @@ impl Worker {
         Ok(())
     }
 
-    /// Handles every queued event; false once every handle is gone and the queue is empty.
-    async fn drain(&mut self, rx: &mut mpsc::Receiver<Event>, batch: &mut Vec<Event>) -> bool {
-        loop {
+    /// Handles what is queued, at most a queue's worth per tick (the stats, the dashboard push
+    /// and status queries are not starved by a flood); false once every handle is gone and the
+    /// queue is empty.
+    async fn drain(&mut self, rx: &mut mpsc::Receiver<Event>) -> bool {
+        for _ in 0..self.queue.max(1) {
             match rx.try_recv() {
-                Ok(ev) => batch.push(ev),
-                Err(mpsc::error::TryRecvError::Empty) => break,
-                Err(mpsc::error::TryRecvError::Disconnected) => {
-                    for ev in batch.drain(..) {
-                        self.handle(ev).await;
-                    }
-                    return false;
-                }
+                Ok(ev) => self.handle(ev).await,
+                Err(mpsc::error::TryRecvError::Empty) => return true,
+                Err(mpsc::error::TryRecvError::Disconnected) => return false,
             }
-            if batch.len() == DRAIN_BATCH {
-                for ev in batch.drain(..) {
-                    self.handle(ev).await;
-                }
-            }
-        }
-        for ev in batch.drain(..) {
-            self.handle(ev).await;
         }
         true
     }
