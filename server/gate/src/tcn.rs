@@ -393,10 +393,13 @@ impl TcnModel {
         );
         // Streams go through the layers in blocks of STEP_BLOCK: each weight panel is applied to
         // a block's taps while they are in L1 instead of re-reading all the batch's taps for
-        // every panel. Measured on AMD EPYC (AVX2): batch 256 +33 % (31k -> 42k samples/s); batch
-        // 64 unchanged (50k, against 77-84k at 16): there the limit is the ~21 KB of state each
-        // stream's step touches, which 64 streams evict from L2 between two steps of one stream.
-        // Each stream's arithmetic is the same in any block.
+        // every panel. Measured on AMD EPYC (AVX2): batch 256 +33 % (31k -> 42k samples/s). What
+        // kept batch 64 at 50k (against 77-84k at 16) was the ~34 KB of ring state each stream's
+        // step reads, which 64 streams evict from L2 between two steps of one stream: the first
+        // read of every tap missed. The kernel now prefetches the next register block's taps
+        // while one computes (`kernel::prefetch_taps`; `examples/step_kernel.rs`, best of 7 on
+        // AMD EPYC: batch 64 hot 27-31 -> 14-19 us a sample, batch 256 31 -> 18-25, cold 64
+        // 30-40 -> 25-29). Each stream's arithmetic is the same in any block.
         out.clear();
         for (block, rows) in states
             .chunks_mut(STEP_BLOCK)
@@ -460,6 +463,13 @@ impl TcnModel {
                                 taps: &scratch.taps,
                                 k,
                                 in_off: g * layer.cin,
+                                next_in_off: if ob + 1 < layer.blocks {
+                                    Some(g * layer.cin)
+                                } else if g + 1 < layer.groups {
+                                    Some((g + 1) * layer.cin)
+                                } else {
+                                    None
+                                },
                                 out: &mut scratch.out,
                                 ldo: bf,
                                 o0,
@@ -551,6 +561,9 @@ mod kernel {
         pub taps: &'a [usize],
         pub k: usize,
         pub in_off: usize,
+        /// The input offset of the next panel over the same rings and taps, if any: its first
+        /// streams' inputs are prefetched during this panel's last block.
+        pub next_in_off: Option<usize>,
         pub out: &'a mut [f32],
         pub ldo: usize,
         pub o0: usize,
@@ -567,6 +580,12 @@ mod kernel {
         for (s, ring) in io.rings.iter().enumerate() {
             for &t in &io.taps[s * k..(s + 1) * k] {
                 assert!(t + io.in_off + cin <= ring.len(), "tap outside the ring");
+                if let Some(off) = io.next_in_off {
+                    assert!(
+                        t + off + cin <= ring.len(),
+                        "next panel's tap outside the ring"
+                    );
+                }
             }
         }
         debug_assert!(kernel.available());
@@ -626,6 +645,26 @@ mod kernel {
         x
     }
 
+    /// Prefetches the `cin` inputs at every tap of `rings` (`HINT`: `_MM_HINT_T0` to L1,
+    /// `_MM_HINT_T1` to L2).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn prefetch_taps<const HINT: i32>(rings: &[&[f32]], taps: &[usize], in_off: usize, cin: usize) {
+        use std::arch::x86_64::_mm_prefetch;
+        let k = taps.len() / rings.len().max(1);
+        for (s, ring) in rings.iter().enumerate() {
+            for &t in &taps[s * k..(s + 1) * k] {
+                let x = &ring[t + in_off..t + in_off + cin];
+                // Every cache line the inputs touch (16 floats a line; the last one too when
+                // the inputs straddle a line boundary).
+                for i in (0..cin).step_by(16).chain(std::iter::once(cin - 1)) {
+                    // SAFETY: a prefetch of an address inside `x`; it reads nothing.
+                    unsafe { _mm_prefetch::<HINT>(x.as_ptr().add(i).cast()) };
+                }
+            }
+        }
+    }
+
     /// One block of streams for a SIMD kernel: the panel, the block's rings and taps, K, the input
     /// offset, the block's first output row and the row stride, and the kernel's store masks.
     #[cfg(target_arch = "x86_64")]
@@ -641,9 +680,9 @@ mod kernel {
     );
 
     /// Dispatches blocks of up to `$max` streams to `$block::<N>` (registers are sized at
-    /// compile time).
+    /// compile time), prefetching the next block's taps (`$hint`) before each block.
     macro_rules! blocks {
-        ($block:ident, $max:expr, $p:expr, $io:expr, $masks:expr) => {{
+        ($block:ident, $max:expr, $hint:expr, $p:expr, $io:expr, $masks:expr) => {{
             let n = $io.rings.len();
             let out = $io.out.as_mut_ptr();
             let mut s = 0;
@@ -652,6 +691,25 @@ mod kernel {
                 let rings = &$io.rings[s..s + nb];
                 let taps = &$io.taps[s * $io.k..(s + nb) * $io.k];
                 let dst = out.add(s * $io.ldo + $io.o0);
+                // The next block's taps, towards L1 while this block computes: with many
+                // streams their rings are cold (evicted by the other streams' steps and the
+                // server's other work), and a tap's first miss would stall the FMA chain.
+                // After the last block: the first block's taps of the next panel.
+                let next = s + nb;
+                let (next, next_off) = if next < n {
+                    (next, Some($io.in_off))
+                } else {
+                    (0, $io.next_in_off)
+                };
+                if let Some(off) = next_off {
+                    let nn = (n - next).min($max);
+                    super::prefetch_taps::<{ $hint }>(
+                        &$io.rings[next..next + nn],
+                        &$io.taps[next * $io.k..(next + nn) * $io.k],
+                        off,
+                        $p.cin,
+                    );
+                }
                 let a = ($p, rings, taps, $io.k, $io.in_off, dst, $io.ldo, $masks);
                 match nb {
                     1 => $block::<1>(a),
@@ -693,7 +751,9 @@ mod kernel {
             let m0 = lanes(io.valid);
             let m1 = lanes(io.valid.saturating_sub(16));
             // SAFETY: see `kernel::run`.
-            unsafe { blocks!(block, 12, p, io, (m0, m1)) }
+            // The next block's taps to L2, not L1: 12 streams' taps (up to 720 lines) would
+            // evict the panel's weights from L1.
+            unsafe { blocks!(block, 12, _MM_HINT_T1, p, io, (m0, m1)) }
         }
 
         #[target_feature(enable = "avx512f")]
@@ -756,7 +816,8 @@ mod kernel {
             };
             let masks = [mask(0), mask(1), mask(2), mask(3)];
             // SAFETY: see `kernel::run`.
-            unsafe { blocks!(block, 2, p, io, masks) }
+            // 2 streams' taps (up to 120 lines) fit in L1 beside the panel's weight rows.
+            unsafe { blocks!(block, 2, _MM_HINT_T0, p, io, masks) }
         }
 
         #[target_feature(enable = "avx2,fma")]
