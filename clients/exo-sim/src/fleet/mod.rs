@@ -109,6 +109,13 @@ pub struct FleetConfig {
     /// as premature when less than this much stream time has passed since its in-distribution
     /// run began (see `report::failover`). `None`: only the order of the reasons is checked.
     pub hold_s: Option<f64>,
+    /// Memory for samples generated before the run (MiB, all devices together; 0: none). The
+    /// generator costs ~18 us a sample on one core (AMD EPYC), as much as the client: generated
+    /// during the run it competes with the clients (and, on one box, the server) for the cores
+    /// and the simulator measures itself. Pregenerated on every core before any device
+    /// connects, each device's first `budget / devices` samples (up to the run's length) are
+    /// sent from memory, the rest generated as it goes; the samples are the same either way.
+    pub pregenerate_mib: usize,
 }
 
 /// The id of device `i` (0-based) of a fleet: `exo-001`, `exo-002`, ...
@@ -226,6 +233,7 @@ impl FleetConfig {
             tls: None,
             device_token_dir: None,
             hold_s: None,
+            pregenerate_mib: 256,
         }
     }
 
@@ -398,6 +406,16 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
         }
         sources.push((id, src));
     }
+    // Up to the budget, the run's samples are generated now, on every core.
+    let need = match cfg.pacing {
+        // The sample counter follows the wall clock from t0.
+        Pacing::Realtime => (cfg.duration.as_secs_f64() * cfg.rate_hz).ceil() as usize + 2,
+        // At least that many (faster than realtime); the rest is generated as it goes.
+        Pacing::MaxSpeed { .. } => (cfg.duration.as_secs_f64() * cfg.rate_hz).ceil() as usize,
+    };
+    let per_device =
+        (cfg.pregenerate_mib << 20) / std::mem::size_of::<Sample>() / cfg.devices.max(1);
+    let sources = source::pregenerate(sources, need.min(per_device)).await?;
     // Every device's TLS material is read before any device connects.
     let tls: Vec<Option<exogate_client::ClientTls>> = match &cfg.tls {
         Some(t) => t
@@ -446,11 +464,12 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
     let mut tasks = Vec::with_capacity(cfg.devices);
     for (i, (((id, src), tls), token)) in sources.into_iter().zip(tls).zip(tokens).enumerate() {
         let model = cfg.models[i % cfg.models.len()].clone();
+        let phase = frame_phase(i, cfg);
         let cfg = cfg.clone();
         let sh = shared[i].clone();
         let stop = stop.clone();
         tasks.push(tokio::spawn(async move {
-            device(id, model, src, tls, token, cfg, sh, stop, t0).await
+            device(id, model, src, tls, token, cfg, sh, stop, t0, phase).await
         }));
     }
     let mut runs = Vec::with_capacity(tasks.len());
@@ -472,6 +491,13 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
     Ok(report::build(cfg, runs, elapsed))
 }
 
+/// Device `i`'s phase of the frame period (realtime pacing): the fleet's devices spread evenly
+/// over one period.
+fn frame_phase(i: usize, cfg: &FleetConfig) -> Duration {
+    let period = cfg.frame_samples as f64 / cfg.rate_hz;
+    Duration::from_secs_f64(period * (i % cfg.devices.max(1)) as f64 / cfg.devices.max(1) as f64)
+}
+
 /// Connects, streams, records; returns what happened.
 #[allow(clippy::too_many_arguments)]
 async fn device(
@@ -484,6 +510,7 @@ async fn device(
     shared: Arc<DeviceShared>,
     stop: CancellationToken,
     t0: Instant,
+    phase: Duration,
 ) -> DeviceRun {
     let channels: Vec<String> = exo_data::exoboot_channels()
         .into_iter()
@@ -573,7 +600,7 @@ async fn device(
     match opened {
         Ok(Ok(())) => {
             let (pushes, errors) =
-                push_loop(samples, &client, &cfg, &shared, &stop, &truth, t0).await;
+                push_loop(samples, &client, &cfg, &shared, &stop, &truth, t0, phase).await;
             out.pushes = pushes;
             out.push_errors = errors;
             drain(&shared, &out.pushes, cfg.hop).await;
@@ -615,7 +642,9 @@ impl FrameBuf {
     }
 }
 
-/// Pushes samples until the duration is over, `stop` fires or the source ends.
+/// Pushes samples until the duration is over, `stop` fires or the source ends; realtime frames
+/// go out at `phase` into each frame period.
+#[allow(clippy::too_many_arguments)]
 async fn push_loop(
     mut samples: Box<dyn Iterator<Item = Sample> + Send>,
     client: &GateClient,
@@ -624,6 +653,7 @@ async fn push_loop(
     stop: &CancellationToken,
     truth: &Mutex<TruthLog>,
     t0: Instant,
+    phase: Duration,
 ) -> (Vec<(u64, u32, Instant)>, u64) {
     let rails: Vec<(f32, f32)> = exo_data::exoboot_channels()
         .iter()
@@ -639,7 +669,11 @@ async fn push_loop(
     };
     let frame_n = cfg.frame_samples;
     let period = Duration::from_secs_f64(frame_n as f64 / cfg.rate_hz);
-    let mut tick = tokio::time::interval(period);
+    // Devices are independent: each sends its frames at its own phase of the frame period
+    // (spread evenly over the fleet), not all in the same instant. In step, the whole fleet's
+    // frames would reach the server as one burst per period and the last of the burst would wait
+    // for all the others' steps: a load no fleet of real devices makes.
+    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + phase, period);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut next_seq = 0u64;
     let mut floor = 0u64;
@@ -825,9 +859,11 @@ pub struct FleetArgs {
     /// Seed of the subjects, sessions and faults.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
-    /// Samples per frame.
-    #[arg(long, default_value_t = 5)]
-    pub frame: usize,
+    /// Samples per frame (message). Default: the hop, at most 5. A frame longer than the hop
+    /// makes every decision stale before the next frame comes (decisions cannot come more often
+    /// than frames): the client's watchdog then disengages once per frame, by design.
+    #[arg(long)]
+    pub frame: Option<usize>,
     /// Client watchdog deadline, ms (default: one control period, hop / rate).
     #[arg(long)]
     pub deadline_ms: Option<f64>,
@@ -863,6 +899,11 @@ pub struct FleetArgs {
     /// reasons (warm-up, then hold, then assist) is checked.
     #[arg(long)]
     pub hold_s: Option<f64>,
+    /// Memory (MiB, all devices together) for samples generated on every core before the run
+    /// starts, so that the generator does not compete with the streams for the CPU; past it,
+    /// samples are generated as they are sent. 0: generate everything during the run.
+    #[arg(long, default_value_t = 256)]
+    pub pregenerate_mib: usize,
 }
 
 impl FleetArgs {
@@ -889,12 +930,27 @@ impl FleetArgs {
         cfg.replay = self.replay.clone();
         cfg.faults = self.faults;
         cfg.seed = self.seed;
-        cfg.frame_samples = self.frame;
+        cfg.frame_samples = self
+            .frame
+            .unwrap_or_else(|| (self.hop as usize).clamp(1, 5));
         cfg.deadline = match self.deadline_ms {
             Some(ms) if ms.is_finite() && ms > 0.0 => Some(Duration::from_secs_f64(ms / 1e3)),
             Some(_) => bail!("--deadline-ms must be positive"),
             None => None,
         };
+        if !self.max_speed && cfg.frame_samples > self.hop as usize {
+            eprintln!(
+                "exo-sim fleet: frames of {} samples at hop {}: a decision goes stale {:.1} ms \
+                 after it comes, before the next frame; the client's watchdog will disengage \
+                 once per frame",
+                cfg.frame_samples,
+                self.hop,
+                1e3 * (f64::from(self.hop) / self.rate
+                    + cfg
+                        .deadline
+                        .map_or(f64::from(self.hop) / self.rate, |d| d.as_secs_f64()))
+            );
+        }
         cfg.tls = self.tls_ca.as_ref().map(|ca| FleetTls {
             ca: ca.clone(),
             domain: self.tls_domain.clone(),
@@ -909,6 +965,7 @@ impl FleetArgs {
         });
         cfg.device_token_dir = self.device_token_dir.clone();
         cfg.hold_s = self.hold_s;
+        cfg.pregenerate_mib = self.pregenerate_mib;
         use std::io::IsTerminal;
         cfg.view = if self.quiet || !std::io::stdout().is_terminal() {
             View::Off
@@ -950,4 +1007,47 @@ pub fn main(args: &FleetArgs) -> anyhow::Result<()> {
         println!("report written to {}", path.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_spread_their_frames_over_one_period() {
+        let mut cfg = FleetConfig::new("127.0.0.1:1", 8, Duration::from_secs(1));
+        cfg.frame_samples = 7;
+        cfg.rate_hz = 175.0;
+        let period = Duration::from_secs_f64(7.0 / 175.0);
+        let phases: Vec<Duration> = (0..8).map(|i| frame_phase(i, &cfg)).collect();
+        assert_eq!(phases[0], Duration::ZERO);
+        for w in phases.windows(2) {
+            // Evenly spaced: an eighth of the period apart (to the nanosecond).
+            let gap = w[1] - w[0];
+            assert!(
+                gap.abs_diff(period / 8) < Duration::from_micros(1),
+                "{phases:?}"
+            );
+        }
+        assert!(phases[7] < period);
+    }
+
+    #[test]
+    fn the_default_frame_is_the_hop_up_to_five() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            fleet: FleetArgs,
+        }
+        let frame = |args: &[&str]| {
+            let cli = Cli::try_parse_from(std::iter::once("fleet").chain(args.iter().copied()))
+                .expect("valid arguments");
+            cli.fleet.config().expect("valid config").frame_samples
+        };
+        assert_eq!(frame(&["--hop", "1"]), 1);
+        assert_eq!(frame(&["--hop", "3"]), 3);
+        assert_eq!(frame(&["--hop", "10"]), 5);
+        assert_eq!(frame(&["--hop", "1", "--frame", "5"]), 5);
+    }
 }

@@ -513,6 +513,45 @@ pub const FAULT_EVERY_S: f64 = 5.0;
 /// long (longer than a window, so a frozen channel is frozen over whole windows), on a random
 /// channel, the kinds cycling through every [`FaultKind`] from a per-device offset, up to
 /// `horizon_s` seconds of stream.
+/// Generates the first `n` samples of every source now, on every core (the generator is the
+/// simulator's largest cost per sample), so that the run sends them from memory; each source
+/// goes on with its generator after them. The samples, their order and the truth log are the
+/// same as without.
+pub(crate) async fn pregenerate(
+    sources: Vec<(String, Source)>,
+    n: usize,
+) -> anyhow::Result<Vec<(String, Source)>> {
+    if n == 0 || sources.is_empty() {
+        return Ok(sources);
+    }
+    tokio::task::spawn_blocking(move || {
+        let threads = std::thread::available_parallelism()
+            .map_or(1, std::num::NonZero::get)
+            .min(sources.len());
+        let mut slots: Vec<Option<(String, Source)>> = sources.into_iter().map(Some).collect();
+        let per = slots.len().div_ceil(threads);
+        std::thread::scope(|scope| {
+            for chunk in slots.chunks_mut(per) {
+                scope.spawn(move || {
+                    for slot in chunk {
+                        if let Some((id, mut src)) = slot.take() {
+                            let head: Vec<Sample> = src.samples.by_ref().take(n).collect();
+                            src.samples = Box::new(head.into_iter().chain(src.samples));
+                            *slot = Some((id, src));
+                        }
+                    }
+                });
+            }
+        });
+        slots
+            .into_iter()
+            .map(|s| s.expect("every slot refilled"))
+            .collect()
+    })
+    .await
+    .map_err(|e| anyhow::anyhow!("sample generation failed: {e}"))
+}
+
 pub(crate) fn fault_schedule(
     seed: u64,
     id: &str,
@@ -586,6 +625,49 @@ mod tests {
         let l = exogate_gate::sync::lock(&log);
         assert_eq!(l.by_seq.len(), 400);
         assert_eq!(l.get(0).map(|t| t.group), Some(Group::LevelWalking));
+    }
+
+    #[tokio::test]
+    async fn pregenerated_sources_send_the_same_samples_and_truth() {
+        let make = || {
+            let faults = fault_schedule(5, "exo-002", 0, 175.0, 60.0);
+            vec![
+                (
+                    "exo-001".to_string(),
+                    generated("m01", 5, Kind::Mixed, 175.0),
+                ),
+                (
+                    "exo-002".to_string(),
+                    with_faults(generated("m02", 5, Kind::Mixed, 175.0), faults),
+                ),
+                (
+                    "exo-003".to_string(),
+                    generated("c03", 5, Kind::Course, 175.0),
+                ),
+            ]
+        };
+        let live = make();
+        let ahead = pregenerate(make(), 300).await.expect("pregeneration runs");
+        for ((id_a, a), (id_b, b)) in live.into_iter().zip(ahead) {
+            assert_eq!(id_a, id_b);
+            // Past the pregenerated head the generator goes on where it stopped.
+            let xs: Vec<Sample> = a.samples.take(1000).collect();
+            let ys: Vec<Sample> = b.samples.take(1000).collect();
+            assert_eq!(xs.len(), 1000);
+            assert!(xs == ys, "{id_a}: the samples differ");
+            let (la, lb) = (
+                exogate_gate::sync::lock(&a.truth),
+                exogate_gate::sync::lock(&b.truth),
+            );
+            assert_eq!(la.by_seq.len(), lb.by_seq.len());
+            assert_eq!(la.changes, lb.changes);
+            for s in 0..1000 {
+                assert_eq!(
+                    la.get(s).map(|t| (t.ood, t.group)),
+                    lb.get(s).map(|t| (t.ood, t.group))
+                );
+            }
+        }
     }
 
     #[test]
