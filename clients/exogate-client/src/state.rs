@@ -503,6 +503,29 @@ impl Shared {
             .then(|| self.ring_at[i].load(Ordering::Relaxed))
     }
 
+    /// When [`Shared::state_at`] turns to `watchdog` if nothing new comes (no decision, no
+    /// push): the window whose decision would be overdue and the first nanosecond of it. `None`
+    /// while the state is local, disengaged for dropped samples, or expects no next window.
+    pub fn next_watchdog(&self) -> Option<(u64, u64)> {
+        let p = self.published()?;
+        if p.reason.is_local()
+            || self.dropped_end.load(Ordering::Acquire) > p.seq.saturating_add(1)
+            || !p.reason.expects_next_window()
+        {
+            return None;
+        }
+        let next = p.seq.saturating_add(self.hop);
+        let stale = p.at_ns.saturating_add(self.stale_ns);
+        let due = if self.pushed_end.load(Ordering::Acquire) > next {
+            self.pushed_at(next)
+                .map_or(0, |t| t.saturating_add(self.deadline_ns))
+        } else {
+            u64::MAX
+        };
+        // `state_at` compares strictly (`now > due`).
+        Some((next, due.min(stale).saturating_add(1)))
+    }
+
     /// The state at `now_ns`: the published decision, overridden by the local checks.
     pub fn state_at(&self, now_ns: u64) -> GateState {
         let age = |from: u64| Duration::from_nanos(now_ns.saturating_sub(from));
@@ -638,6 +661,47 @@ mod tests {
         // Its decision arrives: assisting again.
         assist(&s, 109, 72 * MS);
         assert!(s.state_at(73 * MS).assist);
+    }
+
+    /// `next_watchdog` names the first nanosecond at which `state_at` says `watchdog`, for the
+    /// window it names, in each of its cases; and nothing where the state is not the watchdog's.
+    #[test]
+    fn the_next_watchdog_instant_is_where_the_state_turns() {
+        let turns = |s: &Shared| {
+            let (seq, at) = s.next_watchdog().expect("a watchdog instant");
+            assert_ne!(s.state_at(at - 1).reason, Reason::Watchdog);
+            let st = s.state_at(at);
+            assert_eq!((st.reason, st.seq), (Reason::Watchdog, seq));
+            (seq, at)
+        };
+        let s = shared();
+        assert_eq!(s.next_watchdog(), None, "connecting: local");
+        s.record_push(0, 100, 0);
+        assist(&s, 99, 5 * MS);
+        // Window 109 not pushed: the decision goes stale (57 + 20 ms after it came).
+        assert_eq!(turns(&s), (109, 82 * MS + 1));
+        // Window 109 complete at 50 ms: its decision is due at 70 ms.
+        s.record_push(100, 10, 50 * MS);
+        assert_eq!(turns(&s), (109, 70 * MS + 1));
+        // A window complete late: staleness comes first.
+        let s = shared();
+        s.record_push(0, 100, 0);
+        assist(&s, 99, 0);
+        s.record_push(100, 10, 70 * MS);
+        assert_eq!(turns(&s), (109, 77 * MS + 1));
+        // Dropped samples: disengaged for them, not the watchdog's.
+        s.record_drop(110, 1, 71 * MS);
+        assert_eq!(s.next_watchdog(), None);
+        // A decision that expects no next window.
+        let s = shared();
+        s.publish(Published {
+            assist: false,
+            torque_scale: 0.0,
+            reason: Reason::SensorFault,
+            seq: 50,
+            at_ns: 0,
+        });
+        assert_eq!(s.next_watchdog(), None);
     }
 
     #[test]

@@ -305,15 +305,34 @@ impl Worker {
     ) -> End {
         let c = self.cfg.channels.len();
         let max_values = self.cfg.max_frame_samples * c;
-        let check =
-            (self.cfg.deadline() / 4).clamp(Duration::from_millis(1), Duration::from_millis(20));
-        let mut tick = tokio::time::interval(check);
-        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        // The watchdog's event (the state itself is computed where it is read, `state_at`) and
+        // the silence check run on one timer, armed for the instant the next of them falls due
+        // and re-armed on every decision and push: on a healthy stream it never fires (a periodic
+        // check at a quarter of the deadline woke every device's worker 700 times a second at
+        // 175 Hz, hop 1: the fleet simulator's largest cost after the transport).
+        let check = tokio::time::sleep(Duration::ZERO);
+        tokio::pin!(check);
         // Silence: samples sent, but no decision since `quiet_since`.
         let mut quiet_since = Instant::now();
         let mut sent_since_decision = false;
         let mut tripped_for: Option<u64> = None;
         loop {
+            // The next instant something may fall due: the watchdog (for a window not reported
+            // yet) or the silence timeout.
+            let mut wake = (sent_since_decision && !self.cfg.silence_timeout.is_zero())
+                .then(|| quiet_since + self.cfg.silence_timeout + Duration::from_millis(1));
+            if let Some((seq, at_ns)) = self.shared.next_watchdog()
+                && tripped_for != Some(seq)
+            {
+                let at = self.shared.instant(at_ns);
+                wake = Some(wake.map_or(at, |w| w.min(at)));
+            }
+            let armed = wake.is_some();
+            if let Some(w) = wake.map(tokio::time::Instant::from_std)
+                && check.deadline() != w
+            {
+                check.as_mut().reset(w);
+            }
             tokio::select! {
                 biased;
                 () = self.close.cancelled() => return End::Closed,
@@ -372,10 +391,10 @@ impl Worker {
                     }
                     if !sent_since_decision {
                         sent_since_decision = true;
-                        quiet_since = quiet_since.max(Instant::now() - check);
+                        quiet_since = quiet_since.max(Instant::now());
                     }
                 }
-                _ = tick.tick() => {
+                () = &mut check, if armed => {
                     let st = self.shared.state_at(self.shared.now_ns());
                     if st.reason == Reason::Watchdog && tripped_for != Some(st.seq) {
                         tripped_for = Some(st.seq);
