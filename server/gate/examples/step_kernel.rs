@@ -4,7 +4,7 @@
 //! the best run is the steadiest figure). `exogate-lab bench` measures the hot case per kernel
 //! beside the server; this is the quick loop for work on the kernel itself.
 //!
-//! `cargo run --release -p exogate-gate --example step_kernel [BUNDLE_DIR] [SECONDS]`
+//! `cargo run --release -p exogate-gate --example step_kernel [BUNDLE_DIR] [SECONDS] [BATCH,...]`
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -19,6 +19,10 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or_else(|| "models/repository/ensemble-gait-phase/1".into()),
     );
     let seconds: f64 = args.next().map_or(Ok(2.0), |s| s.parse())?;
+    let batches: Vec<usize> = match args.next() {
+        Some(list) => list.split(',').map(str::parse).collect::<Result<_, _>>()?,
+        None => vec![1, 16, 64, 256],
+    };
     let bundle = GateModel::load(&dir)?;
     let spec = bundle
         .manifest
@@ -30,7 +34,7 @@ fn main() -> anyhow::Result<()> {
     let mut other = vec![0u8; 48 << 20];
     println!("kernel {}, {}", tcn.kernel().name(), dir.display());
     for cold in [false, true] {
-        for batch in [1usize, 16, 64, 256] {
+        for &batch in &batches {
             let mut states: Vec<_> = (0..batch).map(|_| tcn.new_state()).collect();
             let mut scratch = TcnScratch::default();
             let mut out = Vec::new();
