@@ -46,6 +46,9 @@ pub const DEFAULT_MODEL: &str = "ensemble-gait-phase";
 pub const WINDOW: u64 = 175;
 /// Most samples the client coalesces into one message.
 const MAX_MESSAGE_SAMPLES: usize = 256;
+/// Most seconds of each device's samples generated before the run
+/// ([`FleetConfig::pregenerate_mib`]).
+pub const PREGENERATE_MAX_S: f64 = 60.0;
 /// Half-width of a transition region, s (a labelled ID/OOD change +- 0.5 s).
 pub const TRANSITION_HALF_S: f64 = 0.5;
 
@@ -113,8 +116,9 @@ pub struct FleetConfig {
     /// generator costs ~18 us a sample on one core (AMD EPYC), as much as the client: generated
     /// during the run it competes with the clients (and, on one box, the server) for the cores
     /// and the simulator measures itself. Pregenerated on every core before any device
-    /// connects, each device's first `budget / devices` samples (up to the run's length) are
-    /// sent from memory, the rest generated as it goes; the samples are the same either way.
+    /// connects, each device's first `budget / devices` samples (up to the run's length and at
+    /// most [`PREGENERATE_MAX_S`]) are sent from memory, the rest generated as it goes; the
+    /// samples are the same either way.
     pub pregenerate_mib: usize,
 }
 
@@ -415,7 +419,10 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
     };
     let per_device =
         (cfg.pregenerate_mib << 20) / std::mem::size_of::<Sample>() / cfg.devices.max(1);
-    let sources = source::pregenerate(sources, need.min(per_device)).await?;
+    // At most a minute each: the start waits for it (~18 us a sample on one core); a longer
+    // run (the demo runs until Ctrl-C) generates the rest as it goes.
+    let minute = (PREGENERATE_MAX_S * cfg.rate_hz) as usize;
+    let sources = source::pregenerate(sources, need.min(per_device).min(minute)).await?;
     // Every device's TLS material is read before any device connects.
     let tls: Vec<Option<exogate_client::ClientTls>> = match &cfg.tls {
         Some(t) => t
@@ -900,8 +907,9 @@ pub struct FleetArgs {
     #[arg(long)]
     pub hold_s: Option<f64>,
     /// Memory (MiB, all devices together) for samples generated on every core before the run
-    /// starts, so that the generator does not compete with the streams for the CPU; past it,
-    /// samples are generated as they are sent. 0: generate everything during the run.
+    /// starts (at most 60 s of each device's), so that the generator does not compete with the
+    /// streams for the CPU; past it, samples are generated as they are sent. 0: generate
+    /// everything during the run.
     #[arg(long, default_value_t = 256)]
     pub pregenerate_mib: usize,
 }
