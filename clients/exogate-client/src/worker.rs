@@ -281,11 +281,12 @@ impl Worker {
     /// Runs `fut` while discarding pushed samples (no stream to send them on). `None`: the
     /// client was closed meanwhile.
     async fn discard_until<F: Future>(&mut self, fut: F) -> Option<F::Output> {
-        tokio::pin!(fut);
+        let closed = self.close.clone().cancelled_owned();
+        tokio::pin!(fut, closed);
         loop {
             tokio::select! {
                 biased;
-                () = self.close.cancelled() => return None,
+                () = &mut closed => return None,
                 out = &mut fut => return Some(out),
                 b = self.queue.recv() => match b {
                     Some(b) => Counters::add(
@@ -311,7 +312,10 @@ impl Worker {
         // check at a quarter of the deadline woke every device's worker 700 times a second at
         // 175 Hz, hop 1: the fleet simulator's largest cost after the transport).
         let check = tokio::time::sleep(Duration::ZERO);
-        tokio::pin!(check);
+        // One wait for close across the loop (a `cancelled()` per iteration locks the token's
+        // mutex on every message).
+        let closed = self.close.clone().cancelled_owned();
+        tokio::pin!(check, closed);
         // Silence: samples sent, but no decision since `quiet_since`.
         let mut quiet_since = Instant::now();
         let mut sent_since_decision = false;
@@ -335,7 +339,7 @@ impl Worker {
             }
             tokio::select! {
                 biased;
-                () = self.close.cancelled() => return End::Closed,
+                () = &mut closed => return End::Closed,
                 msg = inbound.message() => match msg {
                     Ok(Some(d)) => {
                         let now = self.shared.now_ns();

@@ -1047,6 +1047,11 @@ impl<'s> StreamTask<'s> {
     async fn serve(&mut self, inbound: &mut Streaming<pb::StreamRequest>) -> Ended {
         let mut inbound_open = true;
         let mut changes = self.svc.registry.changes();
+        // Both waits live across the loop: a `cancelled()` made per iteration locks its token's
+        // mutex on every message (the server's shutdown token is one for every stream).
+        let shutdown = self.svc.shutdown.clone().cancelled_owned();
+        let superseded = self.superseded.clone().cancelled_owned();
+        tokio::pin!(shutdown, superseded);
         loop {
             if let Some(end) = self.on_registry_change() {
                 return end;
@@ -1056,14 +1061,14 @@ impl<'s> StreamTask<'s> {
                 && self.pending.len() < self.svc.config.max_in_flight;
             tokio::select! {
                 biased;
-                () = self.svc.shutdown.cancelled() => {
+                () = &mut shutdown => {
                     let mut d = self.ctx.decision(self.p.gate.draining(self.intake.last_seq()), Duration::ZERO);
                     d.shadows = std::mem::take(&mut self.ready_shadows);
                     self.svc.telemetry.decision(&d);
                     let _ = self.tx.send(Ok(d)).await;
                     return Ended::Done;
                 }
-                () = self.superseded.cancelled() => {
+                () = &mut superseded => {
                     let detail = format!(
                         "superseded: a newer stream opened under device id {:?}; this one ends",
                         self.ctx.device_id
