@@ -31,6 +31,7 @@ pub struct ClientConfig {
     pub deadline: Option<Duration>,
     /// Reconnect when an open stream has sent samples but received no decision for this long
     /// (a silent server or a half-open connection). Must exceed the server's warm-up (one window).
+    /// Zero: never.
     pub silence_timeout: Duration,
     /// Capacity of the push queue, in `push_samples` calls; a push into a full queue is dropped.
     pub queue_capacity: usize,

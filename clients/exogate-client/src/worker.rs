@@ -417,7 +417,10 @@ impl Worker {
                             self.servers[self.at].clone(),
                         ));
                     }
-                    if sent_since_decision && quiet_since.elapsed() > self.cfg.silence_timeout {
+                    if sent_since_decision
+                        && !self.cfg.silence_timeout.is_zero()
+                        && quiet_since.elapsed() > self.cfg.silence_timeout
+                    {
                         return End::Lost(format!(
                             "no decision for {:?} while sending samples",
                             self.cfg.silence_timeout

@@ -680,7 +680,17 @@ async fn push_loop(
     // (spread evenly over the fleet), not all in the same instant. In step, the whole fleet's
     // frames would reach the server as one burst per period and the last of the burst would wait
     // for all the others' steps: a load no fleet of real devices makes.
-    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + phase, period);
+    // The phase counts from the run's start, whenever this device's stream opened.
+    let first = {
+        let (start, now) = (t0 + phase, Instant::now());
+        if start >= now {
+            start
+        } else {
+            let behind = (now - start).as_secs_f64() / period.as_secs_f64();
+            start + period.mul_f64(behind.ceil())
+        }
+    };
+    let mut tick = tokio::time::interval_at(tokio::time::Instant::from_std(first), period);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut next_seq = 0u64;
     let mut floor = 0u64;
