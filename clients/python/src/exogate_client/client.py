@@ -519,6 +519,25 @@ class GateClient:
             p.assist, p.torque_scale if p.assist else 0.0, p.reason, p.seq, now - p.at
         )
 
+    def _next_watchdog(self) -> Optional[tuple]:
+        """When :meth:`current` turns to WATCHDOG if nothing new comes (no decision, no push):
+        ``(seq of the overdue window, monotonic time)``; None while the state is local,
+        disengaged for dropped samples, or expects no next window."""
+        p = self._published
+        if (
+            p.reason.is_local
+            or self._dropped_end > p.seq + 1
+            or p.reason not in _EXPECTS_NEXT_WINDOW
+        ):
+            return None
+        nxt = p.seq + self.hop
+        at = p.at + self._stale
+        if self._pushed_end > nxt:
+            entry = self._ring[nxt % _RING]
+            due = entry[1] + self.deadline if entry is not None and entry[0] == nxt else 0.0
+            at = min(at, due)
+        return (nxt, at)
+
     # -- everyone else's side ------------------------------------------------------------------
 
     def next_decision(self, timeout: Optional[float] = None) -> Optional[Decision]:
@@ -831,10 +850,18 @@ class GateClient:
 
         reader = threading.Thread(target=read, name=f"exogate-reader-{self.device_id}", daemon=True)
         reader.start()
-        tick = min(max(self.deadline / 4, 0.001), 0.02)
+        # Wake when the watchdog's next window falls due (or after `longest`, for the silence
+        # check and a close), not on a fixed tick: a healthy stream pushes the instant on with
+        # every decision, so the thread wakes about once a decision, not four times a deadline.
+        longest = 0.02
         tripped_for = None
         while True:
-            if conn.ended.wait(tick):
+            wait = longest
+            nw = self._next_watchdog()
+            if nw is not None and nw[0] != tripped_for:
+                # `current` compares strictly: just past the instant.
+                wait = min(longest, max(nw[1] - time.monotonic(), 0.0) + 0.0002)
+            if conn.ended.wait(wait):
                 return conn.end
             if self._closing.is_set():
                 return None
