@@ -372,6 +372,13 @@ pub(crate) struct Published {
     pub at_ns: u64,
 }
 
+/// The watchdog's instants for a decision ([`Shared::watch`]), ns since the client's epoch.
+struct Watch {
+    next: u64,
+    due: Option<u64>,
+    stale: u64,
+}
+
 /// Push times of recent samples: enough for 23 s at 175 Hz.
 const RING: usize = 4096;
 
@@ -503,27 +510,45 @@ impl Shared {
             .then(|| self.ring_at[i].load(Ordering::Relaxed))
     }
 
+    /// The watchdog's instants for the published decision `p`, when it expects a next window:
+    /// that window, when its decision falls due (`deadline` after its last sample was pushed;
+    /// `None` while it is not complete) and when `p` goes stale (a period and a deadline after
+    /// it came).
+    fn watch(&self, p: &Published) -> Option<Watch> {
+        if !p.reason.expects_next_window() {
+            return None;
+        }
+        let next = p.seq.saturating_add(self.hop);
+        let due = (self.pushed_end.load(Ordering::Acquire) > next).then(|| {
+            self.pushed_at(next)
+                .map_or(0, |t| t.saturating_add(self.deadline_ns))
+        });
+        Some(Watch {
+            next,
+            due,
+            stale: p.at_ns.saturating_add(self.stale_ns),
+        })
+    }
+
+    /// Samples dropped after the decided window `p` (the server will see a gap): one past the
+    /// last of them.
+    fn dropped_after(&self, p: &Published) -> Option<u64> {
+        let end = self.dropped_end.load(Ordering::Acquire);
+        (end > p.seq.saturating_add(1)).then_some(end)
+    }
+
     /// When [`Shared::state_at`] turns to `watchdog` if nothing new comes (no decision, no
     /// push): the window whose decision would be overdue and the first nanosecond of it. `None`
     /// while the state is local, disengaged for dropped samples, or expects no next window.
     pub fn next_watchdog(&self) -> Option<(u64, u64)> {
         let p = self.published()?;
-        if p.reason.is_local()
-            || self.dropped_end.load(Ordering::Acquire) > p.seq.saturating_add(1)
-            || !p.reason.expects_next_window()
-        {
+        if p.reason.is_local() || self.dropped_after(&p).is_some() {
             return None;
         }
-        let next = p.seq.saturating_add(self.hop);
-        let stale = p.at_ns.saturating_add(self.stale_ns);
-        let due = if self.pushed_end.load(Ordering::Acquire) > next {
-            self.pushed_at(next)
-                .map_or(0, |t| t.saturating_add(self.deadline_ns))
-        } else {
-            u64::MAX
-        };
+        let w = self.watch(&p)?;
+        let at = w.due.map_or(w.stale, |due| due.min(w.stale));
         // `state_at` compares strictly (`now > due`).
-        Some((next, due.min(stale).saturating_add(1)))
+        Some((w.next, at.saturating_add(1)))
     }
 
     /// The state at `now_ns`: the published decision, overridden by the local checks.
@@ -548,30 +573,23 @@ impl Shared {
         if p.reason.is_local() {
             return disengaged(p.reason, p.seq, p.at_ns);
         }
-        // Samples dropped after the decided window: the server will see a gap.
-        let dropped_end = self.dropped_end.load(Ordering::Acquire);
-        if dropped_end > p.seq.saturating_add(1) {
+        if let Some(end) = self.dropped_after(&p) {
             return disengaged(
                 Reason::QueueFull,
-                dropped_end - 1,
+                end - 1,
                 self.dropped_at.load(Ordering::Relaxed),
             );
         }
-        if p.reason.expects_next_window() {
-            let next = p.seq.saturating_add(self.hop);
-            // The next window is complete: its decision is due `deadline` after its last sample.
-            if self.pushed_end.load(Ordering::Acquire) > next {
-                let due = self
-                    .pushed_at(next)
-                    .map_or(0, |t| t.saturating_add(self.deadline_ns));
-                if now_ns > due {
-                    return disengaged(Reason::Watchdog, next, due);
-                }
+        if let Some(w) = self.watch(&p) {
+            // The next window is complete and its decision overdue.
+            if let Some(due) = w.due
+                && now_ns > due
+            {
+                return disengaged(Reason::Watchdog, w.next, due);
             }
-            // No newer window pushed, but the decision has outlived a period and a deadline.
-            let stale = p.at_ns.saturating_add(self.stale_ns);
-            if now_ns > stale {
-                return disengaged(Reason::Watchdog, next, stale);
+            // Or the decision has outlived a period and a deadline.
+            if now_ns > w.stale {
+                return disengaged(Reason::Watchdog, w.next, w.stale);
             }
         }
         GateState {
@@ -602,6 +620,16 @@ mod tests {
             reason: Reason::InDistribution,
             seq,
             at_ns,
+        });
+    }
+
+    fn sensor_fault(s: &Shared, seq: u64) {
+        s.publish(Published {
+            assist: false,
+            torque_scale: 0.0,
+            reason: Reason::SensorFault,
+            seq,
+            at_ns: 0,
         });
     }
 
@@ -694,13 +722,7 @@ mod tests {
         assert_eq!(s.next_watchdog(), None);
         // A decision that expects no next window.
         let s = shared();
-        s.publish(Published {
-            assist: false,
-            torque_scale: 0.0,
-            reason: Reason::SensorFault,
-            seq: 50,
-            at_ns: 0,
-        });
+        sensor_fault(&s, 50);
         assert_eq!(s.next_watchdog(), None);
     }
 
@@ -732,13 +754,7 @@ mod tests {
     #[test]
     fn faults_and_local_states_are_not_second_guessed() {
         let s = shared();
-        s.publish(Published {
-            assist: false,
-            torque_scale: 0.0,
-            reason: Reason::SensorFault,
-            seq: 50,
-            at_ns: 0,
-        });
+        sensor_fault(&s, 50);
         s.record_push(0, 1000, 0);
         assert_eq!(s.state_at(10_000 * MS).reason, Reason::SensorFault);
         s.publish(Published {

@@ -320,11 +320,14 @@ impl Worker {
         let mut quiet_since = Instant::now();
         let mut sent_since_decision = false;
         let mut tripped_for: Option<u64> = None;
+        // Zero: no silence check.
+        let silence = Some(self.cfg.silence_timeout).filter(|t| !t.is_zero());
         loop {
             // The next instant something may fall due: the watchdog (for a window not reported
             // yet) or the silence timeout.
-            let mut wake = (sent_since_decision && !self.cfg.silence_timeout.is_zero())
-                .then(|| quiet_since + self.cfg.silence_timeout + Duration::from_millis(1));
+            let mut wake = silence
+                .filter(|_| sent_since_decision)
+                .map(|t| quiet_since + t + Duration::from_millis(1));
             if let Some((seq, at_ns)) = self.shared.next_watchdog()
                 && tripped_for != Some(seq)
             {
@@ -417,10 +420,7 @@ impl Worker {
                             self.servers[self.at].clone(),
                         ));
                     }
-                    if sent_since_decision
-                        && !self.cfg.silence_timeout.is_zero()
-                        && quiet_since.elapsed() > self.cfg.silence_timeout
-                    {
+                    if sent_since_decision && silence.is_some_and(|t| quiet_since.elapsed() > t) {
                         return End::Lost(format!(
                             "no decision for {:?} while sending samples",
                             self.cfg.silence_timeout

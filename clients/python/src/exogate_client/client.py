@@ -505,38 +505,44 @@ class GateClient:
         dropped_end = self._dropped_end
         if dropped_end > p.seq + 1:
             return GateState(False, 0.0, Reason.QUEUE_FULL, dropped_end - 1, now - self._dropped_at)
-        if p.reason in _EXPECTS_NEXT_WINDOW:
-            nxt = p.seq + self.hop
-            if self._pushed_end > nxt:
-                entry = self._ring[nxt % _RING]
-                due = entry[1] + self.deadline if entry is not None and entry[0] == nxt else 0.0
-                if now > due:
-                    return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - due)
-            stale = p.at + self._stale
+        watch = self._watch(p)
+        if watch is not None:
+            nxt, due, stale = watch
+            # The next window is complete and its decision overdue.
+            if due is not None and now > due:
+                return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - due)
+            # Or the decision has outlived a period and a deadline.
             if now > stale:
                 return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - stale)
         return GateState(
             p.assist, p.torque_scale if p.assist else 0.0, p.reason, p.seq, now - p.at
         )
 
+    def _watch(self, p: _Published) -> Optional[tuple]:
+        """The watchdog's instants for the published decision ``p``, when it expects a next
+        window: ``(that window, when its decision falls due or None while it is not complete,
+        when p goes stale)``, monotonic seconds."""
+        if p.reason not in _EXPECTS_NEXT_WINDOW:
+            return None
+        nxt = p.seq + self.hop
+        due = None
+        if self._pushed_end > nxt:
+            entry = self._ring[nxt % _RING]
+            due = entry[1] + self.deadline if entry is not None and entry[0] == nxt else 0.0
+        return (nxt, due, p.at + self._stale)
+
     def _next_watchdog(self) -> Optional[tuple]:
         """When :meth:`current` turns to WATCHDOG if nothing new comes (no decision, no push):
         ``(seq of the overdue window, monotonic time)``; None while the state is local,
         disengaged for dropped samples, or expects no next window."""
         p = self._published
-        if (
-            p.reason.is_local
-            or self._dropped_end > p.seq + 1
-            or p.reason not in _EXPECTS_NEXT_WINDOW
-        ):
+        if p.reason.is_local or self._dropped_end > p.seq + 1:
             return None
-        nxt = p.seq + self.hop
-        at = p.at + self._stale
-        if self._pushed_end > nxt:
-            entry = self._ring[nxt % _RING]
-            due = entry[1] + self.deadline if entry is not None and entry[0] == nxt else 0.0
-            at = min(at, due)
-        return (nxt, at)
+        watch = self._watch(p)
+        if watch is None:
+            return None
+        nxt, due, stale = watch
+        return (nxt, stale if due is None else min(due, stale))
 
     # -- everyone else's side ------------------------------------------------------------------
 
