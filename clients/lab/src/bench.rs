@@ -440,9 +440,6 @@ const PHASE_SLOTS: usize = 32;
 /// Longest wait for one stream of a load level to open.
 const OPEN_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// The server's default `--max-streams-per-connection`: the shared-connection sweep stops there.
-const STREAMS_PER_CONNECTION: usize = 64;
-
 /// N devices streaming one sample per frame at `rate` to `addr` for `seconds`; latency from the
 /// send of each window's last sample to its decision.
 #[allow(clippy::too_many_arguments)]
@@ -1276,11 +1273,14 @@ impl Bench<'_> {
                     connections: Connections::PerDevice,
                     pacing: Pacing::Locked,
                 };
-                // One connection carries at most the server's per-connection stream limit.
+                // One connection carries at most the server's per-connection stream limit (its
+                // default: the servers under test run with it).
+                let per_connection = exogate::server::ConnectionLimits::default()
+                    .max_streams_per_connection as usize;
                 let shared_counts = counts
                     .incremental
                     .iter()
-                    .position(|&n| n > STREAMS_PER_CONNECTION)
+                    .position(|&n| n > per_connection)
                     .map_or(counts.incremental, |i| &counts.incremental[..i]);
                 for (mode, load, c) in [
                     (SHARED_CONNECTION, shared, shared_counts),

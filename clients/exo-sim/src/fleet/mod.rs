@@ -502,7 +502,7 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
 /// over one period.
 fn frame_phase(i: usize, cfg: &FleetConfig) -> Duration {
     let period = cfg.frame_samples as f64 / cfg.rate_hz;
-    Duration::from_secs_f64(period * (i % cfg.devices.max(1)) as f64 / cfg.devices.max(1) as f64)
+    Duration::from_secs_f64(period * i as f64 / cfg.devices.max(1) as f64)
 }
 
 /// Connects, streams, records; returns what happened.

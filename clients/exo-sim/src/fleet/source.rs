@@ -525,28 +525,25 @@ pub(crate) async fn pregenerate(
         return Ok(sources);
     }
     tokio::task::spawn_blocking(move || {
+        let mut sources = sources;
+        // The generators run on every core, a share of the devices each.
         let threads = std::thread::available_parallelism()
             .map_or(1, std::num::NonZero::get)
             .min(sources.len());
-        let mut slots: Vec<Option<(String, Source)>> = sources.into_iter().map(Some).collect();
-        let per = slots.len().div_ceil(threads);
+        let per = sources.len().div_ceil(threads);
         std::thread::scope(|scope| {
-            for chunk in slots.chunks_mut(per) {
+            for chunk in sources.chunks_mut(per) {
                 scope.spawn(move || {
-                    for slot in chunk {
-                        if let Some((id, mut src)) = slot.take() {
-                            let head: Vec<Sample> = src.samples.by_ref().take(n).collect();
-                            src.samples = Box::new(head.into_iter().chain(src.samples));
-                            *slot = Some((id, src));
-                        }
+                    for (_, src) in chunk {
+                        let mut rest =
+                            std::mem::replace(&mut src.samples, Box::new(std::iter::empty()));
+                        let head: Vec<Sample> = rest.by_ref().take(n).collect();
+                        src.samples = Box::new(head.into_iter().chain(rest));
                     }
                 });
             }
         });
-        slots
-            .into_iter()
-            .map(|s| s.expect("every slot refilled"))
-            .collect()
+        sources
     })
     .await
     .map_err(|e| anyhow::anyhow!("sample generation failed: {e}"))
