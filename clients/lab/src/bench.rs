@@ -69,6 +69,9 @@ pub struct Ceiling {
     pub threads: usize,
     /// Windows (full-window) or samples (incremental) per second.
     pub per_second: f64,
+    /// This process's CPU per window or sample over the same loop (us): the figure the server's
+    /// CPU per decision is held against.
+    pub cpu_us_per_item: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -94,6 +97,11 @@ pub struct Level {
     pub cpu_percent: f64,
     /// The load generator's CPU (this bench process, sharing the machine's cores).
     pub load_cpu_percent: f64,
+    /// The server's CPU per decision received (us).
+    pub server_cpu_us_per_decision: f64,
+    /// Mean items (windows, or streams stepped) per inference call of the gait ensemble over
+    /// the level, from the server's `exogate_batch_size` (NaN where the server has none).
+    pub mean_batch: f64,
     pub rss_mb: f64,
     pub within_period: bool,
     /// Runs of this level (a failed level is run once more; the second run is kept).
@@ -155,6 +163,10 @@ pub struct Overhead {
     pub ceiling_per_s: f64,
     pub ratio: f64,
     pub cpu_percent: f64,
+    /// Server CPU per window answered (us).
+    pub cpu_us_per_window: f64,
+    /// The raw ceiling's CPU per window at the same batch (us).
+    pub ceiling_cpu_us_per_window: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -188,6 +200,7 @@ pub fn ceilings(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
         for batch in [1usize, 8, 32, 64] {
             let input = vec![0.1f32; batch * model.window_len()];
             backend.run(&input, batch)?; // warm
+            let cpu0 = cpu_seconds(SELF_STAT);
             let started = Instant::now();
             let mut windows = 0usize;
             while started.elapsed() < budget || windows < 3 * batch {
@@ -201,8 +214,10 @@ pub fn ceilings(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
                 batch,
                 threads: cfg.intra_threads,
                 per_second: windows as f64 / started.elapsed().as_secs_f64(),
+                cpu_us_per_item: (cpu_seconds(SELF_STAT) - cpu0) * 1e6 / windows as f64,
             });
         }
+        out.push(paced_ceiling(&model, &mut backend, cfg.quick)?);
         if let Some(tcn) = model.incremental.model() {
             // The kernel the server runs (detected) first, then the slower ones side by side.
             let detected = tcn.kernel();
@@ -226,6 +241,7 @@ pub fn ceilings(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
                     let mut scratch = TcnScratch::default();
                     let mut outv = Vec::new();
                     let input = vec![0.1f32; batch * c];
+                    let cpu0 = cpu_seconds(SELF_STAT);
                     let started = Instant::now();
                     let mut samples = 0usize;
                     while started.elapsed() < budget || samples < 3 * batch {
@@ -239,12 +255,48 @@ pub fn ceilings(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
                         batch,
                         threads: 1,
                         per_second: samples as f64 / started.elapsed().as_secs_f64(),
+                        cpu_us_per_item: (cpu_seconds(SELF_STAT) - cpu0) * 1e6 / samples as f64,
                     });
                 }
             }
         }
     }
     Ok(out)
+}
+
+/// Mode of the ceiling run one window at a time, a device's control period apart.
+const PACED: &str = "full-window, paced at 175 Hz";
+
+/// One window at a time with a device's control period (1/175 s) of sleep before each: a light
+/// fleet's load, where every run starts with the model's weights gone from the caches (this
+/// shared machine's other tenants evict them within the period). The median run's time on the
+/// CPU (the run never blocks, so its wall time); the fair denominator of the server's CPU per
+/// decision at light load, where back-to-back runs of the hot ceiling are not what happens.
+fn paced_ceiling(
+    model: &GateModel,
+    backend: &mut dyn exogate_gate::infer::Backend,
+    quick: bool,
+) -> anyhow::Result<Ceiling> {
+    let input = vec![0.1f32; model.window_len()];
+    let runs = if quick { 40 } else { 200 };
+    let mut took = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        std::thread::sleep(Duration::from_secs_f64(1.0 / SAMPLE_RATE));
+        let t = Instant::now();
+        let o = backend.run(&input, 1)?;
+        model.scorer.scores(&o, 1)?;
+        took.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    took.sort_by(f64::total_cmp);
+    let median = percentile(&took, 0.5);
+    Ok(Ceiling {
+        model: model.manifest.name.clone(),
+        mode: PACED.into(),
+        batch: 1,
+        threads: 1,
+        per_second: 1e6 / median,
+        cpu_us_per_item: median,
+    })
 }
 
 /// The routing of the shadowed sweep: the gait ensemble gates (incremental), the other three
@@ -351,6 +403,9 @@ impl ServerProc {
         (cpu, rss)
     }
 }
+
+/// This process's `stat`: the load generator's (and the in-process ceiling's) CPU.
+const SELF_STAT: &str = "/proc/self/stat";
 
 /// User + system CPU seconds of a process, from its `/proc/<pid>/stat` (NaN if unreadable).
 fn cpu_seconds(stat: &str) -> f64 {
@@ -681,14 +736,22 @@ async fn sweep(
         let (level, within, server_within) = loop {
             attempt += 1;
             let proc = start_server()?;
+            let batches0 = level_batches(&proc).await;
             let (cpu0, _) = proc.usage();
-            let gen0 = cpu_seconds("/proc/self/stat");
+            let gen0 = cpu_seconds(SELF_STAT);
             let t0 = Instant::now();
             let mut rec = run_level(&proc.addr, model, n, rate, hop, seconds, data, load).await?;
             let wall = t0.elapsed().as_secs_f64();
             let (cpu1, rss) = proc.usage();
-            let gen1 = cpu_seconds("/proc/self/stat");
+            let gen1 = cpu_seconds(SELF_STAT);
+            let batches1 = level_batches(&proc).await;
             drop(proc);
+            let mean_batch = match (batches0, batches1) {
+                (Some((s0, n0)), Some((s1, n1))) if n1 > n0 => (s1 - s0) / (n1 - n0),
+                _ => f64::NAN,
+            };
+            let cpu_percent = 100.0 * (cpu1 - cpu0) / wall;
+            let decisions_per_s = rec.got as f64 / seconds;
             rec.latency_ms.sort_by(f64::total_cmp);
             rec.server_ms.sort_by(f64::total_cmp);
             let lat = &rec.latency_ms;
@@ -704,7 +767,7 @@ async fn sweep(
                 hop,
                 devices: n,
                 decisions: rec.got,
-                decisions_per_s: rec.got as f64 / seconds,
+                decisions_per_s,
                 p50_ms: percentile(lat, 0.5),
                 p90_ms: percentile(lat, 0.9),
                 p99_ms: p99,
@@ -713,14 +776,16 @@ async fn sweep(
                 server_p99_ms: server_p99,
                 missed: rec.missed,
                 lost: rec.lost,
-                cpu_percent: 100.0 * (cpu1 - cpu0) / wall,
+                cpu_percent,
                 load_cpu_percent: 100.0 * (gen1 - gen0) / wall,
+                server_cpu_us_per_decision: cpu_percent * 1e4 / decisions_per_s,
+                mean_batch,
                 rss_mb: rss,
                 within_period: within,
                 attempts: attempt,
             };
             eprintln!(
-                "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  server p99 {:.2} ms  {:.0} decisions/s  missed {}  lost {}  cpu {:.0}% (load generator {:.0}%)  rss {:.0} MB",
+                "{server:8} {mode:12} {rate:>5} Hz hop {hop}: {n:>4} devices  p50 {:.2} ms  p99 {:.2} ms  max {:.1} ms  server p99 {:.2} ms  {:.0} decisions/s  missed {}  lost {}  cpu {:.0}% ({:.0} us a decision, mean batch {:.1}; load generator {:.0}%)  rss {:.0} MB",
                 level.p50_ms,
                 level.p99_ms,
                 level.max_ms,
@@ -729,6 +794,8 @@ async fn sweep(
                 level.missed,
                 level.lost,
                 level.cpu_percent,
+                level.server_cpu_us_per_decision,
+                level.mean_batch,
                 level.load_cpu_percent,
                 level.rss_mb
             );
@@ -812,6 +879,11 @@ async fn memory_check(
     })
 }
 
+/// [`batch_histogram`] of a server that has an HTTP address and answers (the peer has none).
+async fn level_batches(proc: &ServerProc) -> Option<(f64, f64)> {
+    batch_histogram(proc.http.as_deref()?).await.ok()
+}
+
 /// `(sum, count)` of the gait ensemble's `exogate_batch_size` histogram, scraped over HTTP.
 async fn batch_histogram(http: &str) -> anyhow::Result<(f64, f64)> {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -840,7 +912,7 @@ async fn overhead_at(
     exe: &Path,
     cfg: &BenchConfig,
     batch: usize,
-    ceiling_per_s: f64,
+    ceiling: &Ceiling,
     data: &[Arc<Vec<f32>>],
 ) -> anyhow::Result<Overhead> {
     let mut cmd = Command::new(exe);
@@ -949,6 +1021,7 @@ async fn overhead_at(
         t.abort();
     }
     let windows_per_s = (c1 - c0) as f64 / wall;
+    let cpu_percent = 100.0 * (cpu1 - cpu0) / wall;
     Ok(Overhead {
         max_batch: batch,
         streams: batch,
@@ -958,9 +1031,11 @@ async fn overhead_at(
         } else {
             f64::NAN
         },
-        ceiling_per_s,
-        ratio: windows_per_s / ceiling_per_s,
-        cpu_percent: 100.0 * (cpu1 - cpu0) / wall,
+        ceiling_per_s: ceiling.per_second,
+        ratio: windows_per_s / ceiling.per_second,
+        cpu_percent,
+        cpu_us_per_window: cpu_percent * 1e4 / windows_per_s,
+        ceiling_cpu_us_per_window: ceiling.cpu_us_per_item,
     })
 }
 
@@ -1189,7 +1264,7 @@ async fn client_cost(exe: &Path, cfg: &BenchConfig) -> anyhow::Result<ClientCost
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let (server0, _) = proc.usage();
     let (me0, sent0, got0) = (
-        cpu_seconds("/proc/self/stat"),
+        cpu_seconds(SELF_STAT),
         sent.load(Ordering::Relaxed),
         client.stats().decisions,
     );
@@ -1197,7 +1272,7 @@ async fn client_cost(exe: &Path, cfg: &BenchConfig) -> anyhow::Result<ClientCost
     tokio::time::sleep(Duration::from_secs_f64(cfg.seconds)).await;
     let (server1, _) = proc.usage();
     let (me1, sent1, got1) = (
-        cpu_seconds("/proc/self/stat"),
+        cpu_seconds(SELF_STAT),
         sent.load(Ordering::Relaxed),
         client.stats().decisions,
     );
@@ -1329,11 +1404,16 @@ impl Bench<'_> {
             else {
                 continue;
             };
-            match overhead_at(self.exe, self.cfg, batch, c.per_second, &self.data).await {
+            match overhead_at(self.exe, self.cfg, batch, c, &self.data).await {
                 Ok(o) => {
                     eprintln!(
-                        "overhead batch {batch}: {:.0} windows/s (mean batch {:.1}) vs ceiling {:.0}: {:.2}",
-                        o.windows_per_s, o.mean_batch, o.ceiling_per_s, o.ratio
+                        "overhead batch {batch}: {:.0} windows/s (mean batch {:.1}) vs ceiling {:.0}: {:.2}; CPU per window {:.0} us vs {:.0} us",
+                        o.windows_per_s,
+                        o.mean_batch,
+                        o.ceiling_per_s,
+                        o.ratio,
+                        o.cpu_us_per_window,
+                        o.ceiling_cpu_us_per_window
                     );
                     overhead.push(o);
                 }
@@ -1440,6 +1520,76 @@ fn ratios(sweeps: &[Sweep], ceiling: &[Ceiling], overhead: &[Overhead]) -> BTree
             ),
             o.ratio,
         );
+        ratios.insert(
+            format!(
+                "server CPU per window / raw ONNX Runtime CPU per window at batch {} (full-window, windows in flight)",
+                o.max_batch
+            ),
+            o.cpu_us_per_window / o.ceiling_cpu_us_per_window,
+        );
+    }
+    // What the server spends per decision against what the model itself costs, at the largest
+    // level each exogate sweep ran.
+    let exogate_sweep = |mode: &str, rate: f64, hop: usize| {
+        sweeps
+            .iter()
+            .find(|w| w.server == "exogate" && w.mode == mode && w.rate_hz == rate && w.hop == hop)
+    };
+    let kernel_64 = ceiling
+        .iter()
+        .find(|c| c.model == BENCH_MODEL && c.mode == "incremental" && c.batch == 64);
+    if let (Some(l), Some(k)) = (
+        exogate_sweep("incremental", 175.0, 1).and_then(|w| w.levels.last()),
+        kernel_64,
+    ) {
+        ratios.insert(
+            "incremental server CPU per decision / step kernel CPU per sample at batch 64, 175 Hz hop 1 (largest level run)".into(),
+            l.server_cpu_us_per_decision / k.cpu_us_per_item,
+        );
+    }
+    let windows: Vec<(f64, f64)> = ceiling
+        .iter()
+        .filter(|c| c.model == BENCH_MODEL && c.mode == "full-window")
+        .map(|c| (c.batch as f64, c.cpu_us_per_item))
+        .collect();
+    let paced = ceiling
+        .iter()
+        .find(|c| c.model == BENCH_MODEL && c.mode == PACED);
+    for rate in [175.0, 105.0] {
+        for hop in [1usize, 5] {
+            let Some(sweep) = exogate_sweep("full-window", rate, hop) else {
+                continue;
+            };
+            if let (Some(l), Some(p)) = (sweep.levels.first(), paced) {
+                ratios.insert(
+                    format!(
+                        "full-window server CPU per decision / raw ONNX Runtime CPU per window paced at 175 Hz, {rate} Hz hop {hop} (lightest level, {} devices)",
+                        l.devices
+                    ),
+                    l.server_cpu_us_per_decision / p.cpu_us_per_item,
+                );
+            }
+            // The largest level whose windows nearly all ran: past it, windows that expire in
+            // the queue are answered `deadline` without running, and a decision's CPU falls
+            // below the model's.
+            let Some(l) = sweep
+                .levels
+                .iter()
+                .rev()
+                .find(|l| l.decisions > 0 && l.missed * 100 < l.decisions)
+            else {
+                continue;
+            };
+            if let Some(raw) = at_batch(&windows, l.mean_batch) {
+                ratios.insert(
+                    format!(
+                        "full-window server CPU per decision / raw ONNX Runtime CPU per window at the batch formed, {rate} Hz hop {hop} (largest level with < 1 % missed, {} devices)",
+                        l.devices
+                    ),
+                    l.server_cpu_us_per_decision / raw,
+                );
+            }
+        }
     }
     if let (Some(per_device), Some(one)) = (
         best("exogate", "incremental", 175.0, 1, false),
@@ -1460,6 +1610,24 @@ fn ratios(sweeps: &[Sweep], ceiling: &[Ceiling], overhead: &[Overhead]) -> BTree
         );
     }
     ratios
+}
+
+/// The value at `batch` of a curve measured at a few batch sizes (`(batch, value)`, ascending):
+/// linear between the measured sizes, the nearest end outside them; `None` for a NaN batch or an
+/// empty curve.
+fn at_batch(curve: &[(f64, f64)], batch: f64) -> Option<f64> {
+    if !batch.is_finite() {
+        return None;
+    }
+    let (first, last) = (curve.first()?, curve.last()?);
+    if batch <= first.0 {
+        return Some(first.1);
+    }
+    curve
+        .windows(2)
+        .find(|w| batch <= w[1].0)
+        .map(|w| w[0].1 + (w[1].1 - w[0].1) * (batch - w[0].0) / (w[1].0 - w[0].0))
+        .or(Some(last.1))
 }
 
 fn chrono_now() -> String {
@@ -1535,19 +1703,21 @@ pub fn markdown(r: &Report) -> String {
     if !r.overhead.is_empty() {
         let _ = writeln!(
             s,
-            "\n### Server overhead (full-window, streams keeping whole windows in flight)\n\n| max batch | streams | server windows/s | mean batch formed | ceiling windows/s | ratio | server CPU % |\n|---|---|---|---|---|---|---|"
+            "\n### Server overhead (full-window, streams keeping whole windows in flight)\n\n| max batch | streams | server windows/s | mean batch formed | ceiling windows/s | ratio | server CPU % | server CPU us per window | ceiling CPU us per window |\n|---|---|---|---|---|---|---|---|---|"
         );
         for o in &r.overhead {
             let _ = writeln!(
                 s,
-                "| {} | {} | {:.0} | {:.1} | {:.0} | {:.2} | {:.0} |",
+                "| {} | {} | {:.0} | {:.1} | {:.0} | {:.2} | {:.0} | {:.0} | {:.0} |",
                 o.max_batch,
                 o.streams,
                 o.windows_per_s,
                 o.mean_batch,
                 o.ceiling_per_s,
                 o.ratio,
-                o.cpu_percent
+                o.cpu_percent,
+                o.cpu_us_per_window,
+                o.ceiling_cpu_us_per_window
             );
         }
     }
@@ -1571,13 +1741,13 @@ pub fn markdown(r: &Report) -> String {
     }
     let _ = writeln!(
         s,
-        "\n### Every load level\n\n| server | mode | rate | hop | devices | decisions/s | p50 ms | p90 ms | p99 ms | max ms | server p99 ms | missed | lost | server CPU % | load generator CPU % | RSS MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "\n### Every load level\n\n| server | mode | rate | hop | devices | decisions/s | p50 ms | p90 ms | p99 ms | max ms | server p99 ms | missed | lost | server CPU % | server CPU us per decision | mean batch | load generator CPU % | RSS MB |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for w in &r.sweeps {
         for l in &w.levels {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {} | {} | {:.0} | {:.0} | {:.0} |",
+                "| {} | {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {} | {} | {:.0} | {:.0} | {:.1} | {:.0} | {:.0} |",
                 l.server,
                 l.mode,
                 l.rate_hz,
@@ -1592,6 +1762,8 @@ pub fn markdown(r: &Report) -> String {
                 l.missed,
                 l.lost,
                 l.cpu_percent,
+                l.server_cpu_us_per_decision,
+                l.mean_batch,
                 l.load_cpu_percent,
                 l.rss_mb
             );
@@ -1686,4 +1858,24 @@ pub fn svg(r: &Report) -> String {
     }
     s.push_str("</svg>\n");
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::at_batch;
+
+    #[test]
+    fn a_curve_is_read_between_and_beyond_its_measured_batches() {
+        let curve = [(1.0, 1000.0), (8.0, 600.0), (32.0, 520.0), (64.0, 540.0)];
+        assert_eq!(at_batch(&curve, 1.0), Some(1000.0));
+        assert_eq!(at_batch(&curve, 0.5), Some(1000.0));
+        assert_eq!(at_batch(&curve, 8.0), Some(600.0));
+        assert_eq!(at_batch(&curve, 20.0), Some(560.0));
+        assert_eq!(at_batch(&curve, 48.0), Some(530.0));
+        assert_eq!(at_batch(&curve, 100.0), Some(540.0));
+        let mid = at_batch(&curve, 4.5).expect("inside the curve");
+        assert!((mid - 800.0).abs() < 1e-9, "{mid}");
+        assert_eq!(at_batch(&curve, f64::NAN), None);
+        assert_eq!(at_batch(&[], 3.0), None);
+    }
 }
