@@ -266,10 +266,47 @@ fn reply_of(job: Job) -> oneshot::Sender<ScoreReply> {
     }
 }
 
+/// One incremental advance of a batch: (reset, samples, expired, reply).
+type AdvanceJob = (bool, Vec<f32>, bool, oneshot::Sender<ScoreReply>);
+
+/// One stream's advances in a batch, oldest first. A stream almost always has one per batch: it
+/// is held inline, and only a stream with several queued behind it uses the deque (an empty
+/// `VecDeque` does not allocate).
 struct Lane {
     state: SharedState,
-    jobs: VecDeque<(bool, Vec<f32>, bool, oneshot::Sender<ScoreReply>)>,
+    head: Option<AdvanceJob>,
+    rest: VecDeque<AdvanceJob>,
     pos: usize,
+}
+
+impl Lane {
+    fn new(state: SharedState) -> Self {
+        Self {
+            state,
+            head: None,
+            rest: VecDeque::new(),
+            pos: 0,
+        }
+    }
+
+    fn push(&mut self, job: AdvanceJob) {
+        if self.head.is_none() {
+            self.head = Some(job);
+        } else {
+            self.rest.push_back(job);
+        }
+    }
+
+    /// The oldest advance, and the next one moved up behind it.
+    fn pop(&mut self) -> Option<AdvanceJob> {
+        let job = self.head.take();
+        self.head = self.rest.pop_front();
+        job
+    }
+
+    fn drain(&mut self) -> impl Iterator<Item = AdvanceJob> + '_ {
+        self.head.take().into_iter().chain(self.rest.drain(..))
+    }
 }
 
 /// Jobs a batching wait must be expected to gather (at the recent arrival rate) to be taken.
@@ -335,6 +372,10 @@ fn run(
     let mut scratch = TcnScratch::default();
     let mut step_in: Vec<f32> = Vec::new();
     let mut step_out: Vec<f32> = Vec::new();
+    // A batch's whole windows' replies and its incremental lanes, reused from batch to batch.
+    let mut windows: Vec<oneshot::Sender<ScoreReply>> = Vec::with_capacity(max_batch);
+    let mut lanes: Vec<Lane> = Vec::with_capacity(max_batch);
+    let step_channels = tcn.as_ref().map(|t| t.spec.channels);
     // Recent cost of one batch, to leave room before the earliest deadline.
     let mut recent = Duration::from_micros(200);
     let mut arrivals = ArrivalRate::default();
@@ -388,8 +429,8 @@ fn run(
         // thread goes on with the next batch.
         let ran = std::panic::catch_unwind(AssertUnwindSafe(|| {
             input.clear();
-            let mut windows = Vec::new();
-            let mut lanes: Vec<Lane> = Vec::new();
+            windows.clear();
+            lanes.clear();
             for job in batch.drain(..) {
                 match job {
                     Job::Window {
@@ -415,13 +456,24 @@ fn run(
                         reply,
                     } => {
                         let expired = deadline <= now;
+                        if let Some(c) = step_channels
+                            && (samples.is_empty() || !samples.len().is_multiple_of(c))
+                        {
+                            // Empty or ragged: cannot advance; answered now.
+                            let _ = reply.send(Err(ScoreFailure::Model(format!(
+                                "incremental advance of {} values is not a whole number of {c}-channel samples",
+                                samples.len()
+                            ))));
+                            continue;
+                        }
+                        let job = (reset, samples, expired, reply);
                         match lanes.iter_mut().find(|l| Arc::ptr_eq(&l.state, &state)) {
-                            Some(lane) => lane.jobs.push_back((reset, samples, expired, reply)),
-                            None => lanes.push(Lane {
-                                state,
-                                jobs: VecDeque::from([(reset, samples, expired, reply)]),
-                                pos: 0,
-                            }),
+                            Some(lane) => lane.push(job),
+                            None => {
+                                let mut lane = Lane::new(state);
+                                lane.push(job);
+                                lanes.push(lane);
+                            }
                         }
                     }
                 }
@@ -435,13 +487,13 @@ fn run(
                     .and_then(|outputs| model.scorer.scores(&outputs, n));
                 match result {
                     Ok(scores) => {
-                        for (reply, s) in windows.into_iter().zip(scores) {
+                        for (reply, s) in windows.drain(..).zip(scores) {
                             let _ = reply.send(Ok(s));
                         }
                     }
                     Err(e) => {
                         let msg = e.to_string();
-                        for reply in windows {
+                        for reply in windows.drain(..) {
                             let _ = reply.send(Err(ScoreFailure::Model(msg.clone())));
                         }
                     }
@@ -454,8 +506,8 @@ fn run(
                         advance_lanes(tcn, &mut lanes, &mut scratch, &mut step_in, &mut step_out)
                     }
                     None => {
-                        for lane in lanes {
-                            for (_, _, _, reply) in lane.jobs {
+                        for lane in &mut lanes {
+                            for (_, _, _, reply) in lane.drain() {
                                 let _ = reply.send(Err(ScoreFailure::Model(
                                     "this model has no incremental mode".into(),
                                 )));
@@ -466,8 +518,10 @@ fn run(
             }
             items
         }));
-        // A panic may leave jobs behind in the batch buffer: drop them (closing their replies).
+        // A panic may leave jobs behind in the buffers: drop them (closing their replies).
         batch.clear();
+        windows.clear();
+        lanes.clear();
         let items = match ran {
             Ok(items) => {
                 panics_in_a_row.store(0, Ordering::Relaxed);
@@ -507,43 +561,32 @@ fn advance_lanes(
     step_in: &mut Vec<f32>,
     step_out: &mut Vec<f32>,
 ) {
+    // Every job is a whole, non-empty number of samples (checked when the batch formed).
     let c = tcn.spec.channels;
     let per = tcn.spec.branches * tcn.spec.heads;
-    // Empty or ragged jobs cannot advance: answer them now.
-    for lane in lanes.iter_mut() {
-        let jobs = std::mem::take(&mut lane.jobs);
-        for job in jobs {
-            if job.1.is_empty() || !job.1.len().is_multiple_of(c) {
-                let _ = job.3.send(Err(ScoreFailure::Model(format!(
-                    "incremental advance of {} values is not a whole number of {c}-channel samples",
-                    job.1.len()
-                ))));
-            } else {
-                lane.jobs.push_back(job);
-            }
-        }
-    }
+    let mut active: Vec<usize> = Vec::with_capacity(lanes.len());
     loop {
-        let active: Vec<usize> = (0..lanes.len())
-            .filter(|&i| !lanes[i].jobs.is_empty())
-            .collect();
-        if active.is_empty() {
-            break;
-        }
+        // This round: every lane with an advance left, its next sample, its state locked.
+        active.clear();
         step_in.clear();
-        let mut guards = Vec::with_capacity(active.len());
-        for &i in &active {
-            let lane = &lanes[i];
+        let mut guards = Vec::with_capacity(lanes.len());
+        for (i, lane) in lanes.iter().enumerate() {
+            let Some((reset, samples, _, _)) = &lane.head else {
+                continue;
+            };
             let mut g = match lane.state.lock() {
                 Ok(g) => g,
                 Err(poisoned) => poisoned.into_inner(),
             };
-            let (reset, samples, _, _) = &lane.jobs[0];
             if lane.pos == 0 && *reset {
                 g.reset();
             }
             step_in.extend_from_slice(&samples[lane.pos * c..(lane.pos + 1) * c]);
             guards.push(g);
+            active.push(i);
+        }
+        if active.is_empty() {
+            break;
         }
         {
             let mut refs: Vec<&mut TcnState> = guards.iter_mut().map(|g| &mut **g).collect();
@@ -553,10 +596,10 @@ fn advance_lanes(
         for (k, &i) in active.iter().enumerate() {
             let lane = &mut lanes[i];
             lane.pos += 1;
-            let rows = lane.jobs[0].1.len() / c;
-            if lane.pos == rows {
+            let rows = lane.head.as_ref().map_or(0, |j| j.1.len() / c);
+            if lane.pos >= rows {
                 lane.pos = 0;
-                if let Some((_, _, expired, reply)) = lane.jobs.pop_front() {
+                if let Some((_, _, expired, reply)) = lane.pop() {
                     let score = ensemble_variance(
                         &step_out[k * per..(k + 1) * per],
                         tcn.spec.branches,

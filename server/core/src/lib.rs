@@ -8,6 +8,7 @@
 //! | [`events`] | the typed lifecycle event and the sink trait the registry reports to | (leaf) |
 //! | [`niceness`] | thread priority for background (shadow) inference | (leaf) |
 //! | [`batcher`] | one model version's inference thread: the cross-stream batch in front of a [`Backend`](exogate_gate::infer::Backend) | `metrics`, `niceness` |
+//! | [`replies`] | a stream's steps in flight, answered in submission order | `batcher` |
 //! | [`registry`] | the model repository: validated bundles, immutable snapshots swapped on change, resolution of a stream's model | all of the above |
 //!
 //! The scoring itself (windows, input checks, heads, filter, calibration, decisions) is the gate
@@ -20,4 +21,5 @@ pub mod events;
 pub mod metrics;
 pub mod niceness;
 pub mod registry;
+pub mod replies;
 pub mod routing;

@@ -50,13 +50,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use exogate_core::replies::{InOrder, Reply};
 use exogate_gate::gate::{GateDecision, GateOverrides, Reason};
 use exogate_gate::intake::{Admitted, Intake, IntakeLimits, Message};
 use exogate_gate::pipeline::{Outcome, ScoreFailure, Step, StreamGate};
 use exogate_gate::sync::lock;
 use exogate_proto::v1 as pb;
-use futures::stream::FuturesOrdered;
-use futures::{FutureExt, StreamExt};
+use futures::FutureExt;
 use serde_json::json;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
@@ -516,19 +516,17 @@ impl pb::gate_server::Gate for GateService {
             decisions: Vec::with_capacity(steps.len()),
         };
         // At most `in_flight` windows of this call queued at once, resolved in order.
-        let mut queued: FuturesOrdered<StepFuture> = FuturesOrdered::new();
+        let mut queued = InOrder::default();
         let mut steps = steps.into_iter();
         loop {
             while queued.len() < limits.in_flight.max(1) {
                 let Some(step) = steps.next() else { break };
-                queued.push_back(submit_step(
-                    batcher,
-                    None,
-                    step,
-                    Instant::now() + limits.window_deadline,
-                ));
+                queued.push(
+                    submit_step(batcher, None, step, Instant::now() + limits.window_deadline),
+                    (),
+                );
             }
-            let Some(outcome) = queued.next().await else {
+            let Some((outcome, ())) = queued.next_outcome().await else {
                 break;
             };
             let d = gate.resolve(outcome);
@@ -539,44 +537,36 @@ impl pb::gate_server::Gate for GateService {
     }
 }
 
-type StepFuture = Pin<Box<dyn std::future::Future<Output = Outcome> + Send>>;
-
-type Pending = Pin<Box<dyn std::future::Future<Output = (Outcome, Instant)> + Send>>;
-
-type ShadowPending = Pin<Box<dyn std::future::Future<Output = (usize, Outcome, Instant)> + Send>>;
-
 /// Submits one step of a gate to its model (a scoring job or an incremental advance, its input
-/// moved into the job) and yields what came of it; a problem step is its own outcome.
+/// moved into the job): what will come of it; a problem step is its own outcome.
 fn submit_step(
     batcher: &exogate_core::batcher::Batcher,
     tcn_state: Option<&exogate_core::batcher::SharedState>,
     step: Step,
     deadline: Instant,
-) -> StepFuture {
-    let stopped = || Err(ScoreFailure::Model("inference thread stopped".into()));
-    let scored = move |seq, score| Outcome::Scored { seq, score };
+) -> Reply {
     match step {
-        Step::Score { seq, input } => {
-            let rx = batcher.submit(input, deadline);
-            Box::pin(rx.map(move |r| scored(seq, r.unwrap_or_else(|_| stopped()))))
-        }
+        Step::Score { seq, input } => Reply::Waiting {
+            seq,
+            rx: batcher.submit(input, deadline),
+        },
         Step::Advance {
             seq,
             reset,
             samples,
         } => match tcn_state {
-            Some(state) => {
-                let rx = batcher.submit_advance(state.clone(), reset, samples, deadline);
-                Box::pin(rx.map(move |r| scored(seq, r.unwrap_or_else(|_| stopped()))))
-            }
-            None => Box::pin(futures::future::ready(scored(
+            Some(state) => Reply::Waiting {
                 seq,
-                Err(ScoreFailure::Model(
+                rx: batcher.submit_advance(state.clone(), reset, samples, deadline),
+            },
+            None => Reply::Ready(Outcome::Scored {
+                seq,
+                score: Err(ScoreFailure::Model(
                     "no incremental state for this stream".into(),
                 )),
-            ))),
+            }),
         },
-        problem @ Step::Problem { .. } => Box::pin(futures::future::ready(problem.outcome(None))),
+        problem @ Step::Problem { .. } => Reply::Ready(problem.outcome(None)),
     }
 }
 
@@ -949,8 +939,10 @@ struct StreamTask<'s> {
     lanes: Vec<ShadowLane>,
     intake: Intake,
     opened: Instant,
-    pending: FuturesOrdered<Pending>,
-    shadow_pending: FuturesOrdered<ShadowPending>,
+    /// The primary's steps in flight, with when their message came.
+    pending: InOrder<Instant>,
+    /// The shadows' steps in flight, with their lane and when their message came.
+    shadow_pending: InOrder<(usize, Instant)>,
     ready_shadows: Vec<pb::ShadowResult>,
     verdicts: Verdicts,
     steps: Vec<Step>,
@@ -1009,8 +1001,8 @@ impl<'s> StreamTask<'s> {
             lanes,
             intake,
             opened: Instant::now(),
-            pending: FuturesOrdered::new(),
-            shadow_pending: FuturesOrdered::new(),
+            pending: InOrder::default(),
+            shadow_pending: InOrder::default(),
             ready_shadows: Vec::new(),
             verdicts: Verdicts::default(),
             steps: Vec::new(),
@@ -1077,12 +1069,12 @@ impl<'s> StreamTask<'s> {
                     let last = self.ctx.last_word(self.intake.last_seq(), Reason::Draining, detail.clone());
                     return Ended::Status(Box::new(last), Status::aborted(detail));
                 }
-                Some((outcome, received)) = self.pending.next(), if !self.pending.is_empty() => {
+                Some((outcome, received)) = self.pending.next_outcome(), if !self.pending.is_empty() => {
                     if !self.on_result(outcome, received).await {
                         return Ended::Done; // the client is gone
                     }
                 }
-                Some((lane, outcome, received)) = self.shadow_pending.next(), if !self.shadow_pending.is_empty() => {
+                Some((outcome, (lane, received))) = self.shadow_pending.next_outcome(), if !self.shadow_pending.is_empty() => {
                     self.on_shadow(lane, outcome, received);
                 }
                 // The registry changed: handled at the top of the loop.
@@ -1139,10 +1131,9 @@ impl<'s> StreamTask<'s> {
                     self.shadow_steps.clear();
                     l.gate.push_frames(seq, samples, &mut self.shadow_steps);
                     for step in self.shadow_steps.drain(..) {
-                        let fut =
+                        let reply =
                             submit_step(l.loaded.shadow_batcher(), None, step, received + l.budget);
-                        self.shadow_pending
-                            .push_back(Box::pin(fut.map(move |o| (i, o, received))));
+                        self.shadow_pending.push(reply, (i, received));
                     }
                 }
             }
@@ -1169,14 +1160,13 @@ impl<'s> StreamTask<'s> {
             .last_seq
             .store(self.intake.last_seq(), Ordering::Relaxed);
         for step in self.steps.drain(..) {
-            let fut = submit_step(
+            let reply = submit_step(
                 &self.p.loaded.batcher,
                 self.p.tcn_state.as_ref(),
                 step,
                 received + self.p.deadline,
             );
-            self.pending
-                .push_back(Box::pin(fut.map(move |o| (o, received))));
+            self.pending.push(reply, received);
         }
     }
 

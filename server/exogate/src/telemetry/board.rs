@@ -403,6 +403,22 @@ impl Board {
         out
     }
 
+    /// Marks every device unchanged and drops the points of the next push, unserialised: with
+    /// no page open nobody would receive them, and a page that opens gets the whole board (its
+    /// snapshot) first.
+    pub(super) fn forget_changed(&mut self) {
+        let mut forget = |d: &mut DeviceState| {
+            d.dirty = false;
+            d.fresh.clear();
+        };
+        self.devices.values_mut().for_each(&mut forget);
+        if let Some(f) = &mut self.fleet {
+            for b in f.boxes.values_mut() {
+                b.devices.values_mut().for_each(|d| forget(&mut d.state));
+            }
+        }
+    }
+
     /// A decision `server` (another box) published, for the fleet view.
     pub(super) fn remote_decision(&mut self, server: &str, d: pb::Decision, now: Instant) {
         if let Some(f) = &mut self.fleet {
@@ -783,6 +799,33 @@ mod tests {
                 .map(Vec::len),
             Some(1)
         );
+    }
+
+    #[test]
+    fn changes_forgotten_while_no_page_is_open_are_not_pushed_later_but_stay_in_the_snapshot() {
+        let t0 = Instant::now();
+        let mut b = Board::new("box-a", [], true);
+        b.stream_opened("exo-1", "m", 1);
+        b.record(decision("exo-1", 1));
+        b.remote_decision("box-b", decision("exo-2", 3), t0);
+        b.forget_changed();
+        assert!(b.take_changed().is_empty(), "nothing left to push");
+        // The board itself keeps every point: the snapshot a new page starts from has them.
+        let snap = b.snapshot_json(t0);
+        let traces: Vec<usize> = snap["devices"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|d| d["trace"].as_array().map_or(0, Vec::len))
+            .collect();
+        assert_eq!(traces, [1, 1]);
+        // What changes after it is pushed as before, without the forgotten points.
+        b.record(decision("exo-1", 2));
+        let changed = b.take_changed();
+        assert_eq!(changed.len(), 1);
+        assert_eq!(changed[0]["device"], "exo-1");
+        assert_eq!(changed[0]["trace"].as_array().map(Vec::len), Some(1));
+        assert_eq!(changed[0]["trace"][0]["seq"], 2);
     }
 
     #[test]

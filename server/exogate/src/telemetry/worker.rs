@@ -420,8 +420,14 @@ impl Worker {
 
     /// A few times a second: the devices that changed, with their new trace points.
     fn push(&mut self) {
+        if self.updates.receiver_count() == 0 {
+            // No page open: nothing is serialised for nobody (a page that opens starts from a
+            // snapshot of the whole board).
+            lock(&self.board).forget_changed();
+            return;
+        }
         let devices = lock(&self.board).take_changed();
-        if devices.is_empty() || self.updates.receiver_count() == 0 {
+        if devices.is_empty() {
             return;
         }
         let _ = self.updates.send(Arc::new(Push {
