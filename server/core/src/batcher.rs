@@ -37,7 +37,7 @@
 use std::collections::VecDeque;
 use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -345,6 +345,14 @@ impl ArrivalRate {
     }
 }
 
+/// Samples one batch advances a stream by, at most. A longer advance (a stream's first window:
+/// 175 samples; the re-feed after a model swap; a large frame) goes on in the next batches,
+/// beside every other stream's next samples, instead of holding the thread for all its steps:
+/// 175 steps of one stream take ~4.5 ms (AMD EPYC, batch 1), most of a 175 Hz period, and every
+/// job that queued behind them missed its deadline. A batch with a long advance in it costs at
+/// most this many rounds of its streams' steps.
+pub const MAX_ROUNDS: usize = 8;
+
 /// Longest sleep of the inference thread while it gathers a batch.
 const SLICE: Duration = Duration::from_micros(200);
 
@@ -375,15 +383,44 @@ fn run(
     // A batch's whole windows' replies and its incremental lanes, reused from batch to batch.
     let mut windows: Vec<oneshot::Sender<ScoreReply>> = Vec::with_capacity(max_batch);
     let mut lanes: Vec<Lane> = Vec::with_capacity(max_batch);
+    // Lanes whose advances the last batch left unfinished (see [`MAX_ROUNDS`]): the next batch
+    // starts with them, so a stream's jobs still run in order.
+    let mut carry: Vec<Lane> = Vec::new();
+    let mut disconnected = false;
     let step_channels = tcn.as_ref().map(|t| t.spec.channels);
     // Recent cost of one batch, to leave room before the earliest deadline.
     let mut recent = Duration::from_micros(200);
     let mut arrivals = ArrivalRate::default();
-    while let Ok(first) = rx.recv() {
+    loop {
+        // With work carried over the thread does not block: a batch runs at once with it and
+        // whatever queued meanwhile.
+        let first = if carry.is_empty() {
+            match rx.recv() {
+                Ok(j) => Some(j),
+                Err(_) => break,
+            }
+        } else if disconnected {
+            None
+        } else {
+            match rx.try_recv() {
+                Ok(j) => Some(j),
+                Err(TryRecvError::Empty) => None,
+                Err(TryRecvError::Disconnected) => {
+                    disconnected = true;
+                    None
+                }
+            }
+        };
         let opened = Instant::now();
-        arrivals.batch_opened(opened);
-        let mut earliest = first.deadline();
-        batch.push(first);
+        let mut earliest = opened;
+        // The arrival rate is read from the batches new jobs open (one made of carried work
+        // alone says nothing about arrivals).
+        let opened_by_job = first.is_some();
+        if let Some(first) = first {
+            arrivals.batch_opened(opened);
+            earliest = first.deadline();
+            batch.push(first);
+        }
         // Gather more jobs until the batch is full or its window closes. The thread sleeps
         // through the window and drains the queue when it wakes, instead of blocking on the
         // queue: a job queued while the thread sleeps wakes no one, so a batch costs the thread
@@ -400,7 +437,7 @@ fn run(
                     Err(_) => break,
                 }
             }
-            if batch.len() >= max_batch {
+            if batch.len() >= max_batch || !carry.is_empty() {
                 break;
             }
             let wait = if batch.iter().any(|j| matches!(j, Job::Advance { .. })) {
@@ -431,6 +468,7 @@ fn run(
             input.clear();
             windows.clear();
             lanes.clear();
+            lanes.append(&mut carry);
             for job in batch.drain(..) {
                 match job {
                     Job::Window {
@@ -503,7 +541,9 @@ fn run(
                 items += lanes.len();
                 match &tcn {
                     Some(tcn) => {
-                        advance_lanes(tcn, &mut lanes, &mut scratch, &mut step_in, &mut step_out)
+                        advance_lanes(tcn, &mut lanes, &mut scratch, &mut step_in, &mut step_out);
+                        // What is left goes on in the next batch.
+                        carry.extend(lanes.drain(..).filter(|l| l.head.is_some()));
                     }
                     None => {
                         for lane in &mut lanes {
@@ -522,6 +562,9 @@ fn run(
         batch.clear();
         windows.clear();
         lanes.clear();
+        if ran.is_err() {
+            carry.clear();
+        }
         let items = match ran {
             Ok(items) => {
                 panics_in_a_row.store(0, Ordering::Relaxed);
@@ -537,7 +580,9 @@ fn run(
         };
         let took = started.elapsed();
         recent = (recent * 3 + took) / 4;
-        arrivals.batch_ran(jobs);
+        if opened_by_job {
+            arrivals.batch_ran(jobs);
+        }
         duration.observe(took.as_secs_f64());
         sizes.observe(items as f64);
     }
@@ -551,9 +596,10 @@ pub fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
-/// Steps every lane's pending samples in rounds: each round advances every lane with samples
-/// left by one sample, in one batched [`TcnModel::step`]; a job whose last sample is done is
-/// answered with the score of that sample.
+/// Steps the lanes' pending samples in rounds, at most [`MAX_ROUNDS`]: each round advances every
+/// lane with samples left by one sample, in one batched [`TcnModel::step`]; a job whose last
+/// sample is done is answered with the score of that sample. Lanes with samples left after the
+/// last round keep their place (`pos`) for the next batch.
 fn advance_lanes(
     tcn: &TcnModel,
     lanes: &mut [Lane],
@@ -565,7 +611,7 @@ fn advance_lanes(
     let c = tcn.spec.channels;
     let per = tcn.spec.branches * tcn.spec.heads;
     let mut active: Vec<usize> = Vec::with_capacity(lanes.len());
-    loop {
+    for _ in 0..MAX_ROUNDS {
         // This round: every lane with an advance left, its next sample, its state locked.
         active.clear();
         step_in.clear();
@@ -1205,6 +1251,56 @@ mod tests {
             }
         }
         assert_eq!(lock(&sa).samples_seen(), 5);
+    }
+
+    #[test]
+    fn a_long_advance_goes_on_over_batches_beside_the_others_and_in_order() {
+        let r = rig(cfg(64, 64));
+        let tcn = r.model.incremental.model().expect("incremental").clone();
+        let c = tcn.spec.channels;
+        let (sa, sb) = (
+            r.batcher.new_state().unwrap(),
+            r.batcher.new_state().unwrap(),
+        );
+        let due = || Instant::now() + LIMIT;
+        // A stream's first window: far more samples than one batch steps a stream by.
+        let long = samples(6, 2 * MAX_ROUNDS + 3, c);
+        let w1 = r.submit(0.1);
+        r.call();
+        let ra = r
+            .batcher
+            .submit_advance(sa.clone(), true, long.clone(), due());
+        let w2 = r.submit(0.2);
+        r.act(Act::Answer);
+        assert_score(r.score(w1), 0.1);
+        // Batch 2 holds the long advance and a window; windows run first.
+        r.call();
+        assert_eq!(lock(&sa).samples_seen(), 0);
+        // Queued while batch 2 runs: another stream's one sample, and the long stream's next.
+        let w3 = r.submit(0.3);
+        let b = samples(7, 1, c);
+        let rb = r
+            .batcher
+            .submit_advance(sb.clone(), false, b.clone(), due());
+        let a2 = samples(8, 1, c);
+        let ra2 = r
+            .batcher
+            .submit_advance(sa.clone(), false, a2.clone(), due());
+        r.act(Act::Answer);
+        assert_score(r.score(w2), 0.2);
+        // Batch 3: batch 2 stepped the long advance by MAX_ROUNDS samples only.
+        r.call();
+        assert_eq!(lock(&sa).samples_seen(), MAX_ROUNDS as u64);
+        r.act(Act::Answer);
+        assert_score(r.score(w3), 0.3);
+        // The other stream's sample did not wait for the rest of the long advance; both come
+        // out as stepped one by one, and the long stream's next sample after its first window.
+        assert_close(r.score(rb), advanced(&tcn, &mut tcn.new_state(), &b));
+        let mut ref_a = tcn.new_state();
+        assert_close(r.score(ra), advanced(&tcn, &mut ref_a, &long));
+        assert_close(r.score(ra2), advanced(&tcn, &mut ref_a, &a2));
+        assert_eq!(lock(&sa).samples_seen(), (long.len() / c + 1) as u64);
+        assert_eq!(lock(&sb).samples_seen(), 1);
     }
 
     #[test]

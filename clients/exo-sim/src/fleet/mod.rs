@@ -82,6 +82,11 @@ pub struct FleetConfig {
     /// and fails over to the next on a lost stream (see `exogate_client`). One entry: one box.
     pub servers: Vec<String>,
     pub devices: usize,
+    /// How many device numbers come before this fleet's first: its devices are
+    /// `device_id(first_device)`, ... (0: `exo-001`, ...). Simulators run side by side against
+    /// the same servers need ids of their own (a stream opened under a device id supersedes the
+    /// one open under it).
+    pub first_device: usize,
     /// Wall-clock length of the run.
     pub duration: Duration,
     /// Models, assigned to the devices round-robin.
@@ -222,6 +227,7 @@ impl FleetConfig {
         Self {
             servers: servers.into_iter().map(Into::into).collect(),
             devices,
+            first_device: 0,
             duration,
             models: vec![DEFAULT_MODEL.to_string()],
             rate_hz: crate::RATE_HZ,
@@ -245,10 +251,15 @@ impl FleetConfig {
     /// `exogate_client::rendezvous_order`): its home box first, then the boxes it fails over to.
     pub fn server_order(&self, i: usize) -> Vec<String> {
         let endpoints = self.endpoints();
-        exogate_client::rendezvous_order(&device_id(i), &endpoints)
+        exogate_client::rendezvous_order(&self.device_id(i), &endpoints)
             .into_iter()
             .map(|k| endpoints[k].clone())
             .collect()
+    }
+
+    /// The id of this fleet's device `i` (0-based).
+    pub fn device_id(&self, i: usize) -> String {
+        device_id(self.first_device + i)
     }
 
     /// Whether the fleet spans several boxes (the report then adds the failover figures).
@@ -385,7 +396,7 @@ pub async fn run(cfg: &FleetConfig, stop: CancellationToken) -> anyhow::Result<F
     let mut sources = Vec::with_capacity(cfg.devices);
     let mut nth_faulty = 0;
     for i in 0..cfg.devices {
-        let id = device_id(i);
+        let id = cfg.device_id(i);
         let mut src = match &dataset {
             Some(ds) => source::replay(ds, i, cfg.rate_hz)?,
             None => {
@@ -842,6 +853,11 @@ pub struct FleetArgs {
     /// Number of virtual exoskeletons.
     #[arg(long, default_value_t = 4)]
     pub devices: usize,
+    /// Number of the fleet's first device: its ids are exo-NNN from it. Simulators run side by
+    /// side against the same servers need ids of their own (a stream opened under a device id
+    /// supersedes the one open under it).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub first_device: u32,
     /// Seconds to run (wall clock).
     #[arg(long, default_value_t = 30.0)]
     pub duration: f64,
@@ -934,6 +950,7 @@ impl FleetArgs {
             self.devices,
             Duration::from_secs_f64(self.duration),
         );
+        cfg.first_device = self.first_device as usize - 1;
         cfg.models = self.models.clone();
         cfg.rate_hz = self.rate;
         cfg.hop = self.hop;
@@ -1067,5 +1084,49 @@ mod tests {
         assert_eq!(frame(&["--hop", "3"]), 3);
         assert_eq!(frame(&["--hop", "10"]), 5);
         assert_eq!(frame(&["--hop", "1", "--frame", "5"]), 5);
+    }
+
+    #[test]
+    fn a_fleet_numbers_its_devices_from_its_first() {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            fleet: FleetArgs,
+        }
+        let config = |args: &[&str]| {
+            Cli::try_parse_from(std::iter::once("fleet").chain(args.iter().copied()))
+                .map(|cli| cli.fleet.config().expect("valid config"))
+        };
+        let ids = |cfg: &FleetConfig| {
+            (0..cfg.devices)
+                .map(|i| cfg.device_id(i))
+                .collect::<Vec<_>>()
+        };
+        let first = config(&["--devices", "2"]).expect("valid arguments");
+        assert_eq!(ids(&first), ["exo-001", "exo-002"]);
+        let second = config(&["--devices", "2", "--first-device", "33"]).expect("valid arguments");
+        assert_eq!(ids(&second), ["exo-033", "exo-034"]);
+        // Its devices' boxes follow their own ids.
+        let boxes = config(&[
+            "--server",
+            "127.0.0.1:1,127.0.0.1:2",
+            "--first-device",
+            "33",
+        ])
+        .expect("valid arguments");
+        for i in 0..boxes.devices {
+            assert_eq!(
+                boxes.server_order(i),
+                exogate_client::rendezvous_order(&device_id(32 + i), &boxes.endpoints())
+                    .into_iter()
+                    .map(|k| boxes.endpoints()[k].clone())
+                    .collect::<Vec<_>>()
+            );
+        }
+        assert!(
+            config(&["--first-device", "0"]).is_err(),
+            "ids start at exo-001"
+        );
     }
 }
