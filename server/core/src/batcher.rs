@@ -92,12 +92,21 @@ enum Job {
         deadline: Instant,
         reply: oneshot::Sender<ScoreReply>,
     },
+    /// An advance whose score nobody waits for ([`Batcher::submit_feed`]): no reply, and no
+    /// deadline (the state must see every sample; there is no decision to be late).
+    Feed {
+        state: SharedState,
+        reset: bool,
+        samples: Vec<f32>,
+    },
 }
 
 impl Job {
-    fn deadline(&self) -> Instant {
+    /// When the job's answer is due; `None` for a feed.
+    fn deadline(&self) -> Option<Instant> {
         match self {
-            Self::Window { deadline, .. } | Self::Advance { deadline, .. } => *deadline,
+            Self::Window { deadline, .. } | Self::Advance { deadline, .. } => Some(*deadline),
+            Self::Feed { .. } => None,
         }
     }
 }
@@ -121,6 +130,7 @@ impl std::fmt::Debug for Job {
         match self {
             Self::Window { .. } => f.write_str("Job::Window"),
             Self::Advance { .. } => f.write_str("Job::Advance"),
+            Self::Feed { .. } => f.write_str("Job::Feed"),
         }
     }
 }
@@ -200,7 +210,7 @@ impl Batcher {
         self.tcn.as_ref().map_or(0, |t| t.state_bytes())
     }
 
-    fn send(&self, job: Job, reply_of: impl FnOnce(Job) -> oneshot::Sender<ScoreReply>) {
+    fn send(&self, job: Job, reply_of: impl FnOnce(Job) -> Option<oneshot::Sender<ScoreReply>>) {
         match self.tx.try_send(job) {
             Ok(()) => {}
             Err(TrySendError::Full(job)) => {
@@ -208,14 +218,18 @@ impl Batcher {
                     .overload
                     .with_label_values(&["queue_full"])
                     .inc();
-                let _ = reply_of(job).send(Err(ScoreFailure::Overload(
-                    "the model's inference queue is full (server overloaded)".into(),
-                )));
+                if let Some(reply) = reply_of(job) {
+                    let _ = reply.send(Err(ScoreFailure::Overload(
+                        "the model's inference queue is full (server overloaded)".into(),
+                    )));
+                }
             }
             Err(TrySendError::Disconnected(job)) => {
-                let _ = reply_of(job).send(Err(ScoreFailure::Model(
-                    "the model's inference thread has stopped".into(),
-                )));
+                if let Some(reply) = reply_of(job) {
+                    let _ = reply.send(Err(ScoreFailure::Model(
+                        "the model's inference thread has stopped".into(),
+                    )));
+                }
             }
         }
     }
@@ -260,14 +274,49 @@ impl Batcher {
     }
 }
 
-fn reply_of(job: Job) -> oneshot::Sender<ScoreReply> {
+fn reply_of(job: Job) -> Option<oneshot::Sender<ScoreReply>> {
     match job {
-        Job::Window { reply, .. } | Job::Advance { reply, .. } => reply,
+        Job::Window { reply, .. } | Job::Advance { reply, .. } => Some(reply),
+        Job::Feed { .. } => None,
     }
 }
 
-/// One incremental advance of a batch: (reset, samples, expired, reply).
-type AdvanceJob = (bool, Vec<f32>, bool, oneshot::Sender<ScoreReply>);
+impl Batcher {
+    /// Queues an advance of `state` by `samples` whose score nobody waits for: a window still
+    /// coming in (`StreamGate::take_feed`), stepped as it arrives, in order with the stream's
+    /// other jobs. A refusal (the queue is full, or the thread stopped) hands `(reset,
+    /// samples)` back, for the stream's next step to carry: the state loses none of them.
+    pub fn submit_feed(
+        &self,
+        state: SharedState,
+        reset: bool,
+        samples: Vec<f32>,
+    ) -> Result<(), (bool, Vec<f32>)> {
+        let refused = |job| match job {
+            Job::Feed { reset, samples, .. } => Err((reset, samples)),
+            // Not what this sends: nothing of a feed to hand back.
+            Job::Window { .. } | Job::Advance { .. } => Err((true, Vec::new())),
+        };
+        match self.tx.try_send(Job::Feed {
+            state,
+            reset,
+            samples,
+        }) {
+            Ok(()) => Ok(()),
+            Err(TrySendError::Full(job)) => {
+                self.metrics
+                    .overload
+                    .with_label_values(&["queue_full"])
+                    .inc();
+                refused(job)
+            }
+            Err(TrySendError::Disconnected(job)) => refused(job),
+        }
+    }
+}
+
+/// One incremental advance of a batch: (reset, samples, expired, reply; none for a feed).
+type AdvanceJob = (bool, Vec<f32>, bool, Option<oneshot::Sender<ScoreReply>>);
 
 /// One stream's advances in a batch, oldest first. A stream almost always has one per batch: it
 /// is held inline, and only a stream with several queued behind it uses the deque (an empty
@@ -345,13 +394,15 @@ impl ArrivalRate {
     }
 }
 
-/// Samples one batch advances a stream by, at most. A longer advance (a stream's first window:
-/// 175 samples; the re-feed after a model swap; a large frame) goes on in the next batches,
-/// beside every other stream's next samples, instead of holding the thread for all its steps:
-/// 175 steps of one stream take ~4.5 ms (AMD EPYC, batch 1), most of a 175 Hz period, and every
-/// job that queued behind them missed its deadline. A batch with a long advance in it costs at
-/// most this many rounds of its streams' steps.
-pub const MAX_ROUNDS: usize = 8;
+/// Stream-steps a batch runs past its first round, at most. The first round steps every stream
+/// of the batch by one sample (a stream whose advance is one sample, as at hop 1, is answered
+/// in it); rounds go on for the streams with samples left only within this budget, and what is
+/// left goes on in the next batches, beside every other stream's next samples. Without it a
+/// long advance (a stream's first window, 175 samples; the re-feed after a model swap; a large
+/// frame) held the thread for all its steps: 48 devices connecting at once brought 8,400 steps
+/// in one batch, ~170 ms, and every job queued behind them missed its deadline. With it a
+/// batch costs at most its first round and this many steps (~3 ms on AMD EPYC at 64 streams).
+pub const EXTRA_STEPS: usize = 128;
 
 /// Longest sleep of the inference thread while it gathers a batch.
 const SLICE: Duration = Duration::from_micros(200);
@@ -412,7 +463,8 @@ fn run(
             }
         };
         let opened = Instant::now();
-        let mut earliest = opened;
+        // The earliest deadline in the batch (feeds have none).
+        let mut earliest: Option<Instant> = None;
         // The arrival rate is read from the batches new jobs open (one made of carried work
         // alone says nothing about arrivals).
         let opened_by_job = first.is_some();
@@ -431,7 +483,10 @@ fn run(
             while batch.len() < max_batch {
                 match rx.try_recv() {
                     Ok(j) => {
-                        earliest = earliest.min(j.deadline());
+                        earliest = match (earliest, j.deadline()) {
+                            (Some(a), Some(b)) => Some(a.min(b)),
+                            (a, b) => a.or(b),
+                        };
                         batch.push(j);
                     }
                     Err(_) => break,
@@ -451,7 +506,10 @@ fn run(
             } else {
                 Duration::ZERO
             };
-            let until = (opened + wait).min(earliest.checked_sub(recent).unwrap_or(opened));
+            let until = match earliest {
+                Some(e) => (opened + wait).min(e.checked_sub(recent).unwrap_or(opened)),
+                None => opened + wait,
+            };
             let now = Instant::now();
             if until <= now {
                 break;
@@ -486,22 +544,33 @@ fn run(
                             windows.push(reply);
                         }
                     }
-                    Job::Advance {
-                        state,
-                        reset,
-                        samples,
-                        deadline,
-                        reply,
-                    } => {
-                        let expired = deadline <= now;
+                    job @ (Job::Advance { .. } | Job::Feed { .. }) => {
+                        let (state, reset, samples, expired, reply) = match job {
+                            Job::Advance {
+                                state,
+                                reset,
+                                samples,
+                                deadline,
+                                reply,
+                            } => (state, reset, samples, deadline <= now, Some(reply)),
+                            Job::Feed {
+                                state,
+                                reset,
+                                samples,
+                            } => (state, reset, samples, false, None),
+                            Job::Window { .. } => continue,
+                        };
                         if let Some(c) = step_channels
                             && (samples.is_empty() || !samples.len().is_multiple_of(c))
                         {
-                            // Empty or ragged: cannot advance; answered now.
-                            let _ = reply.send(Err(ScoreFailure::Model(format!(
-                                "incremental advance of {} values is not a whole number of {c}-channel samples",
-                                samples.len()
-                            ))));
+                            // Empty or ragged: cannot advance; answered now (a feed is made
+                            // of whole samples by the gate, so this is never one).
+                            if let Some(reply) = reply {
+                                let _ = reply.send(Err(ScoreFailure::Model(format!(
+                                    "incremental advance of {} values is not a whole number of {c}-channel samples",
+                                    samples.len()
+                                ))));
+                            }
                             continue;
                         }
                         let job = (reset, samples, expired, reply);
@@ -548,6 +617,7 @@ fn run(
                     None => {
                         for lane in &mut lanes {
                             for (_, _, _, reply) in lane.drain() {
+                                let Some(reply) = reply else { continue };
                                 let _ = reply.send(Err(ScoreFailure::Model(
                                     "this model has no incremental mode".into(),
                                 )));
@@ -596,10 +666,10 @@ pub fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
-/// Steps the lanes' pending samples in rounds, at most [`MAX_ROUNDS`]: each round advances every
-/// lane with samples left by one sample, in one batched [`TcnModel::step`]; a job whose last
-/// sample is done is answered with the score of that sample. Lanes with samples left after the
-/// last round keep their place (`pos`) for the next batch.
+/// Steps the lanes' pending samples in rounds: each round advances every lane with samples left
+/// by one sample, in one batched [`TcnModel::step`]; a job whose last sample is done is answered
+/// with the score of that sample. After the first round, rounds go on within [`EXTRA_STEPS`];
+/// lanes with samples left then keep their place (`pos`) for the next batch.
 fn advance_lanes(
     tcn: &TcnModel,
     lanes: &mut [Lane],
@@ -611,7 +681,9 @@ fn advance_lanes(
     let c = tcn.spec.channels;
     let per = tcn.spec.branches * tcn.spec.heads;
     let mut active: Vec<usize> = Vec::with_capacity(lanes.len());
-    for _ in 0..MAX_ROUNDS {
+    let mut budget: Option<usize> = None;
+    let mut spent = 0usize;
+    while budget.is_none_or(|b| spent < b) {
         // This round: every lane with an advance left, its next sample, its state locked.
         active.clear();
         step_in.clear();
@@ -634,6 +706,8 @@ fn advance_lanes(
         if active.is_empty() {
             break;
         }
+        spent += active.len();
+        budget.get_or_insert(active.len() + EXTRA_STEPS);
         {
             let mut refs: Vec<&mut TcnState> = guards.iter_mut().map(|g| &mut **g).collect();
             tcn.step(&mut refs, step_in, step_out, scratch);
@@ -645,7 +719,7 @@ fn advance_lanes(
             let rows = lane.head.as_ref().map_or(0, |j| j.1.len() / c);
             if lane.pos >= rows {
                 lane.pos = 0;
-                if let Some((_, _, expired, reply)) = lane.pop() {
+                if let Some((_, _, expired, Some(reply))) = lane.pop() {
                     let score = ensemble_variance(
                         &step_out[k * per..(k + 1) * per],
                         tcn.spec.branches,
@@ -1264,7 +1338,7 @@ mod tests {
         );
         let due = || Instant::now() + LIMIT;
         // A stream's first window: far more samples than one batch steps a stream by.
-        let long = samples(6, 2 * MAX_ROUNDS + 3, c);
+        let long = samples(6, 2 * EXTRA_STEPS + 3, c);
         let w1 = r.submit(0.1);
         r.call();
         let ra = r
@@ -1288,9 +1362,9 @@ mod tests {
             .submit_advance(sa.clone(), false, a2.clone(), due());
         r.act(Act::Answer);
         assert_score(r.score(w2), 0.2);
-        // Batch 3: batch 2 stepped the long advance by MAX_ROUNDS samples only.
+        // Batch 3: batch 2 stepped the long advance by its first round and the extra steps only.
         r.call();
-        assert_eq!(lock(&sa).samples_seen(), MAX_ROUNDS as u64);
+        assert_eq!(lock(&sa).samples_seen(), 1 + EXTRA_STEPS as u64);
         r.act(Act::Answer);
         assert_score(r.score(w3), 0.3);
         // The other stream's sample did not wait for the rest of the long advance; both come

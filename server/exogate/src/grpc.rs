@@ -1168,6 +1168,19 @@ impl<'s> StreamTask<'s> {
             );
             self.pending.push(reply, received);
         }
+        // A window still coming in reaches the model state as it arrives, after this frame's
+        // steps: no advance of a whole window at its end (the batcher spreads such advances
+        // too, but they cost the stream that carries them its deadline).
+        if let Some(state) = &self.p.tcn_state
+            && let Some((reset, samples)) = self.p.gate.take_feed()
+            && let Err((reset, samples)) =
+                self.p
+                    .loaded
+                    .batcher
+                    .submit_feed(state.clone(), reset, samples)
+        {
+            self.p.gate.feed_refused(reset, samples);
+        }
     }
 
     /// Counts a refusal for running ahead of real time, with a log line naming the client at

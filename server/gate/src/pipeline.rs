@@ -149,6 +149,9 @@ pub struct StreamGate {
     incremental: bool,
     feed: Vec<f32>,
     feed_reset: bool,
+    /// Incremental mode: no advance since the feed last restarted (the stream's first window,
+    /// or the first after a restart, is still coming in); see [`StreamGate::take_feed`].
+    warming: bool,
     /// Incremental mode: after a failed step the model state may have missed samples; scores
     /// before this sample are not trusted (it heals once a window of samples went through).
     untrusted_until: u64,
@@ -186,6 +189,7 @@ impl StreamGate {
             incremental: false,
             feed: Vec::new(),
             feed_reset: true,
+            warming: true,
             untrusted_until: 0,
             origin: None,
             track: None,
@@ -217,12 +221,45 @@ impl StreamGate {
                 self.feed.push(self.model.standardise(ch, v));
             }
         }
-        let cap = self.model.window() * c;
+        self.cap_feed();
+    }
+
+    /// Keeps at most one window of samples in the feed (see [`StreamGate::feed_rows`]).
+    fn cap_feed(&mut self) {
+        let cap = self.model.window() * self.model.channels();
         if self.feed.len() > cap {
             let excess = self.feed.len() - cap;
             self.feed.drain(..excess);
             self.feed_reset = true;
         }
+    }
+
+    /// Incremental mode, while a window is still coming in (a stream's first, or the first
+    /// after a restart): the samples accepted so far that no step carries, to advance the model
+    /// state through now, with no score and no decision; whether the state restarts before
+    /// them. Taken, they are not in the next `Advance`, which carries only what came after.
+    /// Without it the window's samples reach the model as one advance of a whole window at its
+    /// end (175 steps of one stream: most of a 175 Hz period of the inference thread); taken
+    /// after each frame, they reach it as they arrive. The model state, and every score, is
+    /// the same either way. `None` when there is nothing to take, and once the window is whole.
+    pub fn take_feed(&mut self) -> Option<(bool, Vec<f32>)> {
+        if !self.incremental || !self.warming || self.feed.is_empty() {
+            return None;
+        }
+        Some((
+            std::mem::replace(&mut self.feed_reset, false),
+            std::mem::take(&mut self.feed),
+        ))
+    }
+
+    /// Samples from [`StreamGate::take_feed`] that the model could not take (its queue was
+    /// full): they go back ahead of the feed, for the next step to carry.
+    pub fn feed_refused(&mut self, reset: bool, samples: Vec<f32>) {
+        let mut feed = samples;
+        feed.extend_from_slice(&self.feed);
+        self.feed = feed;
+        self.feed_reset |= reset;
+        self.cap_feed();
     }
 
     pub fn model(&self) -> &Arc<GateModel> {
@@ -251,6 +288,7 @@ impl StreamGate {
         if pushed.restarted {
             self.feed.clear();
             self.feed_reset = true;
+            self.warming = true;
         }
         let c = self.model.channels();
         let mut fed = 0;
@@ -260,6 +298,7 @@ impl StreamGate {
                     let upto = (end - seq + 1) as usize;
                     self.feed_rows(&samples[fed * c..upto * c]);
                     fed = upto;
+                    self.warming = false;
                     out.push(Step::Advance {
                         seq: end,
                         reset: std::mem::replace(&mut self.feed_reset, false),
@@ -303,6 +342,7 @@ impl StreamGate {
         if self.incremental {
             self.feed.clear();
             self.feed_reset = true;
+            self.warming = true;
         }
     }
 
@@ -905,6 +945,106 @@ mod tests {
             }
         ));
         assert!(matches!(steps[1], Step::Score { seq: 3, .. }));
+    }
+
+    /// The samples a gate handed to the model (advances, and feeds when `take` is set), as the
+    /// runs of samples between two restarts of the model state.
+    fn fed_runs(g: &mut StreamGate, frames: &[(u64, u64)], take: bool) -> Vec<Vec<f32>> {
+        let (mut steps, mut runs) = (Vec::new(), Vec::<Vec<f32>>::new());
+        let mut piece = |reset: bool, s: Vec<f32>, runs: &mut Vec<Vec<f32>>| {
+            if reset || runs.is_empty() {
+                runs.push(Vec::new());
+            }
+            runs.last_mut().map(|r| r.extend(s));
+        };
+        for &(seq, n) in frames {
+            g.push_frames(seq, &samples(seq, n), &mut steps);
+            for step in steps.drain(..) {
+                if let Step::Advance { reset, samples, .. } = step {
+                    piece(reset, samples, &mut runs);
+                }
+            }
+            if take {
+                if let Some((reset, s)) = g.take_feed() {
+                    assert!(!s.is_empty());
+                    piece(reset, s, &mut runs);
+                }
+            }
+        }
+        runs
+    }
+
+    #[test]
+    fn a_window_coming_in_is_fed_as_it_arrives_and_the_model_sees_the_same_samples() {
+        // Hop 2, window 4: the first window comes in over three frames, then a gap restarts it.
+        let frames = [
+            (0, 1),
+            (1, 2),
+            (3, 3),
+            (6, 1),
+            (7, 2),
+            (20, 2),
+            (22, 3),
+            (25, 1),
+        ];
+        let m = incremental_model(4);
+        let mut whole = StreamGate::with_incremental(m.clone(), 2, GateConfig::default());
+        let mut fed = StreamGate::with_incremental(m.clone(), 2, GateConfig::default());
+        assert_eq!(
+            fed_runs(&mut fed, &frames, true),
+            fed_runs(&mut whole, &frames, false),
+            "the same samples, in the same order, restarting at the same places"
+        );
+        // Fed as they come, no advance carries a window that was still coming in.
+        let mut g = StreamGate::with_incremental(m, 2, GateConfig::default());
+        let mut steps = Vec::new();
+        g.push_frames(0, &samples(0, 3), &mut steps);
+        assert!(steps.is_empty());
+        let (reset, first) = g.take_feed().expect("the window so far");
+        assert!(reset, "the first piece restarts the state");
+        assert_eq!(first.len(), 3 * 2);
+        assert_eq!(g.take_feed(), None, "taken once");
+        g.push_frames(3, &samples(3, 1), &mut steps);
+        assert_eq!(advances(&steps), vec![(3, false, 1)]);
+        // Once the window is whole, the feed waits for the next advance as before (hop 2).
+        steps.clear();
+        g.push_frames(4, &samples(4, 1), &mut steps);
+        assert!(steps.is_empty());
+        assert_eq!(g.take_feed(), None);
+        g.push_frames(5, &samples(5, 1), &mut steps);
+        assert_eq!(advances(&steps), vec![(5, false, 2)]);
+    }
+
+    #[test]
+    fn a_refused_feed_goes_back_ahead_of_the_next_samples() {
+        let mut g = StreamGate::with_incremental(incremental_model(4), 1, GateConfig::default());
+        let mut steps = Vec::new();
+        g.push_frames(0, &samples(0, 2), &mut steps);
+        let (reset, s) = g.take_feed().expect("the window so far");
+        // The model's queue was full: the samples come back.
+        g.feed_refused(reset, s);
+        g.push_frames(2, &samples(2, 1), &mut steps);
+        let (reset, s) = g.take_feed().expect("the window so far");
+        assert!(reset, "the restart the refused piece carried is kept");
+        assert_eq!(s.len(), 3 * 2, "the refused samples, then the new one");
+        g.feed_refused(reset, s);
+        g.push_frames(3, &samples(3, 1), &mut steps);
+        assert_eq!(
+            advances(&steps),
+            vec![(3, true, 4)],
+            "the advance carries them all"
+        );
+        let Step::Advance { samples: all, .. } = &steps[0] else {
+            panic!("an advance")
+        };
+        let mut reference =
+            StreamGate::with_incremental(incremental_model(4), 1, GateConfig::default());
+        let mut want = Vec::new();
+        reference.push_frames(0, &samples(0, 4), &mut want);
+        let Some(Step::Advance { samples: want, .. }) = want.pop() else {
+            panic!("an advance")
+        };
+        assert_eq!(all, &want);
     }
 
     #[test]

@@ -726,11 +726,16 @@ async fn push_loop(
         // in-flight bound).
         let (limit, mut budget) = match cfg.pacing {
             Pacing::Realtime => {
-                tokio::select! {
-                    _ = tick.tick() => {}
+                let at = tokio::select! {
+                    at = tick.tick() => at.into_std(),
                     () = stop.cancelled() => break,
-                }
-                let due = (t0.elapsed().as_secs_f64() * cfg.rate_hz) as u64 + 1;
+                };
+                // The samples due by the tick's own instant, as a device's control loop on a
+                // hardware timer sends them. tokio's timer wakes up to a millisecond late: read
+                // then, the wall clock put the next sample into this frame whenever the phase
+                // sat within that of a sample's time (a frame of two, then none: two periods
+                // without a decision, past the client's watchdog).
+                let due = (at.saturating_duration_since(t0).as_secs_f64() * cfg.rate_hz) as u64 + 1;
                 (due, 4096usize)
             }
             Pacing::MaxSpeed { max_in_flight } => {

@@ -863,6 +863,154 @@ async fn flooders_do_not_push_paced_devices_past_their_deadlines() {
     flood_rt.shutdown_background();
 }
 
+/// Devices connecting all at once (a fleet booting, another box's devices failing over here)
+/// bring their first windows together: each a whole window through the incremental state. The
+/// devices already streaming must keep their deadlines meanwhile.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines() {
+    let _timing = TIMING.write().await;
+    let mut cfg = config(&repository());
+    cfg.stream.deadline = None; // one control period: the real deadline
+    let server = start(cfg).await;
+    let addr = server.grpc_addr;
+    let clients = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    // The storm's own work runs at background priority: the test measures what the server lets
+    // a storm do to the devices streaming, not the load generator sharing its two cores.
+    let storm_rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .on_thread_start(|| {
+            let _ = exogate_core::niceness::lower_current_thread();
+        })
+        .enable_all()
+        .build()
+        .unwrap();
+    let run_for = Duration::from_secs(9);
+    // Four paced devices at 175 Hz, hop 5 (a decision every 28.6 ms, the deadline).
+    let mut paced = Vec::new();
+    for dev in 0..4u64 {
+        paced.push(clients.spawn(async move {
+            tokio::time::sleep(Duration::from_millis(100 * dev)).await;
+            let mut c = pb::gate_client::GateClient::connect(format!("http://{addr}"))
+                .await
+                .unwrap();
+            let hop = 5u64;
+            let mut s = open(
+                &mut c,
+                open_as(MODEL, &format!("steady-{dev}"), 0, hop as u32),
+            )
+            .await
+            .unwrap();
+            let (dtx, mut drx) = mpsc::unbounded_channel();
+            let reader = tokio::spawn(async move {
+                while let Ok(Some(d)) = s.rx.message().await {
+                    let _ = dtx.send(d);
+                }
+            });
+            s.tx.send(frames(0, walk(0, 175))).await.unwrap();
+            let mut t = 175u64;
+            let mut tick = tokio::time::interval(Duration::from_secs_f64(hop as f64 / 175.0));
+            let t0 = Instant::now();
+            while t0.elapsed() < run_for {
+                tick.tick().await;
+                s.tx.send(frames(t, walk(t, hop))).await.unwrap();
+                t += hop;
+            }
+            drop(s.tx);
+            let _ = reader.await;
+            let mut ds = Vec::new();
+            while let Ok(d) = drx.try_recv() {
+                ds.push(d);
+            }
+            ds
+        }));
+    }
+    // Three storms, 2 s apart once the steady devices assist: 48 devices open at once, each
+    // with its first window in one frame, then stream at hop 1 for a second and leave.
+    let mut storms = Vec::new();
+    for wave in 0..3u64 {
+        for dev in 0..48u64 {
+            storms.push(storm_rt.spawn(async move {
+                tokio::time::sleep(Duration::from_millis(2500 + 2000 * wave)).await;
+                let Ok(mut c) =
+                    pb::gate_client::GateClient::connect(format!("http://{addr}")).await
+                else {
+                    return 0;
+                };
+                let Ok(mut s) =
+                    open(&mut c, open_as(MODEL, &format!("storm-{wave}-{dev}"), 0, 1)).await
+                else {
+                    return 0;
+                };
+                let drain = tokio::spawn(async move {
+                    let mut n = 0usize;
+                    while let Ok(Some(_)) = s.rx.message().await {
+                        n += 1;
+                    }
+                    n
+                });
+                let _ = s.tx.send(frames(0, walk(dev * 7, 175))).await;
+                let mut tick = tokio::time::interval(Duration::from_secs_f64(5.0 / 175.0));
+                for t in (175..350u64).step_by(5) {
+                    tick.tick().await;
+                    if s.tx.send(frames(t, walk(dev * 7 + t, 5))).await.is_err() {
+                        break;
+                    }
+                }
+                drop(s.tx);
+                drain.await.unwrap_or(0)
+            }));
+        }
+    }
+    // From each steady stream's second window on (its first is disengaged whatever its timing).
+    let mut all = Vec::new();
+    for p in paced {
+        all.extend(p.await.unwrap().into_iter().filter(|d| d.seq >= 2 * 175));
+    }
+    let mut storm_decisions = 0;
+    for s in storms {
+        storm_decisions += tokio::time::timeout(Duration::from_secs(30), s)
+            .await
+            .map_or(0, |r| r.unwrap_or(0));
+    }
+    let late: Vec<_> = all
+        .iter()
+        .filter(|d| reason(d) == pb::Reason::Deadline)
+        .collect();
+    for d in &late {
+        eprintln!(
+            "late: {} seq {} {} us {}",
+            d.device_id, d.seq, d.server_latency_us, d.detail
+        );
+    }
+    eprintln!(
+        "steady decisions {}, deadline {}; storm decisions {storm_decisions}",
+        all.len(),
+        late.len()
+    );
+    assert!(all.len() >= 4 * 250, "{} decisions", all.len());
+    assert!(
+        storm_decisions >= 3 * 48 * 20,
+        "the storms were served ({storm_decisions} decisions)"
+    );
+    assert!(
+        (late.len() as f64) < 0.01 * all.len() as f64,
+        "{} of {} steady decisions missed their deadline while devices connected",
+        late.len(),
+        all.len()
+    );
+    assert!(
+        all.iter().any(|d| d.assist),
+        "the steady devices are walking and assisted"
+    );
+    server.stop().await.unwrap();
+    clients.shutdown_background();
+    storm_rt.shutdown_background();
+}
+
 // ---------------------------------------------------------------------------------------------
 // Model change.
 
