@@ -951,11 +951,13 @@ mod tests {
     /// runs of samples between two restarts of the model state.
     fn fed_runs(g: &mut StreamGate, frames: &[(u64, u64)], take: bool) -> Vec<Vec<f32>> {
         let (mut steps, mut runs) = (Vec::new(), Vec::<Vec<f32>>::new());
-        let mut piece = |reset: bool, s: Vec<f32>, runs: &mut Vec<Vec<f32>>| {
+        let piece = |reset: bool, s: Vec<f32>, runs: &mut Vec<Vec<f32>>| {
             if reset || runs.is_empty() {
                 runs.push(Vec::new());
             }
-            runs.last_mut().map(|r| r.extend(s));
+            if let Some(r) = runs.last_mut() {
+                r.extend(s);
+            }
         };
         for &(seq, n) in frames {
             g.push_frames(seq, &samples(seq, n), &mut steps);
