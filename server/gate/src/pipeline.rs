@@ -966,11 +966,9 @@ mod tests {
                     piece(reset, samples, &mut runs);
                 }
             }
-            if take {
-                if let Some((reset, s)) = g.take_feed() {
-                    assert!(!s.is_empty());
-                    piece(reset, s, &mut runs);
-                }
+            if take && let Some((reset, s)) = g.take_feed() {
+                assert!(!s.is_empty());
+                piece(reset, s, &mut runs);
             }
         }
         runs
