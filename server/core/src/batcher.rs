@@ -272,16 +272,7 @@ impl Batcher {
         );
         rx
     }
-}
 
-fn reply_of(job: Job) -> Option<oneshot::Sender<ScoreReply>> {
-    match job {
-        Job::Window { reply, .. } | Job::Advance { reply, .. } => Some(reply),
-        Job::Feed { .. } => None,
-    }
-}
-
-impl Batcher {
     /// Queues an advance of `state` by `samples` whose score nobody waits for: a window still
     /// coming in (`StreamGate::take_feed`), stepped as it arrives, in order with the stream's
     /// other jobs. A refusal (the queue is full, or the thread stopped) hands `(reset,
@@ -312,6 +303,13 @@ impl Batcher {
             }
             Err(TrySendError::Disconnected(job)) => refused(job),
         }
+    }
+}
+
+fn reply_of(job: Job) -> Option<oneshot::Sender<ScoreReply>> {
+    match job {
+        Job::Window { reply, .. } | Job::Advance { reply, .. } => Some(reply),
+        Job::Feed { .. } => None,
     }
 }
 
