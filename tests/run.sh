@@ -39,6 +39,9 @@ cargo clippy --workspace --all-targets --locked -- -D warnings
 step "cargo test"
 cargo test --workspace --locked
 
+step "timing tests, each alone (the ignored ones: they measure deadlines on the two shared cores)"
+cargo test -p exogate --test it --locked -- --ignored
+
 step "fuzz targets (tests/fuzz.sh: harness tests, regressions, 30 s of libFuzzer per target)"
 bash tests/fuzz.sh
 

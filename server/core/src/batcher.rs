@@ -102,6 +102,29 @@ enum Job {
 }
 
 impl Job {
+    /// The stream state an advance or feed steps.
+    fn state(&self) -> Option<&SharedState> {
+        match self {
+            Self::Advance { state, .. } | Self::Feed { state, .. } => Some(state),
+            Self::Window { .. } => None,
+        }
+    }
+
+    /// Whether the job adds an item to a batch of `batch` with `carry` carried over: a window,
+    /// or a stream not yet in it. A stream's further advances ride along in its lane: what
+    /// [`BatchConfig::max_batch`] bounds is the windows of a call and the streams of a step, not
+    /// how many of a stream's samples queued (a connection storm's riders kept the next
+    /// streams' jobs waiting behind them, a batch of 64 jobs at a time).
+    fn adds_item(&self, batch: &[Job], carry: &[Lane]) -> bool {
+        let Some(state) = self.state() else {
+            return true;
+        };
+        !carry.iter().any(|l| Arc::ptr_eq(&l.state, state))
+            && !batch
+                .iter()
+                .any(|j| j.state().is_some_and(|s| Arc::ptr_eq(s, state)))
+    }
+
     /// When the job's answer is due; `None` for a feed.
     fn deadline(&self) -> Option<Instant> {
         match self {
@@ -466,7 +489,12 @@ fn run(
         // The arrival rate is read from the batches new jobs open (one made of carried work
         // alone says nothing about arrivals).
         let opened_by_job = first.is_some();
+        // Windows and streams in the batch (see `Job::adds_item`).
+        let mut gathered = 0usize;
         if let Some(first) = first {
+            if first.adds_item(&batch, &carry) {
+                gathered += 1;
+            }
             arrivals.batch_opened(opened);
             earliest = first.deadline();
             batch.push(first);
@@ -478,19 +506,22 @@ fn run(
         // a virtual machine). A slice is at most `SLICE`, so a full batch or a job with an
         // earlier deadline closes the window within a slice.
         loop {
-            while batch.len() < max_batch {
+            while gathered < max_batch {
                 match rx.try_recv() {
                     Ok(j) => {
                         earliest = match (earliest, j.deadline()) {
                             (Some(a), Some(b)) => Some(a.min(b)),
                             (a, b) => a.or(b),
                         };
+                        if j.adds_item(&batch, &carry) {
+                            gathered += 1;
+                        }
                         batch.push(j);
                     }
                     Err(_) => break,
                 }
             }
-            if batch.len() >= max_batch || !carry.is_empty() {
+            if gathered >= max_batch || !carry.is_empty() {
                 break;
             }
             let wait = if batch.iter().any(|j| matches!(j, Job::Advance { .. })) {

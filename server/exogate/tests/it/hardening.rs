@@ -867,6 +867,8 @@ async fn flooders_do_not_push_paced_devices_past_their_deadlines() {
 /// bring their first windows together: each a whole window through the incremental state. The
 /// devices already streaming must keep their deadlines meanwhile.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "timing: `make test` runs it alone (tests/run.sh); beside the other tests of this \
+            binary it measures their CPU, not the server's scheduling"]
 async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines() {
     let _timing = TIMING.write().await;
     let mut cfg = config(&repository());
@@ -929,7 +931,8 @@ async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines
         }));
     }
     // Three storms, 2 s apart once the steady devices assist: 48 devices open at once, each
-    // with its first window in one frame, then stream at hop 1 for a second and leave.
+    // with its first window in one frame, stream at hop 1 for a few frames and leave (what is
+    // tested is their first windows, not a sustained load past the server's capacity).
     let mut storms = Vec::new();
     for wave in 0..3u64 {
         for dev in 0..48u64 {
@@ -954,7 +957,7 @@ async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines
                 });
                 let _ = s.tx.send(frames(0, walk(dev * 7, 175))).await;
                 let mut tick = tokio::time::interval(Duration::from_secs_f64(5.0 / 175.0));
-                for t in (175..350u64).step_by(5) {
+                for t in (175..200u64).step_by(5) {
                     tick.tick().await;
                     if s.tx.send(frames(t, walk(dev * 7 + t, 5))).await.is_err() {
                         break;
@@ -992,8 +995,9 @@ async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines
         late.len()
     );
     assert!(all.len() >= 4 * 250, "{} decisions", all.len());
+    // A first window and 25 samples at hop 1: 26 decisions per storm device.
     assert!(
-        storm_decisions >= 3 * 48 * 20,
+        storm_decisions >= 3 * 48 * 26,
         "the storms were served ({storm_decisions} decisions)"
     );
     assert!(
