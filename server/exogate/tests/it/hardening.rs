@@ -1000,8 +1000,35 @@ async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines
         storm_decisions >= 3 * 48 * 26,
         "the storms were served ({storm_decisions} decisions)"
     );
+    // What a storm must not do: hold the inference thread. Unbounded, one batch stepped all 48
+    // first windows (8,400 steps: 0.1-1 s here); bounded, batches stay under 25 ms (under 12 ms
+    // but for a few preempted ones), and 100 ms leaves room for a loaded machine.
+    let text = http_get(server.http_addr, "/metrics").await.1;
+    let series = format!("{{model=\"{MODEL}\",version=\"1\"");
+    let batches = metric(
+        &text,
+        &format!("exogate_inference_duration_seconds_count{series}"),
+    );
+    let within = metric(
+        &text,
+        &format!("exogate_inference_duration_seconds_bucket{series},le=\"0.1\"}}"),
+    );
+    assert!(batches > 0.0, "no batches counted:\n{text}");
+    assert_eq!(
+        batches - within,
+        0.0,
+        "{} of {batches} batches took longer than 100 ms:\n{}",
+        batches - within,
+        text.lines()
+            .filter(|l| l.starts_with("exogate_inference_duration_seconds_bucket"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+    // End to end, with this machine's two cores shared by the test's own clients and the
+    // storms' (the server's share varies from run to run): the steady devices keep nearly
+    // every deadline (unbounded batches: ~11 % late, run alone).
     assert!(
-        (late.len() as f64) < 0.01 * all.len() as f64,
+        (late.len() as f64) < 0.05 * all.len() as f64,
         "{} of {} steady decisions missed their deadline while devices connected",
         late.len(),
         all.len()
