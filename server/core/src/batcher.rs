@@ -557,7 +557,7 @@ fn run(
             lanes.clear();
             lanes.append(&mut carry);
             for job in batch.drain(..) {
-                match job {
+                let (state, job): (SharedState, AdvanceJob) = match job {
                     Job::Window {
                         input: w,
                         deadline,
@@ -572,45 +572,41 @@ fn run(
                             input.extend_from_slice(&w);
                             windows.push(reply);
                         }
+                        continue;
                     }
-                    job @ (Job::Advance { .. } | Job::Feed { .. }) => {
-                        let (state, reset, samples, expired, reply) = match job {
-                            Job::Advance {
-                                state,
-                                reset,
-                                samples,
-                                deadline,
-                                reply,
-                            } => (state, reset, samples, deadline <= now, Some(reply)),
-                            Job::Feed {
-                                state,
-                                reset,
-                                samples,
-                            } => (state, reset, samples, false, None),
-                            Job::Window { .. } => continue,
-                        };
-                        if let Some(c) = step_channels
-                            && (samples.is_empty() || !samples.len().is_multiple_of(c))
-                        {
-                            // Empty or ragged: cannot advance; answered now (a feed is made
-                            // of whole samples by the gate, so this is never one).
-                            if let Some(reply) = reply {
-                                let _ = reply.send(Err(ScoreFailure::Model(format!(
-                                    "incremental advance of {} values is not a whole number of {c}-channel samples",
-                                    samples.len()
-                                ))));
-                            }
-                            continue;
-                        }
-                        let job = (reset, samples, expired, reply);
-                        match lanes.iter_mut().find(|l| Arc::ptr_eq(&l.state, &state)) {
-                            Some(lane) => lane.push(job),
-                            None => {
-                                let mut lane = Lane::new(state);
-                                lane.push(job);
-                                lanes.push(lane);
-                            }
-                        }
+                    Job::Advance {
+                        state,
+                        reset,
+                        samples,
+                        deadline,
+                        reply,
+                    } => (state, (reset, samples, deadline <= now, Some(reply))),
+                    Job::Feed {
+                        state,
+                        reset,
+                        samples,
+                    } => (state, (reset, samples, false, None)),
+                };
+                let samples = &job.1;
+                if let Some(c) = step_channels
+                    && (samples.is_empty() || !samples.len().is_multiple_of(c))
+                {
+                    // Empty or ragged: cannot advance; answered now (a feed is made of whole
+                    // samples by the gate, so this is never one).
+                    if let Some(reply) = job.3 {
+                        let _ = reply.send(Err(ScoreFailure::Model(format!(
+                            "incremental advance of {} values is not a whole number of {c}-channel samples",
+                            job.1.len()
+                        ))));
+                    }
+                    continue;
+                }
+                match lanes.iter_mut().find(|l| Arc::ptr_eq(&l.state, &state)) {
+                    Some(lane) => lane.push(job),
+                    None => {
+                        let mut lane = Lane::new(state);
+                        lane.push(job);
+                        lanes.push(lane);
                     }
                 }
             }

@@ -693,6 +693,77 @@ async fn http_get_auth(addr: std::net::SocketAddr, path: &str) -> String {
 
 /// The overload test: a flooder of every kind beside paced devices; the paced devices keep
 /// their deadlines.
+/// A runtime for a test's load, apart from the server's async workers (as on other machines).
+/// `background`: at background priority, for load whose own work would run elsewhere (a flood,
+/// a storm): the timing tests measure what the server lets it do to the others, not the load
+/// generator sharing the two cores.
+fn load_runtime(background: bool) -> tokio::runtime::Runtime {
+    let mut b = tokio::runtime::Builder::new_multi_thread();
+    b.worker_threads(2).enable_all();
+    if background {
+        b.on_thread_start(|| {
+            let _ = exogate_core::niceness::lower_current_thread();
+        });
+    }
+    b.build().unwrap()
+}
+
+/// A device at 175 Hz, hop 5 (a decision every 28.6 ms, its deadline), opening `after` the
+/// start, then sending its first window and a hop's frame every period for `run_for`: every
+/// decision it got.
+async fn paced_device(
+    addr: std::net::SocketAddr,
+    device: String,
+    after: Duration,
+    run_for: Duration,
+) -> Vec<pb::Decision> {
+    tokio::time::sleep(after).await;
+    let mut c = pb::gate_client::GateClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap();
+    let hop = 5u64;
+    let mut s = open(&mut c, open_as(MODEL, &device, 0, hop as u32))
+        .await
+        .unwrap();
+    let (dtx, mut drx) = mpsc::unbounded_channel();
+    let reader = tokio::spawn(async move {
+        while let Ok(Some(d)) = s.rx.message().await {
+            let _ = dtx.send(d);
+        }
+    });
+    s.tx.send(frames(0, walk(0, 175))).await.unwrap();
+    let mut t = 175u64;
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(hop as f64 / 175.0));
+    let t0 = Instant::now();
+    while t0.elapsed() < run_for {
+        tick.tick().await;
+        s.tx.send(frames(t, walk(t, hop))).await.unwrap();
+        t += hop;
+    }
+    drop(s.tx);
+    let _ = reader.await;
+    let mut ds = Vec::new();
+    while let Ok(d) = drx.try_recv() {
+        ds.push(d);
+    }
+    ds
+}
+
+/// The `deadline` decisions of `all`, each printed.
+fn late_ones(all: &[pb::Decision]) -> Vec<&pb::Decision> {
+    let late: Vec<_> = all
+        .iter()
+        .filter(|d| reason(d) == pb::Reason::Deadline)
+        .collect();
+    for d in &late {
+        eprintln!(
+            "late: {} seq {} {} us {}",
+            d.device_id, d.seq, d.server_latency_us, d.detail
+        );
+    }
+    late
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn flooders_do_not_push_paced_devices_past_their_deadlines() {
     let _timing = TIMING.write().await;
@@ -703,23 +774,10 @@ async fn flooders_do_not_push_paced_devices_past_their_deadlines() {
     let server = start(cfg).await;
     let addr = server.grpc_addr;
     // The clients run on a runtime of their own, as they would on other machines: they share
-    // the CPU with the server, not its async workers.
-    let clients = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    // The flooders' own work (encoding 3.4 MB calls, a message every 1.4 ms) would run on other
-    // machines; here it shares two cores with the server, so it runs at background priority: the
-    // test measures what the server lets a flooder do to the others, not the load generator.
-    let flood_rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .on_thread_start(|| {
-            let _ = exogate_core::niceness::lower_current_thread();
-        })
-        .enable_all()
-        .build()
-        .unwrap();
+    // the CPU with the server, not its async workers. The flooders' own work (encoding 3.4 MB
+    // calls, a message every 1.4 ms) runs at background priority.
+    let clients = load_runtime(false);
+    let flood_rt = load_runtime(true);
     let stop = Arc::new(AtomicBool::new(false));
     let run_for = Duration::from_secs(12);
     let mut floods = Vec::new();
@@ -773,47 +831,17 @@ async fn flooders_do_not_push_paced_devices_past_their_deadlines() {
             let _ = drain.await;
         }));
     }
-    // Four paced devices at 175 Hz, hop 5 (a decision every 28.6 ms, the deadline).
-    let mut paced = Vec::new();
-    for dev in 0..4u64 {
-        paced.push(clients.spawn(async move {
-            // Devices do not all open at the same instant.
-            tokio::time::sleep(Duration::from_millis(150 * dev)).await;
-            let mut c = pb::gate_client::GateClient::connect(format!("http://{addr}"))
-                .await
-                .unwrap();
-            let hop = 5u64;
-            let mut s = open(
-                &mut c,
-                open_as(MODEL, &format!("paced-{dev}"), 0, hop as u32),
-            )
-            .await
-            .unwrap();
-            let (dtx, mut drx) = mpsc::unbounded_channel();
-            let reader = tokio::spawn(async move {
-                while let Ok(Some(d)) = s.rx.message().await {
-                    let _ = dtx.send(d);
-                }
-            });
-            s.tx.send(frames(0, walk(0, 175))).await.unwrap();
-            let mut t = 175u64;
-            let period = Duration::from_secs_f64(hop as f64 / 175.0);
-            let mut tick = tokio::time::interval(period);
-            let t0 = Instant::now();
-            while t0.elapsed() < run_for {
-                tick.tick().await;
-                s.tx.send(frames(t, walk(t, hop))).await.unwrap();
-                t += hop;
-            }
-            drop(s.tx);
-            let _ = reader.await;
-            let mut ds = Vec::new();
-            while let Ok(d) = drx.try_recv() {
-                ds.push(d);
-            }
-            ds
-        }));
-    }
+    // Four paced devices at 175 Hz, hop 5; they do not all open at the same instant.
+    let paced: Vec<_> = (0..4u64)
+        .map(|dev| {
+            clients.spawn(paced_device(
+                addr,
+                format!("paced-{dev}"),
+                Duration::from_millis(150 * dev),
+                run_for,
+            ))
+        })
+        .collect();
     // Counted from each stream's first second on: its first window (a whole window through the
     // incremental state at once) and the filter's warm-up are disengaged whatever their timing;
     // from then on every decision could assist, and those are the ones a flooder must not delay.
@@ -825,16 +853,7 @@ async fn flooders_do_not_push_paced_devices_past_their_deadlines() {
     for f in floods {
         let _ = tokio::time::timeout(Duration::from_secs(30), f).await;
     }
-    let late = all
-        .iter()
-        .filter(|d| reason(d) == pb::Reason::Deadline)
-        .count();
-    for d in all.iter().filter(|d| reason(d) == pb::Reason::Deadline) {
-        eprintln!(
-            "late: {} seq {} {} us {}",
-            d.device_id, d.seq, d.server_latency_us, d.detail
-        );
-    }
+    let late = late_ones(&all).len();
     let refused = all
         .iter()
         .filter(|d| reason(d) == pb::Reason::Overload)
@@ -875,61 +894,21 @@ async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines
     cfg.stream.deadline = None; // one control period: the real deadline
     let server = start(cfg).await;
     let addr = server.grpc_addr;
-    let clients = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    // The storm's own work runs at background priority: the test measures what the server lets
-    // a storm do to the devices streaming, not the load generator sharing its two cores.
-    let storm_rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .on_thread_start(|| {
-            let _ = exogate_core::niceness::lower_current_thread();
-        })
-        .enable_all()
-        .build()
-        .unwrap();
+    // The storm's own work runs at background priority.
+    let clients = load_runtime(false);
+    let storm_rt = load_runtime(true);
     let run_for = Duration::from_secs(9);
-    // Four paced devices at 175 Hz, hop 5 (a decision every 28.6 ms, the deadline).
-    let mut paced = Vec::new();
-    for dev in 0..4u64 {
-        paced.push(clients.spawn(async move {
-            tokio::time::sleep(Duration::from_millis(100 * dev)).await;
-            let mut c = pb::gate_client::GateClient::connect(format!("http://{addr}"))
-                .await
-                .unwrap();
-            let hop = 5u64;
-            let mut s = open(
-                &mut c,
-                open_as(MODEL, &format!("steady-{dev}"), 0, hop as u32),
-            )
-            .await
-            .unwrap();
-            let (dtx, mut drx) = mpsc::unbounded_channel();
-            let reader = tokio::spawn(async move {
-                while let Ok(Some(d)) = s.rx.message().await {
-                    let _ = dtx.send(d);
-                }
-            });
-            s.tx.send(frames(0, walk(0, 175))).await.unwrap();
-            let mut t = 175u64;
-            let mut tick = tokio::time::interval(Duration::from_secs_f64(hop as f64 / 175.0));
-            let t0 = Instant::now();
-            while t0.elapsed() < run_for {
-                tick.tick().await;
-                s.tx.send(frames(t, walk(t, hop))).await.unwrap();
-                t += hop;
-            }
-            drop(s.tx);
-            let _ = reader.await;
-            let mut ds = Vec::new();
-            while let Ok(d) = drx.try_recv() {
-                ds.push(d);
-            }
-            ds
-        }));
-    }
+    // Four paced devices at 175 Hz, hop 5, opening 100 ms apart.
+    let paced: Vec<_> = (0..4u64)
+        .map(|dev| {
+            clients.spawn(paced_device(
+                addr,
+                format!("steady-{dev}"),
+                Duration::from_millis(100 * dev),
+                run_for,
+            ))
+        })
+        .collect();
     // Three storms, 2 s apart once the steady devices assist: 48 devices open at once, each
     // with its first window in one frame, stream at hop 1 for a few frames and leave (what is
     // tested is their first windows, not a sustained load past the server's capacity).
@@ -979,16 +958,7 @@ async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines
             .await
             .map_or(0, |r| r.unwrap_or(0));
     }
-    let late: Vec<_> = all
-        .iter()
-        .filter(|d| reason(d) == pb::Reason::Deadline)
-        .collect();
-    for d in &late {
-        eprintln!(
-            "late: {} seq {} {} us {}",
-            d.device_id, d.seq, d.server_latency_us, d.detail
-        );
-    }
+    let late = late_ones(&all);
     eprintln!(
         "steady decisions {}, deadline {}; storm decisions {storm_decisions}",
         all.len(),
