@@ -44,7 +44,7 @@ pub struct BenchConfig {
     pub quick: bool,
     /// Threads for the ceiling runs and the server's ONNX Runtime sessions.
     pub intra_threads: usize,
-    /// Parts to run (empty: all): incremental, full-window, shadows, overhead, peer, memory,
+    /// Parts to run (empty: all): incremental, floor, full-window, shadows, overhead, peer, memory,
     /// client.
     pub only: Vec<String>,
     /// Extra arguments for every `exogate serve` under test.
@@ -1113,6 +1113,9 @@ pub fn server_beside_this_binary() -> anyhow::Result<PathBuf> {
 
 /// The gait ensemble: every sweep's primary.
 const BENCH_MODEL: &str = "ensemble-gait-phase";
+/// The transport floor's sweeps ([`crate::floor`], its two shapes).
+const FLOOR_DIRECT: &str = "floor-direct";
+const FLOOR_TASK: &str = "floor-task";
 
 /// Device counts per sweep, ascending (a sweep stops at the first level past the period): the
 /// full run's, or `--quick`'s two.
@@ -1162,6 +1165,9 @@ pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
     };
     let counts = Counts::of(cfg.quick);
     let mut sweeps = bench.server_sweeps(&counts).await?;
+    if cfg.runs("floor") {
+        sweeps.extend(bench.floor_sweeps(&counts).await?);
+    }
     if cfg.runs("shadows") {
         sweeps.push(bench.shadow_sweep(&counts).await?);
     }
@@ -1375,6 +1381,32 @@ impl Bench<'_> {
         Ok(sweeps)
     }
 
+    /// The incremental load (175 Hz, hop 1, a connection per device) against the transport floor
+    /// ([`crate::floor`]) in both its shapes: what the server's transport costs per decision.
+    async fn floor_sweeps(&self, counts: &Counts) -> anyhow::Result<Vec<Sweep>> {
+        let lab = std::env::current_exe().context("cannot find this binary (the floor server)")?;
+        let mut sweeps = Vec::new();
+        for (server, shape) in [(FLOOR_DIRECT, "direct"), (FLOOR_TASK, "task")] {
+            let start = || {
+                let mut cmd = Command::new(&lab);
+                cmd.args(["floor", "--grpc-addr", "127.0.0.1:0", "--shape", shape])
+                    .env("RUST_LOG", "warn");
+                ServerProc::spawn(cmd)
+            };
+            let spec = SweepSpec {
+                server,
+                mode: "incremental",
+                model: BENCH_MODEL,
+                rate: 175.0,
+                hop: 1,
+                counts: counts.incremental,
+                load: FLEET,
+            };
+            sweeps.push(self.sweep(spec, &start).await?);
+        }
+        Ok(sweeps)
+    }
+
     /// The same incremental load with the other three architectures as shadows (the live A/B),
     /// at coarser hops: full-window shadows score one window per `hop` samples.
     async fn shadow_sweep(&self, counts: &Counts) -> anyhow::Result<Sweep> {
@@ -1546,6 +1578,26 @@ fn ratios(sweeps: &[Sweep], ceiling: &[Ceiling], overhead: &[Overhead]) -> BTree
             "incremental server CPU per decision / step kernel CPU per sample at batch 64, 175 Hz hop 1 (largest level run)".into(),
             l.server_cpu_us_per_decision / k.cpu_us_per_item,
         );
+        // The same level against the transport floor: what a decision's transport costs without
+        // a model, and what the server spends besides it, both in step kernels.
+        for floor in [FLOOR_DIRECT, FLOOR_TASK] {
+            let Some(f) = sweeps
+                .iter()
+                .filter(|w| w.server == floor)
+                .flat_map(|w| &w.levels)
+                .find(|f| f.devices == l.devices)
+            else {
+                continue;
+            };
+            ratios.insert(
+                format!("{floor} CPU per decision / step kernel CPU per sample at batch 64, 175 Hz hop 1 ({} devices)", l.devices),
+                f.server_cpu_us_per_decision / k.cpu_us_per_item,
+            );
+            ratios.insert(
+                format!("(incremental server - {floor}) CPU per decision / step kernel CPU per sample at batch 64, 175 Hz hop 1 ({} devices)", l.devices),
+                (l.server_cpu_us_per_decision - f.server_cpu_us_per_decision) / k.cpu_us_per_item,
+            );
+        }
     }
     let windows: Vec<(f64, f64)> = ceiling
         .iter()

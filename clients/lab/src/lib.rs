@@ -6,7 +6,9 @@
 //! - [`demo`]: the server in-process on the bundled models and a simulated fleet on the outdoor
 //!   course, live in the terminal, the fleet report at the end;
 //! - [`bench`]: the in-process ceiling (ONNX Runtime, the incremental step kernels) and the server
-//!   under fleet load, with the Python peer beside it.
+//!   under fleet load, with the Python peer beside it;
+//! - [`floor`]: the transport floor, a server that answers without a model, under the same load.
 
 pub mod bench;
 pub mod demo;
+pub mod floor;

@@ -28,6 +28,21 @@ enum Command {
     /// The main job: the server on the bundled models and a small simulated fleet running the
     /// outdoor course against it, live in the terminal; prints the fleet report at the end.
     Demo(exogate_lab::demo::DemoArgs),
+    /// The transport floor: a Gate server that answers every sample with a decision and runs no
+    /// model (what HTTP/2, tonic, tokio and loopback TCP cost per decision; the bench's `floor`
+    /// part puts it under the incremental load).
+    Floor(FloorArgs),
+}
+
+#[derive(Debug, Args)]
+struct FloorArgs {
+    /// Address to serve on (loopback; port 0 picks one and prints it).
+    #[arg(long, default_value = "127.0.0.1:0")]
+    grpc_addr: std::net::SocketAddr,
+    /// direct: the response stream polls the inbound one; task: a spawned task and a channel
+    /// between them, as exogate's stream path.
+    #[arg(long, value_enum, default_value = "direct")]
+    shape: exogate_lab::floor::Shape,
 }
 
 #[derive(Debug, Args)]
@@ -58,7 +73,7 @@ struct BenchArgs {
     #[arg(long, default_value_t = 1)]
     intra_threads: usize,
     /// Run only these parts (comma-separated): ceiling is always measured; then incremental,
-    /// full-window, shadows, overhead, peer, memory, client. Default: all.
+    /// floor (the transport floor), full-window, shadows, overhead, peer, memory, client. Default: all.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
     /// Extra arguments for every `exogate serve` under test (e.g. `--server-arg=--max-wait-us=1500`).
@@ -84,7 +99,7 @@ fn main() -> anyhow::Result<()> {
     // The demo draws a live view on the terminal: only warnings and errors go to stderr.
     let filter = match cli.command {
         Command::Demo(_) => "warn,ort=warn",
-        Command::Bench(_) => "info,ort=warn",
+        Command::Bench(_) | Command::Floor(_) => "info,ort=warn",
     };
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -92,11 +107,19 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    let lib = exogate_ort::init_default(cli.ort_dylib.as_deref())?;
-    tracing::info!(path = %lib.display(), "ONNX Runtime loaded");
+    // The floor runs no model: ONNX Runtime is not loaded for it.
+    if !matches!(cli.command, Command::Floor(_)) {
+        let lib = exogate_ort::init_default(cli.ort_dylib.as_deref())?;
+        tracing::info!(path = %lib.display(), "ONNX Runtime loaded");
+    }
     match cli.command {
         Command::Bench(a) => bench(a),
         Command::Demo(a) => exogate_lab::demo::main(a),
+        Command::Floor(a) => tokio::runtime::Builder::new_multi_thread()
+            .enable_all()
+            .build()
+            .context("cannot start the async runtime")?
+            .block_on(exogate_lab::floor::serve(a.grpc_addr, a.shape)),
     }
 }
 
