@@ -1,5 +1,6 @@
-//! `exogate.v1.Gate` over tonic: one task per stream owns that stream's gate; windows from all
-//! streams meet in the model's batcher.
+//! `exogate.v1.Gate` over tonic: one loop per stream owns that stream's gate, run in hyper's task
+//! for the stream through its response body ([`crate::drive`]); windows from all streams meet in
+//! the model's batcher.
 //!
 //! A stream opens a model, or a routing group: then its device is given one primary arm (a sticky,
 //! weighted split) and the group's shadows run beside it on the same frames, each with its own
@@ -44,7 +45,6 @@
 //! one id.
 
 use std::collections::VecDeque;
-use std::panic::AssertUnwindSafe;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
@@ -56,19 +56,18 @@ use exogate_gate::intake::{Admitted, Intake, IntakeLimits, Message};
 use exogate_gate::pipeline::{Outcome, ScoreFailure, Step, StreamGate};
 use exogate_gate::sync::lock;
 use exogate_proto::v1 as pb;
-use futures::FutureExt;
+use futures::StreamExt;
 use serde_json::json;
-use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
-use tokio_stream::wrappers::ReceiverStream;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::auth::AdminAuth;
 use crate::device_tokens::{self, DeviceTokens, TokenDenied};
+use crate::drive::{Driven, Outbox};
 use crate::telemetry::Telemetry;
 use crate::tls::PeerIdentity;
 use crate::wire::reason_to_pb;
-use exogate_core::batcher::panic_text;
 use exogate_core::metrics::Metrics;
 use exogate_core::registry::{LoadedModel, Registry, ResolveError};
 
@@ -419,12 +418,7 @@ impl pb::gate_server::Gate for GateService {
                 return Err(status);
             }
         };
-        let (tx, rx) = mpsc::channel(64);
-        let svc = self.clone();
-        tokio::spawn(async move {
-            svc.supervise(plan, inbound, tx, peer, permit).await;
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        Ok(Response::new(self.drive(plan, inbound, peer, permit)))
     }
 
     async fn score(
@@ -849,16 +843,16 @@ impl GateService {
         }
     }
 
-    /// Runs one stream to its end, holding its slot among the open streams. A panic inside is
-    /// caught here: the device gets a final disengaging decision and INTERNAL.
-    async fn supervise(
+    /// The stream's response: its task's loop, driven by the response body ([`crate::drive`]),
+    /// holding its slot among the open streams until it ends. A panic inside is caught there:
+    /// the device gets a final disengaging decision and INTERNAL.
+    fn drive(
         &self,
         plan: OpenPlan,
         inbound: Streaming<pb::StreamRequest>,
-        tx: mpsc::Sender<Result<pb::Decision, Status>>,
         peer: String,
         permit: OwnedSemaphorePermit,
-    ) {
+    ) -> DecisionStream {
         let ctx = plan.ctx.clone();
         let progress = Arc::new(Progress::default());
         progress.version.store(ctx.version, Ordering::Relaxed);
@@ -878,45 +872,76 @@ impl GateService {
         {
             older.cancel();
         }
-        let mut task = StreamTask::new(self, plan, tx.clone(), progress.clone(), peer.clone());
-        task.superseded = superseded;
-        let ran = AssertUnwindSafe(task.run(inbound)).catch_unwind().await;
-        {
-            let mut live = lock(&self.live);
-            if live.get(&ctx.device_id).is_some_and(|(i, _)| *i == id) {
-                live.remove(&ctx.device_id);
-            }
-        }
-        if let Err(panic) = ran {
-            let what = panic_text(&*panic);
+        let end = StreamEnd {
+            svc: self.clone(),
+            ctx: ctx.clone(),
+            id,
+            progress: progress.clone(),
+            _permit: permit,
+        };
+        let outbox = Outbox::new(OUTBOX);
+        let svc = self.clone();
+        let (out, run_progress, run_peer) = (outbox.clone(), progress.clone(), peer.clone());
+        let run = async move {
+            let mut task = StreamTask::new(&svc, plan, out, run_progress, run_peer);
+            task.superseded = superseded;
+            task.run(inbound).await;
+        };
+        let svc = self.clone();
+        let on_panic = move |what: &str| {
             let version = progress.version.load(Ordering::Relaxed);
             tracing::error!(device = %ctx.device_id, %peer, panic = %what, "stream task panicked; stream ended with INTERNAL");
-            self.metrics
+            svc.metrics
                 .stream_errors
                 .with_label_values(&["Internal"])
                 .inc();
-            let ctx = StreamCtx {
-                version,
-                ..ctx.clone()
-            };
+            let ctx = StreamCtx { version, ..ctx };
             let last = ctx.last_word(
                 progress.last_seq.load(Ordering::Relaxed),
                 Reason::ModelError,
                 "internal server error: the stream ends".into(),
             );
-            self.telemetry.decision(&last);
-            self.telemetry
-                .stream_closed(&ctx.device_id, &ctx.model, ctx.version);
-            let _ = tx.send(Ok(last)).await;
-            let _ = tx
-                .send(Err(Status::internal(
+            svc.telemetry.decision(&last);
+            vec![
+                Ok(last),
+                Err(Status::internal(
                     "internal server error in this stream (logged); the gate disengaged",
-                )))
-                .await;
+                )),
+            ]
+        };
+        Box::pin(Driven::new(outbox, run, on_panic, end))
+    }
+}
+
+/// Decisions a stream's run may put out before the response body takes them (one poll's worth:
+/// the body takes them all before the run goes on).
+const OUTBOX: usize = 64;
+
+/// A stream's end, whichever way it ends (done, panicked, or dropped with its response when the
+/// client goes): its live entry, telemetry, gauge and slot among the open streams.
+struct StreamEnd {
+    svc: GateService,
+    ctx: StreamCtx,
+    id: u64,
+    progress: Arc<Progress>,
+    _permit: OwnedSemaphorePermit,
+}
+
+impl Drop for StreamEnd {
+    fn drop(&mut self) {
+        let device = &self.ctx.device_id;
+        {
+            let mut live = lock(&self.svc.live);
+            if live.get(device).is_some_and(|(i, _)| *i == self.id) {
+                live.remove(device);
+            }
         }
-        self.metrics.active_streams.dec();
-        drop(permit);
-        tracing::info!(device = %ctx.device_id, "stream closed");
+        let version = self.progress.version.load(Ordering::Relaxed);
+        self.svc
+            .telemetry
+            .stream_closed(device, &self.ctx.model, version);
+        self.svc.metrics.active_streams.dec();
+        tracing::info!(device = %device, "stream closed");
     }
 }
 
@@ -952,7 +977,7 @@ struct StreamTask<'s> {
     swap_to: Option<Arc<LoadedModel>>,
     /// The last version the stream refused to move to (so the event is sent once per version).
     stayed_for: Option<(String, u32)>,
-    tx: mpsc::Sender<Result<pb::Decision, Status>>,
+    out: Outbox<Result<pb::Decision, Status>>,
     progress: Arc<Progress>,
     peer: String,
     overload_logged: Option<Instant>,
@@ -966,7 +991,7 @@ impl<'s> StreamTask<'s> {
     fn new(
         svc: &'s GateService,
         plan: OpenPlan,
-        tx: mpsc::Sender<Result<pb::Decision, Status>>,
+        out: Outbox<Result<pb::Decision, Status>>,
         progress: Arc<Progress>,
         peer: String,
     ) -> Self {
@@ -1011,7 +1036,7 @@ impl<'s> StreamTask<'s> {
             seen_generation: svc.registry.generation(),
             swap_to: None,
             stayed_for: None,
-            tx,
+            out,
             progress,
             peer,
             overload_logged: None,
@@ -1028,22 +1053,24 @@ impl<'s> StreamTask<'s> {
         let ended = self.serve(&mut inbound).await;
         if let Ended::Status(last, status) = ended {
             self.svc.telemetry.decision(&last);
-            let _ = self.tx.send(Ok(*last)).await;
-            let _ = self.tx.send(Err(status)).await;
+            self.out.send(Ok(*last)).await;
+            self.out.send(Err(status)).await;
         }
-        self.svc
-            .telemetry
-            .stream_closed(&self.ctx.device_id, &self.ctx.model, self.ctx.version);
     }
 
     async fn serve(&mut self, inbound: &mut Streaming<pb::StreamRequest>) -> Ended {
         let mut inbound_open = true;
-        let mut changes = self.svc.registry.changes();
-        // Both waits live across the loop: a `cancelled()` made per iteration locks its token's
-        // mutex on every message (the server's shutdown token is one for every stream).
-        let shutdown = self.svc.shutdown.clone().cancelled_owned();
+        // Every wait lives across the loop: one made per message registers with, and leaves, a
+        // waiter list that every stream shares (the registry's watch channel), and a poll of the
+        // server's shutdown token locks its mutex, one for every stream: each stream waits on a
+        // child token of its own.
+        let changes = futures::stream::unfold(self.svc.registry.changes(), |mut rx| async move {
+            rx.changed().await.ok()?;
+            Some(((), rx))
+        });
+        let shutdown = self.svc.shutdown.child_token().cancelled_owned();
         let superseded = self.superseded.clone().cancelled_owned();
-        tokio::pin!(shutdown, superseded);
+        tokio::pin!(changes, shutdown, superseded);
         loop {
             if let Some(end) = self.on_registry_change() {
                 return end;
@@ -1057,7 +1084,7 @@ impl<'s> StreamTask<'s> {
                     let mut d = self.ctx.decision(self.p.gate.draining(self.intake.last_seq()), Duration::ZERO);
                     d.shadows = std::mem::take(&mut self.ready_shadows);
                     self.svc.telemetry.decision(&d);
-                    let _ = self.tx.send(Ok(d)).await;
+                    self.out.send(Ok(d)).await;
                     return Ended::Done;
                 }
                 () = &mut superseded => {
@@ -1070,15 +1097,13 @@ impl<'s> StreamTask<'s> {
                     return Ended::Status(Box::new(last), Status::aborted(detail));
                 }
                 Some((outcome, received)) = self.pending.next_outcome(), if !self.pending.is_empty() => {
-                    if !self.on_result(outcome, received).await {
-                        return Ended::Done; // the client is gone
-                    }
+                    self.on_result(outcome, received).await;
                 }
                 Some((outcome, (lane, received))) = self.shadow_pending.next_outcome(), if !self.shadow_pending.is_empty() => {
                     self.on_shadow(lane, outcome, received);
                 }
                 // The registry changed: handled at the top of the loop.
-                Ok(()) = changes.changed() => {}
+                Some(()) = changes.next() => {}
                 msg = inbound.message(), if reading => {
                     let received = Instant::now();
                     match msg {
@@ -1089,7 +1114,7 @@ impl<'s> StreamTask<'s> {
                             // limit): the stream cannot continue; tell the client why.
                             tracing::warn!(device = %self.ctx.device_id, peer = %self.peer, %status, "inbound stream failed");
                             self.svc.metrics.stream_errors.with_label_values(&[&format!("{:?}", status.code())]).inc();
-                            let _ = self.tx.send(Err(status)).await;
+                            self.out.send(Err(status)).await;
                             return Ended::Done;
                         }
                     }
@@ -1202,9 +1227,8 @@ impl<'s> StreamTask<'s> {
         }
     }
 
-    /// One primary result (in stream order): the decision goes out. False when the client is
-    /// gone.
-    async fn on_result(&mut self, mut outcome: Outcome, received: Instant) -> bool {
+    /// One primary result (in stream order): the decision goes out.
+    async fn on_result(&mut self, mut outcome: Outcome, received: Instant) {
         if let Outcome::Scored {
             score: Err(ScoreFailure::Overload(detail)),
             ..
@@ -1253,7 +1277,7 @@ impl<'s> StreamTask<'s> {
             })
             .collect();
         self.svc.telemetry.decision(&d);
-        self.tx.send(Ok(d)).await.is_ok()
+        self.out.send(Ok(d)).await;
     }
 
     /// One shadow result: kept to ride on the next primary decision.
@@ -1442,6 +1466,8 @@ mod tests {
 
     use super::*;
     use crate::server::{RunningServer, ServerConfig};
+    use tokio::sync::mpsc;
+    use tokio_stream::wrappers::ReceiverStream;
 
     fn sample(t: u64) -> Vec<f32> {
         (0..16)

@@ -20,7 +20,8 @@
 //! | module | what | imports (within the crate) |
 //! |---|---|---|
 //! | [`server`] | start-up, listeners, drain: wires everything below | all |
-//! | [`grpc`] | `exogate.v1.Gate`: one stream task per stream, the unary `Score` | `auth`, `telemetry`, `tls`, `device_tokens` |
+//! | [`grpc`] | `exogate.v1.Gate`: one stream task per stream, the unary `Score` | `auth`, `telemetry`, `tls`, `device_tokens`, `drive` |
+//! | [`drive`] | a stream's work driven by its response body (no task or channel of its own) (leaf) | |
 //! | [`admin`] | `exogate.v1.Models` and `/v1/` over HTTP: model lifecycle, routing | `auth`, `http_state`, `wire` |
 //! | [`http`] | the HTTP router: probes, `/metrics`, `/v1/`, the dashboard | `http_state`, `admin`, `dashboard` |
 //! | [`dashboard`] | the built-in live page and its event feed | `http_state`, `telemetry` |
@@ -32,8 +33,9 @@
 //! | [`eval`] | offline evaluation on a labelled dataset (the gate library only) | |
 //!
 //! # Life of a frame
-//! A `Frames` message of one device, from the socket to its decision (one task per stream, one
-//! thread hop to the model's inference thread and back):
+//! A `Frames` message of one device, from the socket to its decision (the stream's work runs in
+//! hyper's task for the HTTP/2 stream, polled through its response body; one thread hop to the
+//! model's inference thread and back):
 //!
 //! | # | where | what happens |
 //! |---|---|---|
@@ -45,7 +47,7 @@
 //! | 6 | `core/src/batcher.rs` inference thread | the step runs batched with other streams': the native incremental TCN (`gate/src/tcn.rs`) or ONNX Runtime (`ort/src/lib.rs`) and the score head (`gate/src/score.rs`, `gate/src/lof.rs`); the score returns on the step's reply channel |
 //! | 7 | `grpc.rs` `StreamTask::on_result` → `gate/src/pipeline.rs` `StreamGate::resolve` | a result past its deadline becomes a `deadline` decision; otherwise the median filter, threshold, calibration and hold-and-ramp gate (`gate/src/gate.rs`) decide |
 //! | 8 | `grpc.rs` `StreamCtx::decision` → `telemetry/` | the `Decision` message, with shadow results that are ready riding along; a copy to telemetry (`try_send`, never blocking) |
-//! | 9 | the stream's bounded outbound queue → tonic / hyper | encoded and written to the socket |
+//! | 9 | the stream's bounded outbox (`drive.rs`) → tonic / hyper | handed to the response body in the same task, encoded and written to the socket |
 //!
 //! Model changes reach the stream at step 2 (the registry's watch channel), and act at a window
 //! boundary (`StreamTask::on_registry_change`); see [`grpc`] for the rules.
@@ -54,6 +56,7 @@ pub mod admin;
 pub mod auth;
 pub mod dashboard;
 pub mod device_tokens;
+pub mod drive;
 pub mod eval;
 pub mod grpc;
 pub mod http;
