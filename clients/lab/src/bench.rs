@@ -759,7 +759,9 @@ async fn sweep(
             let server_p99 = percentile(&rec.server_ms, 0.99);
             let complete = !lat.is_empty() && rec.lost * 100 <= rec.got.max(1);
             let within = complete && p99 <= period_ms;
-            let server_within = complete && server_p99 <= period_ms;
+            // The transport floor does no work of its own to hold a level to: its sweep ends
+            // where the end-to-end latency fails.
+            let server_within = complete && server_p99 <= period_ms && !is_floor(server);
             let level = Level {
                 server: server.into(),
                 mode: mode.into(),
@@ -1116,6 +1118,10 @@ const BENCH_MODEL: &str = "ensemble-gait-phase";
 /// The transport floor's sweeps ([`crate::floor`], its two shapes).
 const FLOOR_DIRECT: &str = "floor-direct";
 const FLOOR_TASK: &str = "floor-task";
+
+fn is_floor(server: &str) -> bool {
+    server == FLOOR_DIRECT || server == FLOOR_TASK
+}
 
 /// Device counts per sweep, ascending (a sweep stops at the first level past the period): the
 /// full run's, or `--quick`'s two.
