@@ -1012,6 +1012,121 @@ async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines
     storm_rt.shutdown_background();
 }
 
+/// A device that keeps sending but stops reading its decisions (a stalled reader in the firmware):
+/// HTTP/2 flow control holds its decisions, and its stream's loop, which runs as its response is
+/// read, waits with them. Nothing of it reaches the other devices. When it reads again, results
+/// that waited past their deadline disengage and the samples held in the buffers meanwhile are
+/// scored as the loop takes them (the server's deadline counts from there: these decisions are
+/// late by the device's clock, which its client's watchdog holds them to); it keeps streaming,
+/// and when it goes its slot is freed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_device_that_stops_reading_holds_up_only_itself() {
+    let _timing = TIMING.write().await;
+    let mut cfg = config(&repository());
+    cfg.stream.deadline = None; // one control period: the real deadline
+    let server = start(cfg).await;
+    let addr = server.grpc_addr;
+    let clients = load_runtime(false);
+    let reads = clients.spawn(paced_device(
+        addr,
+        "reads".into(),
+        Duration::ZERO,
+        Duration::from_secs(7),
+    ));
+    // The stalled device's connection takes 8 KiB of decisions (~80) before flow control holds
+    // the rest: the stall comes within half a second, not after the default 2 MiB.
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .initial_stream_window_size(Some(8 << 10))
+        .connect()
+        .await
+        .unwrap();
+    let mut c = pb::gate_client::GateClient::new(channel);
+    let GateStream { tx, mut rx } = open(&mut c, open_as(MODEL, "stalls", 0, 1)).await.unwrap();
+    let period = Duration::from_secs_f64(1.0 / 175.0);
+    tx.send(frames(0, walk(0, 175))).await.unwrap();
+    let mut t = 175u64;
+    let mut tick = tokio::time::interval(period);
+    // 4 s sending, reading nothing; then 3 s more, reading.
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(4) {
+        tick.tick().await;
+        // Never blocks the test: a frame the full queue refuses is a frame the device lost.
+        let _ = tx.try_send(frames(t, walk(t, 1)));
+        t += 1;
+    }
+    let reader = tokio::spawn(async move {
+        let mut ds = Vec::new();
+        while let Ok(Some(d)) = rx.message().await {
+            ds.push(d);
+        }
+        ds
+    });
+    let t1 = Instant::now();
+    while t1.elapsed() < Duration::from_secs(3) {
+        tick.tick().await;
+        let _ = tx.try_send(frames(t, walk(t, 1)));
+        t += 1;
+    }
+    drop(tx);
+    let stalled = tokio::time::timeout(Duration::from_secs(30), reader)
+        .await
+        .unwrap()
+        .unwrap();
+    let read: Vec<_> = reads
+        .await
+        .unwrap()
+        .into_iter()
+        .filter(|d| d.seq >= 2 * 175)
+        .collect();
+    let count = |r: pb::Reason| stalled.iter().filter(|d| reason(d) == r).count();
+    eprintln!(
+        "stalled device: {} decisions, deadline {}, overload {}, assist {}; the reading device: {}",
+        stalled.len(),
+        count(pb::Reason::Deadline),
+        count(pb::Reason::Overload),
+        stalled.iter().filter(|d| d.assist).count(),
+        read.len()
+    );
+    // The other device kept its deadlines.
+    let late = late_ones(&read).len();
+    assert!(read.len() >= 150, "{} decisions", read.len());
+    assert!(
+        (late as f64) < 0.01 * read.len() as f64,
+        "{late} of {} decisions of the reading device missed their deadline",
+        read.len()
+    );
+    assert!(read.iter().any(|d| d.assist), "the reading device assists");
+    // The stalled one: no assist later than its deadline from where the server took its
+    // message, every sample answered once, assisting again at the end.
+    let deadline_us = period.as_micros() as u64;
+    for d in stalled.iter().filter(|d| d.assist) {
+        assert!(
+            d.server_latency_us <= deadline_us,
+            "an assist {} us after its message (deadline {deadline_us} us): {d:?}",
+            d.server_latency_us
+        );
+    }
+    let seqs: Vec<u64> = stalled.iter().map(|d| d.seq).collect();
+    assert!(
+        seqs.windows(2).all(|w| w[1] == w[0] + 1),
+        "one decision a sample, in order, across the stall"
+    );
+    assert_eq!(seqs.first(), Some(&174));
+    let last_second = &stalled[stalled.len().saturating_sub(175)..];
+    assert!(
+        last_second.iter().any(|d| d.assist),
+        "the device assists again once it reads"
+    );
+    // Its slot is free: the only stream left was the reading device's, now gone too.
+    eventually(Duration::from_secs(10), "both slots free", async || {
+        server.metrics.active_streams.get() == 0
+    })
+    .await;
+    server.stop().await.unwrap();
+    clients.shutdown_background();
+}
+
 // ---------------------------------------------------------------------------------------------
 // Model change.
 
