@@ -18,14 +18,28 @@
 //! - a panic in the run is caught at the poll: the run is dropped and the outbox gets the
 //!   stream's last words (built by `on_panic`), after what the run had sent; `end` is dropped
 //!   after them (the run's own locals are dropped by the unwinding, before).
+//!
+//! **When a message came.** The run is polled with a waker of [`Driven`]'s that forwards to
+//! hyper's and records the first wake since the run last found its input empty
+//! ([`Outbox::idle`]); [`Outbox::arrival`] is that instant: no message the run reads before its
+//! input is empty again came before it, and none came long after it (the wake is the one that
+//! brought the first of them). A message's deadline counts from there, not from when the run got
+//! to it: the time between is the stream's task waiting to run on a busy worker, or held because
+//! its client stopped reading (HTTP/2 flow control: hyper does not poll a body it cannot send,
+//! and the device's frames pile up in the stream's buffer meanwhile). Without it a device that
+//! stalled its reads for seconds had the samples held meanwhile scored as fresh when it read
+//! again. (The instant is conservative: a wake for something else, such as a result, between the
+//! input running empty and the next message counts too.)
 
 use std::collections::VecDeque;
 use std::fmt;
 use std::future::Future;
 use std::panic::AssertUnwindSafe;
 use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::task::{Context, Poll};
+use std::task::{Context, Poll, Wake, Waker};
+use std::time::{Duration, Instant};
 
 use exogate_core::batcher::panic_text;
 use exogate_gate::sync::lock;
@@ -34,13 +48,31 @@ use futures::Stream;
 /// Where a run puts its items: taken by the [`Driven`] stream that polls the run.
 pub struct Outbox<T> {
     queue: Arc<Mutex<VecDeque<T>>>,
+    clock: Arc<WakeClock>,
     cap: usize,
+}
+
+/// The run's first wake since it last found its input empty.
+struct WakeClock {
+    epoch: Instant,
+    /// Nanoseconds from `epoch` to the first wake since [`Outbox::idle`], plus one; 0: none.
+    first_wake: AtomicU64,
+}
+
+impl WakeClock {
+    fn woken(&self) {
+        let at = u64::try_from(self.epoch.elapsed().as_nanos()).unwrap_or(u64::MAX - 1);
+        let _ = self
+            .first_wake
+            .compare_exchange(0, at + 1, Ordering::AcqRel, Ordering::Relaxed);
+    }
 }
 
 impl<T> Clone for Outbox<T> {
     fn clone(&self) -> Self {
         Self {
             queue: self.queue.clone(),
+            clock: self.clock.clone(),
             cap: self.cap,
         }
     }
@@ -60,7 +92,27 @@ impl<T> Outbox<T> {
     pub fn new(cap: usize) -> Self {
         Self {
             queue: Arc::new(Mutex::new(VecDeque::with_capacity(cap.max(1)))),
+            clock: Arc::new(WakeClock {
+                epoch: Instant::now(),
+                first_wake: AtomicU64::new(0),
+            }),
             cap: cap.max(1),
+        }
+    }
+
+    /// The run found its input empty: the next message's [`arrival`](Self::arrival) is the
+    /// first wake from now on.
+    pub fn idle(&self) {
+        self.clock.first_wake.store(0, Ordering::Release);
+    }
+
+    /// When the messages the run reads now came, at the earliest: its first wake since it last
+    /// found its input empty ([`idle`](Self::idle)); now if there was none (a run not polled by
+    /// a [`Driven`], or before its first wait).
+    pub fn arrival(&self) -> Instant {
+        match self.clock.first_wake.load(Ordering::Acquire) {
+            0 => Instant::now(),
+            n => self.clock.epoch + Duration::from_nanos(n - 1),
         }
     }
 
@@ -122,12 +174,32 @@ impl<T> Future for Sending<'_, T> {
 type Run = Pin<Box<dyn Future<Output = ()> + Send + 'static>>;
 type OnPanic<T> = Box<dyn FnOnce(&str) -> Vec<T> + Send + 'static>;
 
+/// The waker a run is polled with: notes the wake in the run's outbox and wakes the task that
+/// polls the [`Driven`] stream.
+struct Wakes {
+    clock: Arc<WakeClock>,
+    task: Mutex<Waker>,
+}
+
+impl Wake for Wakes {
+    fn wake(self: Arc<Self>) {
+        self.wake_by_ref();
+    }
+
+    fn wake_by_ref(self: &Arc<Self>) {
+        self.clock.woken();
+        lock(&self.task).wake_by_ref();
+    }
+}
+
 /// The response stream that drives its run (see the module's text).
 pub struct Driven<T> {
     outbox: Outbox<T>,
     run: Option<Run>,
     on_panic: Option<OnPanic<T>>,
     end: Option<Box<dyn std::any::Any + Send>>,
+    wakes: Arc<Wakes>,
+    waker: Waker,
 }
 
 impl<T> fmt::Debug for Driven<T> {
@@ -149,11 +221,17 @@ impl<T> Driven<T> {
         on_panic: impl FnOnce(&str) -> Vec<T> + Send + 'static,
         end: impl Send + 'static,
     ) -> Self {
+        let wakes = Arc::new(Wakes {
+            clock: outbox.clock.clone(),
+            task: Mutex::new(Waker::noop().clone()),
+        });
         Self {
             outbox,
             run: Some(Box::pin(run)),
             on_panic: Some(Box::new(on_panic)),
             end: Some(Box::new(end)),
+            waker: Waker::from(wakes.clone()),
+            wakes,
         }
     }
 
@@ -176,7 +254,14 @@ impl<T> Stream for Driven<T> {
             let Some(run) = this.run.as_mut() else {
                 return Poll::Ready(None);
             };
-            match std::panic::catch_unwind(AssertUnwindSafe(|| run.as_mut().poll(cx))) {
+            {
+                let mut task = lock(&this.wakes.task);
+                if !task.will_wake(cx.waker()) {
+                    task.clone_from(cx.waker());
+                }
+            }
+            let mut run_cx = Context::from_waker(&this.waker);
+            match std::panic::catch_unwind(AssertUnwindSafe(|| run.as_mut().poll(&mut run_cx))) {
                 // Pending with items out: hand them out, then poll the run again.
                 Ok(Poll::Pending) if this.outbox.is_empty() => return Poll::Pending,
                 Ok(Poll::Pending) => {}
@@ -283,6 +368,50 @@ mod tests {
             "the run is done: its slot is free"
         );
         assert_eq!(s.next().await, Some(2));
+        assert_eq!(s.next().await, None);
+    }
+
+    #[tokio::test]
+    async fn messages_count_from_the_wake_that_brought_them_not_from_when_the_run_got_to_them() {
+        let out = Outbox::new(8);
+        let o = out.clone();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<u32>();
+        // The run reads its input as the stream's loop does: idle whenever it finds it empty.
+        let run = async move {
+            loop {
+                let m = std::future::poll_fn(|cx| {
+                    let p = rx.poll_recv(cx);
+                    if p.is_pending() {
+                        o.idle();
+                    }
+                    p
+                })
+                .await;
+                let Some(m) = m else { break };
+                o.send((m, o.arrival().elapsed())).await;
+            }
+        };
+        let mut s = Driven::new(out.clone(), run, |_| Vec::new(), ());
+        assert!(futures::poll!(s.next()).is_pending());
+        tx.send(1).unwrap(); // the wake
+        std::thread::sleep(Duration::from_millis(50)); // the task held, not polled
+        tx.send(2).unwrap(); // buffered behind the first: read before the input is empty
+        let (m, waited) = s.next().await.unwrap();
+        assert_eq!(m, 1);
+        assert!(waited >= Duration::from_millis(50), "{waited:?}");
+        let (m, waited) = s.next().await.unwrap();
+        assert_eq!(m, 2);
+        assert!(
+            waited >= Duration::from_millis(50),
+            "the same arrival: {waited:?}"
+        );
+        // The input ran empty: the next message counts from its own wake.
+        assert!(futures::poll!(s.next()).is_pending());
+        tx.send(3).unwrap();
+        let (m, waited) = s.next().await.unwrap();
+        assert_eq!(m, 3);
+        assert!(waited < Duration::from_millis(40), "{waited:?}");
+        drop(tx);
         assert_eq!(s.next().await, None);
     }
 

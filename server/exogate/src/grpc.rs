@@ -9,10 +9,12 @@
 //! to the first primary decision sent after it is ready.
 //!
 //! # Life of a frame
-//! 1. tonic decodes a `StreamRequest` from the stream's HTTP/2 buffer; the stream task takes it
-//!    (`StreamTask::on_message`) and reads the clock: **the decision's deadline counts from
-//!    here** (bytes that waited in the socket or in hyper's buffers while the task was busy are
-//!    not seen; the real-time budget below bounds how much a device can make wait).
+//! 1. hyper's connection task puts the frame's bytes in the stream's HTTP/2 buffer and wakes the
+//!    stream; tonic decodes a `StreamRequest` when the stream's loop takes it
+//!    (`StreamTask::on_message`). **The decision's deadline counts from that wake** (the first
+//!    since the loop's last run, [`crate::drive`]): time the loop waited to run, on a busy
+//!    worker or held by a client that stopped reading, counts; bytes that waited in the socket
+//!    before hyper read them are not seen.
 //! 2. The [`Intake`] admits it or refuses it (second `Open`, oversized, faster than real time:
 //!    a disengaging decision, never queued).
 //! 3. The primary's [`StreamGate`] turns it into steps (window checks, standardisation); each
@@ -1071,6 +1073,7 @@ impl<'s> StreamTask<'s> {
         let shutdown = self.svc.shutdown.child_token().cancelled_owned();
         let superseded = self.superseded.clone().cancelled_owned();
         tokio::pin!(changes, shutdown, superseded);
+        let out = self.out.clone();
         loop {
             if let Some(end) = self.on_registry_change() {
                 return end;
@@ -1104,8 +1107,19 @@ impl<'s> StreamTask<'s> {
                 }
                 // The registry changed: handled at the top of the loop.
                 Some(()) = changes.next() => {}
-                msg = inbound.message(), if reading => {
-                    let received = Instant::now();
+                msg = futures::future::poll_fn(|cx| {
+                    let p = futures::Stream::poll_next(Pin::new(&mut *inbound), cx);
+                    if p.is_pending() {
+                        out.idle();
+                    }
+                    p
+                }), if reading => {
+                    // From the wake that brought the message in, not from when this loop got to
+                    // it: time it waited, held by a client that stopped reading or by a busy
+                    // worker, counts against its deadline (`drive`: the first wake since the
+                    // input last ran empty).
+                    let received = self.out.arrival();
+                    let msg = msg.transpose();
                     match msg {
                         Ok(Some(req)) => self.on_message(req, received),
                         Ok(None) => inbound_open = false,

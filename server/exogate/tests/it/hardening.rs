@@ -1014,11 +1014,11 @@ async fn a_connection_storm_does_not_push_streaming_devices_past_their_deadlines
 
 /// A device that keeps sending but stops reading its decisions (a stalled reader in the firmware):
 /// HTTP/2 flow control holds its decisions, and its stream's loop, which runs as its response is
-/// read, waits with them. Nothing of it reaches the other devices. When it reads again, results
-/// that waited past their deadline disengage and the samples held in the buffers meanwhile are
-/// scored as the loop takes them (the server's deadline counts from there: these decisions are
-/// late by the device's clock, which its client's watchdog holds them to); it keeps streaming,
-/// and when it goes its slot is freed.
+/// read, waits with them. Nothing of it reaches the other devices. When it reads again, the
+/// samples held in the stream's buffer meanwhile count their deadline from the wake that brought
+/// them in, seconds ago: they disengage (`deadline`, or `overload` past the real-time budget),
+/// none assists; it assists again once fresh samples have refilled its filter, and when it goes
+/// its slot is freed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_device_that_stops_reading_holds_up_only_itself() {
     let _timing = TIMING.write().await;
@@ -1097,8 +1097,14 @@ async fn a_device_that_stops_reading_holds_up_only_itself() {
         read.len()
     );
     assert!(read.iter().any(|d| d.assist), "the reading device assists");
-    // The stalled one: no assist later than its deadline from where the server took its
-    // message, every sample answered once, assisting again at the end.
+    // The stalled one: ~600 samples held (3.5 s at 175 Hz after its 8 KiB of decisions), each
+    // disengaged; no assist later than its deadline; every sample answered once; assisting
+    // again at the end.
+    let held = count(pb::Reason::Deadline) + count(pb::Reason::Overload);
+    assert!(
+        held >= 300,
+        "the samples held while the device did not read disengage: {held}"
+    );
     let deadline_us = period.as_micros() as u64;
     for d in stalled.iter().filter(|d| d.assist) {
         assert!(
