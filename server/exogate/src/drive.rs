@@ -20,8 +20,8 @@
 //!   after them (the run's own locals are dropped by the unwinding, before).
 //!
 //! **When a message came.** The run is polled with a waker of [`Driven`]'s that forwards to
-//! hyper's and records the first wake since the run last found its input empty
-//! ([`Outbox::idle`]); [`Outbox::arrival`] is that instant: no message the run reads before its
+//! hyper's and records the first wake since the run last found its input empty (the run reads
+//! its input through [`Outbox::poll_input`]); [`Outbox::arrival`] is that instant: no message the run reads before its
 //! input is empty again came before it, and none came long after it (the wake is the one that
 //! brought the first of them). A message's deadline counts from there, not from when the run got
 //! to it: the time between is the stream's task waiting to run on a busy worker, or held because
@@ -55,16 +55,17 @@ pub struct Outbox<T> {
 /// The run's first wake since it last found its input empty.
 struct WakeClock {
     epoch: Instant,
-    /// Nanoseconds from `epoch` to the first wake since [`Outbox::idle`], plus one; 0: none.
+    /// Nanoseconds from `epoch` to the first wake since the input was last found empty;
+    /// [`NO_WAKE`]: none.
     first_wake: AtomicU64,
 }
 
+const NO_WAKE: u64 = u64::MAX;
+
 impl WakeClock {
     fn woken(&self) {
-        let at = u64::try_from(self.epoch.elapsed().as_nanos()).unwrap_or(u64::MAX - 1);
-        let _ = self
-            .first_wake
-            .compare_exchange(0, at + 1, Ordering::AcqRel, Ordering::Relaxed);
+        let at = u64::try_from(self.epoch.elapsed().as_nanos()).unwrap_or(NO_WAKE - 1);
+        self.first_wake.fetch_min(at, Ordering::AcqRel);
     }
 }
 
@@ -94,25 +95,32 @@ impl<T> Outbox<T> {
             queue: Arc::new(Mutex::new(VecDeque::with_capacity(cap.max(1)))),
             clock: Arc::new(WakeClock {
                 epoch: Instant::now(),
-                first_wake: AtomicU64::new(0),
+                first_wake: AtomicU64::new(NO_WAKE),
             }),
             cap: cap.max(1),
         }
     }
 
-    /// The run found its input empty: the next message's [`arrival`](Self::arrival) is the
-    /// first wake from now on.
-    pub fn idle(&self) {
-        self.clock.first_wake.store(0, Ordering::Release);
+    /// Polls the run's input with `poll`: when it finds the input empty, the next message's
+    /// [`arrival`](Self::arrival) is the first wake from then on. (The clock is cleared before
+    /// the poll and put back if the poll finds a message: a wake between the input's check and
+    /// the clearing is not lost.)
+    pub fn poll_input<R>(&self, poll: impl FnOnce() -> Poll<R>) -> Poll<R> {
+        let since = self.clock.first_wake.swap(NO_WAKE, Ordering::AcqRel);
+        let p = poll();
+        if p.is_ready() {
+            self.clock.first_wake.fetch_min(since, Ordering::AcqRel);
+        }
+        p
     }
 
-    /// When the messages the run reads now came, at the earliest: its first wake since it last
-    /// found its input empty ([`idle`](Self::idle)); now if there was none (a run not polled by
-    /// a [`Driven`], or before its first wait).
+    /// When the messages the run reads now came, at the earliest: its first wake since
+    /// [`poll_input`](Self::poll_input) last found the input empty; now if there was none (a run
+    /// not polled by a [`Driven`], or before its first wait).
     pub fn arrival(&self) -> Instant {
         match self.clock.first_wake.load(Ordering::Acquire) {
-            0 => Instant::now(),
-            n => self.clock.epoch + Duration::from_nanos(n - 1),
+            NO_WAKE => Instant::now(),
+            n => self.clock.epoch + Duration::from_nanos(n),
         }
     }
 
@@ -376,17 +384,10 @@ mod tests {
         let out = Outbox::new(8);
         let o = out.clone();
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<u32>();
-        // The run reads its input as the stream's loop does: idle whenever it finds it empty.
+        // The run reads its input as the stream's loop does.
         let run = async move {
             loop {
-                let m = std::future::poll_fn(|cx| {
-                    let p = rx.poll_recv(cx);
-                    if p.is_pending() {
-                        o.idle();
-                    }
-                    p
-                })
-                .await;
+                let m = std::future::poll_fn(|cx| o.poll_input(|| rx.poll_recv(cx))).await;
                 let Some(m) = m else { break };
                 o.send((m, o.arrival().elapsed())).await;
             }

@@ -12,7 +12,7 @@
 //! 1. hyper's connection task puts the frame's bytes in the stream's HTTP/2 buffer and wakes the
 //!    stream; tonic decodes a `StreamRequest` when the stream's loop takes it
 //!    (`StreamTask::on_message`). **The decision's deadline counts from that wake** (the first
-//!    since the loop's last run, [`crate::drive`]): time the loop waited to run, on a busy
+//!    since the loop last found its input empty, [`crate::drive`]): time the loop waited to run, on a busy
 //!    worker or held by a client that stopped reading, counts; bytes that waited in the socket
 //!    before hyper read them are not seen.
 //! 2. The [`Intake`] admits it or refuses it (second `Open`, oversized, faster than real time:
@@ -1108,11 +1108,7 @@ impl<'s> StreamTask<'s> {
                 // The registry changed: handled at the top of the loop.
                 Some(()) = changes.next() => {}
                 msg = futures::future::poll_fn(|cx| {
-                    let p = futures::Stream::poll_next(Pin::new(&mut *inbound), cx);
-                    if p.is_pending() {
-                        out.idle();
-                    }
-                    p
+                    out.poll_input(|| futures::Stream::poll_next(Pin::new(&mut *inbound), cx))
                 }), if reading => {
                     // From the wake that brought the message in, not from when this loop got to
                     // it: time it waited, held by a client that stopped reading or by a busy

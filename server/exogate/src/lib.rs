@@ -40,7 +40,7 @@
 //! | # | where | what happens |
 //! |---|---|---|
 //! | 1 | hyper / tonic (runtime worker) | the HTTP/2 DATA frame is decoded into a `StreamRequest` |
-//! | 2 | `grpc.rs` `StreamTask::serve` | the stream's only loop takes it from `inbound.message()`; the decision's deadline counts from the wake that brought it (`Outbox::due`, `drive.rs`), not from when the loop ran |
+//! | 2 | `grpc.rs` `StreamTask::serve` | the stream's only loop takes it from its inbound stream (`Outbox::poll_input`); the decision's deadline counts from the wake that brought it (`Outbox::arrival`, `drive.rs`), not from when the loop ran |
 //! | 3 | `grpc.rs` `StreamTask::on_message` → `gate/src/intake.rs` `Intake::admit` | sequence, size and real-time budget checked; a refusal is a disengaging step, never queued |
 //! | 4 | `gate/src/pipeline.rs` `StreamGate::push_frames` | samples into the window buffer (`gate/src/window.rs`), input checks, standardisation; out come steps: an incremental advance, a whole window, or a problem |
 //! | 5 | `grpc.rs` `submit_step` → `core/src/batcher.rs` `Batcher::submit_advance` / `submit` | the step goes on the model's bounded queue with its deadline (a full queue answers `overload` at once); the shadows' gates take the same samples (step 4 for each) |
