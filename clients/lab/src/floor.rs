@@ -182,8 +182,9 @@ impl pb::gate_server::Gate for Floor {
     }
 }
 
-/// Serves the floor on `addr` with exogate's transport settings (TCP_NODELAY, its keepalives and
-/// per-connection stream limit) until the process ends; prints `grpc listening on ADDR` once
+/// Serves the floor on `addr` with exogate's transport settings (its own code:
+/// [`ConnectionLimits::grpc_server`](exogate::server::ConnectionLimits::grpc_server) and
+/// `grpc_incoming`: TCP_NODELAY, keepalives, per-connection stream limit) until the process ends; prints `grpc listening on ADDR` once
 /// bound, as `exogate serve` does, so the bench starts it the same way.
 pub async fn serve(addr: SocketAddr, shape: Shape) -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(addr)
@@ -192,16 +193,10 @@ pub async fn serve(addr: SocketAddr, shape: Shape) -> anyhow::Result<()> {
     let bound = listener.local_addr()?;
     let limits = exogate::server::ConnectionLimits::default();
     println!("grpc listening on {bound}");
-    tonic::transport::Server::builder()
-        .max_concurrent_streams(Some(limits.max_streams_per_connection))
-        .http2_keepalive_interval(Some(limits.http2_keepalive_interval))
-        .http2_keepalive_timeout(Some(limits.http2_keepalive_timeout))
+    limits
+        .grpc_server()
         .add_service(pb::gate_server::GateServer::new(Floor { shape }))
-        .serve_with_incoming(
-            tonic::transport::server::TcpIncoming::from(listener)
-                .with_nodelay(Some(true))
-                .with_keepalive(Some(limits.tcp_keepalive)),
-        )
+        .serve_with_incoming(limits.grpc_incoming(listener))
         .await
         .context("the floor server failed")
 }

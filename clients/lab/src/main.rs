@@ -115,12 +115,15 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Bench(a) => bench(a),
         Command::Demo(a) => exogate_lab::demo::main(a),
-        Command::Floor(a) => tokio::runtime::Builder::new_multi_thread()
-            .enable_all()
-            .build()
-            .context("cannot start the async runtime")?
-            .block_on(exogate_lab::floor::serve(a.grpc_addr, a.shape)),
+        Command::Floor(a) => runtime()?.block_on(exogate_lab::floor::serve(a.grpc_addr, a.shape)),
     }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
 }
 
 fn bench(a: BenchArgs) -> anyhow::Result<()> {
@@ -137,11 +140,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         server_args: a.server_args,
         server_exe: a.server_exe,
     };
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")?;
-    let report = rt.block_on(run(cfg))?;
+    let report = runtime()?.block_on(run(cfg))?;
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
     std::fs::write(

@@ -12,9 +12,9 @@
 //! 1. hyper's connection task puts the frame's bytes in the stream's HTTP/2 buffer and wakes the
 //!    stream; tonic decodes a `StreamRequest` when the stream's loop takes it
 //!    (`StreamTask::on_message`). **The decision's deadline counts from that wake** (the first
-//!    since the loop last found its input empty, [`crate::drive`]): time the loop waited to run, on a busy
-//!    worker or held by a client that stopped reading, counts; bytes that waited in the socket
-//!    before hyper read them are not seen.
+//!    since the loop last found its input empty, [`crate::drive`]): time the loop waited to
+//!    run, on a busy worker or held by a client that stopped reading, counts; bytes that waited
+//!    in the socket before hyper read them are not seen.
 //! 2. The [`Intake`] admits it or refuses it (second `Open`, oversized, faster than real time:
 //!    a disengaging decision, never queued).
 //! 3. The primary's [`StreamGate`] turns it into steps (window checks, standardisation); each
@@ -1073,7 +1073,6 @@ impl<'s> StreamTask<'s> {
         let shutdown = self.svc.shutdown.child_token().cancelled_owned();
         let superseded = self.superseded.clone().cancelled_owned();
         tokio::pin!(changes, shutdown, superseded);
-        let out = self.out.clone();
         loop {
             if let Some(end) = self.on_registry_change() {
                 return end;
@@ -1108,7 +1107,7 @@ impl<'s> StreamTask<'s> {
                 // The registry changed: handled at the top of the loop.
                 Some(()) = changes.next() => {}
                 msg = futures::future::poll_fn(|cx| {
-                    out.poll_input(|| futures::Stream::poll_next(Pin::new(&mut *inbound), cx))
+                    self.out.poll_input(|| futures::Stream::poll_next(Pin::new(&mut *inbound), cx))
                 }), if reading => {
                     // From the wake that brought the message in, not from when this loop got to
                     // it: time it waited, held by a client that stopped reading or by a busy

@@ -81,6 +81,25 @@ impl Default for ConnectionLimits {
     }
 }
 
+impl ConnectionLimits {
+    /// The gRPC server with these limits: HTTP/2 streams per connection and keepalives.
+    pub fn grpc_server(&self) -> tonic::transport::Server {
+        tonic::transport::Server::builder()
+            .max_concurrent_streams(Some(self.max_streams_per_connection))
+            .http2_keepalive_interval(Some(self.http2_keepalive_interval))
+            .http2_keepalive_timeout(Some(self.http2_keepalive_timeout))
+    }
+
+    /// The gRPC listener's connections: TCP_NODELAY (a decision is a small write that must
+    /// leave at once; with Nagle it waits for the device's next frame to carry the ACK, one
+    /// period) and TCP keepalive.
+    pub fn grpc_incoming(&self, listener: TcpListener) -> tonic::transport::server::TcpIncoming {
+        tonic::transport::server::TcpIncoming::from(listener)
+            .with_nodelay(Some(true))
+            .with_keepalive(Some(self.tcp_keepalive))
+    }
+}
+
 impl ServerConfig {
     /// A configuration with the defaults for everything but the repository and addresses.
     pub fn new(repository: PathBuf, grpc_addr: SocketAddr, http_addr: SocketAddr) -> Self {
@@ -201,10 +220,7 @@ impl RunningServer {
             metrics: metrics.clone(),
         });
         let limits = cfg.limits;
-        let mut builder = tonic::transport::Server::builder()
-            .max_concurrent_streams(Some(limits.max_streams_per_connection))
-            .http2_keepalive_interval(Some(limits.http2_keepalive_interval))
-            .http2_keepalive_timeout(Some(limits.http2_keepalive_timeout));
+        let mut builder = limits.grpc_server();
         if let Some(tls) = &cfg.tls {
             builder = builder
                 .tls_config(tls.grpc()?)
@@ -245,14 +261,7 @@ impl RunningServer {
                 .add_service(reflection)
                 .add_service(gate)
                 .add_service(models)
-                .serve_with_incoming_shutdown(
-                    // TCP_NODELAY: a decision is a small write that must leave at once; with
-                    // Nagle it waits for the device's next frame to carry the ACK (one period).
-                    tonic::transport::server::TcpIncoming::from(grpc_listener)
-                        .with_nodelay(Some(true))
-                        .with_keepalive(Some(limits.tcp_keepalive)),
-                    stopped,
-                )
+                .serve_with_incoming_shutdown(limits.grpc_incoming(grpc_listener), stopped)
                 .await
                 .context("gRPC server failed")
         });
