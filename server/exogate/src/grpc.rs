@@ -155,6 +155,8 @@ pub struct GateService {
     pub registry: Arc<Registry>,
     pub metrics: Metrics,
     pub config: StreamConfig,
+    /// The streams' drain: cancelled when the server drains, once health says NOT_SERVING;
+    /// every stream then gets a `draining` decision and ends.
     pub shutdown: CancellationToken,
     pub telemetry: Telemetry,
     /// With mTLS: a stream's `Open.device_id` must match its client certificate.

@@ -200,11 +200,14 @@ impl RunningServer {
             }
             None => None,
         };
+        // The streams hear the drain once health says NOT_SERVING (below): a device that gets its
+        // `draining` decision and looks for another box finds this one already out of rotation.
+        let streams_drain = CancellationToken::new();
         let gate = GateService::new(
             registry.clone(),
             metrics.clone(),
             cfg.stream,
-            shutdown.clone(),
+            streams_drain.clone(),
             telemetry.telemetry,
             mtls,
             device_tokens,
@@ -247,13 +250,15 @@ impl RunningServer {
         let token = shutdown.clone();
         let drain_serving = serving.clone();
         let drain_health = health_reporter.clone();
-        // The drain turns health NOT_SERVING (and /ready 503) before the listeners stop.
+        // The drain turns health NOT_SERVING (and /ready 503) before the streams get their
+        // `draining` decisions and before the listeners stop.
         let stopped = async move {
             token.cancelled().await;
             drain_serving.start_draining();
             drain_health
                 .set_not_serving::<pb::gate_server::GateServer<GateService>>()
                 .await;
+            streams_drain.cancel();
         };
         let grpc = tokio::spawn(async move {
             builder
