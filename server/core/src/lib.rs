@@ -10,6 +10,7 @@
 //! | [`batcher`] | one model version's inference thread: the cross-stream batch in front of a [`Backend`](exogate_gate::infer::Backend) | `metrics`, `niceness` |
 //! | [`replies`] | a stream's steps in flight, answered in submission order | `batcher` |
 //! | [`registry`] | the model repository: validated bundles, immutable snapshots swapped on change, resolution of a stream's model | all of the above |
+//! | [`session`] | one stream's session: intake, gates, steps in flight, deadlines, following the registry; decisions and events out | all of the above |
 //!
 //! The scoring itself (windows, input checks, heads, filter, calibration, decisions) is the gate
 //! library, `exogate_gate`; ONNX Runtime is one `Backend`, in `exogate_ort`. The transports
@@ -23,3 +24,4 @@ pub mod niceness;
 pub mod registry;
 pub mod replies;
 pub mod routing;
+pub mod session;

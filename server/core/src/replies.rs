@@ -30,12 +30,12 @@ pub enum Reply {
 
 impl Reply {
     /// The scored outcome of `seq` from the model's answer; a reply channel closed without an
-    /// answer (the inference thread stopped, or its batch panicked) is a model failure.
-    fn scored(seq: u64, answer: Result<ScoreReply, oneshot::error::RecvError>) -> Outcome {
+    /// answer (`None`: the inference thread stopped, or its batch panicked) is a model failure.
+    fn scored(seq: u64, answer: Option<ScoreReply>) -> Outcome {
         Outcome::Scored {
             seq,
             score: answer
-                .unwrap_or_else(|_| Err(ScoreFailure::Model("inference thread stopped".into()))),
+                .unwrap_or_else(|| Err(ScoreFailure::Model("inference thread stopped".into()))),
         }
     }
 }
@@ -71,19 +71,38 @@ impl<T: Unpin> InOrder<T> {
     /// The oldest step's outcome once it has one (`None`: nothing in flight). Only the oldest
     /// step's reply is polled, so only it wakes the task: the ones behind it cannot go out first.
     pub fn poll_next(&mut self, cx: &mut Context<'_>) -> Poll<Option<(Outcome, T)>> {
+        self.take_front(|rx| Pin::new(rx).poll(cx).map(Result::ok))
+    }
+
+    /// [`InOrder::poll_next`] without a task: whether the oldest step is answered now. For
+    /// callers that drive a stream synchronously (offline evaluation, the fuzzers); it takes
+    /// nothing of a runtime's cooperative budget, so it answers the same inside a runtime.
+    pub fn try_next(&mut self) -> Poll<Option<(Outcome, T)>> {
+        self.take_front(|rx| match rx.try_recv() {
+            Ok(answer) => Poll::Ready(Some(answer)),
+            Err(oneshot::error::TryRecvError::Empty) => Poll::Pending,
+            Err(oneshot::error::TryRecvError::Closed) => Poll::Ready(None),
+        })
+    }
+
+    /// Pops the oldest step once `answer` says its reply is in (`None`: closed unanswered).
+    fn take_front(
+        &mut self,
+        answer: impl FnOnce(&mut oneshot::Receiver<ScoreReply>) -> Poll<Option<ScoreReply>>,
+    ) -> Poll<Option<(Outcome, T)>> {
         let Some((front, _)) = self.queue.front_mut() else {
             return Poll::Ready(None);
         };
         let answered = match front {
             Reply::Ready(_) => None,
-            Reply::Waiting { seq, rx } => Some(Reply::scored(*seq, ready!(Pin::new(rx).poll(cx)))),
+            Reply::Waiting { seq, rx } => Some(Reply::scored(*seq, ready!(answer(rx)))),
         };
         Poll::Ready(self.queue.pop_front().map(|(reply, tag)| {
             let outcome = match (answered, reply) {
                 (Some(o), _) | (None, Reply::Ready(o)) => o,
                 // Not reached: a waiting front was answered above or returned pending.
                 (None, Reply::Waiting { seq, .. }) => {
-                    Reply::scored(seq, Ok(Err(ScoreFailure::Model("reply lost".into()))))
+                    Reply::scored(seq, Some(Err(ScoreFailure::Model("reply lost".into()))))
                 }
             };
             (outcome, tag)

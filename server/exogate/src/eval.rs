@@ -26,14 +26,27 @@ use exo_data::Dataset;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::gate::{GateDecision, GateOverrides, Reason};
 use exogate_gate::infer::Backend;
+use exogate_gate::intake::Message;
 #[cfg(doc)]
 use exogate_gate::manifest::Manifest;
 use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
-use exogate_gate::pipeline::{Step, StreamGate};
+use exogate_gate::pipeline::Step;
 use exogate_ort::SessionConfig;
 use serde::Serialize;
 
+use std::cell::RefCell;
+use std::rc::Rc;
+use std::sync::Arc;
+use std::task::Poll;
+use std::time::{Duration, Instant};
+
+use exogate_core::batcher::ScoreReply;
 use exogate_core::registry::open_backend;
+use exogate_core::replies::Reply;
+use exogate_core::session::{
+    Output, Session, SessionConfig as Rules, SessionSpec, Version, problem_reply,
+};
+use tokio::sync::oneshot;
 
 #[derive(Debug, Clone)]
 pub struct EvalConfig {
@@ -116,68 +129,149 @@ pub struct EvalReport {
     pub models: Vec<ModelReport>,
 }
 
-/// Scores one trial's samples (`[n, channels]` in the model's channel order) through the gate.
+/// A trial's steps as they come out of its session, scored in bulk afterwards: every step in
+/// stream order (the session hands this version each one), the windows with the reply their
+/// score goes to.
+#[derive(Debug, Clone)]
+struct Bulk {
+    model: Arc<GateModel>,
+    steps: Rc<RefCell<Vec<Queued>>>,
+}
+
+#[derive(Debug)]
+enum Queued {
+    Window {
+        input: Vec<f32>,
+        reply: oneshot::Sender<ScoreReply>,
+    },
+    /// A step that needs no model (answered by the session itself).
+    Other,
+}
+
+impl Version for Bulk {
+    type State = ();
+
+    fn model(&self) -> &Arc<GateModel> {
+        &self.model
+    }
+
+    fn is(&self, other: &Self) -> bool {
+        Rc::ptr_eq(&self.steps, &other.steps)
+    }
+
+    fn new_state(&self) -> Option<()> {
+        None
+    }
+
+    fn submit(&self, _: Option<&()>, step: Step, _deadline: Instant) -> Reply {
+        match step {
+            Step::Score { seq, input } => {
+                let (reply, rx) = oneshot::channel();
+                self.steps
+                    .borrow_mut()
+                    .push(Queued::Window { input, reply });
+                Reply::Waiting { seq, rx }
+            }
+            // A full-window gate never asks for incremental steps: a model failure.
+            other => {
+                self.steps.borrow_mut().push(Queued::Other);
+                problem_reply(other)
+            }
+        }
+    }
+
+    fn feed(&self, _: &(), reset: bool, samples: Vec<f32>) -> Result<(), (bool, Vec<f32>)> {
+        Err((reset, samples))
+    }
+
+    fn submit_shadow(&self, step: Step, deadline: Instant) -> Reply {
+        self.submit(None, step, deadline)
+    }
+}
+
+/// Scores one trial's samples (`[n, channels]` in the model's channel order) through a gate
+/// session, as a stream of the server would be, its windows scored on `backend` `batch` steps
+/// at a time.
 pub fn run_trial(
-    model: &std::sync::Arc<GateModel>,
+    model: &Arc<GateModel>,
     backend: &mut dyn Backend,
     samples: &[f32],
     seq: Option<&[u64]>,
     hop: usize,
     batch: usize,
 ) -> anyhow::Result<Vec<GateDecision>> {
-    let mut gate = StreamGate::new(
-        model.clone(),
-        hop,
-        GateOverrides::NONE.resolve(&model.manifest),
+    let bulk = Bulk {
+        model: model.clone(),
+        steps: Rc::default(),
+    };
+    // One instant for everything: offline, no result is ever late.
+    let t0 = Instant::now();
+    let mut session = Session::new(
+        SessionSpec {
+            device_id: String::new(),
+            group: String::new(),
+            primary: bulk.clone(),
+            follow: None,
+            hop,
+            shadows: Vec::new(),
+            peer: "eval".into(),
+        },
+        Rules::offline(GateOverrides::NONE, Duration::from_secs(86_400)),
+        None,
+        t0,
     );
-    let mut steps = Vec::new();
     match seq {
         // Recorded sample counters: one frame per sample, so gaps reach the gate as gaps.
         Some(seq) => {
             let c = model.channels();
             for (row, &s) in samples.chunks_exact(c).zip(seq) {
-                gate.push_frames(s, row, &mut steps);
+                session.on_message(
+                    Message::Frames {
+                        seq: s,
+                        samples: row,
+                    },
+                    t0,
+                );
             }
         }
-        None => gate.push_frames(0, samples, &mut steps),
+        None => session.on_message(Message::Frames { seq: 0, samples }, t0),
     }
-    let mut decisions = Vec::with_capacity(steps.len());
-    for chunk in steps.chunks(batch.max(1)) {
-        let inputs: Vec<f32> = chunk
-            .iter()
-            .filter_map(|s| match s {
-                Step::Score { input, .. } => Some(input.as_slice()),
-                Step::Advance { .. } | Step::Problem { .. } => None,
-            })
-            .flatten()
-            .copied()
-            .collect();
-        let n = inputs.len() / model.window_len();
-        let scores = if n > 0 {
-            let out = backend.run(&inputs, n)?;
-            model.scorer.scores(&out, n)?
-        } else {
-            Vec::new()
-        };
-        let mut scores = scores.into_iter();
-        for step in chunk {
-            decisions.push(match step {
-                Step::Score { seq, .. } => {
-                    gate.resolve_score(*seq, Ok(scores.next().context("missing score")?))
-                }
-                Step::Problem {
-                    seq,
-                    reason,
-                    detail,
-                } => gate.resolve_problem(*seq, *reason, detail.clone()),
-                // A full-window gate never asks for incremental steps.
-                Step::Advance { seq, .. } => gate.resolve_score(
-                    *seq,
-                    Err(exogate_gate::ScoreFailure::Model(
-                        "eval scores whole windows".into(),
-                    )),
-                ),
-            });
+    let steps = std::mem::take(&mut *bulk.steps.borrow_mut());
+    let mut steps = steps.into_iter().peekable();
+    while steps.peek().is_some() {
+        let chunk: Vec<Queued> = steps.by_ref().take(batch.max(1)).collect();
+        let mut inputs = Vec::new();
+        let mut replies = Vec::new();
+        for q in chunk {
+            if let Queued::Window { input, reply } = q {
+                inputs.extend_from_slice(&input);
+                replies.push(reply);
+            }
+        }
+        let n = replies.len();
+        if n == 0 {
+            continue;
+        }
+        let out = backend.run(&inputs, n)?;
+        let scores = model.scorer.scores(&out, n)?;
+        if scores.len() != n {
+            bail!("missing score: {} of {n} windows scored", scores.len());
+        }
+        for (reply, score) in replies.into_iter().zip(scores) {
+            let _ = reply.send(Ok(score));
+        }
+    }
+    let mut decisions = Vec::new();
+    loop {
+        match session.try_result(t0) {
+            Poll::Ready(true) => {}
+            Poll::Ready(false) => break,
+            Poll::Pending => bail!("a window of the trial was not answered"),
+        }
+        for out in session.take_output() {
+            if let Output::Decision(d) = out {
+                decisions.push(d.gate);
+            }
         }
     }
     Ok(decisions)
@@ -208,7 +302,7 @@ pub fn evaluate_model(
     ds: &Dataset,
     cfg: &EvalConfig,
 ) -> anyhow::Result<(ModelReport, Vec<Scored>)> {
-    let model = std::sync::Arc::new(GateModel::load(dir)?);
+    let model = Arc::new(GateModel::load(dir)?);
     let m = &model.manifest;
     if (ds.index.sample_rate_hz - m.sample_rate_hz).abs() > 1e-6 {
         bail!(

@@ -4,7 +4,11 @@
 use std::collections::BTreeMap;
 
 use exogate_core::routing::{Arm, Group, RoutingError, Shadow, check_groups};
+use exogate_core::session::{
+    Decision, End, EndKind, OpenError, OpenErrorKind, OpenRequest, ShadowResult, StreamCtx,
+};
 use exogate_gate::gate::Reason;
+use exogate_gate::intake::Message;
 use exogate_proto::v1 as pb;
 
 /// The wire form of a gate reason.
@@ -85,6 +89,94 @@ pub fn groups_from_pb(r: &pb::Routing) -> Result<BTreeMap<String, Group>, Routin
     }
     check_groups(&out)?;
     Ok(out)
+}
+
+/// The wire form of a session's decision, bound to the stream `ctx`.
+pub fn decision_to_pb(ctx: &StreamCtx, d: Decision) -> pb::Decision {
+    let g = d.gate;
+    pb::Decision {
+        seq: g.seq,
+        device_id: ctx.device_id.clone(),
+        model: ctx.model.clone(),
+        version: d.version,
+        score: g.score,
+        filtered_score: g.filtered_score,
+        threshold: g.threshold,
+        p_ood: g.p_ood,
+        assist: g.assist,
+        torque_scale: g.torque_scale,
+        reason: reason_to_pb(g.reason) as i32,
+        server_latency_us: d.latency.as_micros() as u64,
+        detail: g.detail,
+        group: ctx.group.clone(),
+        shadows: d.shadows.into_iter().map(shadow_to_pb).collect(),
+    }
+}
+
+/// The wire form of a shadow result.
+pub fn shadow_to_pb(s: ShadowResult) -> pb::ShadowResult {
+    pb::ShadowResult {
+        model: s.model,
+        version: s.version,
+        seq: s.seq,
+        score: s.score,
+        filtered_score: s.filtered_score,
+        p_ood: s.p_ood,
+        threshold: s.threshold,
+        would_assist: s.would_assist,
+        reason: reason_to_pb(s.reason) as i32,
+        latency_us: s.latency.as_micros() as u64,
+        agrees_with_primary: s.agrees_with_primary,
+    }
+}
+
+/// The status a refused `Open` is answered with.
+pub fn open_error_status(e: &OpenError) -> tonic::Status {
+    let text = e.to_string();
+    match e.kind() {
+        OpenErrorKind::Invalid => tonic::Status::invalid_argument(text),
+        OpenErrorKind::Precondition => tonic::Status::failed_precondition(text),
+        OpenErrorKind::NotFound => tonic::Status::not_found(text),
+        OpenErrorKind::Unavailable => tonic::Status::unavailable(text),
+    }
+}
+
+/// The status a session's own end is answered with (after its last decision).
+pub fn end_status(end: &End) -> tonic::Status {
+    let detail = end.detail.clone();
+    match end.kind {
+        EndKind::Unloaded => tonic::Status::failed_precondition(detail),
+        EndKind::MoveFailed => tonic::Status::internal(detail),
+        EndKind::Superseded => tonic::Status::aborted(detail),
+    }
+}
+
+/// An `Open` from the wire, borrowed.
+pub fn open_from_pb(open: &pb::Open) -> OpenRequest<'_> {
+    OpenRequest {
+        device_id: &open.device_id,
+        model: &open.model,
+        version: open.version,
+        channels: &open.channels,
+        sample_rate_hz: open.sample_rate_hz,
+        hop: open.hop,
+    }
+}
+
+/// A stream request as the session's intake takes it, borrowed from the decoded message.
+pub fn message_from_pb(req: &pb::StreamRequest) -> Message<'_> {
+    match &req.msg {
+        Some(pb::stream_request::Msg::Frames(f)) => Message::Frames {
+            seq: f.seq,
+            samples: &f.samples,
+        },
+        Some(pb::stream_request::Msg::Window(w)) => Message::Window {
+            seq: w.seq,
+            data: &w.data,
+        },
+        Some(pb::stream_request::Msg::Open(_)) => Message::Open,
+        None => Message::Empty,
+    }
 }
 
 #[cfg(test)]

@@ -47,6 +47,11 @@ impl Reason {
         Self::Overload,
     ];
 
+    /// The reason's place in [`Reason::ALL`] (for tables indexed by reason).
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             Self::InDistribution => "in_distribution",

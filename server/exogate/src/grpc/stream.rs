@@ -1,0 +1,345 @@
+//! A gate stream's loop: its session, driven in hyper's task for the stream through its response
+//! body ([`crate::drive`]), and its end.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::task::Poll;
+use std::time::Instant;
+
+use exogate_core::registry::LoadedModel;
+use exogate_core::session::{
+    self, Decision, EventKind, OpenPlan, Output, Session, SessionSpec, StreamCtx,
+};
+use exogate_gate::gate::Reason;
+#[cfg(test)]
+use exogate_gate::intake::Message;
+use exogate_gate::sync::lock;
+use exogate_proto::v1 as pb;
+use futures::StreamExt;
+use serde_json::json;
+use tokio::sync::OwnedSemaphorePermit;
+use tokio_util::sync::CancellationToken;
+use tonic::{Status, Streaming};
+
+use super::{DecisionStream, GateService};
+use crate::drive::{Driven, Outbox};
+use crate::wire::{decision_to_pb, end_status, message_from_pb};
+
+/// What a stream's loop has done so far, readable from outside it (for its last word after a
+/// panic).
+#[derive(Debug, Default)]
+struct Progress {
+    last_seq: AtomicU64,
+    version: AtomicU32,
+}
+
+/// A disengaging decision that ends the stream, in wire form.
+fn last_word(ctx: &StreamCtx, seq: u64, reason: Reason, detail: &str) -> pb::Decision {
+    decision_to_pb(ctx, Decision::last_word(seq, ctx.version, reason, detail))
+}
+
+impl GateService {
+    /// The stream's response: its loop, driven by the response body ([`crate::drive`]),
+    /// holding its slot among the open streams until it ends. A panic inside is caught there:
+    /// the device gets a final disengaging decision and INTERNAL.
+    pub(super) fn drive(
+        &self,
+        plan: OpenPlan,
+        inbound: Streaming<pb::StreamRequest>,
+        peer: String,
+        permit: OwnedSemaphorePermit,
+    ) -> DecisionStream {
+        let m = &plan.primary.model.manifest;
+        let ctx = StreamCtx {
+            device_id: plan.device_id.clone(),
+            group: plan.group.clone(),
+            model: m.name.clone(),
+            version: m.version,
+        };
+        let progress = Arc::new(Progress::default());
+        progress.version.store(ctx.version, Ordering::Relaxed);
+        self.metrics.active_streams.inc();
+        tracing::info!(
+            device = %ctx.device_id, %peer, group = %ctx.group, model = %ctx.model,
+            version = ctx.version, hop = plan.hop, shadows = plan.shadows.len(),
+            "stream opened"
+        );
+        // One live stream per device id: a newer one (a device that reconnects before its old
+        // connection was reaped, or another client under its id) ends the older one, so that
+        // two streams never mix under one id (its arm, telemetry key and dashboard line).
+        let id = self.next_stream.fetch_add(1, Ordering::Relaxed);
+        let superseded = CancellationToken::new();
+        if let Some((_, older)) =
+            lock(&self.live).insert(ctx.device_id.clone(), (id, superseded.clone()))
+        {
+            older.cancel();
+        }
+        let end = StreamEnd {
+            svc: self.clone(),
+            ctx: ctx.clone(),
+            id,
+            progress: progress.clone(),
+            _permit: permit,
+        };
+        let outbox = Outbox::new(OUTBOX);
+        let session = Session::new(
+            SessionSpec {
+                device_id: plan.device_id,
+                group: plan.group,
+                primary: plan.primary,
+                follow: plan.follow,
+                hop: plan.hop,
+                shadows: plan
+                    .shadows
+                    .into_iter()
+                    .map(|s| (s.loaded, s.hop))
+                    .collect(),
+                peer: peer.clone(),
+            },
+            self.config.session(),
+            Some(&self.metrics),
+            Instant::now(),
+        )
+        .seen(self.registry.generation());
+        let task = StreamTask {
+            svc: self.clone(),
+            session,
+            out: outbox.clone(),
+            progress: progress.clone(),
+            superseded,
+            peer: peer.clone(),
+        };
+        let svc = self.clone();
+        let on_panic = move |what: &str| {
+            let version = progress.version.load(Ordering::Relaxed);
+            tracing::error!(device = %ctx.device_id, %peer, panic = %what, "stream task panicked; stream ended with INTERNAL");
+            svc.metrics
+                .stream_errors
+                .with_label_values(&["Internal"])
+                .inc();
+            let ctx = StreamCtx { version, ..ctx };
+            let last = last_word(
+                &ctx,
+                progress.last_seq.load(Ordering::Relaxed),
+                Reason::ModelError,
+                "internal server error: the stream ends",
+            );
+            svc.telemetry.decision(&last);
+            vec![
+                Ok(last),
+                Err(Status::internal(
+                    "internal server error in this stream (logged); the gate disengaged",
+                )),
+            ]
+        };
+        Box::pin(Driven::new(outbox, task.run(inbound), on_panic, end))
+    }
+}
+
+/// Decisions a stream's run may put out before the response body takes them (one poll's worth:
+/// the body takes them all before the run goes on).
+const OUTBOX: usize = 64;
+
+/// A stream's end, whichever way it ends (done, panicked, or dropped with its response when the
+/// client goes): its live entry, telemetry, gauge and slot among the open streams.
+struct StreamEnd {
+    svc: GateService,
+    ctx: StreamCtx,
+    id: u64,
+    progress: Arc<Progress>,
+    _permit: OwnedSemaphorePermit,
+}
+
+impl Drop for StreamEnd {
+    fn drop(&mut self) {
+        let device = &self.ctx.device_id;
+        {
+            let mut live = lock(&self.svc.live);
+            if live.get(device).is_some_and(|(i, _)| *i == self.id) {
+                live.remove(device);
+            }
+        }
+        let version = self.progress.version.load(Ordering::Relaxed);
+        self.svc
+            .telemetry
+            .stream_closed(device, &self.ctx.model, version);
+        self.svc.metrics.active_streams.dec();
+        tracing::info!(device = %device, "stream closed");
+    }
+}
+
+/// One open stream: its session and what its loop waits on. `run` is the only loop.
+struct StreamTask {
+    svc: GateService,
+    session: Session<Arc<LoadedModel>>,
+    out: Outbox<Result<pb::Decision, Status>>,
+    progress: Arc<Progress>,
+    /// Cancelled when a newer stream opens under the same device id.
+    superseded: CancellationToken,
+    peer: String,
+}
+
+/// What woke the loop.
+enum Wake {
+    Shutdown,
+    Superseded,
+    Result,
+    Registry,
+    Message(Option<Result<pb::StreamRequest, Status>>),
+}
+
+impl StreamTask {
+    async fn run(mut self, mut inbound: Streaming<pb::StreamRequest>) {
+        let mut inbound_open = true;
+        // Every wait lives across the loop: one made per message registers with, and leaves, a
+        // waiter list that every stream shares (the registry's watch channel), and a poll of the
+        // server's shutdown token locks its mutex, one for every stream: each stream waits on a
+        // child token of its own.
+        let changes = futures::stream::unfold(self.svc.registry.changes(), |mut rx| async move {
+            rx.changed().await.ok()?;
+            Some(((), rx))
+        })
+        .fuse();
+        let shutdown = self.svc.shutdown.child_token().cancelled_owned();
+        let superseded = self.superseded.clone().cancelled_owned();
+        tokio::pin!(changes, shutdown, superseded);
+        self.flush().await;
+        loop {
+            if let Some(end) = self.session.follow(&self.svc.registry) {
+                self.flush().await;
+                let last = decision_to_pb(self.session.ctx(), end.last.clone());
+                self.svc.telemetry.decision(&last);
+                self.out.send(Ok(last)).await;
+                self.out.send(Err(end_status(&end))).await;
+                return;
+            }
+            self.flush().await;
+            let reading = inbound_open && self.session.reading(self.svc.config.max_in_flight);
+            let session = &mut self.session;
+            let out = &self.out;
+            // Biased, in this order: the drain, a newer stream, results, registry changes,
+            // then input.
+            let wake = futures::future::poll_fn(|cx| {
+                if shutdown.as_mut().poll(cx).is_ready() {
+                    return Poll::Ready(Wake::Shutdown);
+                }
+                if superseded.as_mut().poll(cx).is_ready() {
+                    return Poll::Ready(Wake::Superseded);
+                }
+                if let Poll::Ready(true) = session.poll_result(cx, Instant::now()) {
+                    return Poll::Ready(Wake::Result);
+                }
+                if let Poll::Ready(Some(())) = changes.poll_next_unpin(cx) {
+                    return Poll::Ready(Wake::Registry);
+                }
+                if reading {
+                    let polled =
+                        out.poll_input(|| futures::Stream::poll_next(Pin::new(&mut inbound), cx));
+                    if let Poll::Ready(msg) = polled {
+                        return Poll::Ready(Wake::Message(msg));
+                    }
+                }
+                Poll::Pending
+            })
+            .await;
+            match wake {
+                Wake::Shutdown => {
+                    let d = self.session.draining();
+                    let d = decision_to_pb(self.session.ctx(), d);
+                    self.svc.telemetry.decision(&d);
+                    self.out.send(Ok(d)).await;
+                    return;
+                }
+                Wake::Superseded => {
+                    let end = self.session.superseded();
+                    self.flush().await;
+                    let last = decision_to_pb(self.session.ctx(), end.last.clone());
+                    self.svc.telemetry.decision(&last);
+                    self.out.send(Ok(last)).await;
+                    self.out.send(Err(end_status(&end))).await;
+                    return;
+                }
+                Wake::Result | Wake::Registry => {}
+                // From the wake that brought the message in, not from when this loop got to
+                // it: time it waited, held by a client that stopped reading or by a busy
+                // worker, counts against its deadline (`drive`: the first wake since the
+                // input last ran empty).
+                Wake::Message(Some(Ok(req))) => self.on_message(&req, self.out.arrival()),
+                Wake::Message(None) => inbound_open = false,
+                Wake::Message(Some(Err(status))) => {
+                    // A transport or decoding failure (e.g. a message over the size limit):
+                    // the stream cannot continue; tell the client why.
+                    tracing::warn!(device = %self.session.ctx().device_id, peer = %self.peer, %status, "inbound stream failed");
+                    self.svc
+                        .metrics
+                        .stream_errors
+                        .with_label_values(&[&format!("{:?}", status.code())])
+                        .inc();
+                    self.flush().await;
+                    self.out.send(Err(status)).await;
+                    return;
+                }
+            }
+            self.flush().await;
+            if !inbound_open && self.session.in_flight() == 0 {
+                return;
+            }
+        }
+    }
+
+    /// One message from the device, into the session.
+    fn on_message(&mut self, req: &pb::StreamRequest, received: Instant) {
+        let msg = message_from_pb(req);
+        #[cfg(test)]
+        if let Message::Frames { seq, .. } = msg
+            && self.svc.config.panic_at_seq == Some(seq)
+        {
+            panic!("injected panic in the stream task at seq {seq}");
+        }
+        self.session.on_message(msg, received);
+        self.progress
+            .last_seq
+            .store(self.session.last_seq(), Ordering::Relaxed);
+    }
+
+    /// What the session put out: decisions to the device and telemetry, events to telemetry.
+    async fn flush(&mut self) {
+        let ctx = self.session.ctx().clone();
+        let outputs: Vec<Output> = self.session.take_output().collect();
+        for o in outputs {
+            match o {
+                Output::Decision(d) => {
+                    let d = decision_to_pb(&ctx, d);
+                    self.svc.telemetry.decision(&d);
+                    self.out.send(Ok(d)).await;
+                }
+                Output::Event(e) => self.event(&ctx, e),
+            }
+        }
+    }
+
+    fn event(&self, ctx: &StreamCtx, e: session::Event) {
+        let t = &self.svc.telemetry;
+        let extra = match e.kind {
+            EventKind::Opened => {
+                self.progress.version.store(e.version, Ordering::Relaxed);
+                return t.stream_opened(&ctx.device_id, &ctx.model, e.version);
+            }
+            EventKind::Closed => return t.stream_closed(&ctx.device_id, &ctx.model, e.version),
+            EventKind::Moved { from } => json!({ "from": from }),
+            EventKind::Stays { to, ref reason } => json!({ "to": to, "reason": reason }),
+            EventKind::Ended { ref reason } => json!({ "reason": reason }),
+        };
+        let mut v = json!({
+            "kind": e.kind.name(),
+            "device": ctx.device_id,
+            "model": ctx.model,
+            "version": e.version,
+        });
+        if let (Some(o), serde_json::Value::Object(x)) = (v.as_object_mut(), extra) {
+            o.extend(x);
+        }
+        t.event(v);
+    }
+}
