@@ -207,12 +207,7 @@ impl StreamTask {
         self.flush().await;
         loop {
             if let Some(end) = self.session.follow(&self.svc.registry) {
-                self.flush().await;
-                let last = decision_to_pb(self.session.ctx(), end.last.clone());
-                self.svc.telemetry.decision(&last);
-                self.out.send(Ok(last)).await;
-                self.out.send(Err(end_status(&end))).await;
-                return;
+                return self.end(end).await;
             }
             self.flush().await;
             let reading = inbound_open && self.session.reading(self.svc.config.max_in_flight);
@@ -246,19 +241,11 @@ impl StreamTask {
             match wake {
                 Wake::Shutdown => {
                     let d = self.session.draining();
-                    let d = decision_to_pb(self.session.ctx(), d);
-                    self.svc.telemetry.decision(&d);
-                    self.out.send(Ok(d)).await;
-                    return;
+                    return self.send(d).await;
                 }
                 Wake::Superseded => {
                     let end = self.session.superseded();
-                    self.flush().await;
-                    let last = decision_to_pb(self.session.ctx(), end.last.clone());
-                    self.svc.telemetry.decision(&last);
-                    self.out.send(Ok(last)).await;
-                    self.out.send(Err(end_status(&end))).await;
-                    return;
+                    return self.end(end).await;
                 }
                 Wake::Result | Wake::Registry => {}
                 // From the wake that brought the message in, not from when this loop got to
@@ -288,6 +275,21 @@ impl StreamTask {
         }
     }
 
+    /// The session's own end: what it put out, its last decision, then the status.
+    async fn end(&mut self, end: session::End) {
+        self.flush().await;
+        let status = end_status(&end);
+        self.send(end.last).await;
+        self.out.send(Err(status)).await;
+    }
+
+    /// One decision to the device and telemetry.
+    async fn send(&mut self, d: Decision) {
+        let d = decision_to_pb(self.session.ctx(), d);
+        self.svc.telemetry.decision(&d);
+        self.out.send(Ok(d)).await;
+    }
+
     /// One message from the device, into the session.
     fn on_message(&mut self, req: &pb::StreamRequest, received: Instant) {
         let msg = message_from_pb(req);
@@ -309,11 +311,7 @@ impl StreamTask {
         let outputs: Vec<Output> = self.session.take_output().collect();
         for o in outputs {
             match o {
-                Output::Decision(d) => {
-                    let d = decision_to_pb(&ctx, d);
-                    self.svc.telemetry.decision(&d);
-                    self.out.send(Ok(d)).await;
-                }
+                Output::Decision(d) => self.send(d).await,
                 Output::Event(e) => self.event(&ctx, e),
             }
         }

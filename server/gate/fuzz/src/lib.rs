@@ -2,11 +2,10 @@
 //!
 //! - a small synthetic model built in code ([`build_model`]: any channel count, window, filter,
 //!   full-window or with incremental TCN weights), no bundle files;
-//! - a [`Driver`] that feeds a stream's messages through an [`Intake`] and a [`StreamGate`]
-//!   exactly as the server's stream task does (`StreamTask::on_message` in
-//!   `server/exogate/src/grpc.rs`: `Frames`/`Window`/`Open`/no message -> [`Message`], a refused
-//!   frame's samples -> `skip_frame`, then the problem step), keeps the steps in flight in stream
-//!   order like the server's queue and resolves them with scores the caller picks;
+//! - a [`Driver`] that runs the server's own stream session (`exogate_core::session::Session`:
+//!   intake, the gate, steps in flight answered in stream order, moves to a new default version)
+//!   over a model version of the harness's ([`Scripted`]: the session hands it every step, the
+//!   fuzzer picks each one's score), synchronously and on a clock the fuzzer sets;
 //! - an [`Oracle`] that follows the same stream on its own and checks every step and every
 //!   decision against the safety invariants of `server/exogate/tests/it/safety.rs` that need no
 //!   real model. A violated invariant panics, which libFuzzer reports as a crash.
@@ -61,22 +60,32 @@
 //! frame limit only, never on how much input went through.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::RefCell;
 use std::collections::VecDeque;
+use std::rc::Rc;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::task::Poll;
+use std::time::{Duration, Instant};
 
 use arbitrary::{Arbitrary, Unstructured};
+use exogate_core::batcher::ScoreReply;
+use exogate_core::replies::Reply;
+use exogate_core::session::{
+    EventKind, Output, Session, SessionConfig, SessionSpec, Version, problem_reply,
+};
 use exogate_gate::bundle::{GateModel, Golden, Incremental};
-use exogate_gate::gate::{GateConfig, GateDecision, Reason};
+use exogate_gate::gate::{GateConfig, GateDecision, GateOverrides, Reason};
 use exogate_gate::intake::{Admitted, Intake, IntakeLimits, Message};
 use exogate_gate::manifest::{
     Architecture, Calibration, ChannelSpec, GoldenSpec, Manifest, MedianSpec, OnnxSpec, Scaler,
     ScoreSpec,
 };
-use exogate_gate::pipeline::{ScoreFailure, Step, StreamGate};
+use exogate_gate::pipeline::{ScoreFailure, Step};
 use exogate_gate::score::Scorer;
 use exogate_gate::tcn::{TcnModel, TcnSpec};
 use exogate_proto::v1 as pb;
+use tokio::sync::oneshot;
 
 pub use exogate_proto::v1::StreamRequest;
 pub use prost::Message as ProstMessage;
@@ -447,18 +456,99 @@ pub struct Stats {
     pub assisting: bool,
 }
 
-/// One stream through an `Intake` and a `StreamGate`, as the server's stream task drives them,
-/// checked by an [`Oracle`].
+/// What the session hands the harness's model version: every step, in order, kept as the server
+/// keeps it while it is scored (its kind and seq: the samples went to the model), with where its
+/// answer goes.
+#[derive(Debug, Default)]
+struct Submitted {
+    /// The steps of the message being taken in, whole (for the oracle), in order.
+    fresh: Vec<Step>,
+    /// Every step in flight, oldest first: kept, and its reply (none for a problem).
+    in_flight: VecDeque<(Step, Option<oneshot::Sender<ScoreReply>>)>,
+}
+
+/// The harness's model version: the session's steps go here, and the fuzzer answers them.
+#[derive(Debug, Clone)]
+pub struct Scripted {
+    model: Arc<GateModel>,
+    submitted: Rc<RefCell<Submitted>>,
+}
+
+impl Version for Scripted {
+    /// The harness steps no real model: its "state" is a token that the model is incremental.
+    type State = ();
+
+    fn model(&self) -> &Arc<GateModel> {
+        &self.model
+    }
+
+    fn is(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.model, &other.model)
+    }
+
+    fn new_state(&self) -> Option<()> {
+        Some(())
+    }
+
+    fn submit(&self, _: Option<&()>, step: Step, _deadline: Instant) -> Reply {
+        let mut sub = self.submitted.borrow_mut();
+        sub.fresh.push(step.clone());
+        // What the server keeps of a step while it is scored: its kind and seq.
+        let kept = match &step {
+            Step::Score { seq, .. } => Step::Score {
+                seq: *seq,
+                input: Vec::new(),
+            },
+            Step::Advance { seq, reset, .. } => Step::Advance {
+                seq: *seq,
+                reset: *reset,
+                samples: Vec::new(),
+            },
+            problem => problem.clone(),
+        };
+        match step {
+            Step::Score { seq, .. } | Step::Advance { seq, .. } => {
+                let (tx, rx) = oneshot::channel();
+                sub.in_flight.push_back((kept, Some(tx)));
+                Reply::Waiting { seq, rx }
+            }
+            problem => {
+                sub.in_flight.push_back((kept, None));
+                problem_reply(problem)
+            }
+        }
+    }
+
+    /// Refused: every advance carries all the samples since the previous one (the oracle's
+    /// check; the feed's own are the pipeline's and batcher's tests).
+    fn feed(&self, _: &(), reset: bool, samples: Vec<f32>) -> Result<(), (bool, Vec<f32>)> {
+        Err((reset, samples))
+    }
+
+    fn submit_shadow(&self, step: Step, _deadline: Instant) -> Reply {
+        problem_reply(step)
+    }
+}
+
+/// No result of the harness is late on the session's clock: lateness is a score the fuzzer
+/// picks ([`ScoreChoice::Late`]).
+const NEVER_LATE: Duration = Duration::from_secs(10_000_000_000_000);
+
+/// One stream through the server's [`Session`] (intake, gate, steps in flight in stream order,
+/// moves between versions), every step and decision checked by an [`Oracle`].
 #[derive(Debug)]
 pub struct Driver {
     pub cfg: StreamConfig,
+    session: Session<Scripted>,
+    submitted: Rc<RefCell<Submitted>>,
+    /// The intake's admissions as the session makes them (the same limits and clock), for
+    /// the oracle's checks of the intake.
     pub intake: Intake,
-    pub gate: StreamGate,
+    opened: Instant,
     oracle: Oracle,
-    /// Steps in flight, and whether each came from a whole-window message.
-    pending: VecDeque<(Step, bool)>,
-    steps: Vec<Step>,
-    targets: Vec<(Arc<GateModel>, bool)>,
+    /// Whether each step in flight came from a whole-window message.
+    from_window: VecDeque<bool>,
+    targets: Vec<(Scripted, bool)>,
     base_bytes: usize,
     bound_bytes: usize,
     pub stats: Stats,
@@ -467,11 +557,34 @@ pub struct Driver {
 impl Driver {
     pub fn new(cfg: StreamConfig) -> Self {
         let model = build_model(&cfg.model);
-        let gate = if cfg.incremental {
-            StreamGate::with_incremental(model.clone(), cfg.hop, cfg.gate)
-        } else {
-            StreamGate::new(model.clone(), cfg.hop, cfg.gate)
+        let submitted = Rc::new(RefCell::new(Submitted::default()));
+        let version = |model: Arc<GateModel>| Scripted {
+            model,
+            submitted: submitted.clone(),
         };
+        let opened = Instant::now();
+        let rules = SessionConfig {
+            gate: GateOverrides {
+                hold_s: Some(cfg.gate.hold_s),
+                ramp_s: Some(cfg.gate.ramp_s),
+            },
+            deadline: Some(NEVER_LATE),
+            intake: cfg.limits,
+            incremental: cfg.incremental,
+            shadow_budget: None,
+        };
+        let spec = SessionSpec {
+            device_id: "fuzz".into(),
+            group: String::new(),
+            primary: version(model.clone()),
+            follow: Some("fuzz".into()),
+            hop: cfg.hop,
+            shadows: Vec::new(),
+            peer: "fuzz".into(),
+        };
+        let mut session = Session::new(spec, rules, None, opened);
+        session.take_output().for_each(drop);
+        let gate = session.gate();
         assert_eq!(
             gate.is_incremental(),
             cfg.incremental && cfg.model.incremental
@@ -485,7 +598,11 @@ impl Driver {
             cfg.limits,
             0.0,
         );
-        let targets = cfg.rebind_targets();
+        let targets: Vec<(Scripted, bool)> = cfg
+            .rebind_targets()
+            .into_iter()
+            .map(|(t, ok)| (version(t), ok))
+            .collect();
         let oracle = Oracle::new(
             model.clone(),
             &cfg,
@@ -494,28 +611,32 @@ impl Driver {
         );
         // Memory: what may grow after this point, none of it with the amount of input (see
         // the module docs): the gate's scratch list of window items and its incremental feed
-        // (both at most one frame plus one window), filters of another version, and the
-        // oracle's own history. Generous factors for Vec doubling.
+        // (both at most one frame plus one window), filters of another version, the session's
+        // queues of steps in flight and the oracle's own history. Generous factors for Vec
+        // doubling.
         let (c, w, hop) = (cfg.model.channels, cfg.model.window, cfg.hop.max(1));
         let frame = cfg.limits.max_frame_samples;
         let lmax = targets
             .iter()
-            .map(|(t, _)| t.manifest.median_len(hop))
+            .map(|(t, _)| t.model.manifest.median_len(hop))
             .chain([gate.filter_len()])
             .max()
             .unwrap_or(1);
         let item = size_of::<exogate_gate::window::Item>();
+        let queued = 4 * (4 + frame / hop + cfg.lag) * 96;
         let bound_bytes = 8192
+            + queued
             + 4 * (4 + frame / hop) * item
             + 4 * (w + frame) * c * size_of::<f32>() * 2
             + 4 * lmax * size_of::<f64>() * 2;
         let mut d = Self {
             cfg,
+            session,
+            submitted,
             intake,
-            gate,
+            opened,
             oracle,
-            pending: VecDeque::new(),
-            steps: Vec::new(),
+            from_window: VecDeque::new(),
             targets,
             base_bytes: 0,
             bound_bytes,
@@ -526,18 +647,21 @@ impl Driver {
     }
 
     pub fn model(&self) -> &Arc<GateModel> {
-        self.gate.model()
+        self.session.gate().model()
     }
 
     pub fn pending(&self) -> usize {
-        self.pending.len()
+        self.from_window.len()
     }
 
-    /// One message from the device, received `now_s` after the stream opened: the body of the
-    /// server's `StreamTask::on_message`, with every step checked.
+    fn clock(&self, now_s: f64) -> Instant {
+        self.opened + Duration::from_secs_f64(now_s.max(0.0))
+    }
+
+    /// One message from the device, received `now_s` after the stream opened, into the
+    /// session, with every step checked.
     pub fn on_message(&mut self, req: &pb::StreamRequest, now_s: f64) {
         self.stats.messages += 1;
-        self.steps.clear();
         let msg = match &req.msg {
             Some(pb::stream_request::Msg::Frames(f)) => Message::Frames {
                 seq: f.seq,
@@ -550,56 +674,65 @@ impl Driver {
             Some(pb::stream_request::Msg::Open(_)) => Message::Open,
             None => Message::Empty,
         };
-        let admitted = self.intake.admit(msg, now_s);
+        let at = self.clock(now_s);
+        let admitted = self
+            .intake
+            .admit(msg, at.duration_since(self.opened).as_secs_f64());
         self.oracle.admission(&msg, &admitted);
+        self.session.on_message(msg, at);
+        let fresh = std::mem::take(&mut self.submitted.borrow_mut().fresh);
         let from_window = matches!(admitted, Admitted::Window { .. });
         match admitted {
-            Admitted::Frames { seq, samples } => {
-                self.gate.push_frames(seq, samples, &mut self.steps);
-                self.oracle.frames(seq, samples, &self.steps);
-            }
-            Admitted::Window { seq, data } => {
-                self.gate.push_window(seq, data, &mut self.steps);
-                self.oracle.window(seq, data, &self.steps);
-            }
+            Admitted::Frames { seq, samples } => self.oracle.frames(seq, samples, &fresh),
+            Admitted::Window { seq, data } => self.oracle.window(seq, data, &fresh),
             Admitted::Refused { problem, lost } => {
                 self.stats.refused += 1;
                 if let Some((seq, n)) = lost {
-                    self.gate.skip_frame(seq, n);
                     self.oracle.lost(seq, n);
                 }
-                self.steps.push(problem);
+                assert_eq!(fresh, [problem], "a refusal is its problem alone");
             }
         }
-        for step in self.steps.drain(..) {
-            self.stats.steps += 1;
-            // What the server keeps of a step while it is scored: its kind and seq (the
-            // samples went to the batcher).
-            let kept = match step {
-                Step::Score { seq, .. } => Step::Score {
-                    seq,
-                    input: Vec::new(),
-                },
-                Step::Advance { seq, reset, .. } => Step::Advance {
-                    seq,
-                    reset,
-                    samples: Vec::new(),
-                },
-                problem => problem,
-            };
-            self.pending.push_back((kept, from_window));
-        }
+        self.stats.steps += fresh.len() as u64;
+        self.from_window
+            .extend(std::iter::repeat_n(from_window, fresh.len()));
+        self.submitted.borrow_mut().fresh = fresh;
+        self.submitted.borrow_mut().fresh.clear();
+        assert_eq!(self.session.in_flight(), self.from_window.len());
     }
 
     /// Resolves the oldest step in flight with `choice` (problems get no score, as in the
     /// server). `None` when nothing is in flight.
     pub fn resolve_one(&mut self, choice: ScoreChoice) -> Option<GateDecision> {
-        let (step, from_window) = self.pending.pop_front()?;
+        let from_window = self.from_window.pop_front()?;
+        let (step, reply) = self
+            .submitted
+            .borrow_mut()
+            .in_flight
+            .pop_front()
+            .expect("every step the session has in flight was submitted");
         let score = match step {
             Step::Problem { .. } => None,
             _ => choice.result(self.model().manifest.threshold),
         };
-        let d = self.gate.resolve(step.clone().outcome(score.clone()));
+        if let (Some(reply), Some(score)) = (reply, score.clone()) {
+            let _ = reply.send(score);
+        }
+        // No score: the reply is dropped unanswered, which the session reads as a model failure.
+        let now = self.opened;
+        assert_eq!(
+            self.session.try_result(now),
+            Poll::Ready(true),
+            "the oldest step is answered"
+        );
+        let d = self
+            .session
+            .take_output()
+            .find_map(|o| match o {
+                Output::Decision(d) => Some(d.gate),
+                Output::Event(_) => None,
+            })
+            .expect("a result is a decision");
         if trace() {
             let what = match &step {
                 Step::Problem { reason, detail, .. } => format!("problem {reason} ({detail})"),
@@ -621,7 +754,7 @@ impl Driver {
 
     /// Resolves everything in flight, each step's score drawn from `u`.
     pub fn resolve_all(&mut self, u: &mut Unstructured<'_>) {
-        while !self.pending.is_empty() {
+        while !self.from_window.is_empty() {
             let choice = ScoreChoice::draw(u);
             self.resolve_one(choice);
         }
@@ -629,43 +762,74 @@ impl Driver {
 
     /// Resolves the oldest steps until at most `lag` are in flight.
     pub fn resolve_to_lag(&mut self, u: &mut Unstructured<'_>) {
-        while self.pending.len() > self.cfg.lag {
+        while self.from_window.len() > self.cfg.lag {
             let choice = ScoreChoice::draw(u);
             self.resolve_one(choice);
         }
     }
 
-    /// Moves the stream to rebind target `which` at a window boundary (nothing in flight: the
-    /// rest is resolved first, as the server does), as `Primary::bind` does.
-    pub fn rebind(&mut self, which: usize, incremental: bool, u: &mut Unstructured<'_>) {
+    /// The followed default becomes rebind target `which`: the session moves to it at its
+    /// window boundary (the rest is resolved first) when it takes the same input, and stays
+    /// otherwise. (The server's `--full-window` is one setting for every move, so a move keeps
+    /// the session's mode: `_incremental`, which once picked it per rebind, is read and unused.)
+    pub fn rebind(&mut self, which: usize, _incremental: bool, u: &mut Unstructured<'_>) {
         self.resolve_all(u);
-        let Some((model, compatible)) =
+        let Some((target, compatible)) =
             self.targets.get(which % self.targets.len().max(1)).cloned()
         else {
             return;
         };
-        let r = self.gate.rebind(model.clone(), incremental);
-        assert_eq!(
-            r.is_ok(),
-            compatible,
-            "rebind to v{} (compatible: {compatible}): {r:?}",
-            model.manifest.version
+        let ours = target.is(&self.current());
+        assert!(
+            self.session
+                .versions_changed(true, Some(target.clone()))
+                .is_none()
         );
-        if r.is_ok() {
+        assert!(self.session.at_boundary().is_none());
+        let moved = self
+            .session
+            .take_output()
+            .filter_map(|o| match o {
+                Output::Event(e) => Some(e.kind),
+                Output::Decision(d) => panic!("a decision from a rebind: {d:?}"),
+            })
+            .filter(|k| matches!(k, EventKind::Moved { .. }))
+            .count();
+        assert_eq!(
+            moved == 1,
+            compatible && !ours,
+            "rebind to v{} (compatible: {compatible}, already on it: {ours})",
+            target.model.manifest.version
+        );
+        if moved == 1 {
             self.stats.rebinds += 1;
-            let inc = incremental && model.incremental.model().is_some();
-            assert_eq!(self.gate.is_incremental(), inc);
-            self.oracle.rebound(model, inc, self.gate.filter_len());
+            let gate = self.session.gate();
+            let inc = self.cfg.incremental && target.model.incremental.model().is_some();
+            assert_eq!(gate.is_incremental(), inc);
+            self.oracle
+                .rebound(target.model.clone(), inc, gate.filter_len());
+        }
+    }
+
+    /// The version the session is on.
+    fn current(&self) -> Scripted {
+        Scripted {
+            model: self.model().clone(),
+            submitted: self.submitted.clone(),
         }
     }
 
     /// With nothing in flight: the memory held has not grown past the bound.
     pub fn check_memory(&mut self) {
-        if !self.pending.is_empty() {
+        if !self.from_window.is_empty() {
             return;
         }
-        self.steps.shrink_to_fit();
-        self.pending.shrink_to_fit();
+        {
+            let mut sub = self.submitted.borrow_mut();
+            sub.fresh.shrink_to_fit();
+            sub.in_flight.shrink_to_fit();
+        }
+        self.from_window.shrink_to_fit();
         self.oracle.shrink();
         let grown = live_bytes().saturating_sub(self.base_bytes);
         assert!(
