@@ -31,7 +31,6 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
 use exogate::eval::default_bundles;
-use exogate_core::registry::open_backend;
 
 #[derive(Debug, Clone)]
 pub struct BenchConfig {
@@ -190,7 +189,7 @@ pub fn ceilings(cfg: &BenchConfig) -> anyhow::Result<Vec<Ceiling>> {
     for dir in default_bundles(&cfg.repository, &[])? {
         let model = Arc::new(GateModel::load(&dir)?);
         let name = model.manifest.name.clone();
-        let mut backend = open_backend(
+        let mut backend = exogate_ort::open_bundle(
             &model,
             SessionConfig {
                 intra_threads: cfg.intra_threads,

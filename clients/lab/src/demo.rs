@@ -11,7 +11,7 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use clap::Args;
 use exo_sim::fleet::{self, FleetConfig, FleetReport, Pacing, View};
-use exogate_ort::SessionConfig;
+use exogate_ort::{OrtBackends, SessionConfig};
 use tokio_util::sync::CancellationToken;
 
 use exogate::grpc::StreamConfig;
@@ -97,12 +97,11 @@ pub async fn run(
         repository: args.repository.clone(),
         grpc_addr: args.grpc_addr,
         http_addr: args.http_addr,
-        load: LoadOptions {
+        load: LoadOptions::new(OrtBackends {
             session: SessionConfig {
                 intra_threads: args.intra_threads,
             },
-            ..LoadOptions::default()
-        },
+        }),
         stream: StreamConfig::default(),
         max_message_bytes: 4 << 20,
         drain: Duration::from_secs(2),

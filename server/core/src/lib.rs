@@ -13,7 +13,9 @@
 //! | [`session`] | one stream's session: intake, gates, steps in flight, deadlines, following the registry; decisions and events out | all of the above |
 //!
 //! The scoring itself (windows, input checks, heads, filter, calibration, decisions) is the gate
-//! library, `exogate_gate`; ONNX Runtime is one `Backend`, in `exogate_ort`. The transports
+//! library, `exogate_gate`. The core opens inference backends only through the
+//! [`BackendFactory`](exogate_gate::bundle::BackendFactory) it is given (the server gives it ONNX
+//! Runtime's, `exogate_ort::OrtBackends`): it links no runtime. The transports
 //! (gRPC streams, HTTP, admin, telemetry) are the `exogate` crate, which depends on this one and
 //! never the other way.
 

@@ -41,7 +41,6 @@ use std::task::Poll;
 use std::time::{Duration, Instant};
 
 use exogate_core::batcher::ScoreReply;
-use exogate_core::registry::open_backend;
 use exogate_core::replies::Reply;
 use exogate_core::session::{
     Output, Session, SessionConfig as Rules, SessionSpec, Version, problem_reply,
@@ -313,7 +312,7 @@ pub fn evaluate_model(
         );
     }
     let map = channel_map(&model, ds)?;
-    let mut backend = open_backend(&model, cfg.session)?;
+    let mut backend = exogate_ort::open_bundle(&model, cfg.session)?;
     model.verify_golden(&mut backend)?;
     let mut rows = Vec::new();
     let (mut raw_scores, mut raw_labels) = (Vec::new(), Vec::new());

@@ -3,6 +3,7 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -13,7 +14,7 @@ use exogate::server::{RunningServer, ServerConfig, shutdown_signal};
 use exogate_core::batcher::BatchConfig;
 use exogate_core::registry::{LoadOptions, default_repository};
 use exogate_gate::gate::GateOverrides;
-use exogate_ort::SessionConfig;
+use exogate_ort::{OrtBackends, SessionConfig};
 use tracing_subscriber::EnvFilter;
 
 /// exogate: the uncertainty gate for exoskeleton fleets.
@@ -282,16 +283,17 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         grpc_addr: a.grpc_addr,
         http_addr: a.http_addr,
         load: LoadOptions {
-            session: SessionConfig {
-                intra_threads: a.intra_threads,
-            },
+            backends: Arc::new(OrtBackends {
+                session: SessionConfig {
+                    intra_threads: a.intra_threads,
+                },
+            }),
             batch: BatchConfig {
                 max_batch: a.max_batch,
                 max_wait: Duration::from_micros(a.max_wait_us),
                 window_max_wait: Duration::from_micros(a.window_max_wait_us),
                 ..BatchConfig::default()
             },
-            backend_hook: None,
         },
         stream: StreamConfig {
             gate: GateOverrides {

@@ -107,7 +107,7 @@ impl ServerConfig {
             repository,
             grpc_addr,
             http_addr,
-            load: LoadOptions::default(),
+            load: LoadOptions::new(exogate_ort::OrtBackends::default()),
             stream: StreamConfig::default(),
             max_message_bytes: 4 << 20,
             drain: Duration::from_secs(5),

@@ -245,6 +245,23 @@ pub struct GateModel {
     pub incremental: Incremental,
 }
 
+/// Why a backend did not open (the runtime's own error, kept as the source).
+pub type BackendOpenError = Box<dyn std::error::Error + Send + Sync>;
+
+/// How a bundle's network is opened for inference: the one way the serving core reaches a
+/// runtime, so that it links none (ONNX Runtime's is `exogate_ort::OrtBackends`; a test's wraps
+/// it to inject faults).
+pub trait BackendFactory: Send + Sync + std::fmt::Debug {
+    /// Opens `model`'s network.
+    fn open(&self, model: &GateModel) -> Result<Box<dyn Backend>, BackendOpenError>;
+
+    /// What serves a version once its golden vectors passed on `backend`: `backend` itself for
+    /// a runtime; a test's factory wraps it here, so that faults reach serving, not the check.
+    fn serving(&self, backend: Box<dyn Backend>) -> Box<dyn Backend> {
+        backend
+    }
+}
+
 impl GateModel {
     pub fn channels(&self) -> usize {
         self.manifest.channels.len()

@@ -9,6 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
+use exogate_gate::bundle::{BackendFactory, BackendOpenError, GateModel};
 use exogate_gate::infer::{Backend, InferError, IoSpec, Tensor};
 use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
@@ -272,6 +273,30 @@ impl Backend for OrtBackend {
 
     fn io(&self) -> &IoSpec {
         &self.io
+    }
+}
+
+/// Opens the ONNX Runtime session of a bundle (its network, input name and window shape).
+pub fn open_bundle(model: &GateModel, session: SessionConfig) -> Result<OrtBackend, OrtError> {
+    OrtBackend::open(
+        &model.onnx_path(),
+        &model.manifest.onnx.input,
+        model.channels(),
+        model.window(),
+        session,
+    )
+}
+
+/// ONNX Runtime as the serving core's [`BackendFactory`]: every bundle opened as its own session
+/// with this configuration.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct OrtBackends {
+    pub session: SessionConfig,
+}
+
+impl BackendFactory for OrtBackends {
+    fn open(&self, model: &GateModel) -> Result<Box<dyn Backend>, BackendOpenError> {
+        Ok(Box::new(open_bundle(model, self.session)?))
     }
 }
 

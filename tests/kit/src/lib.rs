@@ -87,7 +87,7 @@ pub fn config(repo: &Path) -> ServerConfig {
         http_addr: "127.0.0.1:0".parse().unwrap(),
         load: LoadOptions {
             batch: BatchConfig::default(),
-            ..LoadOptions::default()
+            ..LoadOptions::new(exogate_ort::OrtBackends::default())
         },
         stream: StreamConfig {
             // Generous: these tests check decisions, not timing, on a loaded 2-core machine.

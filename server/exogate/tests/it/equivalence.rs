@@ -8,10 +8,9 @@ use std::sync::Arc;
 
 use exo_sim::{GenerateConfig, Split, generate_split};
 use exogate::eval::run_trial;
-use exogate_core::registry::open_backend;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::gate::GateDecision;
-use exogate_ort::SessionConfig;
+use exogate_ort::{SessionConfig, open_bundle};
 use exogate_proto::v1 as pb;
 use exogate_testkit::*;
 
@@ -35,7 +34,7 @@ fn course_samples() -> Vec<f32> {
 fn offline(samples: &[f32]) -> Vec<GateDecision> {
     init_ort();
     let model = Arc::new(GateModel::load(repository().join(MODEL).join("1")).unwrap());
-    let mut backend = open_backend(&model, SessionConfig::default()).unwrap();
+    let mut backend = open_bundle(&model, SessionConfig::default()).unwrap();
     run_trial(&model, &mut backend, samples, None, HOP, 64).unwrap()
 }
 

@@ -9,7 +9,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use exogate::auth::AdminAuth;
+use exogate_gate::bundle::{BackendFactory, BackendOpenError, GateModel};
 use exogate_gate::infer::{Backend, InferError, IoSpec, Tensor};
+use exogate_ort::OrtBackends;
 use exogate_proto::v1 as pb;
 use exogate_testkit::*;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -331,7 +333,7 @@ async fn no_assisting_decision_is_later_than_its_deadline() {
         let mut cfg = config(&repository());
         cfg.stream.incremental = false;
         cfg.stream.deadline = Some(deadline);
-        cfg.load.backend_hook = Some(|b| Box::new(Hiccup(b, 0)));
+        cfg.load.backends = faulty(|b| Box::new(Hiccup(b, 0)));
         let server = start(cfg).await;
         let mut tasks = Vec::new();
         for dev in 0..3 {
@@ -385,6 +387,25 @@ async fn no_assisting_decision_is_later_than_its_deadline() {
             assert!(!d.assist, "a late decision assisted: {d:?}");
         }
     }
+}
+
+/// ONNX Runtime with every serving backend wrapped by `wrap` (the golden check on load runs on
+/// the plain one): how these tests inject faults into inference.
+#[derive(Debug)]
+struct Faulty(fn(Box<dyn Backend>) -> Box<dyn Backend>);
+
+impl BackendFactory for Faulty {
+    fn open(&self, model: &GateModel) -> Result<Box<dyn Backend>, BackendOpenError> {
+        OrtBackends::default().open(model)
+    }
+
+    fn serving(&self, backend: Box<dyn Backend>) -> Box<dyn Backend> {
+        (self.0)(backend)
+    }
+}
+
+fn faulty(wrap: fn(Box<dyn Backend>) -> Box<dyn Backend>) -> Arc<dyn BackendFactory> {
+    Arc::new(Faulty(wrap))
 }
 
 /// Wraps the real backend: every 60th call stalls for 60 ms first.
@@ -449,7 +470,7 @@ async fn a_slow_backend_gives_deadline_decisions_not_stale_ones() {
     let mut cfg = config(&repository());
     cfg.stream.incremental = false;
     cfg.stream.deadline = Some(Duration::from_millis(10));
-    cfg.load.backend_hook = Some(|b| Box::new(Slow(b)));
+    cfg.load.backends = faulty(|b| Box::new(Slow(b)));
     let server = start(cfg).await;
     let mut c = client(&server).await;
     let hop = 25u64;
@@ -477,7 +498,7 @@ async fn a_failing_backend_gives_model_errors_and_the_server_serves_on() {
     let _timing = TIMING.read().await;
     let mut cfg = config(&repository());
     cfg.stream.incremental = false;
-    cfg.load.backend_hook = Some(|b| Box::new(Failing(b)));
+    cfg.load.backends = faulty(|b| Box::new(Failing(b)));
     let server = start(cfg).await;
     let mut c = client(&server).await;
     let mut s = open(&mut c, open_as(MODEL, "f", 0, 25)).await.unwrap();
@@ -506,7 +527,7 @@ async fn a_panicking_backend_turns_health_off_until_it_recovers() {
     let _timing = TIMING.read().await;
     let mut cfg = config(&repository());
     cfg.stream.incremental = false;
-    cfg.load.backend_hook = Some(|b| Box::new(Panicking(b)));
+    cfg.load.backends = faulty(|b| Box::new(Panicking(b)));
     PANIC.store(true, Ordering::SeqCst);
     let server = start(cfg).await;
     let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc_addr))
@@ -635,7 +656,7 @@ async fn score_calls_are_limited_and_protected() {
     cfg.stream.score.max_windows = 20;
     cfg.stream.score.concurrency = 1;
     cfg.admin = AdminAuth::new(Some(TOKEN.into()), true).unwrap();
-    cfg.load.backend_hook = Some(|b| Box::new(Slow(b)));
+    cfg.load.backends = faulty(|b| Box::new(Slow(b)));
     let server = start(cfg).await;
     let mut c = client(&server).await;
     let err = c.score(score_request(2)).await.unwrap_err();

@@ -6,12 +6,11 @@
 use std::sync::Arc;
 
 use exo_sim::{GenerateConfig, Split, generate_split};
-use exogate_core::registry::open_backend;
 use exogate_gate::bundle::{GateModel, Incremental};
 use exogate_gate::infer::Backend;
 use exogate_gate::score::ensemble_variance;
 use exogate_gate::tcn::{TcnScratch, within_tolerance};
-use exogate_ort::SessionConfig;
+use exogate_ort::{SessionConfig, open_bundle};
 use exogate_testkit::*;
 
 const HOP: usize = 7;
@@ -47,7 +46,7 @@ fn incremental_scores_match_full_window_on_long_streams() {
         );
     };
     assert!(*max_deviation < 1e-4, "{max_deviation}");
-    let mut backend = open_backend(&model, SessionConfig::default()).unwrap();
+    let mut backend = open_bundle(&model, SessionConfig::default()).unwrap();
     let data = streams(3, 24);
     let c = model.channels();
     let w = model.window();
@@ -143,7 +142,7 @@ fn advances_wait_for_company_and_windows_do_not() {
     use std::time::{Duration, Instant};
     init_ort();
     let model = Arc::new(GateModel::load(repository().join(MODEL).join("1")).unwrap());
-    let backend = open_backend(&model, SessionConfig::default()).unwrap();
+    let backend = open_bundle(&model, SessionConfig::default()).unwrap();
     let metrics = exogate_core::metrics::Metrics::new();
     let cfg = BatchConfig {
         max_batch: 64,

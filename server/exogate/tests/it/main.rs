@@ -12,6 +12,7 @@ mod incremental;
 mod lifecycle;
 mod multibox;
 mod observability;
+mod registry;
 mod routing;
 mod safety;
 mod server;

@@ -25,14 +25,13 @@
 use std::sync::{Arc, Mutex, OnceLock};
 
 use exo_sim::{Activity, Condition, Setting, Subject, synthesize_trial};
-use exogate_core::registry::open_backend;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::gate::{GateConfig, GateDecision, Reason};
 use exogate_gate::infer::Backend;
 use exogate_gate::pipeline::{Step, StreamGate};
 use exogate_gate::score::ensemble_variance;
 use exogate_gate::tcn::TcnScratch;
-use exogate_ort::SessionConfig;
+use exogate_ort::{SessionConfig, open_bundle};
 use exogate_testkit::*;
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
@@ -134,7 +133,7 @@ fn lanes() -> &'static Vec<Lane> {
             .into_iter()
             .map(|name| {
                 let model = Arc::new(GateModel::load(repository().join(name).join("1")).unwrap());
-                let backend = open_backend(&model, SessionConfig::default()).unwrap();
+                let backend = open_bundle(&model, SessionConfig::default()).unwrap();
                 Lane {
                     name,
                     model,

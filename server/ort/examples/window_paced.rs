@@ -1,14 +1,13 @@
 //! One whole-window ONNX Runtime run, back to back and paced as a light fleet paces it.
 //!
-//! `cargo run --release -p exogate-core --example window_paced [BUNDLE_DIR] [RUNS]`
+//! `cargo run --release -p exogate-ort --example window_paced [BUNDLE_DIR] [RUNS]`
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use exogate_core::registry::open_backend;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::infer::Backend;
-use exogate_ort::SessionConfig;
+use exogate_ort::{SessionConfig, open_bundle};
 
 /// This thread's time on a CPU, seconds (the kernel's schedstat, in ns).
 fn thread_cpu() -> f64 {
@@ -27,7 +26,7 @@ fn main() -> anyhow::Result<()> {
     let runs: usize = args.next().map_or(Ok(400), |s| s.parse())?;
     exogate_ort::init_default(None).map_err(anyhow::Error::msg)?;
     let model = GateModel::load(&dir)?;
-    let mut backend = open_backend(&model, SessionConfig::default()).map_err(anyhow::Error::msg)?;
+    let mut backend = open_bundle(&model, SessionConfig::default()).map_err(anyhow::Error::msg)?;
     let input = vec![0.1f32; model.window_len()];
     for _ in 0..20 {
         backend.run(&input, 1)?;
