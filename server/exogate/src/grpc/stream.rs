@@ -109,6 +109,7 @@ impl GateService {
             progress: progress.clone(),
             superseded,
             peer: peer.clone(),
+            outputs: Vec::new(),
         };
         let svc = self.clone();
         let on_panic = move |what: &str| {
@@ -178,6 +179,8 @@ struct StreamTask {
     /// Cancelled when a newer stream opens under the same device id.
     superseded: CancellationToken,
     peer: String,
+    /// What the session put out, on its way to the device (kept for its capacity).
+    outputs: Vec<Output>,
 }
 
 /// What woke the loop.
@@ -306,18 +309,21 @@ impl StreamTask {
     }
 
     /// What the session put out: decisions to the device and telemetry, events to telemetry.
+    /// (Nothing is allocated for it: the outputs move through a buffer kept across calls.)
     async fn flush(&mut self) {
-        let ctx = self.session.ctx().clone();
-        let outputs: Vec<Output> = self.session.take_output().collect();
-        for o in outputs {
+        let mut outputs = std::mem::take(&mut self.outputs);
+        outputs.extend(self.session.take_output());
+        for o in outputs.drain(..) {
             match o {
                 Output::Decision(d) => self.send(d).await,
-                Output::Event(e) => self.event(&ctx, e),
+                Output::Event(e) => self.event(e),
             }
         }
+        self.outputs = outputs;
     }
 
-    fn event(&self, ctx: &StreamCtx, e: session::Event) {
+    fn event(&self, e: session::Event) {
+        let ctx = self.session.ctx();
         let t = &self.svc.telemetry;
         let extra = match e.kind {
             EventKind::Opened => {
