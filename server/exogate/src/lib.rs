@@ -4,12 +4,13 @@
 //! The binary (`src/main.rs`: `serve`, `eval`) is a thin shell over this library so integration
 //! tests can start the real server in-process on ephemeral loopback ports.
 //!
-//! # The crates, by role (dependencies point down)
+//! # The crates, by role (dependencies point down; `exogate_core` and `exogate_ort` sit side by side,
+//! both on `exogate_gate`: the core reaches ONNX Runtime only through the factory this crate gives it)
 //! | crate | path | role |
 //! |---|---|---|
 //! | `exogate` (this one) | `server/exogate` | transports: gRPC streams and admin, HTTP, dashboard, Zenoh telemetry, TLS; `eval` |
-//! | `exogate_core` | `server/core` | the serving core: registry, routing, batcher, the stream session, metrics (no transport) |
-//! | `exogate_ort` | `server/ort` | ONNX Runtime as a [`Backend`](exogate_gate::infer::Backend) |
+//! | `exogate_core` | `server/core` | the serving core: registry, routing, batcher, the stream session, metrics (no transport, no runtime) |
+//! | `exogate_ort` | `server/ort` | ONNX Runtime as a [`Backend`](exogate_gate::infer::Backend) and a [`BackendFactory`](exogate_gate::bundle::BackendFactory) (`OrtBackends`) |
 //! | `exogate_gate` | `server/gate` | the gate itself: windows, checks, heads, filter, calibration, decisions |
 //! | `exogate_proto` | `proto` | the wire API `exogate.v1` |
 //!
