@@ -1,4 +1,4 @@
-"""Reader for the exogate dataset format (clients/exo-data/README.md) and windowing.
+"""Reader for the exogate dataset format (server/data/README.md) and windowing.
 
 Every error names the file and, where it applies, the line (1-based, the header is line 1) and the
 column, as the format asks.

@@ -1,4 +1,4 @@
-"""The optional `seq` column (clients/exo-data/README.md): read, validated, and windows across a gap
+"""The optional `seq` column (server/data/README.md): read, validated, and windows across a gap
 refused (evaluation) or left out (training), as the gate treats a sequence gap as a sensor fault."""
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """`exogate-train import`: a user's plain CSV/TSV recordings -> an exogate dataset.
 
-The output is the format of clients/exo-data/README.md (index.json + one CSV per trial), read by
+The output is the format of server/data/README.md (index.json + one CSV per trial), read by
 `exogate_train.data.load_dataset` and by the Rust reader (`exo_data::Dataset`). The import is
 driven by a *column map*, a JSON file (reference below, and `exogate-train import --map-help`).
 Every error names the file and, where it applies, the line (1-based, physical lines of the file)
