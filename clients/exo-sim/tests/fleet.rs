@@ -17,7 +17,7 @@ use std::time::Duration;
 use exo_sim::fleet::{self, FleetConfig, FleetReport, Group, Pacing, Record};
 use exogate::server::RunningServer;
 use exogate_client::Reason;
-use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
+use exogate_gate::evaluation::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
 use exogate_testkit::{config, repository, sha256_hex, start};
 use tokio_util::sync::CancellationToken;
 

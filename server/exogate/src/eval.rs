@@ -29,7 +29,7 @@ use exogate_gate::infer::Backend;
 use exogate_gate::intake::Message;
 #[cfg(doc)]
 use exogate_gate::manifest::Manifest;
-use exogate_gate::metrics::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
+use exogate_gate::evaluation::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
 use exogate_gate::pipeline::Step;
 use exogate_ort::SessionConfig;
 use serde::Serialize;

@@ -10,7 +10,7 @@
 //!
 //! | layer | modules | may import |
 //! |---|---|---|
-//! | 0 | `median`, `lof`, `infer`, `stats`, `sync`, `metrics` | nothing of the crate |
+//! | 0 | `median`, `lof`, `infer`, `stats`, `sync`, `evaluation` (offline metrics: AUROC, ECE, Brier, confusion) | nothing of the crate |
 //! | 1 | `manifest`: the bundle's `manifest.json`, including the specs it carries ([`manifest::TcnSpec`], [`GateConfig`]) | layer 0 (it uses `median`) |
 //! | 2 | `gate`, `window`, `score`, `tcn` | layers 0-1 |
 //! | 3 | `bundle`: loading a bundle and verifying it (golden vectors, [`tcn::TcnModel::verify`]) | layers 0-2 |
@@ -25,7 +25,7 @@
 
 pub mod lof;
 pub mod median;
-pub mod metrics;
+pub mod evaluation;
 
 pub mod bundle;
 pub mod gate;
@@ -52,7 +52,7 @@ mod layering {
         ("infer", 0, include_str!("infer.rs")),
         ("stats", 0, include_str!("stats.rs")),
         ("sync", 0, include_str!("sync.rs")),
-        ("metrics", 0, include_str!("metrics.rs")),
+        ("evaluation", 0, include_str!("evaluation.rs")),
         ("manifest", 1, include_str!("manifest.rs")),
         ("gate", 2, include_str!("gate.rs")),
         ("window", 2, include_str!("window.rs")),

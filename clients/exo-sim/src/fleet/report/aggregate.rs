@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
 use exogate_client::Reason;
-use exogate_gate::metrics::{BinaryMetrics, auroc, binary_metrics, mean_std};
+use exogate_gate::evaluation::{BinaryMetrics, auroc, binary_metrics, mean_std};
 
 use super::record::{Record, Verdict, verdict};
 use super::{

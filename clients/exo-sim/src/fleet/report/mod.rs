@@ -29,7 +29,7 @@ mod render;
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use exogate_gate::metrics::{BinaryMetrics, MeanStd};
+use exogate_gate::evaluation::{BinaryMetrics, MeanStd};
 use serde::Serialize;
 
 use super::groups::Group;

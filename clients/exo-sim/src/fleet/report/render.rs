@@ -4,7 +4,7 @@
 
 use std::fmt::Write;
 
-use exogate_gate::metrics::MeanStd;
+use exogate_gate::evaluation::MeanStd;
 
 use super::{AbReport, BoxesReport, FleetReport, LatencyReport, ModelReport, QuantilesMs};
 
