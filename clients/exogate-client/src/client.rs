@@ -7,19 +7,8 @@ use tokio_util::sync::CancellationToken;
 
 use crate::config::ClientConfig;
 use crate::error::{ClientError, PushError};
-use crate::state::{Counters, Decision, GateState, Shared, Stats};
+use crate::state::{Connection, Counters, Decision, GateState, Shared, Stats};
 use crate::worker::{Batch, RouteState, Worker, lock};
-
-/// Where the connection stands.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Connection {
-    /// Connecting or backing off; `failures` consecutive attempts have failed so far.
-    Connecting { failures: u32 },
-    /// Stream number `stream` is open (1 = the first).
-    Open { stream: u64 },
-    /// The client stopped for good.
-    Failed(ClientError),
-}
 
 /// Which server a client is on and which it used (see [`GateClient::route`]).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]

@@ -99,8 +99,8 @@ mod fleet;
 mod state;
 mod worker;
 
-pub use client::{Connection, Decisions, GateClient, Route};
+pub use client::{Decisions, GateClient, Route};
 pub use config::{Backoff, ClientConfig, ClientTls, DEVICE_TOKEN_METADATA_KEY};
 pub use error::{ClientError, PushError, is_permanent};
 pub use fleet::{endpoint_key, home_index, rendezvous_order, rendezvous_weight};
-pub use state::{Decision, GateState, Reason, ShadowResult, Stats};
+pub use state::{Connection, Decision, GateState, Reason, ShadowResult, Stats};

@@ -12,6 +12,19 @@ use std::time::{Duration, Instant};
 
 use exogate_proto::v1 as pb;
 
+use crate::error::ClientError;
+
+/// Where the connection stands.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Connection {
+    /// Connecting or backing off; `failures` consecutive attempts have failed so far.
+    Connecting { failures: u32 },
+    /// Stream number `stream` is open (1 = the first).
+    Open { stream: u64 },
+    /// The client stopped for good.
+    Failed(ClientError),
+}
+
 /// Why the gate is (dis)engaged: the server's reasons, and the client's own.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[non_exhaustive]

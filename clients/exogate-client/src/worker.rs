@@ -12,11 +12,10 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::{Channel, Endpoint};
 
-use crate::client::Connection;
 use crate::config::ClientConfig;
 use crate::error::{ClientError, is_permanent};
 use crate::fleet;
-use crate::state::{Counters, Decision, Published, Reason, Shared};
+use crate::state::{Connection, Counters, Decision, Published, Reason, Shared};
 
 /// Samples queued by `push_samples`.
 #[derive(Debug)]

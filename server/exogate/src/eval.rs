@@ -24,12 +24,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use exo_data::Dataset;
 use exogate_gate::bundle::GateModel;
+use exogate_gate::evaluation::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
 use exogate_gate::gate::{GateDecision, GateOverrides, Reason};
 use exogate_gate::infer::Backend;
 use exogate_gate::intake::Message;
 #[cfg(doc)]
 use exogate_gate::manifest::Manifest;
-use exogate_gate::evaluation::{BinaryMetrics, MeanStd, auroc, binary_metrics, mean_std};
 use exogate_gate::pipeline::Step;
 use exogate_ort::SessionConfig;
 use serde::Serialize;

@@ -23,9 +23,9 @@
 //! another keeps it as its [`source`](std::error::Error::source) and repeats its message, so
 //! `to_string()` alone says everything.
 
+pub mod evaluation;
 pub mod lof;
 pub mod median;
-pub mod evaluation;
 
 pub mod bundle;
 pub mod gate;

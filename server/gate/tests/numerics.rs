@@ -5,9 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
+use exogate_gate::evaluation::{self as metrics, Confusion};
 use exogate_gate::lof::LofReference;
 use exogate_gate::median::MedianFilter;
-use exogate_gate::evaluation::{self as metrics, Confusion};
 use serde_json::Value;
 
 fn fixture_path(name: &str) -> PathBuf {
