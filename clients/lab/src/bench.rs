@@ -30,7 +30,7 @@ use serde::Serialize;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
-use exogate::eval::default_bundles;
+use exogate_eval::default_bundles;
 
 mod ceiling;
 mod load;

@@ -8,7 +8,8 @@
 //! both on `exogate_gate`: the core reaches ONNX Runtime only through the factory this crate gives it)
 //! | crate | path | role |
 //! |---|---|---|
-//! | `exogate` (this one) | `server/exogate` | transports: gRPC streams and admin, HTTP, dashboard, Zenoh telemetry, TLS; `eval` |
+//! | `exogate` (this one) | `server/exogate` | transports: gRPC streams and admin, HTTP, dashboard, Zenoh telemetry, TLS (the binary's `eval` is `exogate_eval`, which this library does not use) |
+//! | `exogate_eval` | `server/eval` | offline evaluation: every model over a labelled dataset, each trial through a session |
 //! | `exogate_core` | `server/core` | the serving core: registry, routing, batcher, the stream session, metrics (no transport, no runtime) |
 //! | `exogate_ort` | `server/ort` | ONNX Runtime as a [`Backend`](exogate_gate::infer::Backend) and a [`BackendFactory`](exogate_gate::bundle::BackendFactory) (`OrtBackends`) |
 //! | `exogate_gate` | `server/gate` | the gate itself: windows, checks, heads, filter, calibration, decisions |
@@ -31,7 +32,6 @@
 //! | [`auth`] | the admin bearer token (leaf) | |
 //! | [`wire`] | conversions between core types and `exogate.v1` (leaf) | |
 //! | [`tls`], [`device_tokens`] | TLS/mTLS identities; per-device tokens | |
-//! | [`eval`] | offline evaluation on a labelled dataset: each trial through a session, scored in bulk | |
 //!
 //! # Life of a frame
 //! A stream's whole life between a decoded message and its decision is its session,
@@ -48,7 +48,6 @@ pub mod auth;
 pub mod dashboard;
 pub mod device_tokens;
 pub mod drive;
-pub mod eval;
 pub mod grpc;
 pub mod http;
 pub mod http_state;

@@ -8,11 +8,11 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use exogate::eval::{EvalConfig, evaluate, markdown};
 use exogate::grpc::StreamConfig;
 use exogate::server::{RunningServer, ServerConfig, shutdown_signal};
 use exogate_core::batcher::BatchConfig;
 use exogate_core::registry::{LoadOptions, default_repository};
+use exogate_eval::{EvalConfig, evaluate, markdown};
 use exogate_gate::gate::GateOverrides;
 use exogate_ort::{OrtBackends, SessionConfig};
 use tracing_subscriber::EnvFilter;
@@ -420,7 +420,7 @@ fn telemetry_config(a: &ServeArgs) -> anyhow::Result<exogate::telemetry::Telemet
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let hop = match a.hop {
         Some(h) => h.max(1),
-        None => exogate::eval::default_hop(exo_data::Dataset::open(&a.data)?.index.sample_rate_hz),
+        None => exogate_eval::default_hop(exo_data::Dataset::open(&a.data)?.index.sample_rate_hz),
     };
     let cfg = EvalConfig {
         repository: a.repository,
@@ -437,7 +437,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     print!("{tables}");
     if let Some(path) = a.markdown {
         let command: Vec<String> = std::env::args().collect();
-        let doc = exogate::eval::document(&report, &tables, &command.join(" "));
+        let doc = exogate_eval::document(&report, &tables, &command.join(" "));
         std::fs::write(&path, doc).with_context(|| format!("cannot write {}", path.display()))?;
     }
     if let Some(path) = a.json {

@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use exo_sim::{GenerateConfig, Split, generate_split};
-use exogate::eval::run_trial;
+use exogate_eval::run_trial;
 use exogate_gate::bundle::GateModel;
 use exogate_gate::gate::GateDecision;
 use exogate_ort::{SessionConfig, open_bundle};

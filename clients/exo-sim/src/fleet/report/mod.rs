@@ -1,7 +1,7 @@
 //! The fleet report: every recorded decision against the ground truth, and the figures of the
 //! paper's online evaluation computed with the gate library's metric functions.
 //!
-//! Conventions (those of `exogate eval`, `server/exogate/src/eval.rs`):
+//! Conventions (those of `exogate eval`, `server/eval/src/lib.rs`):
 //! - a window's label is the `ood` label of its last sample (`seq`); OOD is the positive class;
 //! - warm-up decisions are left out, and so are the client's own (local) decisions and the
 //!   server's draining notice, which decide no window;

@@ -1,4 +1,4 @@
-//! `exogate eval`: every model over a labelled dataset, through the same gate library and ONNX
+//! `exogate eval` (crate `exogate-eval`): every model over a labelled dataset, through the same gate library and ONNX
 //! Runtime path as `serve`, in the layout of the paper's Table I.
 //!
 //! Convention (shared with the training pipeline's Python evaluation, `models/README.md`):
@@ -660,7 +660,7 @@ pub fn document(r: &EvalReport, tables: &str, command: &str) -> String {
         "Computed by `exogate eval`: the gate library and ONNX Runtime path the server serves, \
          windows every `hop` samples, causal median filter, threshold and calibration from each \
          bundle's manifest; warm-up windows left out; a window refused for a sensor fault counts \
-         as predicted OOD (convention in `server/exogate/src/eval.rs`).\n\n",
+         as predicted OOD (convention in `server/eval/src/lib.rs`).\n\n",
     );
     s.push_str(&format!(
         "Regenerate (after `models/train-defaults.sh` and the data commands in `models/README.md`):\n\n```sh\n{command}\n```\n\n",
