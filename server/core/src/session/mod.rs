@@ -414,8 +414,7 @@ impl<V: Version> Session<V> {
                     if let Some(c) = &self.counters {
                         c.rate_refusals.inc();
                     }
-                    let detail = detail.clone();
-                    self.log_overload(&detail, received);
+                    self.log_overload(detail, received);
                 }
                 self.steps.push(problem);
             }
@@ -495,8 +494,7 @@ impl<V: Version> Session<V> {
         } = &outcome
         {
             // The inference queue was full: counted by the batcher; logged here with the client.
-            let detail = detail.clone();
-            self.log_overload(&detail, now);
+            self.log_overload(detail, now);
         }
         let elapsed = now.saturating_duration_since(received);
         // Every decision is fresh or disengaging: a result past its deadline is not used.

@@ -240,7 +240,7 @@ impl Driver {
             .admit(msg, at.duration_since(self.opened).as_secs_f64());
         self.oracle.admission(&msg, &admitted);
         self.session.on_message(msg, at);
-        let fresh = std::mem::take(&mut self.submitted.borrow_mut().fresh);
+        let mut fresh = std::mem::take(&mut self.submitted.borrow_mut().fresh);
         let from_window = matches!(admitted, Admitted::Window { .. });
         match admitted {
             Admitted::Frames { seq, samples } => self.oracle.frames(seq, samples, &fresh),
@@ -256,8 +256,9 @@ impl Driver {
         self.stats.steps += fresh.len() as u64;
         self.from_window
             .extend(std::iter::repeat_n(from_window, fresh.len()));
+        // Handed back empty, its capacity kept for the next message.
+        fresh.clear();
         self.submitted.borrow_mut().fresh = fresh;
-        self.submitted.borrow_mut().fresh.clear();
         assert_eq!(self.session.in_flight(), self.from_window.len());
     }
 
