@@ -69,14 +69,10 @@ every such file in it (sorted, not recursive), except the interval files the map
 
 from __future__ import annotations
 
-import csv
-import datetime as _dt
-import difflib
-import gzip
 import json
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -84,37 +80,19 @@ import numpy as np
 from .. import __version__
 from ..data import LABEL_COLUMNS, SEQ_COLUMN, DatasetError, load_dataset
 
-from .mapfile import (  # noqa: F401
+from .mapfile import (
     RECORDING_SUFFIXES,
-    TIME_UNITS,
-    DELIMITERS,
-    RESERVED,
     RecordingError,
-    ChannelMap,
-    TimeMap,
     IdMap,
-    IntervalsMap,
-    LabelMap,
     ColumnMap,
-    TOP_KEYS,
-    CHANNEL_KEYS,
-    TIME_KEYS,
-    LABEL_KEYS,
-    INTERVAL_KEYS,
-    ID_KEYS,
-    _is_num,
-    _MapReader,
     _check_label_text,
     load_map,
     parse_map,
 )
-from .table import (  # noqa: F401
+from .table import (
     Table,
     stem_of,
-    _read_text,
-    detect_delimiter,
     read_table,
-    _split,
     _float,
     _parse_time,
     _time_desc,

@@ -3,20 +3,15 @@ read and checked into a :class:`ColumnMap`."""
 
 from __future__ import annotations
 
-import csv
-import datetime as _dt
 import difflib
-import gzip
 import json
 import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
-from .. import __version__
-from ..data import LABEL_COLUMNS, SEQ_COLUMN, DatasetError, load_dataset
+from ..data import LABEL_COLUMNS, SEQ_COLUMN
 
 RECORDING_SUFFIXES = (".csv", ".tsv", ".txt")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "datetime": None}
