@@ -286,7 +286,7 @@ impl TcnSpec {
     }
 
     /// Weights in `tcn_weights.npy` that this architecture implies.
-    pub(crate) fn expected_len(&self) -> usize {
+    pub fn expected_len(&self) -> usize {
         let (f, k, h) = (self.filters, self.kernel, self.heads);
         let mut cin = self.channels;
         let mut per = 0;
