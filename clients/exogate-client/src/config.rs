@@ -26,6 +26,9 @@ pub struct ClientConfig {
     pub sample_rate_hz: f64,
     /// Samples between two evaluated windows (0 is treated as 1).
     pub hop: u32,
+    /// The torque profile the server's controller assists with (`name` or `name@version`;
+    /// empty: no controller, decisions carry no command).
+    pub profile: String,
     /// Watchdog deadline: from the moment the last sample of a window is pushed until its decision
     /// must have arrived. `None` = one control period (`hop / sample_rate_hz`).
     pub deadline: Option<Duration>,
@@ -165,6 +168,7 @@ impl ClientConfig {
             channels,
             sample_rate_hz,
             hop: 1,
+            profile: String::new(),
             deadline: None,
             silence_timeout: Duration::from_secs(5),
             queue_capacity: 1024,

@@ -103,4 +103,6 @@ pub use client::{Decisions, GateClient, Route};
 pub use config::{Backoff, ClientConfig, ClientTls, DEVICE_TOKEN_METADATA_KEY};
 pub use error::{ClientError, PushError, is_permanent};
 pub use fleet::{endpoint_key, home_index, rendezvous_order, rendezvous_weight};
-pub use state::{Connection, Decision, GateState, Reason, ShadowResult, Stats};
+pub use state::{
+    Connection, Decision, GateState, LegTorque, Reason, ShadowResult, Stats, TorqueCommand,
+};

@@ -188,6 +188,10 @@ pub struct GateState {
     pub seq: u64,
     /// Time since this state began (the decision arrived, the watchdog tripped, ...).
     pub age: Duration,
+    /// The ankle torque to apply now, left and right (N·m): the last decision's command while
+    /// the state assists and the device has pushed no sample past the command's
+    /// `valid_until_seq`; exactly 0 otherwise (disengaged, no command, expired, any local state).
+    pub torque_nm: [f64; 2],
 }
 
 /// One decision, as handed to [`crate::Decisions`] subscribers: the server's, or a local one
@@ -220,6 +224,93 @@ pub struct Decision {
     pub group: String,
     /// Shadow models' verdicts on windows up to this one (they never gate).
     pub shadows: Vec<ShadowResult>,
+    /// The server's torque command (streams that opened a profile; never on a local decision).
+    pub command: Option<TorqueCommand>,
+}
+
+/// The ankle torque the server commands (see `exogate.v1.TorqueCommand`). The control loop
+/// should apply [`GateState::torque_nm`], which drops it to 0 past its validity.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TorqueCommand {
+    /// The last sample the command holds for.
+    pub valid_until_seq: u64,
+    pub left: LegTorque,
+    pub right: LegTorque,
+    pub profile: String,
+    pub profile_version: u32,
+    /// During a fade: the version it fades from.
+    pub fading_from_version: Option<u32>,
+    /// Weight of `profile_version` in the curve (1 outside a fade).
+    pub blend: f64,
+}
+
+/// One leg of a [`TorqueCommand`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LegTorque {
+    pub phase: Option<f64>,
+    pub phase_spread: Option<f64>,
+    pub stride_hz: Option<f64>,
+    pub profile_torque_nm: f64,
+    pub torque_nm: f64,
+    /// What bound it, as the server names it (`none`, `disengaged`, `rise_rate`, ...).
+    pub limit: &'static str,
+}
+
+impl TorqueCommand {
+    fn from_pb(c: pb::TorqueCommand) -> Self {
+        let leg = |l: Option<pb::LegCommand>| {
+            let l = l.unwrap_or_default();
+            LegTorque {
+                phase: l.phase,
+                phase_spread: l.phase_spread,
+                stride_hz: l.stride_hz,
+                profile_torque_nm: l.profile_torque_nm,
+                torque_nm: if l.torque_nm.is_finite() {
+                    l.torque_nm.max(0.0)
+                } else {
+                    0.0
+                },
+                limit: limit_name(l.limit),
+            }
+        };
+        Self {
+            valid_until_seq: c.valid_until_seq,
+            left: leg(c.left),
+            right: leg(c.right),
+            profile: c.profile,
+            profile_version: c.profile_version,
+            fading_from_version: c.fading_from_version,
+            blend: c.blend,
+        }
+    }
+
+    pub(crate) fn torque(&self, assist: bool) -> Torque {
+        Torque {
+            valid_until_seq: self.valid_until_seq,
+            // A disengaging decision is 0 N·m on the device whatever the wire said.
+            nm: if assist {
+                [self.left.torque_nm, self.right.torque_nm]
+            } else {
+                [0.0; 2]
+            },
+        }
+    }
+}
+
+fn limit_name(l: i32) -> &'static str {
+    match pb::TorqueLimit::try_from(l) {
+        Ok(pb::TorqueLimit::None) => "none",
+        Ok(pb::TorqueLimit::Disengaged) => "disengaged",
+        Ok(pb::TorqueLimit::NoPhase) => "no_phase",
+        Ok(pb::TorqueLimit::PhaseSpread) => "phase_spread",
+        Ok(pb::TorqueLimit::StridePeriod) => "stride_period",
+        Ok(pb::TorqueLimit::Backwards) => "backwards",
+        Ok(pb::TorqueLimit::ProfilePeak) => "profile_peak",
+        Ok(pb::TorqueLimit::DeviceCap) => "device_cap",
+        Ok(pb::TorqueLimit::ServerCap) => "server_cap",
+        Ok(pb::TorqueLimit::RiseRate) => "rise_rate",
+        Ok(pb::TorqueLimit::Unspecified) | Err(_) => "unspecified",
+    }
 }
 
 /// A shadow model's verdict on a window the primary also scored (see `exogate.v1.ShadowResult`).
@@ -263,6 +354,7 @@ impl Decision {
             stream,
             server,
             group: d.group,
+            command: d.command.map(TorqueCommand::from_pb),
             shadows: d
                 .shadows
                 .into_iter()
@@ -309,6 +401,7 @@ impl Decision {
             server,
             group: String::new(),
             shadows: Vec::new(),
+            command: None,
         }
     }
 }
@@ -383,6 +476,16 @@ pub(crate) struct Published {
     pub seq: u64,
     /// Nanoseconds since the client's epoch at which it was published.
     pub at_ns: u64,
+    /// The decision's torque command, if it carried one.
+    pub torque: Option<Torque>,
+}
+
+/// What the control loop needs of a torque command: the torques and the last sample they hold
+/// for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Torque {
+    pub valid_until_seq: u64,
+    pub nm: [f64; 2],
 }
 
 /// The watchdog's instants for a decision ([`Shared::watch`]), ns since the client's epoch.
@@ -408,6 +511,10 @@ pub(crate) struct Shared {
     torque: AtomicU64,
     seq: AtomicU64,
     at: AtomicU64,
+    /// `u64::MAX` when the decision had no command.
+    valid_until: AtomicU64,
+    torque_l: AtomicU64,
+    torque_r: AtomicU64,
     // Push side (written by the control loop).
     /// One past the highest sample pushed; 0 = none yet.
     pushed_end: AtomicU64,
@@ -432,6 +539,9 @@ impl Shared {
             torque: AtomicU64::new(0),
             seq: AtomicU64::new(0),
             at: AtomicU64::new(0),
+            valid_until: AtomicU64::new(u64::MAX),
+            torque_l: AtomicU64::new(0),
+            torque_r: AtomicU64::new(0),
             pushed_end: AtomicU64::new(0),
             dropped_end: AtomicU64::new(0),
             dropped_at: AtomicU64::new(0),
@@ -445,6 +555,7 @@ impl Shared {
             reason: Reason::Connecting,
             seq: 0,
             at_ns: 0,
+            torque: None,
         });
         s
     }
@@ -468,6 +579,12 @@ impl Shared {
             .store(p.torque_scale.to_bits(), Ordering::Relaxed);
         self.seq.store(p.seq, Ordering::Relaxed);
         self.at.store(p.at_ns, Ordering::Relaxed);
+        let (valid, [l, r]) = p
+            .torque
+            .map_or((u64::MAX, [0.0; 2]), |t| (t.valid_until_seq, t.nm));
+        self.valid_until.store(valid, Ordering::Relaxed);
+        self.torque_l.store(l.to_bits(), Ordering::Relaxed);
+        self.torque_r.store(r.to_bits(), Ordering::Relaxed);
         self.version.store(v.wrapping_add(2), Ordering::Release);
     }
 
@@ -484,6 +601,9 @@ impl Shared {
             let torque = self.torque.load(Ordering::Relaxed);
             let seq = self.seq.load(Ordering::Relaxed);
             let at_ns = self.at.load(Ordering::Relaxed);
+            let valid = self.valid_until.load(Ordering::Relaxed);
+            let l = f64::from_bits(self.torque_l.load(Ordering::Relaxed));
+            let r = f64::from_bits(self.torque_r.load(Ordering::Relaxed));
             fence(Ordering::Acquire);
             if self.version.load(Ordering::Relaxed) == v1 {
                 return Some(Published {
@@ -492,6 +612,10 @@ impl Shared {
                     reason: Reason::from_index(word >> 1),
                     seq,
                     at_ns,
+                    torque: (valid != u64::MAX).then_some(Torque {
+                        valid_until_seq: valid,
+                        nm: [l, r],
+                    }),
                 });
             }
         }
@@ -574,6 +698,7 @@ impl Shared {
                 reason: Reason::Watchdog,
                 seq: 0,
                 age: Duration::ZERO,
+                torque_nm: [0.0; 2],
             };
         };
         let disengaged = |reason, seq, since| GateState {
@@ -582,6 +707,7 @@ impl Shared {
             reason,
             seq,
             age: age(since),
+            torque_nm: [0.0; 2],
         };
         if p.reason.is_local() {
             return disengaged(p.reason, p.seq, p.at_ns);
@@ -605,12 +731,22 @@ impl Shared {
                 return disengaged(Reason::Watchdog, w.next, w.stale);
             }
         }
+        // The command holds up to its last valid sample: once the device has pushed a sample
+        // past it with no newer decision, 0 N·m (whatever the watchdog says of the gate).
+        let pushed_last = self.pushed_end.load(Ordering::Acquire).checked_sub(1);
+        let torque_nm = match p.torque {
+            Some(t) if p.assist && pushed_last.is_none_or(|s| s <= t.valid_until_seq) => {
+                t.nm.map(|x| if x.is_finite() { x.max(0.0) } else { 0.0 })
+            }
+            _ => [0.0; 2],
+        };
         GateState {
             assist: p.assist,
             torque_scale: if p.assist { p.torque_scale } else { 0.0 },
             reason: p.reason,
             seq: p.seq,
             age: age(p.at_ns),
+            torque_nm,
         }
     }
 }
@@ -633,7 +769,52 @@ mod tests {
             reason: Reason::InDistribution,
             seq,
             at_ns,
+            torque: None,
         });
+    }
+
+    fn commanded(s: &Shared, seq: u64, at_ns: u64, assist: bool, nm: [f64; 2]) {
+        s.publish(Published {
+            assist,
+            torque_scale: if assist { 1.0 } else { 0.0 },
+            reason: if assist {
+                Reason::InDistribution
+            } else {
+                Reason::OutOfDistribution
+            },
+            seq,
+            at_ns,
+            torque: Some(Torque {
+                valid_until_seq: seq + 10,
+                nm,
+            }),
+        });
+    }
+
+    #[test]
+    fn the_torque_holds_until_its_last_valid_sample_then_is_zero() {
+        let s = shared();
+        s.record_push(0, 100, 0);
+        commanded(&s, 99, MS, true, [12.5, 7.0]);
+        assert_eq!(s.state_at(2 * MS).torque_nm, [12.5, 7.0]);
+        // Samples up to 109 (valid_until_seq) keep it; the one after drops it.
+        s.record_push(100, 10, 2 * MS);
+        assert_eq!(s.state_at(3 * MS).torque_nm, [12.5, 7.0]);
+        s.record_push(110, 1, 3 * MS);
+        let st = s.state_at(3 * MS);
+        assert_eq!(st.torque_nm, [0.0; 2], "expired");
+        // A newer decision brings it back; a disengaging one is 0 whatever it carries.
+        commanded(&s, 109, 4 * MS, true, [3.0, f64::NAN]);
+        assert_eq!(s.state_at(4 * MS).torque_nm, [3.0, 0.0], "NaN is 0");
+        commanded(&s, 109, 5 * MS, false, [3.0, 3.0]);
+        assert_eq!(s.state_at(5 * MS).torque_nm, [0.0; 2]);
+        // The watchdog's disengagement is 0 too.
+        commanded(&s, 109, 6 * MS, true, [3.0, 3.0]);
+        assert_eq!(s.state_at(10_000 * MS).reason, Reason::Watchdog);
+        assert_eq!(s.state_at(10_000 * MS).torque_nm, [0.0; 2]);
+        // A decision without a command is 0.
+        assist(&s, 109, 7 * MS);
+        assert_eq!(s.state_at(7 * MS).torque_nm, [0.0; 2]);
     }
 
     fn sensor_fault(s: &Shared, seq: u64) {
@@ -643,6 +824,7 @@ mod tests {
             reason: Reason::SensorFault,
             seq,
             at_ns: 0,
+            torque: None,
         });
     }
 
@@ -776,6 +958,7 @@ mod tests {
             reason: Reason::Disconnected,
             seq: 50,
             at_ns: 0,
+            torque: None,
         });
         assert_eq!(s.state_at(10_000 * MS).reason, Reason::Disconnected);
     }

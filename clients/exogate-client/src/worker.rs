@@ -266,6 +266,7 @@ impl Worker {
             reason,
             seq: self.last_seq,
             at_ns: now,
+            torque: None,
         });
         let _ = self.events.send(Decision::local(
             self.last_seq,
@@ -358,6 +359,7 @@ impl Worker {
                             reason: d.reason,
                             seq: d.seq,
                             at_ns: now,
+                            torque: d.command.as_ref().map(|c| c.torque(d.assist)),
                         });
                         Counters::add(&self.shared.counters.decisions, 1);
                         quiet_since = Instant::now();
@@ -499,6 +501,7 @@ async fn open(
             channels: cfg.channels.clone(),
             sample_rate_hz: cfg.sample_rate_hz,
             hop: cfg.hop(),
+            profile: cfg.profile.clone(),
         })),
     };
     tx.try_send(open)

@@ -117,6 +117,7 @@ pub async fn run(
         watch_interval: None,
         device_tokens: None,
         limits: Default::default(),
+        controller: Default::default(),
     };
     let server = RunningServer::start(cfg).await?;
     let infos = server.registry.snapshot().infos();

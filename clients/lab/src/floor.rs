@@ -86,6 +86,7 @@ impl Answers {
             detail: String::new(),
             group: self.group.clone(),
             shadows: Vec::new(),
+            command: None,
         }
     }
 }

@@ -287,8 +287,7 @@ impl Controller {
     }
 
     /// A disengaging last word at `seq` (the stream ends): 0 N·m on both legs.
-    pub fn last_word(&mut self, seq: u64) -> Command {
-        self.last = Some((seq, [0.0; 2]));
+    pub fn last_word(&self, seq: u64) -> Command {
         let zero = LegCommand::zero(Limit::Disengaged, None);
         Command {
             seq,

@@ -251,6 +251,9 @@ fn the_last_word_is_zero() {
     );
 }
 
+/// A leg's draw: phase, spread, amplitude, stride frequency.
+type LegDraw = (f64, f64, f64, Option<f64>);
+
 /// One decision of a random stream: a step of 1-8 samples, the gate's verdict and scale, the
 /// phase estimate (or none) per leg, and sometimes a new profile version.
 #[derive(Debug, Clone)]
@@ -258,13 +261,13 @@ struct Event {
     step: u64,
     assist: bool,
     scale: f64,
-    legs: Option<[(f64, f64, f64, Option<f64>); 2]>,
+    legs: Option<[LegDraw; 2]>,
     new_profile: Option<(f64, f64, f64, f64)>,
 }
 
 /// Mostly a leg the controller assists (so torque rises, hits caps and fades), sometimes
 /// anything.
-fn leg_strategy() -> impl Strategy<Value = (f64, f64, f64, Option<f64>)> {
+fn leg_strategy() -> impl Strategy<Value = LegDraw> {
     prop_oneof![
         3 => (0.3f64..0.65, 0.0f64..0.04, 0.6f64..1.0, (0.6f64..1.9).prop_map(Some)),
         1 => (0.0f64..1.0, 0.0f64..0.2, 0.0f64..1.0, prop::option::of(-3.0f64..3.0)),

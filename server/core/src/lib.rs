@@ -20,6 +20,7 @@
 //! never the other way.
 
 pub mod batcher;
+pub mod controllers;
 pub mod events;
 pub mod metrics;
 pub mod niceness;

@@ -39,7 +39,12 @@ pub struct Metrics {
     pub inference_panics: IntCounterVec,
     pub sse_clients: IntGauge,
     pub alive_tasks: IntGauge,
+    pub torque_commanded: HistogramVec,
+    pub torque_limits: IntCounterVec,
 }
+
+/// Commanded torque buckets (N·m): 0 exactly (disengaged or held at zero) is the first.
+pub const TORQUE_BUCKETS: &[f64] = &[0.0, 1.0, 2.5, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 60.0];
 
 /// The window over which `exogate_ood_ratio` is computed.
 pub const OOD_WINDOW: std::time::Duration = std::time::Duration::from_secs(60);
@@ -180,8 +185,27 @@ impl Metrics {
             "Tasks alive in the server's async runtime (streams, connections, telemetry); sampled every 250 ms. Should return to its idle level when the streams close.",
         )
         .expect("valid metric");
+        let torque_commanded = HistogramVec::new(
+            HistogramOpts::new(
+                "exogate_torque_commanded_nm",
+                "The torque each decision commands (N·m), per leg; 0 while disengaged.",
+            )
+            .buckets(TORQUE_BUCKETS.to_vec()),
+            &["leg"],
+        )
+        .expect("valid metric");
+        let torque_limits = IntCounterVec::new(
+            Opts::new(
+                "exogate_torque_limits_total",
+                "Commands by what bound them, per leg: none (the profile's torque), disengaged, no_phase, phase_spread, stride_period, backwards (0 N·m), profile_peak, device_cap, server_cap, rise_rate (held).",
+            ),
+            &["leg", "limit"],
+        )
+        .expect("valid metric");
         for c in [
             Box::new(decisions.clone()) as Box<dyn prometheus::core::Collector>,
+            Box::new(torque_commanded.clone()),
+            Box::new(torque_limits.clone()),
             Box::new(inference_duration.clone()),
             Box::new(decision_latency.clone()),
             Box::new(batch_size.clone()),
@@ -229,6 +253,8 @@ impl Metrics {
             inference_panics,
             sse_clients,
             alive_tasks,
+            torque_commanded,
+            torque_limits,
         }
     }
 

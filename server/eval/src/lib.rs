@@ -214,6 +214,7 @@ pub fn run_trial(
             hop,
             shadows: Vec::new(),
             peer: "eval".into(),
+            control: None,
         },
         Rules::offline(GateOverrides::NONE, Duration::from_secs(86_400)),
         None,

@@ -25,6 +25,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicU64;
 use std::time::Duration;
 
+use exogate_core::controllers::Controllers;
 use exogate_core::metrics::Metrics;
 use exogate_core::registry::Registry;
 use exogate_core::session::{self, OpenPlan, SessionConfig};
@@ -153,6 +154,8 @@ pub struct GateService {
     /// The live stream of each device id: a newer stream under the same id supersedes it.
     live: Arc<std::sync::Mutex<std::collections::HashMap<String, (u64, CancellationToken)>>>,
     next_stream: Arc<AtomicU64>,
+    /// The base controller: the phase model and the torque profiles.
+    pub controllers: Arc<Controllers>,
 }
 
 impl GateService {
@@ -180,7 +183,14 @@ impl GateService {
             require_device_identity,
             device_tokens,
             admin,
+            controllers: Arc::new(Controllers::disabled()),
         }
+    }
+
+    /// Serves the base controller beside the gate.
+    pub fn with_controllers(mut self, controllers: Arc<Controllers>) -> Self {
+        self.controllers = controllers;
+        self
     }
 
     fn refuse(&self, limit: &str, status: Status) -> Status {
@@ -284,8 +294,12 @@ impl GateService {
             return Err(self.refuse("open", open_error_status(&e)));
         }
         self.check_identity(&open.device_id, identity, token)?;
-        let plan = session::plan_open(&self.registry.snapshot(), &request)
+        let mut plan = session::plan_open(&self.registry.snapshot(), &request)
             .map_err(|e| open_error_status(&e))?;
+        plan.control = self
+            .controllers
+            .plan(&request, plan.hop)
+            .map_err(|e| self.refuse("profile", open_error_status(&e)))?;
         // Each shadow's thread starts on first use (an ONNX Runtime session): blocking work,
         // done here off the async workers and before the stream's first frame.
         for s in &plan.shadows {
@@ -401,6 +415,7 @@ mod tests {
                 channels: channels.clone(),
                 sample_rate_hz: 175.0,
                 hop: 25,
+                profile: String::new(),
             })),
         };
         let frames = |seq: u64, n: u64| pb::StreamRequest {

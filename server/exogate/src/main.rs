@@ -130,6 +130,23 @@ struct ServeArgs {
     /// send its device's token as metadata x-exogate-device-token.
     #[arg(long, env = "EXOGATE_DEVICE_TOKENS")]
     device_tokens: Option<PathBuf>,
+    /// The base controller's gait-phase model (a bundle written by `exogate-train fit-phase`).
+    /// Default: <repository>/../controller/phase/<newest version>, when there is one.
+    #[arg(long, env = "EXOGATE_PHASE_MODEL")]
+    phase_model: Option<PathBuf>,
+    /// Torque profiles, one user's assistance each: <profiles>/<name>/<version>.json (body mass,
+    /// peak N·m/kg, the Zhang et al. 2017 curve's peak, rise and fall times, leg scales, rise
+    /// rate, device cap, largest phase spread, stride period range, the device ids that may
+    /// open it). A stream names one in `Open.profile`. Default: <repository>/../profiles, when
+    /// it exists.
+    #[arg(long, env = "EXOGATE_PROFILES")]
+    profiles: Option<PathBuf>,
+    /// No command ever exceeds this torque (N·m), whatever a profile says.
+    #[arg(long, env = "EXOGATE_MAX_TORQUE_NM", default_value_t = 30.0)]
+    max_torque_nm: f64,
+    /// Serve the gate alone: no phase model, no profiles (streams that name a profile are refused).
+    #[arg(long, env = "EXOGATE_NO_CONTROLLER")]
+    no_controller: bool,
     /// Seconds open streams get to drain on shutdown.
     #[arg(long, env = "EXOGATE_DRAIN_S", default_value_t = 5.0)]
     drain_s: f64,
@@ -278,6 +295,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
     );
     let watch_interval =
         (a.watch_interval_s > 0.0).then(|| Duration::from_secs_f64(a.watch_interval_s));
+    let controller = controller_setup(&a)?;
     let cfg = ServerConfig {
         repository: a.repository,
         grpc_addr: a.grpc_addr,
@@ -337,6 +355,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
             tcp_keepalive: seconds("--tcp-keepalive-s", a.tcp_keepalive_s)?,
             max_sse_clients: a.max_sse_clients,
         },
+        controller,
     };
     let mut rt = tokio::runtime::Builder::new_multi_thread();
     if let Some(n) = a.worker_threads {
@@ -457,4 +476,55 @@ fn parse_seconds(s: &str) -> Result<f64, String> {
     } else {
         Err(format!("{v} s is not a duration (finite, >= 0)"))
     }
+}
+
+/// The controller's parts: the flags, or what lies beside the repository.
+fn controller_setup(a: &ServeArgs) -> anyhow::Result<exogate::server::ControllerSetup> {
+    anyhow::ensure!(
+        a.max_torque_nm.is_finite() && a.max_torque_nm >= 0.0,
+        "--max-torque-nm must be a finite number >= 0, not {}",
+        a.max_torque_nm
+    );
+    if a.no_controller {
+        return Ok(exogate::server::ControllerSetup::default());
+    }
+    let beside = a.repository.parent().map(std::path::Path::to_path_buf);
+    let phase_model = a.phase_model.clone().or_else(|| {
+        let dir = beside.as_ref()?.join("controller/phase");
+        newest_version_dir(&dir)
+    });
+    let profiles = a.profiles.clone().or_else(|| {
+        let dir = beside.as_ref()?.join("profiles");
+        dir.is_dir().then_some(dir)
+    });
+    Ok(exogate::server::ControllerSetup {
+        // Profiles without a phase model beside them (a repository with no controller) are
+        // not an error when found by default; named on the command line they are.
+        profiles: if phase_model.is_some() || a.profiles.is_some() {
+            profiles
+        } else {
+            None
+        },
+        phase_model,
+        config: exogate_control::ControllerConfig {
+            max_torque_nm: a.max_torque_nm,
+            ..Default::default()
+        },
+    })
+}
+
+/// `<dir>/<n>` with the largest number `n`.
+fn newest_version_dir(dir: &std::path::Path) -> Option<PathBuf> {
+    std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(Result::ok)
+        .filter_map(|e| {
+            let v: u32 = e.file_name().to_str()?.parse().ok()?;
+            e.path()
+                .join("manifest.json")
+                .is_file()
+                .then_some((v, e.path()))
+        })
+        .max_by_key(|(v, _)| *v)
+        .map(|(_, p)| p)
 }

@@ -20,6 +20,7 @@ use crate::http::router;
 use crate::http_state::{HttpState, ServingState};
 use crate::telemetry::{ServerFacts, TelemetryConfig};
 use crate::tls::TlsFiles;
+use exogate_core::controllers::Controllers;
 use exogate_core::metrics::Metrics;
 use exogate_core::registry::{LoadOptions, Registry};
 use exogate_core::routing::RoutingConfig;
@@ -51,6 +52,48 @@ pub struct ServerConfig {
     pub device_tokens: Option<PathBuf>,
     /// Connection limits and keepalives.
     pub limits: ConnectionLimits,
+    /// The base controller beside the gate (none by default).
+    pub controller: ControllerSetup,
+}
+
+/// Where the base controller's parts are, and the server's own limit over every profile.
+#[derive(Debug, Clone, Default)]
+pub struct ControllerSetup {
+    /// The phase model's bundle (`models/controller/phase/<version>`); `None`: no controller,
+    /// and streams that name a profile are refused.
+    pub phase_model: Option<PathBuf>,
+    /// The torque profiles' directory (`<dir>/<name>/<version>.json`).
+    pub profiles: Option<PathBuf>,
+    pub config: exogate_control::ControllerConfig,
+}
+
+impl ControllerSetup {
+    /// Loads the phase model (a model that fails its checks stops the start, with why) and the
+    /// profiles (a file that fails is refused and logged; the others serve).
+    pub fn load(&self) -> anyhow::Result<Controllers> {
+        let phase = match &self.phase_model {
+            Some(dir) => {
+                let m = exogate_control::PhaseModel::load(dir)
+                    .with_context(|| format!("the phase model {}", dir.display()))?;
+                tracing::info!(model = %m.key(), dir = %dir.display(), golden_deviation = m.golden_deviation, "phase model loaded");
+                Some(Arc::new(m))
+            }
+            None => None,
+        };
+        if phase.is_none() && self.profiles.is_some() {
+            anyhow::bail!("--profiles needs --phase-model: the profiles' torque follows its phase");
+        }
+        let c = Controllers::new(phase, self.profiles.as_deref(), self.config)
+            .context("the torque profiles")?;
+        let set = c.profiles();
+        for e in &set.refused {
+            tracing::warn!(error = %e, "torque profile refused");
+        }
+        if let Some(dir) = &self.profiles {
+            tracing::info!(dir = %dir.display(), profiles = set.iter().count(), refused = set.refused.len(), max_torque_nm = self.config.max_torque_nm, "torque profiles loaded");
+        }
+        Ok(c)
+    }
 }
 
 /// Limits on connections and the HTTP side, so that vanished devices are reaped and no client
@@ -119,6 +162,7 @@ impl ServerConfig {
             watch_interval: None,
             device_tokens: None,
             limits: ConnectionLimits::default(),
+            controller: ControllerSetup::default(),
         }
     }
 }
@@ -203,6 +247,7 @@ impl RunningServer {
         // The streams hear the drain once health says NOT_SERVING (below): a device that gets its
         // `draining` decision and looks for another box finds this one already out of rotation.
         let streams_drain = CancellationToken::new();
+        let controllers = Arc::new(cfg.controller.load()?);
         let gate = GateService::new(
             registry.clone(),
             metrics.clone(),
@@ -212,7 +257,8 @@ impl RunningServer {
             mtls,
             device_tokens,
             cfg.admin.clone(),
-        );
+        )
+        .with_controllers(controllers.clone());
         let serving = Arc::new(ServingState::default());
         let gate = pb::gate_server::GateServer::new(gate)
             .max_decoding_message_size(cfg.max_message_bytes)

@@ -3,6 +3,7 @@
 
 use std::collections::BTreeMap;
 
+use exogate_control::{Command, LegCommand, Limit};
 use exogate_core::routing::{Arm, Group, RoutingError, Shadow, check_groups};
 use exogate_core::session::{
     Decision, End, EndKind, OpenError, OpenErrorKind, OpenRequest, ShadowResult, StreamCtx,
@@ -110,6 +111,43 @@ pub fn decision_to_pb(ctx: &StreamCtx, d: Decision) -> pb::Decision {
         detail: g.detail,
         group: ctx.group.clone(),
         shadows: d.shadows.into_iter().map(shadow_to_pb).collect(),
+        command: d.command.map(command_to_pb),
+    }
+}
+
+/// The wire form of a torque command.
+pub fn command_to_pb(c: Command) -> pb::TorqueCommand {
+    let leg = |l: &LegCommand| pb::LegCommand {
+        phase: l.phase,
+        phase_spread: l.phase_spread,
+        stride_hz: l.stride_hz,
+        profile_torque_nm: l.profile_torque_nm,
+        torque_nm: l.torque_nm,
+        limit: limit_to_pb(l.limit) as i32,
+    };
+    pb::TorqueCommand {
+        valid_until_seq: c.valid_until_seq,
+        left: Some(leg(&c.left)),
+        right: Some(leg(&c.right)),
+        profile: c.profile.name,
+        profile_version: c.profile.version,
+        fading_from_version: c.profile.from_version,
+        blend: c.profile.blend,
+    }
+}
+
+pub fn limit_to_pb(l: Limit) -> pb::TorqueLimit {
+    match l {
+        Limit::None => pb::TorqueLimit::None,
+        Limit::Disengaged => pb::TorqueLimit::Disengaged,
+        Limit::NoPhase => pb::TorqueLimit::NoPhase,
+        Limit::PhaseSpread => pb::TorqueLimit::PhaseSpread,
+        Limit::StridePeriod => pb::TorqueLimit::StridePeriod,
+        Limit::Backwards => pb::TorqueLimit::Backwards,
+        Limit::ProfilePeak => pb::TorqueLimit::ProfilePeak,
+        Limit::DeviceCap => pb::TorqueLimit::DeviceCap,
+        Limit::ServerCap => pb::TorqueLimit::ServerCap,
+        Limit::RiseRate => pb::TorqueLimit::RiseRate,
     }
 }
 
@@ -138,6 +176,7 @@ pub fn open_error_status(e: &OpenError) -> tonic::Status {
         OpenErrorKind::Precondition => tonic::Status::failed_precondition(text),
         OpenErrorKind::NotFound => tonic::Status::not_found(text),
         OpenErrorKind::Unavailable => tonic::Status::unavailable(text),
+        OpenErrorKind::PermissionDenied => tonic::Status::permission_denied(text),
     }
 }
 
@@ -160,6 +199,7 @@ pub fn open_from_pb(open: &pb::Open) -> OpenRequest<'_> {
         channels: &open.channels,
         sample_rate_hz: open.sample_rate_hz,
         hop: open.hop,
+        profile: &open.profile,
     }
 }
 

@@ -109,6 +109,7 @@ pub fn config(repo: &Path) -> ServerConfig {
         watch_interval: None,
         device_tokens: None,
         limits: Default::default(),
+        controller: Default::default(),
     }
 }
 
@@ -149,6 +150,7 @@ pub fn open_msg(model: &str, channels: Vec<String>, rate: f64, hop: u32) -> pb::
             channels,
             sample_rate_hz: rate,
             hop,
+            profile: String::new(),
         })),
     }
 }

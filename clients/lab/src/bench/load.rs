@@ -119,6 +119,7 @@ pub(super) async fn run_level(
                 channels: channel_names(),
                 sample_rate_hz: SAMPLE_RATE,
                 hop: hop as u32,
+                profile: String::new(),
             })),
         })
         .await?;
@@ -432,6 +433,7 @@ pub(super) async fn memory_check(
                 channels: channel_names(),
                 sample_rate_hz: 175.0,
                 hop: 1,
+                profile: String::new(),
             })),
         })
         .await?;
@@ -547,6 +549,7 @@ pub(super) async fn overhead_at(
                 channels: channel_names(),
                 sample_rate_hz: SAMPLE_RATE,
                 hop: 1,
+                profile: String::new(),
             })),
         })
         .await?;

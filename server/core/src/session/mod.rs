@@ -31,6 +31,7 @@
 //! A session whose version is unloaded moves the same way if it may; otherwise it ends
 //! ([`End`], [`EndKind::Unloaded`]). Windows in flight finish on the version they began on.
 
+mod control;
 mod open;
 mod output;
 mod shadow;
@@ -51,9 +52,11 @@ pub use open::{
 pub use output::{Decision, End, EndKind, Event, EventKind, Output, ShadowResult};
 pub use version::{ScoreCall, Version, problem_reply};
 
+use crate::controllers::{ControlPlan, Controllers};
 use crate::metrics::Metrics;
 use crate::registry::{LoadedModel, Registry};
 use crate::replies::InOrder;
+use control::ControlStage;
 use shadow::{ShadowLane, Verdicts};
 
 /// How a session gates and times its stream.
@@ -236,6 +239,8 @@ pub struct Session<V: Version> {
     metrics: Option<Metrics>,
     counters: Option<StreamCounters>,
     p: Primary<V>,
+    /// The controller, when the stream opened a torque profile.
+    control: Option<ControlStage>,
     follow: Option<String>,
     hop: usize,
     lanes: Vec<ShadowLane<V>>,
@@ -274,6 +279,8 @@ pub struct SessionSpec<V> {
     pub shadows: Vec<(V, usize)>,
     /// Who is at the other end, for log lines.
     pub peer: String,
+    /// The stream's controller, when it opened a torque profile.
+    pub control: Option<ControlPlan>,
 }
 
 impl<V: Version> Session<V> {
@@ -293,6 +300,7 @@ impl<V: Version> Session<V> {
             hop,
             shadows,
             peer,
+            control,
         } = spec;
         let m = &primary.model().manifest;
         let intake = Intake::new(
@@ -325,6 +333,7 @@ impl<V: Version> Session<V> {
             metrics: metrics.cloned(),
             counters,
             p,
+            control: control.map(|plan| ControlStage::new(plan, metrics)),
             follow,
             hop,
             lanes,
@@ -388,6 +397,9 @@ impl<V: Version> Session<V> {
         match self.intake.admit(msg, now_s) {
             Admitted::Frames { seq, samples } => {
                 self.p.gate.push_frames(seq, samples, &mut self.steps);
+                if let Some(c) = &mut self.control {
+                    c.push_frames(seq, samples);
+                }
                 for (i, l) in self.lanes.iter_mut().enumerate() {
                     self.shadow_steps.clear();
                     l.gate.push_frames(seq, samples, &mut self.shadow_steps);
@@ -397,7 +409,12 @@ impl<V: Version> Session<V> {
                     }
                 }
             }
-            Admitted::Window { seq, data } => self.p.gate.push_window(seq, data, &mut self.steps),
+            Admitted::Window { seq, data } => {
+                self.p.gate.push_window(seq, data, &mut self.steps);
+                if let Some(c) = &mut self.control {
+                    c.push_window(seq, data);
+                }
+            }
             Admitted::Refused { problem, lost } => {
                 if let Some((seq, n)) = lost {
                     self.p.gate.skip_frame(seq, n);
@@ -528,11 +545,13 @@ impl<V: Version> Session<V> {
                 s
             })
             .collect();
+        let command = self.control.as_mut().map(|c| c.command(&d));
         self.out.push(Output::Decision(Decision {
             gate: d,
             version: self.ctx.version,
             latency: elapsed,
             shadows,
+            command,
         }));
     }
 
@@ -550,11 +569,13 @@ impl<V: Version> Session<V> {
     /// The session ends with the server's drain: the disengaging decision that says so, with
     /// every shadow result still waiting.
     pub fn draining(&mut self) -> Decision {
+        let seq = self.intake.last_seq();
         Decision {
-            gate: self.p.gate.draining(self.intake.last_seq()),
+            gate: self.p.gate.draining(seq),
             version: self.ctx.version,
             latency: Duration::ZERO,
             shadows: std::mem::take(&mut self.ready_shadows),
+            command: self.control.as_ref().map(|c| c.last_word(seq)),
         }
     }
 
@@ -571,10 +592,31 @@ impl<V: Version> Session<V> {
     /// A final disengaging decision at the last sample taken in.
     fn end(&self, kind: EndKind, reason: Reason, detail: String) -> End {
         End {
-            last: Decision::last_word(self.intake.last_seq(), self.ctx.version, reason, &detail),
+            last: self.last_word(reason, &detail),
             kind,
             detail,
         }
+    }
+
+    /// The stream's last word at the last sample taken in: disengaging, and 0 N·m on both legs
+    /// where the stream has a controller (every end, and an end its transport causes).
+    pub fn last_word(&self, reason: Reason, detail: &str) -> Decision {
+        let seq = self.intake.last_seq();
+        let mut last = Decision::last_word(seq, self.ctx.version, reason, detail);
+        last.command = self.control.as_ref().map(|c| c.last_word(seq));
+        last
+    }
+
+    /// Follows the stream's torque profile: a newer published version fades in.
+    pub fn follow_profiles(&mut self, controllers: &Controllers) {
+        if let Some(c) = &mut self.control {
+            c.follow(controllers);
+        }
+    }
+
+    /// Whether the stream runs the controller.
+    pub fn controlled(&self) -> bool {
+        self.control.is_some()
     }
 
     /// The versions in the model's registry changed: `ours` says whether the session's version

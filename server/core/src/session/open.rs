@@ -21,6 +21,8 @@ pub struct OpenRequest<'a> {
     pub sample_rate_hz: f64,
     /// 0 is 1.
     pub hop: u32,
+    /// The torque profile (`name` or `name@version`; "": no controller).
+    pub profile: &'a str,
 }
 
 /// What an open cannot be, in the transport's terms.
@@ -34,6 +36,8 @@ pub enum OpenErrorKind {
     NotFound,
     /// A routing group whose primary is not loaded now.
     Unavailable,
+    /// The device may not open what it asked for (another user's profile).
+    PermissionDenied,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -87,6 +91,18 @@ pub enum OpenError {
         #[source]
         source: ResolveError,
     },
+    #[error("open.profile: {0}")]
+    ProfileRef(String),
+    #[error(
+        "open.profile {0:?}: this server runs no controller (it was started without a phase model)"
+    )]
+    NoController(String),
+    #[error("torque profile {name:?}{} is not published", if *version == 0 { String::new() } else { format!(" v{version}") })]
+    ProfileNotFound { name: String, version: u32 },
+    #[error("torque profile {profile} is not for device {device:?}")]
+    ProfileDenied { profile: String, device: String },
+    #[error("the controller cannot run on this stream: {0}")]
+    ControllerInput(String),
 }
 
 impl OpenError {
@@ -98,11 +114,15 @@ impl OpenError {
             | Self::Untrimmed
             | Self::SampleRateValue(_)
             | Self::Hop { .. }
-            | Self::GroupVersion(_) => OpenErrorKind::Invalid,
-            Self::ChannelCount { .. } | Self::Channel { .. } | Self::SampleRate { .. } => {
-                OpenErrorKind::Precondition
-            }
-            Self::NotFound(_) => OpenErrorKind::NotFound,
+            | Self::GroupVersion(_)
+            | Self::ProfileRef(_) => OpenErrorKind::Invalid,
+            Self::ChannelCount { .. }
+            | Self::Channel { .. }
+            | Self::SampleRate { .. }
+            | Self::NoController(_)
+            | Self::ControllerInput(_) => OpenErrorKind::Precondition,
+            Self::NotFound(_) | Self::ProfileNotFound { .. } => OpenErrorKind::NotFound,
+            Self::ProfileDenied { .. } => OpenErrorKind::PermissionDenied,
             Self::GroupPrimary { .. } => OpenErrorKind::Unavailable,
         }
     }
@@ -219,6 +239,9 @@ pub struct OpenPlan {
     /// The shadows that fit the stream (the others are logged and skipped). Their background
     /// threads start on first use: a transport starts them (blocking work) before the first frame.
     pub shadows: Vec<ShadowPlan>,
+    /// The stream's controller, planned by the transport ([`crate::controllers::Controllers::plan`])
+    /// when the `Open` names a torque profile.
+    pub control: Option<crate::controllers::ControlPlan>,
 }
 
 /// Resolves an `Open` in `snapshot`: the device's arm of a routing group, or the model it names;
@@ -283,6 +306,7 @@ pub fn plan_open(snapshot: &Snapshot, open: &OpenRequest<'_>) -> Result<OpenPlan
         primary,
         hop,
         shadows: planned,
+        control: None,
     })
 }
 
@@ -322,6 +346,7 @@ mod tests {
             channels: &[],
             sample_rate_hz: rate,
             hop: 0,
+            profile: "",
         };
         assert!(check_open_fields(&open(175.0)).is_ok());
         for rate in [0.0, -175.0, f64::NAN, f64::INFINITY] {

@@ -23,6 +23,8 @@ pub struct Decision {
     pub latency: Duration,
     /// Shadow results for windows up to this one that were ready by then.
     pub shadows: Vec<ShadowResult>,
+    /// The controller's torque command, when the stream opened a profile.
+    pub command: Option<exogate_control::Command>,
 }
 
 impl Decision {
@@ -44,6 +46,7 @@ impl Decision {
             version,
             latency: Duration::ZERO,
             shadows: Vec::new(),
+            command: None,
         }
     }
 }

@@ -121,6 +121,7 @@ fn session(v: &Answers, t0: Instant) -> Session<Answers> {
         hop: HOP,
         shadows: Vec::new(),
         peer: "test".into(),
+        control: None,
     };
     let mut s = Session::new(spec, cfg, None, t0);
     let opened: Vec<Output> = s.take_output().collect();

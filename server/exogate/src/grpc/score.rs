@@ -72,6 +72,7 @@ impl GateService {
             channels: &req.channels,
             sample_rate_hz: m.sample_rate_hz,
             hop: req.hop,
+            profile: "",
         };
         let hop =
             session::check_open(&open, &loaded, m.window).map_err(|e| open_error_status(&e))?;
@@ -98,6 +99,7 @@ impl GateService {
                 hop,
                 shadows: Vec::new(),
                 peer,
+                control: None,
             },
             SessionConfig::offline(self.config.gate, limits.window_deadline),
             None,

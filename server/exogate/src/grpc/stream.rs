@@ -96,6 +96,7 @@ impl GateService {
                     .map(|s| (s.loaded, s.hop))
                     .collect(),
                 peer: peer.clone(),
+                control: plan.control,
             },
             self.config.session(),
             Some(&self.metrics),
@@ -267,6 +268,13 @@ impl StreamTask {
                         .with_label_values(&[&format!("{:?}", status.code())])
                         .inc();
                     self.flush().await;
+                    // The device's last word from this stream disengages (0 N·m where it has
+                    // a controller), whatever it held before.
+                    let last = self.session.last_word(
+                        Reason::InvalidInput,
+                        &format!("the stream failed: {}", status.message()),
+                    );
+                    self.send(last).await;
                     self.out.send(Err(status)).await;
                     return;
                 }
@@ -302,6 +310,7 @@ impl StreamTask {
         {
             panic!("injected panic in the stream task at seq {seq}");
         }
+        self.session.follow_profiles(&self.svc.controllers);
         self.session.on_message(msg, received);
         self.progress
             .last_seq

@@ -85,6 +85,7 @@ pub fn decision_json(d: &pb::Decision) -> Value {
         "latency_us": d.server_latency_us,
         "detail": d.detail,
         "group": d.group,
+        "command": d.command.as_ref().map(command_json),
         "shadows": d.shadows.iter().map(|s| json!({
             "model": s.model,
             "version": s.version,
@@ -98,6 +99,72 @@ pub fn decision_json(d: &pb::Decision) -> Value {
             "latency_us": s.latency_us,
             "agrees_with_primary": s.agrees_with_primary,
         })).collect::<Vec<_>>(),
+    })
+}
+
+/// The snake-case name of a wire torque limit ([`exogate_control::Limit::as_str`]).
+pub fn limit_name(l: i32) -> &'static str {
+    exogate_control::Limit::ALL
+        .into_iter()
+        .find(|&g| crate::wire::limit_to_pb(g) as i32 == l)
+        .map_or("unspecified", exogate_control::Limit::as_str)
+}
+
+fn limit_from_name(name: &str) -> i32 {
+    exogate_control::Limit::ALL
+        .into_iter()
+        .find(|l| l.as_str() == name)
+        .map_or(pb::TorqueLimit::Unspecified as i32, |l| {
+            crate::wire::limit_to_pb(l) as i32
+        })
+}
+
+/// A torque command as JSON (inside a decision's).
+pub fn command_json(c: &pb::TorqueCommand) -> Value {
+    let leg = |l: &Option<pb::LegCommand>| {
+        l.as_ref().map(|l| {
+            json!({
+                "phase": l.phase.filter(|x| x.is_finite()),
+                "phase_spread": l.phase_spread.filter(|x| x.is_finite()),
+                "stride_hz": l.stride_hz.filter(|x| x.is_finite()),
+                "profile_torque_nm": l.profile_torque_nm,
+                "torque_nm": l.torque_nm,
+                "limit": limit_name(l.limit),
+            })
+        })
+    };
+    json!({
+        "valid_until_seq": c.valid_until_seq,
+        "left": leg(&c.left),
+        "right": leg(&c.right),
+        "profile": c.profile,
+        "profile_version": c.profile_version,
+        "fading_from_version": c.fading_from_version,
+        "blend": c.blend,
+    })
+}
+
+fn command_from_json(v: &Value) -> Option<pb::TorqueCommand> {
+    let leg = |l: &Value| -> Option<pb::LegCommand> {
+        Some(pb::LegCommand {
+            phase: l["phase"].as_f64(),
+            phase_spread: l["phase_spread"].as_f64(),
+            stride_hz: l["stride_hz"].as_f64(),
+            profile_torque_nm: l["profile_torque_nm"].as_f64()?,
+            torque_nm: l["torque_nm"].as_f64()?,
+            limit: limit_from_name(l["limit"].as_str()?),
+        })
+    };
+    Some(pb::TorqueCommand {
+        valid_until_seq: v["valid_until_seq"].as_u64()?,
+        left: Some(leg(&v["left"])?),
+        right: Some(leg(&v["right"])?),
+        profile: v["profile"].as_str()?.to_string(),
+        profile_version: u32::try_from(v["profile_version"].as_u64()?).ok()?,
+        fading_from_version: v["fading_from_version"]
+            .as_u64()
+            .and_then(|x| u32::try_from(x).ok()),
+        blend: v["blend"].as_f64()?,
     })
 }
 
@@ -136,6 +203,10 @@ pub fn decision_from_json(v: &Value) -> Option<pb::Decision> {
         detail: s("detail"),
         group: s("group"),
         shadows,
+        command: match &v["command"] {
+            Value::Null => None,
+            c => Some(command_from_json(c)?),
+        },
     })
 }
 
@@ -235,9 +306,35 @@ mod tests {
                 latency_us: 2400,
                 agrees_with_primary: false,
             }],
+            command: Some(pb::TorqueCommand {
+                valid_until_seq: 1775,
+                left: Some(pb::LegCommand {
+                    phase: Some(0.53),
+                    phase_spread: Some(0.01),
+                    stride_hz: Some(0.9),
+                    profile_torque_nm: 28.0,
+                    torque_nm: 14.0,
+                    limit: pb::TorqueLimit::RiseRate as i32,
+                }),
+                right: Some(pb::LegCommand {
+                    phase: None,
+                    phase_spread: None,
+                    stride_hz: None,
+                    profile_torque_nm: 0.0,
+                    torque_nm: 0.0,
+                    limit: pb::TorqueLimit::NoPhase as i32,
+                }),
+                profile: "p-7".into(),
+                profile_version: 2,
+                fading_from_version: Some(1),
+                blend: 0.25,
+            }),
         };
         let back = decision_from_json(&decision_json(&d)).expect("a decision");
         assert_eq!(back, d);
+        let mut plain = d.clone();
+        plain.command = None;
+        assert_eq!(decision_from_json(&decision_json(&plain)), Some(plain));
         // Through text, as on the bus.
         let text = decision_json(&d).to_string();
         let v: Value = serde_json::from_str(&text).expect("JSON");

@@ -523,6 +523,7 @@ async fn every_published_decision_arrives_or_is_counted_as_dropped() {
         detail: String::new(),
         group: String::new(),
         shadows: Vec::new(),
+        command: None,
     };
     // Zenoh drops samples published before the subscriber's declaration has reached the
     // publisher's routing: probe until one arrives, so every counted decision had a route.

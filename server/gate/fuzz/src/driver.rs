@@ -141,6 +141,7 @@ impl Driver {
             hop: cfg.hop,
             shadows: Vec::new(),
             peer: "fuzz".into(),
+            control: None,
         };
         let mut session = Session::new(spec, rules, None, opened);
         session.take_output().for_each(drop);

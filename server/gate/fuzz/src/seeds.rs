@@ -74,6 +74,7 @@ pub fn seeds() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                 channels: vec!["c0".into(), "c1".into()],
                 sample_rate_hz: 100.0,
                 hop: 2,
+                profile: String::new(),
             })),
         ),
         ("stream_request_decode", "empty", Vec::new()),

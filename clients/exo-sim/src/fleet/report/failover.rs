@@ -200,6 +200,7 @@ mod tests {
             server: Arc::from(server),
             group: String::new(),
             shadows: Vec::new(),
+            command: None,
         }
     }
 

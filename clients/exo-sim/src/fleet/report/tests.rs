@@ -147,6 +147,7 @@ fn decisions(i: usize, model: &str, base: Instant, r: &mut Lcg) -> Vec<Decision>
             server: "http://127.0.0.1:1".into(),
             group: String::new(),
             shadows,
+            command: None,
         });
     }
     out
