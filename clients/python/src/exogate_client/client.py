@@ -10,6 +10,10 @@ window after the last decided one is due ``deadline`` after that window's last s
 (default: one control period, ``hop / sample_rate_hz``), and a decision older than one period plus
 the deadline is stale. So it holds even when the client's threads are starved.
 
+With a torque ``profile``, ``current().torque_nm`` is the ankle torque to apply now: the last
+decision's command while the state assists and no sample past the command's ``valid_until_seq``
+has been pushed, otherwise exactly ``(0.0, 0.0)`` (``torque_reason`` says why).
+
 Several servers (a fleet of boxes): pass a list of targets. The device streams to its home box,
 picked by a stable rendezvous hash of its device id over the list (:mod:`exogate_client.fleet`,
 the same as the Rust client's), and on a lost stream fails over at once to the next box of its
@@ -75,6 +79,12 @@ from .values import (  # noqa: F401
     GateState,
     Decision,
     ShadowResult,
+    LegCommand,
+    TorqueCommand,
+    TORQUE_ASSIST,
+    TORQUE_DISENGAGED,
+    TORQUE_NO_COMMAND,
+    TORQUE_EXPIRED,
     Tls,
     Backoff,
     Stats,
@@ -89,6 +99,9 @@ class _Published:
     reason: Reason
     seq: int
     at: float
+    #: The decision's command and its checked torques (left, right).
+    command: Optional[TorqueCommand] = None
+    torque_nm: Tuple[float, float] = (0.0, 0.0)
 
 
 class _Permanent(Exception):
@@ -127,6 +140,14 @@ class GateClient:
     never logged. Without it such a server refuses the stream (UNAUTHENTICATED), with another
     device's token too (PERMISSION_DENIED): both raise :class:`StreamRefused`. Use it with
     ``tls``: in plaintext the token crosses the network in the clear.
+
+    ``profile``: the torque profile the server's controller assists with, ``"name"`` (its newest
+    version, newer ones faded in) or ``"name@version"`` (pinned), sent in ``Open.profile``;
+    empty (the default): no controller, decisions carry no command. With a profile every server
+    decision carries a :class:`TorqueCommand` and :meth:`current` gives the torque to apply now
+    (``GateState.torque_nm``, 0 whenever it is not safe to apply the command). A profile the
+    server does not publish, does not list this device for, or cannot run is refused for good
+    (NOT_FOUND, PERMISSION_DENIED, FAILED_PRECONDITION: :class:`StreamRefused`).
     """
 
     def __init__(
@@ -148,7 +169,10 @@ class GateClient:
         decision_buffer: int = 1024,
         tls: Optional["Tls"] = None,
         device_token: Optional[str] = None,
+        profile: str = "",
     ):
+        if not isinstance(profile, str):
+            raise ValueError(f"profile must be a str, not {type(profile).__name__}")
         if not device_id.strip():
             raise ValueError("device_id is empty")
         if not model.strip():
@@ -192,6 +216,8 @@ class GateClient:
         self.device_id = device_id
         self.model = model
         self.version = int(version)
+        #: The torque profile sent in ``Open.profile`` ("" = none).
+        self.profile = profile
         self.channels = list(channels)
         self.sample_rate_hz = float(sample_rate_hz)
         self.hop = max(1, int(hop))
@@ -267,26 +293,38 @@ class GateClient:
         return True
 
     def current(self) -> GateState:
-        """What to do now. Never blocks."""
+        """What to do now. Never blocks.
+
+        ``torque_nm`` is the last decision's command torques only while the state assists, the
+        decision carried a command and no sample past the command's ``valid_until_seq`` has been
+        pushed; otherwise ``(0.0, 0.0)``, with ``torque_reason`` saying why."""
         p = self._published
         now = time.monotonic()
         if p.reason.is_local:
             return GateState(False, 0.0, p.reason, p.seq, now - p.at)
+        cmd = p.command
         dropped_end = self._dropped_end
         if dropped_end > p.seq + 1:
-            return GateState(False, 0.0, Reason.QUEUE_FULL, dropped_end - 1, now - self._dropped_at)
+            return GateState(False, 0.0, Reason.QUEUE_FULL, dropped_end - 1, now - self._dropped_at,
+                             command=cmd)
         watch = self._watch(p)
         if watch is not None:
             nxt, due, stale = watch
             # The next window is complete and its decision overdue.
             if due is not None and now > due:
-                return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - due)
+                return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - due, command=cmd)
             # Or the decision has outlived a period and a deadline.
             if now > stale:
-                return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - stale)
-        return GateState(
-            p.assist, p.torque_scale if p.assist else 0.0, p.reason, p.seq, now - p.at
-        )
+                return GateState(False, 0.0, Reason.WATCHDOG, nxt, now - stale, command=cmd)
+        if not p.assist:
+            return GateState(False, 0.0, p.reason, p.seq, now - p.at, command=cmd)
+        if cmd is None:
+            torque, why = (0.0, 0.0), TORQUE_NO_COMMAND
+        elif self._pushed_end - 1 > cmd.valid_until_seq:
+            torque, why = (0.0, 0.0), TORQUE_EXPIRED
+        else:
+            torque, why = p.torque_nm, TORQUE_ASSIST
+        return GateState(True, p.torque_scale, p.reason, p.seq, now - p.at, torque, why, cmd)
 
     def _watch(self, p: _Published) -> Optional[tuple]:
         """The watchdog's instants for the published decision ``p``, when it expects a next
@@ -577,6 +615,7 @@ class GateClient:
                 channels=self.channels,
                 sample_rate_hz=self.sample_rate_hz,
                 hop=self.hop,
+                profile=self.profile,
             )
         )
         c = self._c
@@ -658,8 +697,10 @@ class GateClient:
         now = time.monotonic()
         reason = _FROM_PB.get(d.reason, Reason.UNSPECIFIED)
         torque = d.torque_scale if d.assist else 0.0
+        command = TorqueCommand.from_pb(d.command) if d.HasField("command") else None
         self._last_seq = d.seq
-        self._published = _Published(d.assist, torque, reason, d.seq, now)
+        self._published = _Published(d.assist, torque, reason, d.seq, now, command,
+                                     (0.0, 0.0) if command is None else command.torque_nm)
         self._stats.decisions += 1
         conn.quiet_since = now
         conn.sent_since_decision = False
@@ -681,6 +722,7 @@ class GateClient:
                 stream=stream,
                 server=server,
                 group=d.group,
+                command=command,
                 shadows=tuple(
                     ShadowResult(
                         model=x.model,

@@ -4,6 +4,7 @@ TLS, backoff, stats and the route (see :mod:`exogate_client.client` for the clie
 from __future__ import annotations
 
 import enum
+import math
 import pathlib
 import queue
 import random
@@ -131,6 +132,13 @@ class ClientClosed(ClientError):
     """The client is closed."""
 
 
+#: :attr:`GateState.torque_reason` values.
+TORQUE_ASSIST = "assist"
+TORQUE_DISENGAGED = "disengaged"
+TORQUE_NO_COMMAND = "no_command"
+TORQUE_EXPIRED = "expired"
+
+
 @dataclass(frozen=True)
 class GateState:
     """What the control loop should do now."""
@@ -143,6 +151,101 @@ class GateState:
     seq: int
     #: Seconds since this state began.
     age: float
+    #: The ankle torque to apply now, N·m, ``(left, right)``: the last decision's command
+    #: torques only while this state assists, that decision carried a command and the highest
+    #: sample pushed is at most the command's ``valid_until_seq``; otherwise exactly
+    #: ``(0.0, 0.0)``. Never negative, never NaN (a non-finite or negative torque from the wire
+    #: reads 0.0).
+    torque_nm: Tuple[float, float] = (0.0, 0.0)
+    #: Why ``torque_nm`` is what it is: ``"assist"`` (the command's torques), ``"disengaged"``
+    #: (the state does not assist: the server's decision, the watchdog, dropped samples, a lost
+    #: or ended stream, a closed client), ``"no_command"`` (the decision carried no command:
+    #: no profile opened) or ``"expired"`` (a sample past the command's ``valid_until_seq`` was
+    #: pushed and no newer decision came).
+    torque_reason: str = TORQUE_DISENGAGED
+    #: The last server decision's command, for diagnostics (phase, limits), also while
+    #: ``torque_nm`` is 0; None when it carried none or the state is local (connecting, lost,
+    #: closed). Apply ``torque_nm``, not this.
+    command: Optional["TorqueCommand"] = None
+
+
+def _limit_names() -> dict:
+    prefix = "TORQUE_LIMIT_"
+    return {v: k[len(prefix):].lower() for k, v in pb.TorqueLimit.items()}
+
+
+_LIMIT_NAMES = _limit_names()
+
+
+@dataclass(frozen=True)
+class LegCommand:
+    """One leg's part of a :class:`TorqueCommand`, as received."""
+
+    #: Gait phase in [0, 1) from heel strike (None without an estimate).
+    phase: Optional[float]
+    #: Circular standard deviation of the phase model's branches, strides (None when absent).
+    phase_spread: Optional[float]
+    #: Strides per second over the last half second (None when absent).
+    stride_hz: Optional[float]
+    #: The profile's torque at the phase, before the gate and the limits (N·m).
+    profile_torque_nm: float
+    #: The torque the server commands (N·m), as on the wire: apply
+    #: :attr:`GateState.torque_nm`, which is checked, not this.
+    torque_nm: float
+    #: What bound the torque or why it is 0: "none", "disengaged", "no_phase", "phase_spread",
+    #: "stride_period", "backwards", "profile_peak", "device_cap", "server_cap", "rise_rate"
+    #: ("unspecified" for 0 or a value this client does not know).
+    limit: str
+
+    @classmethod
+    def from_pb(cls, m) -> "LegCommand":
+        return cls(
+            phase=m.phase if m.HasField("phase") else None,
+            phase_spread=m.phase_spread if m.HasField("phase_spread") else None,
+            stride_hz=m.stride_hz if m.HasField("stride_hz") else None,
+            profile_torque_nm=m.profile_torque_nm,
+            torque_nm=m.torque_nm,
+            limit=_LIMIT_NAMES.get(m.limit, "unspecified"),
+        )
+
+
+@dataclass(frozen=True)
+class TorqueCommand:
+    """The server controller's ankle torque command of a decision (a stream opened with a
+    ``profile``). It holds for the device's samples up to and including ``valid_until_seq``."""
+
+    valid_until_seq: int
+    left: LegCommand
+    right: LegCommand
+    #: The profile (name and version) the torque came from.
+    profile: str
+    profile_version: int
+    #: During a fade to ``profile_version``, the version it fades from (None outside a fade).
+    fading_from_version: Optional[int]
+    #: Weight of the new version in the curve, [0, 1]; 1 outside a fade.
+    blend: float
+
+    @classmethod
+    def from_pb(cls, m) -> "TorqueCommand":
+        return cls(
+            valid_until_seq=m.valid_until_seq,
+            left=LegCommand.from_pb(m.left),
+            right=LegCommand.from_pb(m.right),
+            profile=m.profile,
+            profile_version=m.profile_version,
+            fading_from_version=m.fading_from_version if m.HasField("fading_from_version") else None,
+            blend=m.blend,
+        )
+
+    @property
+    def torque_nm(self) -> Tuple[float, float]:
+        """``(left, right)`` made safe: a non-finite or negative torque is 0.0."""
+        return (_safe_torque(self.left.torque_nm), _safe_torque(self.right.torque_nm))
+
+
+def _safe_torque(x: float) -> float:
+    x = float(x)
+    return x if math.isfinite(x) and x > 0.0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -173,6 +276,9 @@ class Decision:
     #: The server (one of the client's targets) it came from; for a local decision the server it
     #: concerns (connecting to, lost, refusing).
     server: str = ""
+    #: The controller's torque command (None without one: no profile opened, or a local
+    #: decision).
+    command: Optional[TorqueCommand] = None
 
 
 @dataclass(frozen=True)
