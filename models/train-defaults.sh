@@ -4,6 +4,9 @@
 # models/repository/EVALUATION.md. Usage, from the repository root:
 #   models/train-defaults.sh                      # ~26 min on 2 CPU cores (two lanes, 1 torch thread each)
 #   ARCHS="ae-lof gan" models/train-defaults.sh   # a subset, one lane
+#   ARCHS=phase models/train-defaults.sh          # only the controller's gait-phase model
+# The controller's gait-phase model (models/controller/phase/1, `exogate-train fit-phase`) is an
+# optional step: trained when ARCHS is unset or names "phase".
 # Data (seed 42) must exist: see models/README.md for the exo-sim commands that regenerate it.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -27,15 +30,35 @@ fit_one() {
     echo "== $arch: $(( $(date +%s) - t0 )) s"
 }
 
-lane() { local a; for a in "$@"; do fit_one "$a" || return 1; done; }
+fit_phase() {
+    local t0
+    t0=$(date +%s)
+    echo "== phase: start $(date -u +%H:%M:%S)"
+    nice -n "${NICE:-10}" "$exo" fit-phase --data "$data/train" --val "$data/val" \
+        --out models/controller/phase/1 --seed 0 --threads "${THREADS:-1}" \
+        --no-progress > models/.cache/logs/phase.log 2>&1 \
+        || { echo "== phase: FAILED (models/.cache/logs/phase.log)"; tail -5 models/.cache/logs/phase.log; return 1; }
+    "$exo" evaluate-phase --model models/controller/phase/1 --data "$data/test" \
+        --json models/.cache/phase-test.json > models/.cache/logs/phase-test.log 2>&1 \
+        || { echo "== phase: evaluate-phase FAILED (models/.cache/logs/phase-test.log)"; return 1; }
+    echo "== phase: $(( $(date +%s) - t0 )) s (test figures: models/.cache/logs/phase-test.log)"
+}
+
+lane() {
+    local a
+    for a in "$@"; do
+        if [ "$a" = phase ]; then fit_phase || return 1; else fit_one "$a" || return 1; fi
+    done
+}
 
 start=$(date +%s)
 if [ -n "${ARCHS:-}" ]; then
     # shellcheck disable=SC2086
     lane $ARCHS
 else
-    # two lanes of about equal length on two cores: the gait-phase ensemble | the three others
-    lane ensemble-gait-phase & a=$!
+    # two lanes of about equal length on two cores: the gait-phase ensemble and the controller's
+    # phase model | the three others
+    lane ensemble-gait-phase phase & a=$!
     lane baseline-lof ae-lof gan ensemble-synthetic & b=$!
     ra=0; rb=0
     wait "$a" || ra=$?

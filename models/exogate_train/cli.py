@@ -1,4 +1,4 @@
-"""Command line: `exogate-train fit | evaluate | validate`."""
+"""Command line: `exogate-train fit | evaluate | validate | fit-phase | evaluate-phase`."""
 
 from __future__ import annotations
 
@@ -77,6 +77,14 @@ def main(argv=None) -> int:
     j.add_argument("--data", required=True, help="the bundle's training dataset (for the baseline)")
     j.add_argument("--val", required=True, help="validation dataset (ID + OOD)")
     j.add_argument("--hop", type=int, default=0, help="windows every HOP samples (default: the bundle's eval hop)")
+    fp = sub.add_parser("fit-phase", help="train the controller's gait-phase TCN ensemble and write its bundle "
+                                          "(models/README.md, \"The controller's phase model\")")
+    _add_phase_args(fp)
+    ep = sub.add_parser("evaluate-phase", help="circular gait-phase RMSE of a phase bundle on a dataset (numpy only)")
+    ep.add_argument("--model", required=True, help="phase bundle directory, e.g. models/controller/phase/1")
+    ep.add_argument("--data", required=True, help="dataset directory")
+    ep.add_argument("--hop", type=int, default=1, help="samples between evaluated window ends (default 1)")
+    ep.add_argument("--json", help="write the figures to this JSON file")
     d = sub.add_parser("defaults", help="print the default hyperparameters")
     d.add_argument("--arch", choices=ARCHITECTURES)
     im = sub.add_parser("import", help="turn plain CSV/TSV recordings into a dataset, driven by a column map (JSON)")
@@ -97,6 +105,10 @@ def main(argv=None) -> int:
 
     if args.cmd in ("import", "realdata"):
         return import_cmd(args, im)
+    if args.cmd == "fit-phase":
+        return fit_phase_cmd(args)
+    if args.cmd == "evaluate-phase":
+        return evaluate_phase_cmd(args)
 
     if args.cmd == "defaults":
         from .config import DEFAULTS
@@ -194,6 +206,92 @@ def main(argv=None) -> int:
     if args.cmd == "evaluate":
         return evaluate_cmd(args)
     return 1
+
+
+def _add_phase_args(p: argparse.ArgumentParser) -> None:
+    from .phase import DEFAULTS as P
+
+    p.add_argument("--data", required=True, help="training dataset (ID gait with phase labels), e.g. data/train")
+    p.add_argument("--val", required=True, help="validation dataset: selection on its ID gait windows, golden windows")
+    p.add_argument("--out", required=True, help="bundle directory, e.g. models/controller/phase/1")
+    p.add_argument("--seed", type=int, default=P["seed"])
+    p.add_argument("--threads", type=int, default=P["threads"], help="torch intra-op threads")
+    p.add_argument("--steps", type=int, default=P["steps"], help="optimiser steps (the training budget)")
+    p.add_argument("--branches", type=int, default=P["branches"])
+    p.add_argument("--filters", type=int, default=P["filters"])
+    p.add_argument("--kernel", type=int, default=P["kernel"])
+    p.add_argument("--dilations", default=",".join(str(d) for d in P["dilations"]), help="comma-separated")
+    p.add_argument("--batch", type=int, default=P["batch"], help="crops per step")
+    p.add_argument("--crop-outputs", type=int, default=P["crop_outputs"],
+                   help="supervised time steps per crop (crop length = receptive field - 1 + this)")
+    p.add_argument("--lr", type=float, default=P["lr"])
+    p.add_argument("--eval-every", type=int, default=P["eval_every"], help="steps between val evaluations")
+    p.add_argument("--version", type=int, default=None,
+                   help="bundle version (default: the --out directory name if an integer, else 1)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--log-level", default="INFO")
+
+
+def fit_phase_cmd(args) -> int:
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from .data import DatasetError
+    from .phase import PhaseError, fit_phase
+
+    try:
+        dil = [int(d) for d in str(args.dilations).split(",") if d.strip()]
+    except ValueError:
+        print(f"exogate-train fit-phase: --dilations {args.dilations!r} is not a comma-separated list of integers",
+              file=sys.stderr)
+        return 2
+    cfg = {"seed": args.seed, "threads": args.threads, "steps": args.steps, "branches": args.branches,
+           "filters": args.filters, "kernel": args.kernel, "dilations": dil, "batch": args.batch,
+           "crop_outputs": args.crop_outputs, "lr": args.lr, "eval_every": args.eval_every}
+    version = args.version
+    if version is None:
+        version = int(Path(args.out).name) if Path(args.out).name.isdigit() else 1
+    try:
+        m = fit_phase(args.data, args.out, args.val, cfg, version=version, progress=not args.no_progress)
+    except (DatasetError, PhaseError) as ex:
+        print(f"exogate-train fit-phase: {ex}", file=sys.stderr)
+        return 2
+    e, p = m["evaluation"], m["provenance"]
+    print(json.dumps({"bundle": args.out, "receptive_field": m["receptive_field"],
+                      "lane_macs_per_sample": p["lane_macs_per_sample"], "best_step": p["best_step"],
+                      "duration_s": p["duration_s"], "val_phase_rmse_pct": e["phase_rmse_pct"],
+                      "val_by_activity": e["by_activity"], "val_mean_spread_pct": e["mean_spread_pct"]}, indent=1))
+    return 0
+
+
+def evaluate_phase_cmd(args) -> int:
+    from .data import DatasetError, load_dataset
+    from .phase import PhaseError, evaluate_dataset, read_bundle
+
+    try:
+        b = read_bundle(args.model)
+        ds = load_dataset(args.data)
+        res = evaluate_dataset(b, ds, hop=args.hop, all_windows=True)
+    except (DatasetError, PhaseError, OSError) as ex:
+        print(f"exogate-train evaluate-phase: {ex}", file=sys.stderr)
+        return 2
+    res = {"model": str(args.model), "golden_max_diff": b["golden_max_diff"], **res}
+    r = res["phase_rmse_pct"]
+    print(f"{args.model} on {ds.dataset_id} (sha256 {ds.sha256[:16]}…): {res['windows']} ID gait windows, hop "
+          f"{args.hop}; golden outputs reproduced (max |diff| {b['golden_max_diff']:.2g})")
+    print("| activity | windows | left RMSE (%) | right RMSE (%) | mean (%) | spread (%) |")
+    print("|---|---|---|---|---|---|")
+    for a, v in res["by_activity"].items():
+        print(f"| {a} | {v['windows']} | {v['left']:.3f} | {v['right']:.3f} | {v['mean']:.3f} | {v['spread_pct']:.3f} |")
+    print(f"| all ID gait | {res['windows']} | {r['left']:.3f} | {r['right']:.3f} | {r['mean']:.3f} | "
+          f"{res['mean_spread_pct']:.3f} |")
+    if res.get("other_windows"):
+        o = res["other_windows"]
+        print(f"other windows (OOD or unlabelled): {o['windows']}, mean spread {o['mean_spread_pct']:.3f} %")
+    if args.json:
+        from .phase import write_json
+
+        write_json(args.json, res)
+    return 0
 
 
 def import_cmd(args, parser) -> int:
