@@ -33,9 +33,15 @@ fn the_tracker_streams_the_golden_windows_to_an_estimate_at_their_last_sample() 
     let tau = std::f64::consts::TAU;
     for i in 0..n {
         let mut tr = PhaseTracker::new(m.clone(), 1024);
-        let flat: Vec<f32> = inputs.slice(ndarray::s![i, .., ..]).iter().copied().collect();
+        let flat: Vec<f32> = inputs
+            .slice(ndarray::s![i, .., ..])
+            .iter()
+            .copied()
+            .collect();
         tr.push_frames(1000, &flat);
-        let e = tr.take_at(1000 + t as u64 - 1).expect("an estimate at the last sample");
+        let e = tr
+            .take_at(1000 + t as u64 - 1)
+            .expect("an estimate at the last sample");
         let Some(legs) = e.legs else {
             // A window with a sample outside its channel's range (an OOD fault window).
             continue;

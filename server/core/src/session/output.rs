@@ -7,6 +7,9 @@ use std::time::Duration;
 use exogate_gate::gate::{GateDecision, Reason};
 
 /// One thing a session put out, in stream order.
+// Decisions are nearly every output and move through a buffer kept across calls: boxing them
+// would add an allocation per decision to save a few hundred bytes of buffer.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Output {
     Decision(Decision),

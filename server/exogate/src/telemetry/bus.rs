@@ -38,6 +38,8 @@ pub(super) enum Out {
 }
 
 /// What another box put on the bus, for the fleet view.
+// Decisions are nearly all of it (see `worker::Event`).
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub(super) enum Remote {
     Decision {

@@ -27,6 +27,9 @@ use super::keys::{Keys, decision_json, unix_ms};
 const RATE_WINDOW_S: usize = 10;
 
 /// What the handles (`Telemetry`, `WeakTelemetry`) queue for the worker.
+// Decisions are nearly every event, queued by value in a bounded channel: boxing them would add
+// an allocation per decision on the stream's path.
+#[allow(clippy::large_enum_variant)]
 pub(super) enum Event {
     Decision(pb::Decision),
     StreamOpened {

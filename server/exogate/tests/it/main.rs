@@ -5,6 +5,7 @@
 //! `cargo test -p exogate --test it <module>::` runs one area.
 
 mod binary;
+mod controller;
 mod equivalence;
 mod fleet_view;
 mod hardening;
