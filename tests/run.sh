@@ -65,5 +65,8 @@ EXOGATE_BIN="$target_dir/debug/exogate" .venv/bin/python -m pytest -q -rs tests/
 step "cross-language: exogate eval (Rust) and exogate-train evaluate (Python) agree"
 .venv/bin/python -m pytest -q tests/test_eval_agreement.py
 
+step "the base controller on the generated test split (tests/test_controller_eval.py)"
+.venv/bin/python -m pytest -q tests/test_controller_eval.py
+
 step "a real recording end to end (tests/test_realdata.py: BasicMotions from the aeon wheel, trained at the defaults)"
 .venv/bin/python -m pytest -q tests/test_realdata.py

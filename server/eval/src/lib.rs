@@ -18,6 +18,8 @@
 //!   windows predicted OOD) and `raw_auroc`: the AUROC of the raw window score, ID vs OOD, over
 //!   every scored window, warm-up included (what the estimator itself ranks, before the filter).
 
+mod control;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -47,6 +49,8 @@ use exogate_core::session::{
 };
 use tokio::sync::oneshot;
 
+pub use control::{ControlSums, ControllerReport, EvalController, PhaseStats, TorqueReport, Truth};
+
 #[derive(Debug, Clone)]
 pub struct EvalConfig {
     pub repository: PathBuf,
@@ -55,6 +59,8 @@ pub struct EvalConfig {
     pub hop: usize,
     pub batch: usize,
     pub session: SessionConfig,
+    /// The base controller beside every model (`None`: the gate alone).
+    pub controller: Option<EvalController>,
 }
 
 /// One evaluated window.
@@ -111,6 +117,9 @@ pub struct ModelReport {
     pub raw_auroc: f64,
     /// Activity -> (accuracy, windows, ood label).
     pub per_activity: BTreeMap<String, ActivityAccuracy>,
+    /// What the gate made of the controller's torque (with a controller).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub torque: Option<TorqueReport>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -126,6 +135,9 @@ pub struct EvalReport {
     pub data: PathBuf,
     pub hop: usize,
     pub models: Vec<ModelReport>,
+    /// The controller's phase (with a controller; the same for every model).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controller: Option<ControllerReport>,
 }
 
 /// A trial's steps as they come out of its session, scored in bulk afterwards: every step in
@@ -199,6 +211,23 @@ pub fn run_trial(
     hop: usize,
     batch: usize,
 ) -> anyhow::Result<Vec<GateDecision>> {
+    Ok(run_controlled(model, backend, samples, seq, hop, batch, None)?
+        .into_iter()
+        .map(|(d, _)| d)
+        .collect())
+}
+
+/// [`run_trial`] with the controller beside the gate: each decision with its command.
+#[allow(clippy::too_many_arguments)]
+pub fn run_controlled(
+    model: &Arc<GateModel>,
+    backend: &mut dyn Backend,
+    samples: &[f32],
+    seq: Option<&[u64]>,
+    hop: usize,
+    batch: usize,
+    control: Option<&EvalController>,
+) -> anyhow::Result<Vec<(GateDecision, Option<exogate_control::Command>)>> {
     let bulk = Bulk {
         model: model.clone(),
         steps: Rc::default(),
@@ -214,7 +243,7 @@ pub fn run_trial(
             hop,
             shadows: Vec::new(),
             peer: "eval".into(),
-            control: None,
+            control: control.map(|c| c.plan(hop)),
         },
         Rules::offline(GateOverrides::NONE, Duration::from_secs(86_400)),
         None,
@@ -270,7 +299,7 @@ pub fn run_trial(
         }
         for out in session.take_output() {
             if let Output::Decision(d) = out {
-                decisions.push(d.gate);
+                decisions.push((d.gate, d.command));
             }
         }
     }
@@ -301,7 +330,7 @@ pub fn evaluate_model(
     dir: &Path,
     ds: &Dataset,
     cfg: &EvalConfig,
-) -> anyhow::Result<(ModelReport, Vec<Scored>)> {
+) -> anyhow::Result<(ModelReport, Vec<Scored>, ControlSums)> {
     let model = Arc::new(GateModel::load(dir)?);
     let m = &model.manifest;
     if (ds.index.sample_rate_hz - m.sample_rate_hz).abs() > 1e-6 {
@@ -318,6 +347,8 @@ pub fn evaluate_model(
     let mut rows = Vec::new();
     let (mut raw_scores, mut raw_labels) = (Vec::new(), Vec::new());
     let mut filter_len = 0;
+    let mut control = ControlSums::default();
+    let held_s = cfg.hop as f64 / m.sample_rate_hz;
     for i in 0..ds.index.trials.len() {
         let trial = ds.load_trial(i)?;
         let labels = trial.labels.as_ref().with_context(|| {
@@ -332,16 +363,31 @@ pub fn evaluate_model(
         for row in trial.data.chunks_exact(c) {
             samples.extend(map.iter().map(|&j| row[j]));
         }
-        let decisions = run_trial(
+        let decisions = run_controlled(
             &model,
             &mut backend,
             &samples,
             trial.seq.as_deref(),
             cfg.hop,
             cfg.batch,
+            cfg.controller.as_ref(),
         )?;
         filter_len = m.median_len(cfg.hop);
-        for d in decisions {
+        for (d, cmd) in decisions {
+            if let (Some(cmd), Some(c)) = (&cmd, &cfg.controller) {
+                let t = match &trial.seq {
+                    Some(seq) => seq.partition_point(|&s| s < d.seq),
+                    None => d.seq as usize,
+                };
+                if t < labels.ood.len() {
+                    let truth = Truth {
+                        activity: &labels.activity[t],
+                        ood: labels.ood[t],
+                        phase: [labels.l_phase[t], labels.r_phase[t]],
+                    };
+                    control.add(&d, cmd, truth, &c.profile, held_s);
+                }
+            }
             if let Some(score) = d.score {
                 let t = match &trial.seq {
                     Some(seq) => seq.partition_point(|&s| s < d.seq),
@@ -477,8 +523,10 @@ pub fn evaluate_model(
             false_disengage,
             raw_auroc,
             per_activity,
+            torque: cfg.controller.as_ref().map(|c| control.torque(&c.profile)),
         },
         rows,
+        control,
     ))
 }
 
@@ -535,10 +583,17 @@ pub fn default_hop(sample_rate_hz: f64) -> usize {
 pub fn evaluate(cfg: &EvalConfig) -> anyhow::Result<EvalReport> {
     let ds = Dataset::open(&cfg.data)?;
     let mut models = Vec::new();
+    let mut controller = None;
     for dir in default_bundles(&cfg.repository, &cfg.models)? {
         tracing::info!(bundle = %dir.display(), "evaluating");
-        let (report, _) = evaluate_model(&dir, &ds, cfg)
+        let (report, _, control) = evaluate_model(&dir, &ds, cfg)
             .with_context(|| format!("evaluating {}", dir.display()))?;
+        // The phase is the gate's business of no model: the first model's pass reports it.
+        if controller.is_none()
+            && let Some(c) = &cfg.controller
+        {
+            controller = Some(control.controller(c));
+        }
         models.push(report);
     }
     Ok(EvalReport {
@@ -546,6 +601,7 @@ pub fn evaluate(cfg: &EvalConfig) -> anyhow::Result<EvalReport> {
         data: cfg.data.clone(),
         hop: cfg.hop,
         models,
+        controller,
     })
 }
 
@@ -643,7 +699,83 @@ pub fn markdown(r: &EvalReport) -> String {
         }
         s.push('\n');
     }
+    if let Some(c) = &r.controller {
+        control_markdown(&mut s, c, &r.models);
+    }
     s
+}
+
+/// The controller's tables: phase per ID activity, torque per model.
+fn control_markdown(s: &mut String, c: &ControllerReport, models: &[ModelReport]) {
+    use std::fmt::Write;
+    let _ = writeln!(
+        s,
+        "\nThe base controller (phase model `{}`, profile `{}`): circular phase RMSE at every \
+         decision's sample, in % of a stride, on the ID activities ({:.2} % pooled):\n",
+        c.phase_model, c.profile, c.id_phase_rmse_pct
+    );
+    let _ = writeln!(s, "| activity | left | right | both | legs | no estimate |");
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for (a, p) in &c.phase {
+        let _ = writeln!(
+            s,
+            "| {a} | {:.2} | {:.2} | {:.2} | {} | {} |",
+            p.left_rmse_pct, p.right_rmse_pct, p.rmse_pct, p.n, p.missing
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nTorque per gate: RMSE of the commanded torque against the profile's at the true phase on \
+         ID decisions after warm-up (% of the profile's peak), the impulse delivered during OOD \
+         decisions (N·m·s, both legs, and per minute of OOD), the largest torque of any \
+         disengaged decision:\n"
+    );
+    let _ = writeln!(
+        s,
+        "| method | torque RMSE, ID (% of peak) | while assisting at full scale | OOD impulse (N·m·s) | per OOD minute | disengaged max (N·m) |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for m in models {
+        if let Some(t) = &m.torque {
+            let ood_min = t.ood_seconds.values().sum::<f64>() / 60.0;
+            let _ = writeln!(
+                s,
+                "| {} v{} | {:.1} | {:.1} | {:.1} | {:.2} | {} |",
+                m.model,
+                m.version,
+                t.id_rmse_pct_of_peak,
+                t.assisted_rmse_pct_of_peak,
+                t.ood_impulse_total_nms,
+                t.ood_impulse_total_nms / ood_min.max(f64::MIN_POSITIVE),
+                t.max_disengaged_nm
+            );
+        }
+    }
+    let _ = writeln!(s, "\nOOD impulse (N·m·s) per OOD activity:\n");
+    let mut header = String::from("| activity | seconds |");
+    let mut rule = String::from("|---|---|");
+    for m in models {
+        let _ = write!(header, " {} |", m.model);
+        rule.push_str("---|");
+    }
+    let _ = writeln!(s, "{header}\n{rule}");
+    let activities: BTreeMap<&str, f64> = models
+        .iter()
+        .filter_map(|m| m.torque.as_ref())
+        .flat_map(|t| t.ood_seconds.iter().map(|(a, &sec)| (a.as_str(), sec)))
+        .collect();
+    for (a, sec) in activities {
+        let _ = write!(s, "| {a} | {sec:.1} |");
+        for m in models {
+            match m.torque.as_ref().and_then(|t| t.ood_impulse_nms.get(a)) {
+                Some(x) => {
+                    let _ = write!(s, " {x:.2} |");
+                }
+                None => s.push_str(" - |"),
+            }
+        }
+        s.push('\n');
+    }
 }
 
 /// A markdown document around the tables: what was evaluated, on what, how to regenerate it.

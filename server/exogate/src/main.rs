@@ -231,6 +231,20 @@ struct EvalArgs {
     /// Write the report as a markdown document (the tables, the dataset, the command) here.
     #[arg(long)]
     markdown: Option<PathBuf>,
+    /// The base controller's phase model, run beside every model (default:
+    /// <repository>/../controller/phase/<newest version>, when there is one).
+    #[arg(long)]
+    phase_model: Option<PathBuf>,
+    /// The torque profile the controller evaluates with (default:
+    /// <repository>/../profiles/reference/1.json).
+    #[arg(long)]
+    profile: Option<PathBuf>,
+    /// The server's torque ceiling the commands are held to (N·m).
+    #[arg(long, default_value_t = 30.0)]
+    max_torque_nm: f64,
+    /// Evaluate the gate alone (no phase, no torque figures).
+    #[arg(long)]
+    no_controller: bool,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -441,6 +455,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         Some(h) => h.max(1),
         None => exogate_eval::default_hop(exo_data::Dataset::open(&a.data)?.index.sample_rate_hz),
     };
+    let controller = eval_controller(&a)?;
     let cfg = EvalConfig {
         repository: a.repository,
         data: a.data,
@@ -450,6 +465,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         session: SessionConfig {
             intra_threads: a.intra_threads,
         },
+        controller,
     };
     let report = evaluate(&cfg)?;
     let tables = markdown(&report);
@@ -464,6 +480,40 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
+}
+
+/// The controller `exogate eval` runs: the flags, or what lies beside the repository.
+fn eval_controller(a: &EvalArgs) -> anyhow::Result<Option<exogate_eval::EvalController>> {
+    if a.no_controller {
+        return Ok(None);
+    }
+    anyhow::ensure!(
+        a.max_torque_nm.is_finite() && a.max_torque_nm >= 0.0,
+        "--max-torque-nm must be a finite number >= 0"
+    );
+    let beside = a.repository.parent().map(std::path::Path::to_path_buf);
+    let phase = a.phase_model.clone().or_else(|| {
+        beside
+            .as_ref()
+            .and_then(|b| newest_version_dir(&b.join("controller/phase")))
+    });
+    let profile = a.profile.clone().or_else(|| {
+        let p = beside.as_ref()?.join("profiles/reference/1.json");
+        p.is_file().then_some(p)
+    });
+    match (phase, profile) {
+        (Some(phase), Some(profile)) => Ok(Some(exogate_eval::EvalController::load(
+            &phase,
+            &profile,
+            exogate_control::ControllerConfig {
+                max_torque_nm: a.max_torque_nm,
+                ..Default::default()
+            },
+        )?)),
+        (None, _) if a.phase_model.is_none() && a.profile.is_none() => Ok(None),
+        (None, _) => anyhow::bail!("--profile needs a phase model (--phase-model)"),
+        (Some(_), None) => anyhow::bail!("no profile: name one with --profile"),
+    }
 }
 
 /// A duration in seconds: finite and not negative.
