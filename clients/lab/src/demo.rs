@@ -59,6 +59,10 @@ pub struct DemoArgs {
     /// ONNX Runtime intra-op threads per model.
     #[arg(long, default_value_t = 1)]
     pub intra_threads: usize,
+    /// The torque profile the devices open (the controller beside the repository: its phase
+    /// model and profiles); "" for the gate alone.
+    #[arg(long, default_value = "reference")]
+    pub profile: String,
 }
 
 /// What a demo run produced.
@@ -117,7 +121,11 @@ pub async fn run(
         watch_interval: None,
         device_tokens: None,
         limits: Default::default(),
-        controller: Default::default(),
+        controller: if args.profile.is_empty() {
+            Default::default()
+        } else {
+            exogate::server::ControllerSetup::beside(&args.repository)
+        },
     };
     let server = RunningServer::start(cfg).await?;
     let infos = server.registry.snapshot().infos();
@@ -186,6 +194,17 @@ pub async fn run(
     fc.pacing = Pacing::Realtime;
     fc.faults = args.faults;
     fc.seed = args.seed;
+    if !args.profile.is_empty() {
+        fc.profile = args.profile.clone();
+        fc.profile_curve = args
+            .repository
+            .parent()
+            .and_then(|p| exogate_control::ProfileSet::load(&p.join("profiles")).ok())
+            .and_then(|set| {
+                let (name, v) = exogate_control::profile::parse_ref(&args.profile).ok()?;
+                set.get(name, v)
+            });
+    }
     fc.view = if live {
         View::Live { header }
     } else {

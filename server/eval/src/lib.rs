@@ -211,10 +211,12 @@ pub fn run_trial(
     hop: usize,
     batch: usize,
 ) -> anyhow::Result<Vec<GateDecision>> {
-    Ok(run_controlled(model, backend, samples, seq, hop, batch, None)?
-        .into_iter()
-        .map(|(d, _)| d)
-        .collect())
+    Ok(
+        run_controlled(model, backend, samples, seq, hop, batch, None)?
+            .into_iter()
+            .map(|(d, _)| d)
+            .collect(),
+    )
 }
 
 /// [`run_trial`] with the controller beside the gate: each decision with its command.

@@ -495,7 +495,7 @@ fn eval_controller(a: &EvalArgs) -> anyhow::Result<Option<exogate_eval::EvalCont
     let phase = a.phase_model.clone().or_else(|| {
         beside
             .as_ref()
-            .and_then(|b| newest_version_dir(&b.join("controller/phase")))
+            .and_then(|b| exogate::server::newest_version_dir(&b.join("controller/phase")))
     });
     let profile = a.profile.clone().or_else(|| {
         let p = beside.as_ref()?.join("profiles/reference/1.json");
@@ -538,13 +538,10 @@ fn controller_setup(a: &ServeArgs) -> anyhow::Result<exogate::server::Controller
     if a.no_controller {
         return Ok(exogate::server::ControllerSetup::default());
     }
-    let beside = a.repository.parent().map(std::path::Path::to_path_buf);
-    let phase_model = a.phase_model.clone().or_else(|| {
-        let dir = beside.as_ref()?.join("controller/phase");
-        newest_version_dir(&dir)
-    });
+    let found = exogate::server::ControllerSetup::beside(&a.repository);
+    let phase_model = a.phase_model.clone().or(found.phase_model);
     let profiles = a.profiles.clone().or_else(|| {
-        let dir = beside.as_ref()?.join("profiles");
+        let dir = a.repository.parent()?.join("profiles");
         dir.is_dir().then_some(dir)
     });
     Ok(exogate::server::ControllerSetup {
@@ -561,20 +558,4 @@ fn controller_setup(a: &ServeArgs) -> anyhow::Result<exogate::server::Controller
             ..Default::default()
         },
     })
-}
-
-/// `<dir>/<n>` with the largest number `n`.
-fn newest_version_dir(dir: &std::path::Path) -> Option<PathBuf> {
-    std::fs::read_dir(dir)
-        .ok()?
-        .filter_map(Result::ok)
-        .filter_map(|e| {
-            let v: u32 = e.file_name().to_str()?.parse().ok()?;
-            e.path()
-                .join("manifest.json")
-                .is_file()
-                .then_some((v, e.path()))
-        })
-        .max_by_key(|(v, _)| *v)
-        .map(|(_, p)| p)
 }

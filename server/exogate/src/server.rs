@@ -68,6 +68,21 @@ pub struct ControllerSetup {
 }
 
 impl ControllerSetup {
+    /// What lies beside `repository`: the newest `../controller/phase/<version>` and
+    /// `../profiles` (either `None` when absent; profiles only with a phase model).
+    pub fn beside(repository: &std::path::Path) -> Self {
+        let Some(parent) = repository.parent() else {
+            return Self::default();
+        };
+        let phase_model = newest_version_dir(&parent.join("controller/phase"));
+        let profiles = parent.join("profiles");
+        Self {
+            profiles: (phase_model.is_some() && profiles.is_dir()).then_some(profiles),
+            phase_model,
+            config: Default::default(),
+        }
+    }
+
     /// Loads the phase model (a model that fails its checks stops the start, with why) and the
     /// profiles (a file that fails is refused and logged; the others serve).
     pub fn load(&self) -> anyhow::Result<Controllers> {
@@ -165,6 +180,22 @@ impl ServerConfig {
             controller: ControllerSetup::default(),
         }
     }
+}
+
+/// `<dir>/<n>` holding a `manifest.json`, with the largest number `n`.
+pub fn newest_version_dir(dir: &std::path::Path) -> Option<PathBuf> {
+    std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(Result::ok)
+        .filter_map(|e| {
+            let v: u32 = e.file_name().to_str()?.parse().ok()?;
+            e.path()
+                .join("manifest.json")
+                .is_file()
+                .then_some((v, e.path()))
+        })
+        .max_by_key(|(v, _)| *v)
+        .map(|(_, p)| p)
 }
 
 /// A started server: its bound addresses and the handle to stop it.

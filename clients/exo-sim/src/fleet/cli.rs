@@ -97,6 +97,14 @@ pub struct FleetArgs {
     /// reasons (warm-up, then hold, then assist) is checked.
     #[arg(long)]
     pub hold_s: Option<f64>,
+    /// The torque profile every device opens (name or name@version; the server's controller then
+    /// puts a torque command in every decision). Default: none.
+    #[arg(long, default_value = "")]
+    pub profile: String,
+    /// Where the profile's file is, for the torque error against the truth in the report
+    /// (default: models/profiles of the current directory or its nearest parent that has one).
+    #[arg(long)]
+    pub profiles: Option<PathBuf>,
     /// Memory (MiB, all devices together) for samples generated on every core before the run
     /// starts (at most 60 s of each device's), so that the generator does not compete with the
     /// streams for the CPU; past it, samples are generated as they are sent. 0: generate
@@ -166,6 +174,8 @@ impl FleetArgs {
         cfg.device_token_dir = self.device_token_dir.clone();
         cfg.hold_s = self.hold_s;
         cfg.pregenerate_mib = self.pregenerate_mib;
+        cfg.profile = self.profile.clone();
+        cfg.profile_curve = profile_curve(&self.profile, self.profiles.as_deref())?;
         use std::io::IsTerminal;
         cfg.view = if self.quiet || !std::io::stdout().is_terminal() {
             View::Off
@@ -207,4 +217,29 @@ pub fn main(args: &FleetArgs) -> anyhow::Result<()> {
         println!("report written to {}", path.display());
     }
     Ok(())
+}
+
+/// The curve of `profile` from the profile directory (`None` without a profile, or when no
+/// directory holds it: the report then leaves the torque error out).
+fn profile_curve(
+    profile: &str,
+    dir: Option<&std::path::Path>,
+) -> anyhow::Result<Option<std::sync::Arc<exogate_control::TorqueProfile>>> {
+    if profile.is_empty() {
+        return Ok(None);
+    }
+    let (name, version) =
+        exogate_control::profile::parse_ref(profile).map_err(anyhow::Error::msg)?;
+    let dir = match dir {
+        Some(d) => Some(d.to_path_buf()),
+        None => std::env::current_dir()?
+            .ancestors()
+            .map(|a| a.join("models/profiles"))
+            .find(|p| p.is_dir()),
+    };
+    let Some(dir) = dir else {
+        return Ok(None);
+    };
+    let set = exogate_control::ProfileSet::load(&dir)?;
+    Ok(set.get(name, version))
 }

@@ -127,6 +127,11 @@ pub struct FleetConfig {
     /// most [`PREGENERATE_MAX_S`]) are sent from memory, the rest generated as it goes; the
     /// samples are the same either way.
     pub pregenerate_mib: usize,
+    /// The torque profile every device opens (`Open.profile`; "": no controller).
+    pub profile: String,
+    /// That profile's curve, read from the profile directory, for the torque error against the
+    /// truth (`None`: the report gives the OOD impulse and the phase error only).
+    pub profile_curve: Option<std::sync::Arc<exogate_control::TorqueProfile>>,
 }
 
 /// The id of device `i` (0-based) of a fleet: `exo-001`, `exo-002`, ...
@@ -246,6 +251,8 @@ impl FleetConfig {
             device_token_dir: None,
             hold_s: None,
             pregenerate_mib: 256,
+            profile: String::new(),
+            profile_curve: None,
         }
     }
 
@@ -544,6 +551,7 @@ async fn device(
         cfg.rate_hz,
     );
     ccfg.hop = cfg.hop;
+    ccfg.profile = cfg.profile.clone();
     ccfg.deadline = cfg.deadline;
     ccfg.decision_buffer = 1 << 14;
     ccfg.queue_capacity = 4096;

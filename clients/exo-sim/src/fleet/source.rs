@@ -25,6 +25,8 @@ pub(crate) struct Truth {
     pub group: Group,
     /// Index into [`TruthLog::names`].
     pub activity: u16,
+    /// Gait phase of each leg (left, right), where the movement is cyclic.
+    pub phase: [Option<f32>; 2],
 }
 
 /// The ground truth of a device's stream, by sequence number.
@@ -49,12 +51,13 @@ impl TruthLog {
 
     /// Logs the truth of sample `seq` (the samples arrive in increasing `seq`; a jump repeats
     /// the previous truth over the missing numbers).
-    fn log(&mut self, seq: u64, ood: bool, activity: &str, group: Group) {
+    fn log(&mut self, seq: u64, ood: bool, activity: &str, group: Group, phase: [Option<f32>; 2]) {
         let activity = self.intern(activity);
         let t = Truth {
             ood,
             group,
             activity,
+            phase,
         };
         let seq = seq as usize;
         if seq < self.by_seq.len() {
@@ -289,7 +292,7 @@ impl Iterator for Laps {
                     let margin = (TRANSITION_S * self.rate) as u64;
                     let g = group_at(spans, s.seq, label, margin);
                     if let Ok(mut log) = self.log.lock() {
-                        log.log(s.seq, s.ood, label, g);
+                        log.log(s.seq, s.ood, label, g, [s.l_phase, s.r_phase]);
                     }
                     return Some(s);
                 }
@@ -312,6 +315,7 @@ struct Replay {
     seq: Vec<u64>,
     ood: Vec<bool>,
     activity: Vec<String>,
+    phase: Vec<[Option<f32>; 2]>,
     spans: Vec<Span>,
     next: usize,
     log: Arc<Mutex<TruthLog>>,
@@ -330,7 +334,7 @@ impl Iterator for Replay {
         let label = &self.activity[i];
         let g = group_at(&self.spans, seq, label, (TRANSITION_S * self.rate) as u64);
         if let Ok(mut log) = self.log.lock() {
-            log.log(seq, self.ood[i], label, g);
+            log.log(seq, self.ood[i], label, g, self.phase[i]);
         }
         Some(Sample {
             seq,
@@ -338,8 +342,8 @@ impl Iterator for Replay {
             values: self.rows[i],
             activity: Activity::from_name(label).unwrap_or(Activity::Transition),
             ood: self.ood[i],
-            l_phase: None,
-            r_phase: None,
+            l_phase: self.phase[i][0],
+            r_phase: self.phase[i][1],
         })
     }
 }
@@ -491,6 +495,12 @@ pub(crate) fn replay(ds: &Dataset, i: usize, rate: f64) -> anyhow::Result<Source
         seq,
         ood: labels.ood.clone(),
         activity: labels.activity.clone(),
+        phase: labels
+            .l_phase
+            .iter()
+            .zip(&labels.r_phase)
+            .map(|(&l, &r)| [l, r])
+            .collect(),
         spans,
         next: 0,
         log: log.clone(),
@@ -600,9 +610,9 @@ mod tests {
     #[test]
     fn truth_log_fills_gaps_and_finds_changes() {
         let mut l = TruthLog::default();
-        l.log(0, false, "walk", Group::LevelWalking);
-        l.log(1, false, "walk", Group::LevelWalking);
-        l.log(5, true, "squat", Group::SlowOod);
+        l.log(0, false, "walk", Group::LevelWalking, [None, None]);
+        l.log(1, false, "walk", Group::LevelWalking, [None, None]);
+        l.log(5, true, "squat", Group::SlowOod, [None, None]);
         assert_eq!(l.by_seq.len(), 6);
         assert_eq!(l.get(4).map(|t| t.ood), Some(false));
         assert_eq!(l.changes, vec![5]);

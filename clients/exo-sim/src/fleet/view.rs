@@ -51,14 +51,22 @@ pub(crate) fn frame(
     ));
     out.push_str(&format!(
         "{:<8} {:<5} {:<20} {:<20} {:>5} {:>10} {:>10} {:<32} {:<12}\x1b[K\n",
-        "device", "subj", "model", "activity", "truth", "score", "threshold", "decision", "torque"
+        "device",
+        "subj",
+        "model",
+        "activity",
+        "truth",
+        "score",
+        "threshold",
+        "decision",
+        "scale, torque L/R (N·m)"
     ));
     for d in devices.iter().take(MAX_ROWS) {
         let l = lock(&d.live).clone();
         let state = lock(&d.client).as_ref().map(|c| c.current());
-        let (decision, torque) = match (&l.error, state) {
-            (Some(e), _) => (format!("error: {e}"), 0.0),
-            (None, _) if l.done => ("done".to_string(), 0.0),
+        let (decision, torque, nm) = match (&l.error, state) {
+            (Some(e), _) => (format!("error: {e}"), 0.0, [0.0; 2]),
+            (None, _) if l.done => ("done".to_string(), 0.0, [0.0; 2]),
             (None, Some(s)) => (
                 format!(
                     "{} ({})",
@@ -66,8 +74,9 @@ pub(crate) fn frame(
                     s.reason
                 ),
                 s.torque_scale,
+                s.torque_nm,
             ),
-            (None, None) => ("connecting".to_string(), 0.0),
+            (None, None) => ("connecting".to_string(), 0.0, [0.0; 2]),
         };
         let score = l.filtered.map_or("-".to_string(), |f| format!("{f:.4}"));
         let thr = if l.threshold.is_finite() && l.threshold != 0.0 {
@@ -79,7 +88,7 @@ pub(crate) fn frame(
         let model: String = l.model.chars().take(20).collect();
         let decision: String = decision.chars().take(40).collect();
         out.push_str(&format!(
-            "{:<8} {:<5} {:<20} {:<20} {:>5} {:>10} {:>10} {:<32} {} {:.2}\x1b[K\n",
+            "{:<8} {:<5} {:<20} {:<20} {:>5} {:>10} {:>10} {:<32} {} {:.2} {:5.1} {:5.1}\x1b[K\n",
             l.id,
             l.subject,
             model,
@@ -89,7 +98,9 @@ pub(crate) fn frame(
             thr,
             decision,
             bar(torque, 10),
-            torque
+            torque,
+            nm[0],
+            nm[1]
         ));
     }
     if devices.len() > MAX_ROWS {

@@ -138,6 +138,7 @@ fn model_report(model: &str, recs: &[&Record], deadline: Duration, watchdog: u64
         latency: latency_report(recs, deadline, watchdog),
         reasons,
         excluded: (recs.len() - rows.len()) as u64,
+        torque: None,
     }
 }
 

@@ -25,6 +25,7 @@ mod aggregate;
 mod failover;
 mod record;
 mod render;
+mod torque;
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -39,6 +40,7 @@ use crate::faults::FaultKind;
 pub use failover::FailoverEvent;
 pub use record::{Record, Verdict, verdict};
 pub use render::render;
+pub use torque::TorqueReport;
 
 /// One primary/shadow pair of a routing group, measured on the same windows against the ground
 /// truth (the windows where both gave a verdict).
@@ -146,6 +148,9 @@ pub struct ModelReport {
     pub reasons: BTreeMap<String, u64>,
     /// Decisions left out: warm-up, draining.
     pub excluded: u64,
+    /// The controller's torque per action group (when the devices opened a profile).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub torque: Option<TorqueReport>,
 }
 
 /// How the windows of one fault kind were answered.
@@ -310,7 +315,12 @@ pub(crate) fn build(cfg: &FleetConfig, runs: Vec<DeviceRun>, elapsed: Duration) 
         }
         records.extend(recs);
     }
-    let models = aggregate::model_reports(&cfg.models, &records, deadline, &watchdog_by_model);
+    let mut models = aggregate::model_reports(&cfg.models, &records, deadline, &watchdog_by_model);
+    let held_s = f64::from(cfg.hop.max(1)) / cfg.rate_hz;
+    for m in &mut models {
+        let recs: Vec<&Record> = records.iter().filter(|r| r.model == m.model).collect();
+        m.torque = torque::report(&recs, &cfg.profile, held_s, cfg.profile_curve.as_deref());
+    }
     let all: Vec<&Record> = records.iter().collect();
     let latency = aggregate::latency_report(&all, deadline, watchdog_by_model.values().sum());
     let faults: Vec<FaultKindReport> = faults.into_values().collect();

@@ -45,6 +45,12 @@ pub struct Record {
     /// Whether the gate's input checks must refuse this window (see
     /// [`FaultKindReport`](super::FaultKindReport)).
     pub fault_required: bool,
+    /// The command's torque (left, right; N·m), when the stream opened a profile.
+    pub torque_nm: Option<[f64; 2]>,
+    /// The command's phase estimate per leg.
+    pub phase: [Option<f64>; 2],
+    /// Ground truth: the gait phase of each leg at sample `seq`.
+    pub true_phase: [Option<f32>; 2],
 }
 
 fn reason_str<S: serde::Serializer>(r: &Reason, s: S) -> Result<S::Ok, S::Error> {
@@ -175,6 +181,15 @@ fn record(
         server_latency: d.server_latency,
         fault,
         fault_required,
+        torque_nm: d
+            .command
+            .as_ref()
+            .map(|c| [c.left.torque_nm, c.right.torque_nm]),
+        phase: d
+            .command
+            .as_ref()
+            .map_or([None; 2], |c| [c.left.phase, c.right.phase]),
+        true_phase: t.phase,
     }
 }
 
@@ -248,10 +263,10 @@ pub(super) fn device_summary(run: &DeviceRun, recs: &[Record], multibox: bool) -
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn rec(reason: Reason, filtered: Option<f64>) -> Record {
+    pub(crate) fn rec(reason: Reason, filtered: Option<f64>) -> Record {
         Record {
             device: 0,
             model: "m".into(),
@@ -272,6 +287,9 @@ mod tests {
             server_latency: Duration::ZERO,
             fault: None,
             fault_required: false,
+            torque_nm: None,
+            phase: [None; 2],
+            true_phase: [None; 2],
         }
     }
 

@@ -179,9 +179,48 @@ fn render_model(s: &mut String, m: &ModelReport) {
             pct(&g.accuracy)
         );
     }
+    if let Some(t) = &m.torque {
+        render_torque(s, t);
+    }
     let reasons: Vec<String> = m.reasons.iter().map(|(k, v)| format!("{k} {v}")).collect();
     let _ = writeln!(s, "\nreasons: {}", reasons.join(", "));
     latency_line(s, &m.latency);
+}
+
+/// The controller's torque by action group.
+fn render_torque(s: &mut String, t: &super::TorqueReport) {
+    let opt = |x: Option<f64>| x.map_or("-".to_string(), |x| format!("{x:.1}"));
+    let _ = writeln!(
+        s,
+        "\nTorque (profile {}): impulse delivered during OOD (N·m·s, both legs), phase RMSE on ID \
+         (% of a stride), torque RMSE against the profile at the true phase on ID (% of peak)\n",
+        t.profile
+    );
+    let _ = writeln!(
+        s,
+        "| group | decisions | OOD impulse | OOD s | phase RMSE | torque RMSE |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for g in &t.groups {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:.2} | {:.1} | {} | {} |",
+            g.title,
+            g.decisions,
+            g.ood_impulse_nms,
+            g.ood_seconds,
+            opt(g.id_phase_rmse_pct),
+            opt(g.id_torque_rmse_pct_of_peak)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "| all | | {:.2} | | {} | {} |\ndisengaged decisions: at most {} N·m",
+        t.ood_impulse_total_nms,
+        opt(t.id_phase_rmse_pct),
+        opt(t.id_torque_rmse_pct_of_peak),
+        t.max_disengaged_nm
+    );
 }
 
 /// The sensor-fault table.

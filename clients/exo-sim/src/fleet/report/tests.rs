@@ -60,6 +60,7 @@ fn truth(r: &mut Lcg) -> TruthLog {
         ood: false,
         group: Group::ALL[0],
         activity: 0,
+        phase: [None, None],
     };
     for s in 0..SAMPLES {
         if s.is_multiple_of(400) {
@@ -73,6 +74,7 @@ fn truth(r: &mut Lcg) -> TruthLog {
                 ood,
                 group,
                 activity,
+                phase: [None, None],
             };
         }
         by_seq.push(cur);
@@ -241,8 +243,8 @@ fn a_synthetic_run_keeps_its_recorded_report() {
     let second = build(&cfg, runs, Duration::from_millis(17_345));
     let got = [digests(&first), digests(&second)];
     let want: [[u64; 3]; 2] = [
-        [0x1f8f25795a4087ea, 0x14942739a9890991, 0xda95a3b115639b75],
-        [0x1e98f3e627dbad8c, 0xc4f2f67680ce952a, 0x3a7e8796cf43a9ee],
+        [0x1f8f25795a4087ea, 0x14942739a9890991, 0x3955adb51c49f0ac],
+        [0x1e98f3e627dbad8c, 0xc4f2f67680ce952a, 0xd6c127140e10661a],
     ];
     assert!(
         got == want,
