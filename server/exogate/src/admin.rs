@@ -244,7 +244,7 @@ pub fn routes() -> Router<HttpState> {
         .route("/v1/routing/reload", post(reload_routing))
 }
 
-fn http_error(code: StatusCode, message: impl Into<String>) -> Response {
+pub(crate) fn http_error(code: StatusCode, message: impl Into<String>) -> Response {
     let mut r = (code, Json(json!({"error": message.into()}))).into_response();
     if code == StatusCode::UNAUTHORIZED {
         r.headers_mut().insert(
@@ -255,7 +255,7 @@ fn http_error(code: StatusCode, message: impl Into<String>) -> Response {
     r
 }
 
-fn http_authorize(
+pub(crate) fn http_authorize(
     s: &HttpState,
     op: &str,
     headers: &HeaderMap,

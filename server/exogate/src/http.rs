@@ -24,6 +24,7 @@ pub fn router(state: HttpState) -> Router {
         .route("/live", get(live))
         .route("/ready", get(ready))
         .merge(crate::admin::routes())
+        .merge(crate::profiles::routes())
         .merge(guarded)
         .with_state(state)
 }

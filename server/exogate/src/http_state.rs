@@ -22,6 +22,8 @@ pub struct HttpState {
     pub sse_slots: Arc<tokio::sync::Semaphore>,
     /// Whether the server is draining (then `/ready` is 503).
     pub serving: Arc<ServingState>,
+    /// The controller's phase model and torque profiles (`/v1/profiles`).
+    pub controllers: Arc<exogate_core::controllers::Controllers>,
 }
 
 /// What `/ready` and the gRPC health service report, beside the registry.

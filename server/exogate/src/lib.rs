@@ -10,7 +10,8 @@
 //! |---|---|---|
 //! | `exogate` (this one) | `server/exogate` | transports: gRPC streams and admin, HTTP, dashboard, Zenoh telemetry, TLS (the binary's `eval` is `exogate_eval`, which this library does not use) |
 //! | `exogate_eval` | `server/eval` | offline evaluation: every model over a labelled dataset, each trial through a session |
-//! | `exogate_core` | `server/core` | the serving core: registry, routing, batcher, the stream session, metrics (no transport, no runtime) |
+//! | `exogate_core` | `server/core` | the serving core: registry, routing, batcher, the stream session, the controllers, metrics (no transport, no runtime) |
+//! | `exogate_control` | `server/control` | the base controller: the phase model, torque profiles, the limited, gated command |
 //! | `exogate_ort` | `server/ort` | ONNX Runtime as a [`Backend`](exogate_gate::infer::Backend) and a [`BackendFactory`](exogate_gate::bundle::BackendFactory) (`OrtBackends`) |
 //! | `exogate_gate` | `server/gate` | the gate itself: windows, checks, heads, filter, calibration, decisions |
 //! | `exogate_proto` | `proto` | the wire API `exogate.v1` |
@@ -25,7 +26,8 @@
 //! | [`grpc`] | `exogate.v1.Gate` over a [`Session`](exogate_core::session::Session) per stream (its loop in `grpc/stream.rs`), the unary `Score` (`grpc/score.rs`) | `auth`, `telemetry`, `tls`, `device_tokens`, `drive`, `wire` |
 //! | [`drive`] | a stream's work driven by its response body (no task or channel of its own) (leaf) | |
 //! | [`admin`] | `exogate.v1.Models` and `/v1/` over HTTP: model lifecycle, routing | `auth`, `http_state`, `wire` |
-//! | [`http`] | the HTTP router: probes, `/metrics`, `/v1/`, the dashboard | `http_state`, `admin`, `dashboard` |
+//! | [`profiles`] | `/v1/profiles`: the torque profiles listed and published | `admin`, `http_state` |
+//! | [`http`] | the HTTP router: probes, `/metrics`, `/v1/`, the dashboard | `http_state`, `admin`, `profiles`, `dashboard` |
 //! | [`dashboard`] | the built-in live page and its event feed | `http_state`, `telemetry` |
 //! | [`telemetry`] | decisions, stats and events on Zenoh, and the dashboard's feed (and, with `--dashboard-fleet`, the other boxes') | `wire` |
 //! | [`http_state`] | what every HTTP handler shares | `auth`, `telemetry` |
@@ -51,6 +53,7 @@ pub mod drive;
 pub mod grpc;
 pub mod http;
 pub mod http_state;
+pub mod profiles;
 pub mod server;
 pub mod telemetry;
 pub mod tls;

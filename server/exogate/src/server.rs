@@ -355,6 +355,7 @@ impl RunningServer {
             admin: cfg.admin.clone(),
             sse_slots: Arc::new(tokio::sync::Semaphore::new(limits.max_sse_clients)),
             serving: serving.clone(),
+            controllers: controllers.clone(),
         });
         let drain = cfg.drain;
         let http = match http_tls {

@@ -574,3 +574,171 @@ async fn a_stream_that_fails_ends_on_zero_torque() {
     }
     assert_ne!(status.code(), Code::Ok);
 }
+
+/// `stream`, paced at `speed` x real time (so that something can happen mid-stream).
+async fn paced(
+    server: &exogate::server::RunningServer,
+    first: pb::StreamRequest,
+    data: &[f32],
+    speed: f64,
+) -> Vec<pb::Decision> {
+    let mut c = client(server).await;
+    let mut s = exogate_testkit::open(&mut c, first).await.expect("open");
+    let tx = s.tx.clone();
+    let data = data.to_vec();
+    let period = Duration::from_secs_f64(25.0 / RATE / speed);
+    let sender = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(period);
+        for (i, chunk) in data.chunks(16 * 25).enumerate() {
+            tick.tick().await;
+            if tx
+                .send(frames(i as u64 * 25, chunk.to_vec()))
+                .await
+                .is_err()
+            {
+                return;
+            }
+        }
+    });
+    drop(s.tx);
+    let mut out = Vec::new();
+    while let Some(d) = tokio::time::timeout(Duration::from_secs(60), s.rx.message())
+        .await
+        .expect("a decision within 60 s")
+        .expect("stream healthy")
+    {
+        out.push(d);
+    }
+    sender.await.expect("sender");
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_new_profile_version_fades_in_under_load_and_every_decision_names_its_versions() {
+    const TOKEN: &str = "fade-test-admin-token-0123456789abcdef";
+    let dir = tempfile::tempdir().expect("tempdir");
+    let repo = small_repository(dir.path());
+    let pdir = dir.path().join("profiles");
+    write_profile(&pdir, "walker", 1, serde_json::json!({}));
+    let mut cfg = exogate_testkit::config(&repo);
+    cfg.admin = exogate::auth::AdminAuth::new(Some(TOKEN.into()), false).expect("token");
+    cfg.controller = ControllerSetup {
+        phase_model: Some(phase_model()),
+        profiles: Some(pdir.clone()),
+        config: Default::default(),
+    };
+    let server = std::sync::Arc::new(start(cfg).await);
+    let data = &walking().data;
+    // Six followers and one stream pinned to v1, at twice real time (7 s each).
+    let mut runs = Vec::new();
+    for i in 0..7 {
+        let server = server.clone();
+        let profile = if i == 6 { "walker@1" } else { "walker" };
+        let first = open(&format!("exo-fade-{i}"), "ensemble-gait-phase", profile);
+        runs.push(tokio::spawn(async move {
+            paced(&server, first, data, 2.0).await
+        }));
+    }
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let mut v2 = reference();
+    v2["name"] = "walker".into();
+    v2["version"] = 2.into();
+    v2["peak_torque_nm_per_kg"] = 0.15.into();
+    let (code, body) = exogate_testkit::http_request(
+        server.http_addr,
+        "POST",
+        "/v1/profiles",
+        Some(TOKEN),
+        &v2.to_string(),
+    )
+    .await;
+    assert_eq!(code, 201, "{body}");
+    assert!(pdir.join("walker/2.json").is_file(), "written beside v1");
+    // Not newer, invalid, unauthenticated: refused, nothing changes.
+    for (token, body, want) in [
+        (Some(TOKEN), v2.to_string(), 409),
+        (
+            Some(TOKEN),
+            r#"{"format": "exogate-torque-profile"}"#.to_string(),
+            422,
+        ),
+        (None, v2.to_string(), 401),
+    ] {
+        let (code, text) =
+            exogate_testkit::http_request(server.http_addr, "POST", "/v1/profiles", token, &body)
+                .await;
+        assert_eq!(code, want, "{text}");
+    }
+    let (code, listed) = exogate_testkit::http_get(server.http_addr, "/v1/profiles").await;
+    assert_eq!(code, 200);
+    let listed: serde_json::Value = serde_json::from_str(&listed).expect("JSON");
+    let versions: Vec<u64> = listed["profiles"]
+        .as_array()
+        .expect("profiles")
+        .iter()
+        .map(|p| p["version"].as_u64().expect("version"))
+        .collect();
+    assert_eq!(versions, [1, 2]);
+    assert_eq!(listed["phase_model"]["name"], "gait-phase");
+
+    let fade_samples = (2.0 * RATE).ceil() as u64; // the longest stride either version accepts
+    for (i, run) in runs.into_iter().enumerate() {
+        let ds = run.await.expect("stream");
+        check_policy(&ds, 21.0, 150.0);
+        let cmds: Vec<(u64, &pb::TorqueCommand)> = ds
+            .iter()
+            .map(|d| (d.seq, d.command.as_ref().expect("a command")))
+            .collect();
+        if i == 6 {
+            assert!(
+                cmds.iter()
+                    .all(|(_, c)| c.profile_version == 1 && c.fading_from_version.is_none())
+            );
+            continue;
+        }
+        let fading: Vec<&(u64, &pb::TorqueCommand)> = cmds
+            .iter()
+            .filter(|(_, c)| c.fading_from_version.is_some())
+            .collect();
+        assert!(!fading.is_empty(), "stream {i} faded");
+        let (first, last) = (fading[0].0, fading[fading.len() - 1].0);
+        assert!(
+            last - first + u64::from(HOP) >= fade_samples - u64::from(HOP),
+            "over a stride and more: {first}..{last}"
+        );
+        let mut blend = 0.0;
+        let mut phase = 0;
+        for (seq, c) in &cmds {
+            // Before: v1 alone; during: v2 fading from v1, the blend rising; after: v2 alone.
+            let now = match (c.profile_version, c.fading_from_version) {
+                (1, None) => 0,
+                (2, Some(1)) => 1,
+                (2, None) => 2,
+                other => panic!("stream {i} at {seq}: {other:?}"),
+            };
+            assert!(
+                now >= phase,
+                "stream {i} at {seq}: back from {phase} to {now}"
+            );
+            phase = now;
+            if now == 1 {
+                assert!(
+                    c.blend >= blend && c.blend < 1.0,
+                    "{} after {blend}",
+                    c.blend
+                );
+                blend = c.blend;
+            } else {
+                assert_eq!(c.blend, 1.0);
+            }
+        }
+        assert_eq!(phase, 2, "stream {i} ends on v2 alone");
+        // After the fade the torque follows v2's peak, 10.5 N·m.
+        let after: f64 = ds
+            .iter()
+            .filter(|d| d.seq > last)
+            .flat_map(|d| legs(d).map(|l| l.torque_nm))
+            .fold(0.0, f64::max);
+        assert!(after <= 10.5 + 1e-9 && after > 7.0, "stream {i}: {after}");
+    }
+}
