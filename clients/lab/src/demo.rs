@@ -97,6 +97,20 @@ pub async fn run(
         // Until Ctrl-C (bounded all the same: a day).
         None => Duration::from_secs(24 * 3600),
     };
+    // The controller beside the repository; without one the devices open no profile.
+    let controller = if args.profile.is_empty() {
+        exogate::server::ControllerSetup::default()
+    } else {
+        exogate::server::ControllerSetup::beside(&args.repository)
+    };
+    let profile = if controller.phase_model.is_some() {
+        args.profile.clone()
+    } else {
+        if !args.profile.is_empty() {
+            tracing::warn!(repository = %args.repository.display(), "no controller beside the repository (../controller/phase): the devices open no torque profile");
+        }
+        String::new()
+    };
     let cfg = ServerConfig {
         repository: args.repository.clone(),
         grpc_addr: args.grpc_addr,
@@ -121,11 +135,7 @@ pub async fn run(
         watch_interval: None,
         device_tokens: None,
         limits: Default::default(),
-        controller: if args.profile.is_empty() {
-            Default::default()
-        } else {
-            exogate::server::ControllerSetup::beside(&args.repository)
-        },
+        controller: controller.clone(),
     };
     let server = RunningServer::start(cfg).await?;
     let infos = server.registry.snapshot().infos();
@@ -194,16 +204,16 @@ pub async fn run(
     fc.pacing = Pacing::Realtime;
     fc.faults = args.faults;
     fc.seed = args.seed;
-    if !args.profile.is_empty() {
-        fc.profile = args.profile.clone();
-        fc.profile_curve = args
-            .repository
-            .parent()
-            .and_then(|p| exogate_control::ProfileSet::load(&p.join("profiles")).ok())
+    if !profile.is_empty() {
+        fc.profile_curve = controller
+            .profiles
+            .as_deref()
+            .and_then(|dir| exogate_control::ProfileSet::load(dir).ok())
             .and_then(|set| {
-                let (name, v) = exogate_control::profile::parse_ref(&args.profile).ok()?;
+                let (name, v) = exogate_control::profile::parse_ref(&profile).ok()?;
                 set.get(name, v)
             });
+        fc.profile = profile;
     }
     fc.view = if live {
         View::Live { header }

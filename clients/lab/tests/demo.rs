@@ -31,6 +31,7 @@ fn args(http: SocketAddr, duration: f64) -> DemoArgs {
         quiet: true,
         json: None,
         intra_threads: 1,
+        profile: "reference".into(),
     }
 }
 
@@ -82,6 +83,16 @@ async fn the_demo_serves_the_dashboard_and_reports_the_fleet() {
     assert_eq!(r.models.len(), 1);
     assert_eq!(r.models[0].model, model());
     assert!(r.models[0].windows > 0);
+    // The bundled repository has its controller beside it: the demo's devices get torque.
+    if std::env::var_os("EXOGATE_TEST_REPOSITORY").is_none() {
+        let t = r.models[0]
+            .torque
+            .as_ref()
+            .expect("the demo reports torque");
+        assert_eq!(t.profile, "reference");
+        assert_eq!(t.max_disengaged_nm, 0.0);
+        assert!(t.id_phase_rmse_pct.is_some_and(|p| p < 5.0), "{t:?}");
+    }
     // The server is stopped when the demo returns.
     assert!(tokio::net::TcpStream::connect(out.grpc_addr).await.is_err());
 }
