@@ -33,7 +33,7 @@ enum Command {
     /// Serve the gate over gRPC, with health, metrics and the model list over HTTP.
     Serve(Box<ServeArgs>),
     /// Evaluate models offline on a labelled dataset (the paper's Table I).
-    Eval(EvalArgs),
+    Eval(Box<EvalArgs>),
 }
 
 #[derive(Debug, Args)]
@@ -260,7 +260,7 @@ fn main() -> anyhow::Result<()> {
     tracing::info!(path = %lib.display(), "ONNX Runtime loaded");
     match cli.command {
         Command::Serve(a) => serve(*a),
-        Command::Eval(a) => eval(a),
+        Command::Eval(a) => eval(*a),
     }
 }
 
