@@ -62,10 +62,15 @@ function deviceCard(id, box) {
   row2.append(el("span", "score"), el("span", "filtered"), el("span", "torque"), el("span", "count"));
   const bar = el("div", "bar");
   bar.append(el("div"));
-  const canvas = el("canvas");
+  const canvas = el("canvas", "score-trace");
   canvas.width = 720;
   canvas.height = 180;
-  card.append(top, row1, row2, bar, canvas);
+  // The controller's commanded torque per leg (streams that opened a torque profile).
+  const nm = el("canvas", "torque-trace");
+  nm.width = 720;
+  nm.height = 120;
+  nm.hidden = true;
+  card.append(top, row1, row2, bar, canvas, nm);
   return card;
 }
 
@@ -108,11 +113,53 @@ function renderDevice(dev) {
     card.querySelector(".seq").textContent = "seq " + last.seq;
     card.querySelector(".score").textContent = "score " + fmt(last.score, 3);
     card.querySelector(".filtered").textContent = "filtered " + fmt(last.filtered_score, 3) + " / thr " + fmt(last.threshold, 3);
-    card.querySelector(".torque").textContent = "torque ×" + fmt(last.torque_scale, 2);
+    const cmd = last.command;
+    card.querySelector(".torque").textContent = cmd
+      ? "torque L " + fmt(cmd.left.torque_nm, 1) + " / R " + fmt(cmd.right.torque_nm, 1) + " N·m (" +
+        cmd.left.limit + " / " + cmd.right.limit + ") ×" + fmt(last.torque_scale, 2) + " · " +
+        cmd.profile + " v" + cmd.profile_version +
+        (cmd.fading_from_version != null ? " fading from v" + cmd.fading_from_version + " " + Math.round(100 * cmd.blend) + "%" : "")
+      : "torque ×" + fmt(last.torque_scale, 2);
     card.querySelector(".bar > div").style.width = Math.round(100 * Math.max(0, Math.min(1, last.torque_scale))) + "%";
   }
   if (!d.streaming) decision.textContent += " (closed)";
-  drawTrace(card.querySelector("canvas"), dev.trace);
+  drawTrace(card.querySelector("canvas.score-trace"), dev.trace);
+  drawTorque(card.querySelector("canvas.torque-trace"), dev.trace);
+}
+
+// Left (blue) and right (green) commanded torque, 0 at the bottom; disengaged spans shaded.
+function drawTorque(canvas, trace) {
+  const has = trace.some((p) => p.nm);
+  canvas.hidden = !has;
+  if (!has) return;
+  const ctx = canvas.getContext("2d");
+  const w = canvas.width;
+  const h = canvas.height;
+  ctx.clearRect(0, 0, w, h);
+  let hi = 1;
+  for (const p of trace) if (p.nm) hi = Math.max(hi, p.nm[0], p.nm[1]);
+  hi *= 1.1;
+  const n = trace.length;
+  const x = (i) => (n === 1 ? w / 2 : (i / (n - 1)) * (w - 4) + 2);
+  const y = (v) => h - (v / hi) * (h - 4) - 2;
+  ctx.fillStyle = "rgba(209, 36, 47, 0.18)";
+  trace.forEach((p, i) => { if (!p.assist) ctx.fillRect(x(i) - w / n / 2, 0, w / n + 1, h); });
+  for (const [leg, color] of [[0, "#58a6ff"], [1, "#2ea043"]]) {
+    ctx.strokeStyle = color;
+    ctx.lineWidth = 2;
+    ctx.beginPath();
+    let pen = false;
+    trace.forEach((p, i) => {
+      if (!p.nm) { pen = false; return; }
+      if (pen) ctx.lineTo(x(i), y(p.nm[leg])); else ctx.moveTo(x(i), y(p.nm[leg]));
+      pen = true;
+    });
+    ctx.stroke();
+  }
+  ctx.fillStyle = "#7d8896";
+  ctx.font = "20px system-ui";
+  ctx.fillText(fmt(hi / 1.1, 1) + " N·m", 6, 22);
+  canvas.dataset.peak = String(hi / 1.1);
 }
 
 function drawTrace(canvas, trace) {

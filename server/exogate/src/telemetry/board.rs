@@ -53,6 +53,8 @@ pub struct TracePoint {
     pub threshold: f64,
     pub assist: bool,
     pub torque: f64,
+    /// The commanded torque, left and right (N·m), when the stream has a controller.
+    pub nm: Option<[f64; 2]>,
 }
 
 #[derive(Debug)]
@@ -104,6 +106,10 @@ impl DeviceState {
             threshold: d.threshold,
             assist: d.assist,
             torque: d.torque_scale,
+            nm: d.command.as_ref().map(|c| {
+                let t = |l: &Option<pb::LegCommand>| l.as_ref().map_or(0.0, |l| l.torque_nm);
+                [t(&c.left), t(&c.right)]
+            }),
         };
         if self.trace.len() == TRACE_POINTS {
             self.trace.pop_front();

@@ -742,3 +742,68 @@ async fn a_new_profile_version_fades_in_under_load_and_every_decision_names_its_
         assert!(after <= 10.5 + 1e-9 && after > 7.0, "stream {i}: {after}");
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_draws_each_devices_torque_in_headless_chromium() {
+    let b = std::sync::Arc::new(serve(30.0, &[("walker", 1, serde_json::json!({}))]).await);
+    let data = &walking().data;
+    let s = b.clone();
+    let stream = tokio::spawn(async move {
+        paced(
+            &s.server,
+            open("exo-dash", "ensemble-gait-phase", "walker"),
+            data,
+            1.0,
+        )
+        .await
+    });
+    let url = format!("http://{}/", b.server.http_addr);
+    let out_dir = root().join("tests/output");
+    std::fs::create_dir_all(&out_dir).expect("mkdir");
+    let log = out_dir.join("chromium-torque.log");
+    let shot = out_dir.join("dashboard-torque.png");
+    let profile = tempfile::tempdir().expect("tempdir");
+    let (seen, errors) = tokio::task::spawn_blocking(move || {
+        let mut cdp = crate::observability::Cdp::launch(profile.path(), &log);
+        let sid = cdp.open_page(&url);
+        let t0 = std::time::Instant::now();
+        let seen = loop {
+            let v = cdp.eval_json(
+                &sid,
+                r#"JSON.stringify([...document.querySelectorAll('#devices .device')].map(e => ({
+                    id: e.dataset.device,
+                    torque: e.querySelector('.torque').textContent,
+                    drawn: !e.querySelector('canvas.torque-trace').hidden,
+                    peak: Number(e.querySelector('canvas.torque-trace').dataset.peak || 0),
+                })))"#,
+            );
+            let ok = v.as_array().is_some_and(|a| {
+                a.iter().any(|d| {
+                    d["id"] == "exo-dash"
+                        && d["drawn"] == true
+                        && d["peak"].as_f64().unwrap_or(0.0) > 5.0
+                        && d["torque"]
+                            .as_str()
+                            .is_some_and(|t| t.contains("N·m") && t.contains("walker v1"))
+                })
+            });
+            if ok {
+                break v;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "the page never drew the torque: {v}"
+            );
+            std::thread::sleep(Duration::from_millis(250));
+        };
+        cdp.screenshot(&sid, &shot);
+        cdp.drain_events();
+        (seen, cdp.errors())
+    })
+    .await
+    .expect("browser");
+    assert!(errors.is_empty(), "console errors: {errors:?}");
+    eprintln!("dashboard: {seen}");
+    let ds = stream.await.expect("stream");
+    check_policy(&ds, 21.0, 150.0);
+}
