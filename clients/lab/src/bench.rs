@@ -61,6 +61,8 @@ pub struct BenchConfig {
     /// beside this binary), e.g. an earlier build, to compare servers under the same load side by
     /// side.
     pub server_exe: Option<PathBuf>,
+    /// The torque profile the incremental load's streams open ("": the gate alone).
+    pub profile: String,
 }
 
 impl BenchConfig {
@@ -224,6 +226,10 @@ impl Counts {
 }
 
 pub async fn run(cfg: BenchConfig) -> anyhow::Result<Report> {
+    if load::PROFILE.set(cfg.profile.clone()).is_err() && load::PROFILE.get() != Some(&cfg.profile)
+    {
+        anyhow::bail!("a bench already ran in this process with another --profile");
+    }
     let exe = match &cfg.server_exe {
         Some(p) => p.clone(),
         None => server_beside_this_binary()?,

@@ -83,6 +83,11 @@ struct BenchArgs {
     /// earlier build, to compare two servers under the same load side by side.
     #[arg(long)]
     server_exe: Option<PathBuf>,
+    /// The torque profile the streams open (the server's controller beside the repository then
+    /// commands torque in every decision); "" for the gate alone. Run the bench with and without
+    /// it, interleaved, to measure the controller's cost.
+    #[arg(long, default_value = "")]
+    profile: String,
 }
 
 /// `rel` under the current directory or its nearest parent that has it, else `rel` itself.
@@ -138,6 +143,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         intra_threads: a.intra_threads,
         only: a.only,
         server_args: a.server_args,
+        profile: a.profile,
         server_exe: a.server_exe,
     };
     let report = runtime()?.block_on(run(cfg))?;

@@ -70,6 +70,15 @@ pub(super) const FLEET: Load = Load {
     pacing: Pacing::Staggered,
 };
 
+/// The torque profile the load's streams open (`exogate-lab bench --profile`; "": none), set
+/// once at the start of a run: the controller's cost is measured by running the same bench with
+/// and without it.
+pub(super) static PROFILE: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+
+fn profile() -> String {
+    PROFILE.get().cloned().unwrap_or_default()
+}
+
 /// Phase slots of a staggered load.
 pub(super) const PHASE_SLOTS: usize = 32;
 
@@ -113,13 +122,13 @@ pub(super) async fn run_level(
         let (tx, rx) = mpsc::channel::<pb::StreamRequest>(1024);
         tx.send(pb::StreamRequest {
             msg: Some(pb::stream_request::Msg::Open(pb::Open {
-                device_id: format!("bench-{d}"),
+                device_id: format!("exo-bench-{d}"),
                 model: model.into(),
                 version: 0,
                 channels: channel_names(),
                 sample_rate_hz: SAMPLE_RATE,
                 hop: hop as u32,
-                profile: String::new(),
+                profile: profile(),
             })),
         })
         .await?;
