@@ -65,3 +65,11 @@ def test_rust_and_python_evaluations_agree(test_split, tmp_path):
                 assert abs(a - b) <= tol, (name, subject, k, a, b)
         for act, ra in r["per_activity"].items():
             assert abs(ra["accuracy"] - p["per_activity"][act]["accuracy"]) <= 1.5 / ra["windows"], (name, act)
+    # The controller beside every model: phase, torque, impulse and limit counts agree within the
+    # tolerances exogate_train.cli.compare_eval documents (float32 kernel vs numpy).
+    from exogate_train.cli import compare_eval
+    full_rust, full_py = json.loads(rust_json.read_text()), json.loads(py_json.read_text())
+    assert full_rust["controller"] is not None and full_py["controller"] is not None
+    _, problems = compare_eval(full_rust, full_py)
+    assert not problems, problems
+

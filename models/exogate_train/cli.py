@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -54,6 +55,11 @@ def main(argv=None) -> int:
     e.add_argument("--json", help="write every figure to this JSON file")
     e.add_argument("--command", default=None, help="the command line to print in the markdown")
     e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--phase-model", help="the controller's phase model bundle (default: the newest version in "
+                                         "<repository>/../controller/phase/, skipped with a note when there is none)")
+    e.add_argument("--profile", help="the torque profile file (default: <repository>/../profiles/reference/1.json)")
+    e.add_argument("--no-controller", action="store_true", help="no controller figures (`controller` null, no `torque`)")
+    e.add_argument("--max-torque-nm", type=float, default=30.0, help="the server's torque cap (default 30)")
     v = sub.add_parser("validate", help="check a bundle as the server does (golden scores included)")
     v.add_argument("bundle", nargs="+")
     r = sub.add_parser("recalibrate", help="re-fit a bundle's calibration, val summary and golden windows on a "
@@ -71,6 +77,11 @@ def main(argv=None) -> int:
     c.add_argument("rust_json")
     c.add_argument("python_json")
     c.add_argument("--tol", type=float, default=1e-6)
+    c.add_argument("--controller-rel", type=float, default=None,
+                   help="relative tolerance of the controller's float figures (default CONTROLLER_REL, 1e-5)")
+    c.add_argument("--max-flips", type=int, default=None,
+                   help="(decision, leg) pairs per model whose limit may differ (a threshold flipped by the float32 "
+                        "kernel; default MAX_FLIPS, 4)")
     j = sub.add_parser("judge", help="judge existing bundles on a val split against the baseline (LOF on window "
                                      "mean/std, fitted on the same training windows); writes evaluation.judgement")
     j.add_argument("bundle", nargs="+")
@@ -128,11 +139,20 @@ def main(argv=None) -> int:
                 rc = 1
         return rc
     if args.cmd == "compare-eval":
-        worst, problems = compare_eval(json.loads(Path(args.rust_json).read_text()),
-                                       json.loads(Path(args.python_json).read_text()))
+        crel = CONTROLLER_REL if args.controller_rel is None else args.controller_rel
+        flips = MAX_FLIPS if args.max_flips is None else args.max_flips
+        worst, problems, ctl = compare_eval(json.loads(Path(args.rust_json).read_text()),
+                                            json.loads(Path(args.python_json).read_text()),
+                                            controller_rel=crel, max_flips=flips, details=True)
         for p in problems:
             print(p, file=sys.stderr)
         print(f"largest difference {worst:.3g} (tolerance {args.tol:g})")
+        if ctl:
+            for field, (diff, where, r) in sorted(ctl.items()):
+                print(f"controller: {field}: largest difference {diff:.3g}"
+                      + (f" (relative {r:.2g})" if r is not None else "") + f" ({where})")
+            print(f"controller tolerance: {crel:g} relative, plus what each threshold flip (at most {flips} per "
+                  f"model, from the limit counts) can move the torque figures")
         return 0 if worst <= args.tol and not problems else 1
     if args.cmd == "recalibrate":
         from .calibrate import recalibrate
@@ -327,9 +347,141 @@ def import_cmd(args, parser) -> int:
     return 0
 
 
-def compare_eval(rust: dict, py: dict) -> tuple[float, list[str]]:
+# The controller's figures come from the phase model's outputs, which the server computes with its
+# float32 incremental kernel and the Python side with a float64 numpy forward (models/README.md,
+# "Controller figures: Rust vs Python"). Measured on data/test, 5 models: the phase estimates differ
+# by <= 2.7e-6 of a stride, the spread by <= 1.3e-5, the stride frequency by <= 5.3e-6 Hz (the numpy
+# forward in float32 against float64), and every float figure of `exogate eval` and `exogate-train
+# evaluate` by <= 7.8e-7 of itself (the largest on a 0.14 N·m·s OOD impulse made of a few small
+# torques on the profile's steep rise; the phase RMSE <= 4e-8, the torque RMSE <= 1.4e-8) when no
+# threshold flips. But 58 (decision, leg) pairs have a spread within 1e-4 of max_phase_spread (the
+# closest 2.9e-6) and 13 an amplitude within 1e-4 of min_amplitude (2.7e-6), so the server's kernel
+# can flip a rare one. So:
+# - counts and what no threshold touches: exact (n, missing, id/assisted_decisions, max_disengaged_nm);
+# - float figures within CONTROLLER_REL of themselves (>= 10x the measured 7.8e-7) + CONTROLLER_ABS;
+# - torque figures in addition, per flip the limit counts show, the most one flip can move them
+#   (`_flip_allowance`), at most MAX_FLIPS flips per model.
+CONTROLLER_REL = 1e-5
+CONTROLLER_ABS = 1e-6  # in each figure's unit (N·m·s, %, s): figures at or near 0
+MAX_FLIPS = 4  # (decision, leg) pairs per model whose limit may differ because a threshold flipped
+
+
+def _close(a, b, rel: float, abs_: float) -> tuple[bool, float]:
+    if a is None or b is None:
+        return (a is None) == (b is None), 0.0 if (a is None) == (b is None) else float("inf")
+    d = abs(float(a) - float(b))
+    return d <= rel * max(abs(float(a)), abs(float(b))) + abs_, d
+
+
+def _flip_allowance(ctl: dict, hop: int, fs: float) -> tuple[float, float]:
+    """What one flipped threshold can change, from the profile file Python used: (N·m·s of OOD
+    impulse, N·m of torque error norm). A flip moves one leg's torque at one decision by at most the
+    smallest cap C; through the rise rate the next L = ceil(C / (rate * hop / fs)) decisions of that leg
+    may differ by at most C too. So the impulse moves by <= (1 + L) C hop / fs, and the vector of
+    torque errors by <= sqrt(1 + L) C in norm (the RMSE over n pairs by that / sqrt(n))."""
+    from .controller import load_profile
+
+    prof = load_profile(ctl["profile_file"])
+    cap = min(prof.peak_nm, prof.device_cap_nm, float(ctl.get("max_torque_nm", 30.0)))
+    chain = math.ceil(cap / (prof.rise_rate_nm_per_s * hop / fs))
+    return (1 + chain) * cap * hop / fs, math.sqrt(1 + chain) * cap
+
+
+def compare_controller(rust: dict, py: dict, r_models: dict, rel: float = CONTROLLER_REL,
+                       max_flips: int = MAX_FLIPS) -> tuple[list[str], dict]:
+    """The controller's figures (top-level `controller`, each model's `torque`), tolerances above.
+    Returns (problems, {field: (largest difference, where, relative or None)}); "flips" is the largest count per model
+    (half the sum of the limit counts' absolute differences)."""
+    problems: list[str] = []
+    worst: dict = {}
+
+    def note(field, d, where, r=None):
+        if field not in worst or d > worst[field][0]:
+            worst[field] = (d, where, r)
+
+    def check(field, a, b, where, extra=0.0):
+        ok, d = _close(a, b, rel, CONTROLLER_ABS + extra)
+        scale = max(abs(a or 0.0), abs(b or 0.0))
+        note(field, d, where, d / scale if scale > 0 and math.isfinite(d) else 0.0)
+        if not ok:
+            problems.append(f"controller: {where}: {field} {a} (Rust) vs {b} (Python)")
+
+    def exact(field, a, b, where):
+        note(field, 0.0 if a == b else (1.0 if isinstance(a, str) or isinstance(b, str) else abs((a or 0) - (b or 0))),
+             where)
+        if a != b:
+            problems.append(f"controller: {where}: {field} {a!r} (Rust) vs {b!r} (Python)")
+
+    rc, pc = rust.get("controller"), py.get("controller")
+    if (rc is None) != (pc is None):
+        problems.append(f"controller: {'Rust' if rc is None else 'Python'} has no controller figures")
+        return problems, worst
+    if rc is None:
+        return problems, worst
+    for k in ("phase_model", "profile"):
+        exact(k, rc.get(k), pc.get(k), "controller")
+    rp, pp = rc.get("phase") or {}, pc.get("phase") or {}
+    for a in sorted(set(rp) | set(pp)):
+        if a not in rp or a not in pp:
+            problems.append(f"controller: phase activity {a} only in the {'Python' if a in pp else 'Rust'} report")
+            continue
+        for k in ("n", "missing"):
+            exact(f"phase.{k}", rp[a].get(k), pp[a].get(k), f"phase {a}")
+        for k in ("left_rmse_pct", "right_rmse_pct", "rmse_pct"):
+            check(f"phase.{k}", rp[a].get(k), pp[a].get(k), f"phase {a}")
+    check("id_phase_rmse_pct", rc.get("id_phase_rmse_pct"), pc.get("id_phase_rmse_pct"), "controller")
+    hop, fs = int(py.get("hop") or rust.get("hop") or 10), float(py.get("sample_rate_hz") or 175.0)
+    per_impulse, per_norm = _flip_allowance(pc, hop, fs) if pc.get("profile_file") else (0.0, 0.0)
+    for name, p in py["results"].items():
+        r = r_models.get(name)
+        if r is None:
+            continue
+        rt, pt = r.get("torque"), p.get("torque")
+        if (rt is None) != (pt is None):
+            problems.append(f"{name}: torque only in the {'Python' if rt is None else 'Rust'} report")
+            continue
+        if rt is None:
+            continue
+        rl, pl = rt.get("limits") or {}, pt.get("limits") or {}
+        for k in sorted(set(rl) | set(pl)):
+            note("torque.limits", float(abs(int(rl.get(k, 0)) - int(pl.get(k, 0)))), f"{name} {k}")
+        if sum(int(v) for v in rl.values()) != sum(int(v) for v in pl.values()):
+            problems.append(f"controller: {name}: {sum(rl.values())} (decision, leg) limits (Rust) vs "
+                            f"{sum(pl.values())} (Python)")
+        flips = sum(abs(int(rl.get(k, 0)) - int(pl.get(k, 0))) for k in set(rl) | set(pl)) / 2
+        note("flips", flips, name)
+        if flips > max_flips:
+            problems.append(f"controller: {name}: the limit counts differ by {flips:g} (decision, leg) pairs "
+                            f"(at most {max_flips}): Rust {rl}, Python {pl}")
+        k = math.ceil(flips)
+        peak = pc.get("peak_nm") or 1.0
+        for pre in ("id", "assisted"):
+            if pre == "assisted" and "assisted_decisions" not in rt and "assisted_decisions" not in pt:
+                continue
+            exact(f"torque.{pre}_decisions", rt.get(f"{pre}_decisions"), pt.get(f"{pre}_decisions"), name)
+            n = max(int(pt.get(f"{pre}_decisions") or 0), 1)
+            check(f"torque.{pre}_rmse_pct_of_peak", rt.get(f"{pre}_rmse_pct_of_peak"),
+                  pt.get(f"{pre}_rmse_pct_of_peak"), name, k * per_norm / math.sqrt(n) / peak * 100.0)
+        check("torque.ood_impulse_total_nms", rt.get("ood_impulse_total_nms"), pt.get("ood_impulse_total_nms"), name,
+              k * per_impulse)
+        exact("torque.max_disengaged_nm", rt.get("max_disengaged_nm"), pt.get("max_disengaged_nm"), name)
+        for field, extra in (("ood_impulse_nms", k * per_impulse), ("ood_seconds", 0.0)):
+            ra, pa = rt.get(field) or {}, pt.get(field) or {}
+            for a in sorted(set(ra) | set(pa)):
+                if a not in ra or a not in pa:
+                    problems.append(f"controller: {name}: {field} {a} only in the "
+                                    f"{'Python' if a in pa else 'Rust'} report")
+                    continue
+                check(f"torque.{field}", ra[a], pa[a], f"{name} {a}", extra)
+    return problems, worst
+
+
+def compare_eval(rust: dict, py: dict, controller_rel: float = CONTROLLER_REL, max_flips: int = MAX_FLIPS,
+                 details: bool = False):
     """Largest absolute difference between the Rust and the Python reports (summary mean and std of
-    every metric, per-activity accuracy, window counts)."""
+    every metric, per-activity accuracy, window counts), and the problems found; the controller's
+    figures (compare_controller) add problems when outside their own tolerances. details=True also
+    returns compare_controller's {field: (largest difference, where, relative)}."""
     worst, problems = 0.0, []
     r_models = {m["model"]: m for m in rust.get("models", [])}
     for name, p in py["results"].items():
@@ -356,6 +508,12 @@ def compare_eval(rust: dict, py: dict) -> tuple[float, list[str]]:
     for name in r_models:
         if name not in py["results"]:
             problems.append(f"{name}: not in the Python report")
+    ctl: dict = {}
+    if "controller" in rust or "controller" in py:
+        cp, ctl = compare_controller(rust, py, r_models, controller_rel, max_flips)
+        problems += cp
+    if details:
+        return worst, problems, ctl
     return worst, problems
 
 
@@ -385,6 +543,11 @@ def evaluate_cmd(args) -> int:
         args.hop = samples_of(10 / 175, ds.sample_rate_hz)  # exogate eval's default_hop
     results, estimator_only = {}, {}
     refused = {}
+    ctl = None if args.no_controller else _controller_setup(args, ds)
+    if ctl is not None and isinstance(ctl, int):
+        return ctl
+    phase_trials: dict = {}  # window -> the gate-independent phase pass at those decision samples
+    first_window = None
     for b in find_bundles(Path(args.repository)):
         try:
             m = validate_bundle(b)
@@ -401,9 +564,26 @@ def evaluate_cmd(args) -> int:
             res = evaluate_filtered(fl, m["threshold"], lambda f, m=m: scorer_p(m, f))
             res.update(bundle=str(b), name=m["name"], version=m["version"], architecture=m["architecture"],
                        threshold=m["threshold"], calibration=m["calibration"], median_filter=n, hop=args.hop)
+            if checks and ctl is not None:
+                if m["window"] not in phase_trials:  # gate-independent: once (per window length)
+                    phase_trials[m["window"]] = _phase_trials(ctl, ds, m["window"], args.hop, not args.no_progress)
+                    first_window = m["window"] if first_window is None else first_window
+                res["torque"] = _torque(ctl, ds, tr, n, m, phase_trials[m["window"]], args)
             dest[m["name"]] = res
-    out = {"dataset_id": ds.dataset_id, "dataset_sha256": ds.sha256, "hop": args.hop, "results": results,
-           "estimator_only": estimator_only, "refused": refused, "duration_s": round(time.time() - t0, 1)}
+    out = {"dataset_id": ds.dataset_id, "dataset_sha256": ds.sha256, "sample_rate_hz": ds.sample_rate_hz,
+           "hop": args.hop, "results": results,
+           "estimator_only": estimator_only, "refused": refused}
+    if ctl is not None and first_window is not None:
+        from .controller import phase_report
+
+        per, pooled = phase_report(phase_trials[first_window])
+        out["controller"] = {"phase_model": ctl["model"].key, "profile": ctl["profile"].key, "phase": per,
+                             "id_phase_rmse_pct": pooled,
+                             "phase_model_dir": str(ctl["model_dir"]), "profile_file": str(ctl["profile_file"]),
+                             "max_torque_nm": args.max_torque_nm, "peak_nm": ctl["profile"].peak_nm}
+    else:
+        out["controller"] = None
+    out["duration_s"] = round(time.time() - t0, 1)
     if not results:
         print("exogate-train evaluate: no valid bundle to evaluate", file=sys.stderr)
         return 1
@@ -416,6 +596,78 @@ def evaluate_cmd(args) -> int:
 
         Path(args.json).write_text(json.dumps(json_clean(out), indent=1) + "\n")
     return 1 if refused else 0
+
+
+def _default_phase_model(repo: Path) -> Path | None:
+    root = repo.resolve().parent / "controller" / "phase"
+    if not root.is_dir():
+        return None
+    versions = sorted((v for v in root.iterdir() if v.is_dir() and v.name.isdigit()), key=lambda v: int(v.name))
+    return versions[-1] if versions else None
+
+
+def _controller_setup(args, ds):
+    """The phase model and the profile for `evaluate` (a dict), None to go without (defaults that
+    are not there, with a note), or an exit code (what was asked for does not load)."""
+    from .controller import ControllerError, PhaseModel, load_profile
+    from .phase import PhaseError
+
+    repo = Path(args.repository)
+    model_dir = Path(args.phase_model) if args.phase_model else _default_phase_model(repo)
+    profile_file = Path(args.profile) if args.profile else repo.resolve().parent / "profiles" / "reference" / "1.json"
+    asked = bool(args.phase_model or args.profile)
+    if model_dir is None or not (model_dir / "manifest.json").is_file() or not profile_file.is_file():
+        what = f"no phase model in {repo.resolve().parent / 'controller' / 'phase'}" if model_dir is None else (
+            f"{model_dir} has no manifest.json" if not (model_dir / "manifest.json").is_file() else f"no {profile_file}")
+        if asked:
+            print(f"exogate-train evaluate: {what}", file=sys.stderr)
+            return 2
+        print(f"exogate-train evaluate: no controller figures ({what}; --phase-model / --profile)", file=sys.stderr)
+        return None
+    try:
+        model = PhaseModel(model_dir)
+        profile = load_profile(profile_file)
+    except (PhaseError, ControllerError, OSError, KeyError, ValueError) as ex:
+        print(f"exogate-train evaluate: {ex}", file=sys.stderr)
+        return 2
+    missing = [c for c in model.channels if c not in ds.channel_names]
+    why = (f"the dataset has no channel {missing[0]!r} that the phase model {model.key} takes" if missing else
+           f"the phase model {model.key} runs at {model.fs} Hz, the dataset at {ds.sample_rate_hz} Hz"
+           if abs(model.fs - ds.sample_rate_hz) > 1e-6 * model.fs else None)
+    if why:
+        if asked:
+            print(f"exogate-train evaluate: {why}", file=sys.stderr)
+            return 2
+        print(f"exogate-train evaluate: no controller figures ({why})", file=sys.stderr)
+        return None
+    return {"model": model, "profile": profile, "model_dir": model_dir, "profile_file": profile_file}
+
+
+def _phase_trials(ctl, ds, window: int, hop: int, progress: bool):
+    from .controller import trial_phase
+
+    it = ds.trials
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="phase model", unit="trial", mininterval=5)
+    return [trial_phase(ctl["model"], ds, t, window, hop) for t in it]
+
+
+def _torque(ctl, ds, trials_scores, median_n: int, m: dict, phase_trials, args) -> dict:
+    """One model's `torque`: its verdicts through the hold and ramp, then the controller."""
+    from .controller import engage_trial, torque_report
+    from .evaluation import filter_trial
+
+    engaged = []
+    for ts, tp in zip(trials_scores, phase_trials):
+        if len(tp.rows) != len(ts.scores):
+            raise RuntimeError(f"model {m['name']}: {len(ts.scores)} windows, the phase pass has {len(tp.rows)}")
+        f, keep = filter_trial(ts.scores, ts.fault, median_n)
+        engaged.append(engage_trial(ts.scores, ts.fault, f, keep, m["threshold"], tp.seqs, ds.sample_rate_hz,
+                                    m.get("decision")))
+    return torque_report(phase_trials, engaged, ctl["profile"], ds.sample_rate_hz, args.hop,
+                         max_torque_nm=args.max_torque_nm)
 
 
 def _fmt(s: dict | None, pct: bool, digits: int) -> str:
@@ -499,9 +751,37 @@ def render_markdown(out: dict, command: str | None) -> str:
         text += (f"\n### {title}\n\n{first['windows']} evaluated windows, {100 * (first['ood_fraction'] or 0):.1f} % OOD, "
                  f"{first.get('refused_windows', 0)} refused.\n\n" + "\n".join(lines)
                  + "\n\nPer-activity accuracy (%), pooled over the test subjects:\n\n" + "\n".join(act_lines) + "\n")
+    text += _controller_markdown(out)
     if command:
         text += f"\nRegenerate with:\n\n```\n{command}\n```\n"
     return text + PAPER
+
+
+def _controller_markdown(out: dict) -> str:
+    c = out.get("controller")
+    if not c:
+        return ""
+    f = lambda v, d=2: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
+    lines = [f"\n### The base controller (phase model `{c['phase_model']}`, profile `{c['profile']}`)\n",
+             "Circular phase RMSE (% of stride) at every decision sample, ID activities:\n",
+             "| activity | left | right | both | (decision, leg) | missing |", "|---|---|---|---|---|---|"]
+    for a, v in c["phase"].items():
+        lines.append(f"| {a} | {f(v['left_rmse_pct'])} | {f(v['right_rmse_pct'])} | {f(v['rmse_pct'])} | {v['n']} | "
+                     f"{v['missing']} |")
+    lines.append(f"| all ID | | | {f(c['id_phase_rmse_pct'])} | | |")
+    lines += ["", "Torque through each gate (RMSE against the profile at the true phase, % of the profile's peak; "
+                  "OOD impulse in N·m·s):", "",
+              "| method | ID RMSE | assisted at full scale | OOD impulse | OOD s | phase spread | stride period | "
+              "backwards | rise rate |", "|---|---|---|---|---|---|---|---|---|"]
+    for n, r in out["results"].items():
+        t = r.get("torque")
+        if not t:
+            continue
+        lim = t["limits"]
+        lines.append(f"| {n} | {f(t['id_rmse_pct_of_peak'])} | {f(t.get('assisted_rmse_pct_of_peak'))} | "
+                     f"{f(t['ood_impulse_total_nms'], 1)} | {f(sum(t['ood_seconds'].values()), 1)} | "
+                     f"{lim['phase_spread']} | {lim['stride_period']} | {lim['backwards']} | {lim['rise_rate']} |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

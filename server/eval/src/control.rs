@@ -126,6 +126,11 @@ pub struct TorqueReport {
     /// own tracking (phase error and rise rate), without what disengagements and ramps cost.
     pub assisted_rmse_pct_of_peak: f64,
     pub assisted_decisions: usize,
+    /// The same over the ID decisions after each trial's first at full torque scale: every ID
+    /// decision but the stream's start (warm-up, hold and ramp, which a stream pays once);
+    /// false disengagements and their ramps count.
+    pub engaged_rmse_pct_of_peak: f64,
+    pub engaged_decisions: usize,
     pub ood_impulse_nms: BTreeMap<String, f64>,
     pub ood_impulse_total_nms: f64,
     pub ood_seconds: BTreeMap<String, f64>,
@@ -141,6 +146,10 @@ pub struct ControlSums {
     id_n: usize,
     full_sq: f64,
     full_n: usize,
+    engaged_sq: f64,
+    engaged_n: usize,
+    /// Whether the current trial has had a decision at full torque scale.
+    engaged: bool,
     impulse: BTreeMap<String, f64>,
     ood_s: BTreeMap<String, f64>,
     max_disengaged: f64,
@@ -156,6 +165,11 @@ pub struct Truth<'a> {
 }
 
 impl ControlSums {
+    /// A new trial begins (its stream starts over: warm-up, hold, ramp).
+    pub fn start_trial(&mut self) {
+        self.engaged = false;
+    }
+
     /// Adds one decision and its command.
     pub fn add(
         &mut self,
@@ -165,6 +179,7 @@ impl ControlSums {
         profile: &TorqueProfile,
         held_s: f64,
     ) {
+        self.engaged |= d.assist && d.torque_scale >= 1.0;
         for (k, (leg, l)) in Leg::BOTH.into_iter().zip(cmd.legs()).enumerate() {
             *self.limits.entry(l.limit.as_str()).or_default() += 1;
             if !d.assist {
@@ -193,6 +208,10 @@ impl ControlSums {
                     self.full_sq += e2;
                     self.full_n += 1;
                 }
+                if self.engaged {
+                    self.engaged_sq += e2;
+                    self.engaged_n += 1;
+                }
             }
         }
         if truth.ood {
@@ -216,6 +235,8 @@ impl ControlSums {
             id_decisions: self.id_n,
             assisted_rmse_pct_of_peak: rmse(self.full_sq, self.full_n),
             assisted_decisions: self.full_n,
+            engaged_rmse_pct_of_peak: rmse(self.engaged_sq, self.engaged_n),
+            engaged_decisions: self.engaged_n,
             ood_impulse_total_nms: self.impulse.values().sum(),
             ood_impulse_nms: self.impulse.clone(),
             ood_seconds: self.ood_s.clone(),

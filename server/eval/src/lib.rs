@@ -351,6 +351,17 @@ pub fn evaluate_model(
     let mut filter_len = 0;
     let mut control = ControlSums::default();
     let held_s = cfg.hop as f64 / m.sample_rate_hz;
+    // The controller takes the stream's samples in the gate model's channel order: only where
+    // the phase model takes that very input (as the server refuses a profile otherwise).
+    let controller = cfg.controller.as_ref().filter(|c| {
+        let p = &c.phase.manifest;
+        let same = p.channels.iter().map(|c| &c.name).eq(m.channels.iter().map(|c| &c.name))
+            && (p.sample_rate_hz - m.sample_rate_hz).abs() <= 1e-6 * m.sample_rate_hz;
+        if !same {
+            tracing::warn!(model = %m.name, phase_model = %c.phase.key(), "the phase model takes other channels or another rate: no controller for this model");
+        }
+        same
+    });
     for i in 0..ds.index.trials.len() {
         let trial = ds.load_trial(i)?;
         let labels = trial.labels.as_ref().with_context(|| {
@@ -372,11 +383,12 @@ pub fn evaluate_model(
             trial.seq.as_deref(),
             cfg.hop,
             cfg.batch,
-            cfg.controller.as_ref(),
+            controller,
         )?;
         filter_len = m.median_len(cfg.hop);
+        control.start_trial();
         for (d, cmd) in decisions {
-            if let (Some(cmd), Some(c)) = (&cmd, &cfg.controller) {
+            if let (Some(cmd), Some(c)) = (&cmd, controller) {
                 let t = match &trial.seq {
                     Some(seq) => seq.partition_point(|&s| s < d.seq),
                     None => d.seq as usize,
@@ -525,7 +537,7 @@ pub fn evaluate_model(
             false_disengage,
             raw_auroc,
             per_activity,
-            torque: cfg.controller.as_ref().map(|c| control.torque(&c.profile)),
+            torque: controller.map(|c| control.torque(&c.profile)),
         },
         rows,
         control,
@@ -592,6 +604,7 @@ pub fn evaluate(cfg: &EvalConfig) -> anyhow::Result<EvalReport> {
             .with_context(|| format!("evaluating {}", dir.display()))?;
         // The phase is the gate's business of no model: the first model's pass reports it.
         if controller.is_none()
+            && report.torque.is_some()
             && let Some(c) = &cfg.controller
         {
             controller = Some(control.controller(c));
@@ -734,18 +747,19 @@ fn control_markdown(s: &mut String, c: &ControllerReport, models: &[ModelReport]
     );
     let _ = writeln!(
         s,
-        "| method | torque RMSE, ID (% of peak) | while assisting at full scale | OOD impulse (N·m·s) | per OOD minute | disengaged max (N·m) |"
+        "| method | torque RMSE, ID (% of peak) | after the stream's first full engagement | while assisting at full scale | OOD impulse (N·m·s) | per OOD minute | disengaged max (N·m) |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
     for m in models {
         if let Some(t) = &m.torque {
             let ood_min = t.ood_seconds.values().sum::<f64>() / 60.0;
             let _ = writeln!(
                 s,
-                "| {} v{} | {:.1} | {:.1} | {:.1} | {:.2} | {} |",
+                "| {} v{} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {} |",
                 m.model,
                 m.version,
                 t.id_rmse_pct_of_peak,
+                t.engaged_rmse_pct_of_peak,
                 t.assisted_rmse_pct_of_peak,
                 t.ood_impulse_total_nms,
                 t.ood_impulse_total_nms / ood_min.max(f64::MIN_POSITIVE),
