@@ -455,8 +455,8 @@ def compare_controller(rust: dict, py: dict, r_models: dict, rel: float = CONTRO
                             f"(at most {max_flips}): Rust {rl}, Python {pl}")
         k = math.ceil(flips)
         peak = pc.get("peak_nm") or 1.0
-        for pre in ("id", "assisted"):
-            if pre == "assisted" and "assisted_decisions" not in rt and "assisted_decisions" not in pt:
+        for pre in ("id", "assisted", "engaged"):
+            if pre != "id" and f"{pre}_decisions" not in rt and f"{pre}_decisions" not in pt:
                 continue
             exact(f"torque.{pre}_decisions", rt.get(f"{pre}_decisions"), pt.get(f"{pre}_decisions"), name)
             n = max(int(pt.get(f"{pre}_decisions") or 0), 1)
