@@ -164,7 +164,9 @@ impl Default for ControllerConfig {
     fn default() -> Self {
         Self {
             max_torque_nm: 30.0,
-            max_pending: 8192,
+            // 11.7 s at 175 Hz: far more than a stream's real-time budget lets it send ahead of
+            // its decisions (a window and --burst-s), about 100 KB of estimates at most.
+            max_pending: 1024,
             min_amplitude: 0.5,
         }
     }

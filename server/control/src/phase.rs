@@ -157,6 +157,11 @@ impl PhaseModel {
         self.manifest.channels.len()
     }
 
+    /// The step kernel the model runs on (chosen from the CPU at load).
+    pub fn kernel_name(&self) -> &'static str {
+        self.tcn.kernel().name()
+    }
+
     pub fn sample_rate_hz(&self) -> f64 {
         self.manifest.sample_rate_hz
     }
@@ -484,7 +489,8 @@ fn legs_of(out: &[f32], branches: usize) -> [LegPhase; 2] {
             let (sb, cb) = (f64::from(b[k]), f64::from(b[2 + k]));
             s += sb;
             c += cb;
-            let norm = sb.hypot(cb);
+            // Branch outputs are tanh'd into [-1, 1]: no overflow for the plain sqrt.
+            let norm = (sb * sb + cb * cb).sqrt();
             if norm > 0.0 {
                 us += sb / norm;
                 uc += cb / norm;
@@ -492,13 +498,14 @@ fn legs_of(out: &[f32], branches: usize) -> [LegPhase; 2] {
         }
         let n = branches as f64;
         let (s, c) = (s / n, c / n);
-        let r = (us / n).hypot(uc / n).clamp(1e-12, 1.0);
+        let (us, uc) = (us / n, uc / n);
+        let r = (us * us + uc * uc).sqrt().clamp(1e-12, 1.0);
         let phase = (s.atan2(c) / tau).rem_euclid(1.0);
         LegPhase {
             // rem_euclid of a tiny negative angle rounds up to 1.0
             phase: if phase >= 1.0 { 0.0 } else { phase },
             spread: (-2.0 * r.ln()).sqrt() / tau,
-            amplitude: s.hypot(c),
+            amplitude: (s * s + c * c).sqrt(),
             stride_hz: None,
         }
     };

@@ -451,7 +451,14 @@ impl TcnModel {
                 }
             }
             {
-                let rings: Vec<&[f32]> = states.iter().map(|st| &st.rings[l][..]).collect();
+                // A block holds at most STEP_BLOCK streams: their rings on the stack, no
+                // allocation per layer (measurable for small models stepped one stream at a
+                // time, as the controller's phase model is).
+                let mut block_rings: [&[f32]; STEP_BLOCK] = [&[]; STEP_BLOCK];
+                for (slot, st) in block_rings.iter_mut().zip(states.iter()) {
+                    *slot = &st.rings[l][..];
+                }
+                let rings = &block_rings[..n];
                 for g in 0..layer.groups {
                     for ob in 0..layer.blocks {
                         let o0 = g * layer.gout + ob * LANES;
@@ -459,7 +466,7 @@ impl TcnModel {
                             self.kernel,
                             &layer.panel(g, ob),
                             kernel::Io {
-                                rings: &rings,
+                                rings,
                                 taps: &scratch.taps,
                                 k,
                                 in_off: g * layer.cin,
