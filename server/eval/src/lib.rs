@@ -388,29 +388,26 @@ pub fn evaluate_model(
         filter_len = m.median_len(cfg.hop);
         control.start_trial();
         for (d, cmd) in decisions {
-            if let (Some(cmd), Some(c)) = (&cmd, controller) {
-                let t = match &trial.seq {
-                    Some(seq) => seq.partition_point(|&s| s < d.seq),
-                    None => d.seq as usize,
+            // Row of the decision's last sample (the seq column, when present, maps seq to row).
+            let t = match &trial.seq {
+                Some(seq) => seq.partition_point(|&s| s < d.seq),
+                None => d.seq as usize,
+            };
+            if let (Some(cmd), Some(c)) = (&cmd, controller)
+                && t < labels.ood.len()
+            {
+                let truth = Truth {
+                    activity: &labels.activity[t],
+                    ood: labels.ood[t],
+                    phase: [labels.l_phase[t], labels.r_phase[t]],
                 };
-                if t < labels.ood.len() {
-                    let truth = Truth {
-                        activity: &labels.activity[t],
-                        ood: labels.ood[t],
-                        phase: [labels.l_phase[t], labels.r_phase[t]],
-                    };
-                    control.add(&d, cmd, truth, &c.profile, held_s);
-                }
+                control.add(&d, cmd, truth, &c.profile, held_s);
             }
-            if let Some(score) = d.score {
-                let t = match &trial.seq {
-                    Some(seq) => seq.partition_point(|&s| s < d.seq),
-                    None => d.seq as usize,
-                };
-                if let Some(&label) = labels.ood.get(t) {
-                    raw_scores.push(score);
-                    raw_labels.push(label);
-                }
+            if let Some(score) = d.score
+                && let Some(&label) = labels.ood.get(t)
+            {
+                raw_scores.push(score);
+                raw_labels.push(label);
             }
             let (pred, p) = match d.reason {
                 Reason::WarmUp => continue,
@@ -419,11 +416,6 @@ pub fn evaluate_model(
                     (Some(o), Some(p)) => (o, p),
                     _ => bail!("decision without a verdict: {d:?}"),
                 },
-            };
-            // Row of the decision's last sample (the seq column, when present, maps seq to row).
-            let t = match &trial.seq {
-                Some(seq) => seq.partition_point(|&s| s < d.seq),
-                None => d.seq as usize,
             };
             if t >= labels.ood.len() {
                 bail!(

@@ -115,18 +115,35 @@ fn open(device: &str, model: &str, profile: &str) -> pb::StreamRequest {
     }
 }
 
-/// Streams `data` (row-major, 16 channels) and returns every decision until the stream ends.
+/// Streams `data` (row-major, 16 channels) as fast as it goes and returns every decision until
+/// the stream ends.
 async fn stream(
     server: &exogate::server::RunningServer,
     first: pb::StreamRequest,
     data: &[f32],
 ) -> Result<Vec<pb::Decision>, tonic::Status> {
+    stream_at(server, first, data, None).await
+}
+
+/// [`stream`], paced at `speed` x real time when given (so that something can happen
+/// mid-stream).
+async fn stream_at(
+    server: &exogate::server::RunningServer,
+    first: pb::StreamRequest,
+    data: &[f32],
+    speed: Option<f64>,
+) -> Result<Vec<pb::Decision>, tonic::Status> {
     let mut c = client(server).await;
     let mut s = exogate_testkit::open(&mut c, first).await?;
     let tx = s.tx.clone();
     let data = data.to_vec();
+    let period = speed.map(|x| Duration::from_secs_f64(25.0 / RATE / x));
     let sender = tokio::spawn(async move {
+        let mut tick = period.map(tokio::time::interval);
         for (i, chunk) in data.chunks(16 * 25).enumerate() {
+            if let Some(t) = &mut tick {
+                t.tick().await;
+            }
             if tx
                 .send(frames(i as u64 * 25, chunk.to_vec()))
                 .await
@@ -575,42 +592,15 @@ async fn a_stream_that_fails_ends_on_zero_torque() {
     assert_ne!(status.code(), Code::Ok);
 }
 
-/// `stream`, paced at `speed` x real time (so that something can happen mid-stream).
 async fn paced(
     server: &exogate::server::RunningServer,
     first: pb::StreamRequest,
     data: &[f32],
     speed: f64,
 ) -> Vec<pb::Decision> {
-    let mut c = client(server).await;
-    let mut s = exogate_testkit::open(&mut c, first).await.expect("open");
-    let tx = s.tx.clone();
-    let data = data.to_vec();
-    let period = Duration::from_secs_f64(25.0 / RATE / speed);
-    let sender = tokio::spawn(async move {
-        let mut tick = tokio::time::interval(period);
-        for (i, chunk) in data.chunks(16 * 25).enumerate() {
-            tick.tick().await;
-            if tx
-                .send(frames(i as u64 * 25, chunk.to_vec()))
-                .await
-                .is_err()
-            {
-                return;
-            }
-        }
-    });
-    drop(s.tx);
-    let mut out = Vec::new();
-    while let Some(d) = tokio::time::timeout(Duration::from_secs(60), s.rx.message())
+    stream_at(server, first, data, Some(speed))
         .await
-        .expect("a decision within 60 s")
-        .expect("stream healthy")
-    {
-        out.push(d);
-    }
-    sender.await.expect("sender");
-    out
+        .expect("stream")
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
