@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from . import scoring
+from .jsonio import json_clean  # noqa: F401  (re-exported: the bundle writers' strict JSON)
 from .data import standardise
 
 FORMAT = "exogate-bundle"
@@ -24,21 +25,6 @@ class BundleError(ValueError):
 
 def _fail(where: Path, msg: str):
     raise BundleError(f"{where}: {msg}")
-
-
-def json_clean(o):
-    """NaN/inf -> null, numpy scalars -> Python (strict JSON for the Rust reader)."""
-    if isinstance(o, dict):
-        return {str(k): json_clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [json_clean(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return json_clean(o.tolist())
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (float, np.floating)):
-        return float(o) if math.isfinite(o) else None
-    return o
 
 
 def write_manifest(bundle_dir: Path, manifest: dict) -> None:

@@ -336,7 +336,7 @@ class PhaseModel:
         """Standardised [C, T] -> branch outputs [T, B, 4], zero history before sample 0."""
         if self.dtype == np.float64:
             return phase_mod.numpy_forward(self.branches, self.b["spec"], xs[None])[0]
-        return _forward_dtype(self.branches, self.b["spec"], xs[None], self.dtype)[0]
+        return phase_mod.numpy_forward(self.branches, self.b["spec"], xs[None], self.dtype)[0]
 
     def estimates(self, x: np.ndarray, seq=None) -> Estimates:
         """A trial's raw samples [C, T] (this model's channel order) -> the tracker's estimates."""
@@ -353,26 +353,6 @@ class PhaseModel:
         for a, b in zip(starts, starts[1:] + [n]):
             outs[a:b] = self.forward(xs[:, a:b].astype(np.float32)).astype(np.float32)  # the kernel's f32 outputs
         return track_outputs(outs, self.rf, self.fs, seq_a, clean)
-
-
-def _forward_dtype(branches, spec, x, dtype):
-    """phase.numpy_forward in another precision (to measure what float32 arithmetic changes)."""
-    x = np.asarray(x, dtype)
-    n, _, t = x.shape
-    k = spec["kernel"]
-    outs = []
-    for br in branches:
-        h = x
-        for (wc, bias, scale, shift), d in zip(br["layers"], spec["dilations"]):
-            hp = np.concatenate([np.zeros((n, h.shape[1], (k - 1) * d), dtype), h], axis=2)
-            y = np.broadcast_to(bias[None, :, None], (n, wc.shape[0], t)).astype(dtype)
-            for j in range(k):
-                y += np.matmul(wc[:, :, j], hp[:, :, j * d:j * d + t])
-            h = scale[None, :, None] * np.maximum(y, dtype(0)) + shift[None, :, None]
-        hw, hb = br["head"]
-        z = np.einsum("hf,nft->nth", hw, h) + hb
-        outs.append(np.tanh(z) if spec["tanh"] else z)
-    return np.stack(outs, axis=2)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .jsonio import json_clean
+
 from . import __version__
 from .data import (Dataset, channel_bounds, fit_scaler, load_dataset, standardise, window_ends, window_faults,
                    window_gaps)
@@ -159,22 +161,23 @@ def unpack_weights(w: np.ndarray, spec: dict) -> list[dict]:
     return out
 
 
-def numpy_forward(branches: list[dict], spec: dict, x: np.ndarray) -> np.ndarray:
+def numpy_forward(branches: list[dict], spec: dict, x: np.ndarray, dtype=np.float64) -> np.ndarray:
     """x [N, C, T] standardised -> [N, T, B, H]: the branch outputs at every sample t with zero
     history before sample 0 (each layer's input zero-padded on the left by (K - 1) d), i.e.
-    TCNBranch.forward(full=True) of the window x[..., :t + 1]. float64."""
-    x = np.asarray(x, np.float64)
+    TCNBranch.forward(full=True) of the window x[..., :t + 1]. float64 unless `dtype` says
+    otherwise (float32 measures what the server's float arithmetic changes)."""
+    x = np.asarray(x, dtype)
     n, _, t = x.shape
     k = spec["kernel"]
     outs = []
     for br in branches:
         h = x
         for (wc, bias, scale, shift), d in zip(br["layers"], spec["dilations"]):
-            hp = np.concatenate([np.zeros((n, h.shape[1], (k - 1) * d)), h], axis=2)
-            y = np.broadcast_to(bias[None, :, None], (n, wc.shape[0], t)).copy()
+            hp = np.concatenate([np.zeros((n, h.shape[1], (k - 1) * d), dtype), h], axis=2)
+            y = np.broadcast_to(bias[None, :, None], (n, wc.shape[0], t)).astype(dtype)
             for j in range(k):
                 y += np.matmul(wc[:, :, j], hp[:, :, j * d:j * d + t])
-            h = scale[None, :, None] * np.maximum(y, 0.0) + shift[None, :, None]
+            h = scale[None, :, None] * np.maximum(y, dtype(0)) + shift[None, :, None]
         hw, hb = br["head"]
         z = np.einsum("hf,nft->nth", hw, h) + hb
         outs.append(np.tanh(z) if spec["tanh"] else z)
@@ -325,23 +328,6 @@ def evaluate_dataset(bundle: dict, ds: Dataset, hop: int = 1, all_windows: bool 
     out = {"dataset_id": ds.dataset_id, "dataset_sha256": ds.sha256, "window": w, "hop": hop}
     out.update(phase_figures(res))
     return out
-
-
-def json_clean(o):
-    """NaN/inf -> null, numpy scalars -> Python (strict JSON; bundle.json_clean without its imports)."""
-    if isinstance(o, dict):
-        return {str(k): json_clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [json_clean(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return json_clean(o.tolist())
-    if isinstance(o, (bool, np.bool_)):
-        return bool(o)
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, (float, np.floating)):
-        return float(o) if math.isfinite(o) else None
-    return o
 
 
 def write_json(path: str | Path, obj) -> None:
