@@ -222,6 +222,15 @@ async fn oversized_message_is_refused_with_the_configured_limit() {
     let mut s = open_default(&server, 1).await;
     // 20,000 samples x 16 floats = 1.28 MB > 64 KiB.
     s.tx.send(frames(0, vec![0.1; 16 * 20_000])).await.unwrap();
+    // The stream cannot go on: its last word disengages and says why, then the status.
+    let last = tokio::time::timeout(Duration::from_secs(30), s.rx.message())
+        .await
+        .unwrap()
+        .expect("a last decision before the status")
+        .expect("a decision");
+    assert!(!last.assist, "{last:?}");
+    assert_eq!(reason(&last), pb::Reason::InvalidInput);
+    assert!(last.detail.contains("too large"), "{}", last.detail);
     let err = tokio::time::timeout(Duration::from_secs(30), s.rx.message())
         .await
         .unwrap()
