@@ -10,6 +10,8 @@
 //! | `SetDefault`     | `POST /v1/models/{name}/default` `{"version": N}`|
 //! | `SetRouting`     | `PUT /v1/routing` `{"groups": {...}}`            |
 //! | (routing)        | `GET /v1/routing`, `POST /v1/routing/reload`     |
+//! | `ListProfiles`   | `GET /v1/profiles` (`crate::profiles`)           |
+//! | `PublishProfile` | `POST /v1/profiles` (the profile's JSON)         |
 //!
 //! Writes need `authorization: Bearer <token>`; reads too when `protect_read` is set. Without a
 //! configured token the writes are refused outright (PERMISSION_DENIED / 403): a server nobody
@@ -30,6 +32,7 @@ use tonic::{Request, Status};
 
 use crate::auth::{AdminAuth, Denied};
 use crate::http_state::HttpState;
+use exogate_core::controllers::{Controllers, PublishError};
 use exogate_core::metrics::Metrics;
 use exogate_core::registry::{LifecycleError, LifecycleErrorKind, ModelStatus, Registry};
 use exogate_core::routing::Group;
@@ -87,6 +90,19 @@ pub struct ModelsService {
     pub registry: Arc<Registry>,
     pub auth: AdminAuth,
     pub metrics: Metrics,
+    /// The base controller's phase model and torque profiles.
+    pub controllers: Arc<Controllers>,
+}
+
+/// The wire form of a published profile version.
+fn profile_to_pb(p: &exogate_control::TorqueProfile) -> pb::TorqueProfileStatus {
+    pb::TorqueProfileStatus {
+        name: p.name.clone(),
+        version: p.version,
+        devices: p.devices.clone(),
+        peak_nm: p.peak_nm(),
+        json: serde_json::to_string(p).expect("a profile serialises"),
+    }
 }
 
 impl ModelsService {
@@ -227,6 +243,49 @@ impl pb::models_server::Models for ModelsService {
         Ok(tonic::Response::new(groups_to_pb(
             &self.registry.snapshot().groups,
         )))
+    }
+
+    async fn list_profiles(
+        &self,
+        request: Request<pb::ListProfilesRequest>,
+    ) -> Result<tonic::Response<pb::ListProfilesResponse>, Status> {
+        self.authorize("list_profiles", &request, false)?;
+        let c = &self.controllers;
+        let set = c.profiles();
+        Ok(tonic::Response::new(pb::ListProfilesResponse {
+            phase_model: c.phase().map(|m| m.key()).unwrap_or_default(),
+            max_torque_nm: c.config().max_torque_nm,
+            profiles: set.iter().map(|p| profile_to_pb(p)).collect(),
+            refused: set.refused.iter().map(ToString::to_string).collect(),
+        }))
+    }
+
+    async fn publish_profile(
+        &self,
+        request: Request<pb::PublishProfileRequest>,
+    ) -> Result<tonic::Response<pb::TorqueProfileStatus>, Status> {
+        self.authorize("publish_profile", &request, true)?;
+        let json = request.into_inner().json;
+        let c = self.controllers.clone();
+        let r = tokio::task::spawn_blocking(move || c.publish(&json))
+            .await
+            .map_err(|e| Status::internal(format!("admin task failed: {e}")))?;
+        match r {
+            Ok(p) => Ok(tonic::Response::new(profile_to_pb(&p))),
+            Err(e) => {
+                self.metrics
+                    .admin_requests
+                    .with_label_values(&["publish_profile", "error"])
+                    .inc();
+                let m = e.to_string();
+                Err(match e {
+                    PublishError::NoDirectory => Status::failed_precondition(m),
+                    PublishError::Invalid(_) => Status::invalid_argument(m),
+                    PublishError::NotNewer { .. } => Status::already_exists(m),
+                    PublishError::Write { .. } => Status::internal(m),
+                })
+            }
+        }
     }
 }
 

@@ -298,6 +298,7 @@ impl RunningServer {
             registry: registry.clone(),
             auth: cfg.admin.clone(),
             metrics: metrics.clone(),
+            controllers: controllers.clone(),
         });
         let limits = cfg.limits;
         let mut builder = limits.grpc_server();

@@ -797,3 +797,86 @@ async fn the_dashboard_draws_each_devices_torque_in_headless_chromium() {
     let ds = stream.await.expect("stream");
     check_policy(&ds, 21.0, 150.0);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn profiles_are_listed_and_published_over_grpc_too() {
+    const TOKEN: &str = "grpc-profiles-admin-token-0123456789abcdef";
+    let dir = tempfile::tempdir().expect("tempdir");
+    let repo = small_repository(dir.path());
+    let pdir = dir.path().join("profiles");
+    write_profile(&pdir, "walker", 1, serde_json::json!({}));
+    let mut cfg = exogate_testkit::config(&repo);
+    cfg.admin = exogate::auth::AdminAuth::new(Some(TOKEN.into()), false).expect("token");
+    cfg.controller = ControllerSetup {
+        phase_model: Some(phase_model()),
+        profiles: Some(pdir.clone()),
+        config: Default::default(),
+    };
+    let server = start(cfg).await;
+    let mut admin =
+        pb::models_client::ModelsClient::connect(format!("http://{}", server.grpc_addr))
+            .await
+            .expect("connect");
+    let listed = admin
+        .list_profiles(pb::ListProfilesRequest {})
+        .await
+        .expect("reads are open")
+        .into_inner();
+    assert_eq!(listed.phase_model, "gait-phase@1");
+    assert_eq!(listed.max_torque_nm, 30.0);
+    assert_eq!(listed.profiles.len(), 1);
+    assert_eq!(
+        (listed.profiles[0].name.as_str(), listed.profiles[0].version),
+        ("walker", 1)
+    );
+    assert!((listed.profiles[0].peak_nm - 21.0).abs() < 1e-9);
+    let mut v2 = reference();
+    v2["name"] = "walker".into();
+    v2["version"] = 2.into();
+    let publish = |json: String, token: Option<&str>| {
+        let mut r = tonic::Request::new(pb::PublishProfileRequest { json });
+        if let Some(t) = token {
+            r.metadata_mut().insert(
+                "authorization",
+                format!("Bearer {t}").parse().expect("ascii"),
+            );
+        }
+        r
+    };
+    let e = admin
+        .publish_profile(publish(v2.to_string(), None))
+        .await
+        .expect_err("the admin token is needed");
+    assert_eq!(e.code(), Code::Unauthenticated);
+    let p = admin
+        .publish_profile(publish(v2.to_string(), Some(TOKEN)))
+        .await
+        .expect("published")
+        .into_inner();
+    assert_eq!((p.name.as_str(), p.version), ("walker", 2));
+    assert!(pdir.join("walker/2.json").is_file());
+    let e = admin
+        .publish_profile(publish(v2.to_string(), Some(TOKEN)))
+        .await
+        .expect_err("not newer");
+    assert_eq!(e.code(), Code::AlreadyExists, "{e:?}");
+    let mut bad = v2.clone();
+    bad["version"] = 3.into();
+    bad["device_cap_nm"] = (-1.0).into();
+    let e = admin
+        .publish_profile(publish(bad.to_string(), Some(TOKEN)))
+        .await
+        .expect_err("invalid");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("device_cap_nm"), "{}", e.message());
+    let versions: Vec<u32> = admin
+        .list_profiles(pb::ListProfilesRequest {})
+        .await
+        .expect("list")
+        .into_inner()
+        .profiles
+        .iter()
+        .map(|p| p.version)
+        .collect();
+    assert_eq!(versions, [1, 2]);
+}
