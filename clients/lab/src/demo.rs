@@ -205,14 +205,9 @@ pub async fn run(
     fc.faults = args.faults;
     fc.seed = args.seed;
     if !profile.is_empty() {
-        fc.profile_curve = controller
-            .profiles
-            .as_deref()
-            .and_then(|dir| exogate_control::ProfileSet::load(dir).ok())
-            .and_then(|set| {
-                let (name, v) = exogate_control::profile::parse_ref(&profile).ok()?;
-                set.get(name, v)
-            });
+        if let Some(dir) = &controller.profiles {
+            fc.profile_curve = fleet::profile_curve(&profile, Some(dir))?;
+        }
         fc.profile = profile;
     }
     fc.view = if live {

@@ -346,7 +346,7 @@ impl ProfileSet {
             files.sort();
             for f in files {
                 match Self::load_file(&f, name) {
-                    Ok(p) => set.insert(p),
+                    Ok(p) => set.insert(Arc::new(p)),
                     Err(e) => set.refused.push(e),
                 }
             }
@@ -375,11 +375,11 @@ impl ProfileSet {
     }
 
     /// Adds (or replaces) one version.
-    pub fn insert(&mut self, p: TorqueProfile) {
+    pub fn insert(&mut self, p: Arc<TorqueProfile>) {
         self.profiles
             .entry(p.name.clone())
             .or_default()
-            .insert(p.version, Arc::new(p));
+            .insert(p.version, p);
     }
 
     /// `name` at `version` (0: its newest).

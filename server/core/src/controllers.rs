@@ -189,17 +189,13 @@ impl Controllers {
         let body = serde_json::to_string_pretty(&p).expect("a profile serialises");
         std::fs::write(&tmp, body + "\n").map_err(write)?;
         std::fs::rename(&tmp, &path).map_err(write)?;
+        let p = Arc::new(p);
         let mut next = (**guard).clone();
         next.insert(p.clone());
         *guard = Arc::new(next);
         drop(guard);
         self.generation.fetch_add(1, Ordering::AcqRel);
         tracing::info!(profile = %p.key(), "torque profile published");
-        Ok(guard_get(&self.profiles(), &p))
+        Ok(p)
     }
-}
-
-fn guard_get(set: &ProfileSet, p: &TorqueProfile) -> Arc<TorqueProfile> {
-    set.get(&p.name, p.version)
-        .expect("the version just inserted is there")
 }

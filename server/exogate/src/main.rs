@@ -487,28 +487,18 @@ fn eval_controller(a: &EvalArgs) -> anyhow::Result<Option<exogate_eval::EvalCont
     if a.no_controller {
         return Ok(None);
     }
-    anyhow::ensure!(
-        a.max_torque_nm.is_finite() && a.max_torque_nm >= 0.0,
-        "--max-torque-nm must be a finite number >= 0"
-    );
-    let beside = a.repository.parent().map(std::path::Path::to_path_buf);
-    let phase = a.phase_model.clone().or_else(|| {
-        beside
-            .as_ref()
-            .and_then(|b| exogate::server::newest_version_dir(&b.join("controller/phase")))
-    });
+    let config = controller_config(a.max_torque_nm)?;
+    let phase = a
+        .phase_model
+        .clone()
+        .or(exogate::server::ControllerSetup::beside(&a.repository).phase_model);
     let profile = a.profile.clone().or_else(|| {
-        let p = beside.as_ref()?.join("profiles/reference/1.json");
+        let p = a.repository.parent()?.join("profiles/reference/1.json");
         p.is_file().then_some(p)
     });
     match (phase, profile) {
         (Some(phase), Some(profile)) => Ok(Some(exogate_eval::EvalController::load(
-            &phase,
-            &profile,
-            exogate_control::ControllerConfig {
-                max_torque_nm: a.max_torque_nm,
-                ..Default::default()
-            },
+            &phase, &profile, config,
         )?)),
         (None, _) if a.phase_model.is_none() && a.profile.is_none() => Ok(None),
         (None, _) => anyhow::bail!("--profile needs a phase model (--phase-model)"),
@@ -530,11 +520,7 @@ fn parse_seconds(s: &str) -> Result<f64, String> {
 
 /// The controller's parts: the flags, or what lies beside the repository.
 fn controller_setup(a: &ServeArgs) -> anyhow::Result<exogate::server::ControllerSetup> {
-    anyhow::ensure!(
-        a.max_torque_nm.is_finite() && a.max_torque_nm >= 0.0,
-        "--max-torque-nm must be a finite number >= 0, not {}",
-        a.max_torque_nm
-    );
+    let config = controller_config(a.max_torque_nm)?;
     if a.no_controller {
         return Ok(exogate::server::ControllerSetup::default());
     }
@@ -553,9 +539,18 @@ fn controller_setup(a: &ServeArgs) -> anyhow::Result<exogate::server::Controller
             None
         },
         phase_model,
-        config: exogate_control::ControllerConfig {
-            max_torque_nm: a.max_torque_nm,
-            ..Default::default()
-        },
+        config,
+    })
+}
+
+/// The controller's limits from `--max-torque-nm` (serve and eval).
+fn controller_config(max_torque_nm: f64) -> anyhow::Result<exogate_control::ControllerConfig> {
+    anyhow::ensure!(
+        max_torque_nm.is_finite() && max_torque_nm >= 0.0,
+        "--max-torque-nm must be a finite number >= 0, not {max_torque_nm}"
+    );
+    Ok(exogate_control::ControllerConfig {
+        max_torque_nm,
+        ..Default::default()
     })
 }

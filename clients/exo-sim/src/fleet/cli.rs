@@ -219,9 +219,10 @@ pub fn main(args: &FleetArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The curve of `profile` from the profile directory (`None` without a profile, or when no
-/// directory holds it: the report then leaves the torque error out).
-fn profile_curve(
+/// The curve of `profile` from the profile directory `dir` (default: `models/profiles` of the
+/// current directory or its nearest parent that has one); `None` without a profile, or when no
+/// directory holds it: the report then leaves the torque error out.
+pub fn profile_curve(
     profile: &str,
     dir: Option<&std::path::Path>,
 ) -> anyhow::Result<Option<std::sync::Arc<exogate_control::TorqueProfile>>> {

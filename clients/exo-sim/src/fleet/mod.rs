@@ -34,7 +34,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::faults::StreamFault;
 use crate::session::{CHANNELS, Sample};
-pub use cli::{FleetArgs, main, write_json};
+pub use cli::{FleetArgs, main, profile_curve, write_json};
 pub use groups::{ACTIVITY_GROUPS, Group, group_of};
 pub use report::{
     AbReport, FaultKindReport, FleetReport, GroupReport, LatencyReport, ModelReport, Record,

@@ -68,10 +68,24 @@ fn walking() -> &'static exo_sim::TrialData {
 
 struct Served {
     _dir: tempfile::TempDir,
+    /// The server's profile directory.
+    profiles: PathBuf,
     server: exogate::server::RunningServer,
 }
 
 async fn serve(max_torque_nm: f64, profiles: &[(&str, u32, serde_json::Value)]) -> Served {
+    serve_with(max_torque_nm, profiles, phase_model(), None).await
+}
+
+/// A server of the gait-phase ensemble and the baseline with the controller: the phase model
+/// in `phase`, `profiles` written into its profile directory beside a file that fails its checks,
+/// and the admin token `admin`.
+async fn serve_with(
+    max_torque_nm: f64,
+    profiles: &[(&str, u32, serde_json::Value)],
+    phase: PathBuf,
+    admin: Option<&str>,
+) -> Served {
     let dir = tempfile::tempdir().expect("tempdir");
     let repo = small_repository(dir.path());
     let pdir = dir.path().join("profiles");
@@ -87,8 +101,11 @@ async fn serve(max_torque_nm: f64, profiles: &[(&str, u32, serde_json::Value)]) 
     )
     .expect("write");
     let mut cfg = exogate_testkit::config(&repo);
+    if let Some(token) = admin {
+        cfg.admin = exogate::auth::AdminAuth::new(Some(token.into()), false).expect("token");
+    }
     cfg.controller = ControllerSetup {
-        phase_model: Some(phase_model()),
+        phase_model: Some(phase),
         profiles: Some(pdir.clone()),
         config: exogate_control::ControllerConfig {
             max_torque_nm,
@@ -97,6 +114,7 @@ async fn serve(max_torque_nm: f64, profiles: &[(&str, u32, serde_json::Value)]) 
     };
     Served {
         server: start(cfg).await,
+        profiles: pdir,
         _dir: dir,
     }
 }
@@ -413,19 +431,16 @@ fn backwards_phase_model(dir: &Path) -> PathBuf {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_phase_that_runs_backwards_gets_zero() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let repo = small_repository(dir.path());
-    let pdir = dir.path().join("profiles");
-    write_profile(&pdir, "plain", 1, serde_json::json!({}));
-    let mut cfg = exogate_testkit::config(&repo);
-    cfg.controller = ControllerSetup {
-        phase_model: Some(backwards_phase_model(dir.path())),
-        profiles: Some(pdir),
-        config: Default::default(),
-    };
-    let server = start(cfg).await;
+    let model = tempfile::tempdir().expect("tempdir");
+    let b = serve_with(
+        30.0,
+        &[("plain", 1, serde_json::json!({}))],
+        backwards_phase_model(model.path()),
+        None,
+    )
+    .await;
     let ds = stream(
-        &server,
+        &b.server,
         open("exo-moonwalk", "ensemble-gait-phase", "plain"),
         &walking().data,
     )
@@ -606,27 +621,25 @@ async fn paced(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_new_profile_version_fades_in_under_load_and_every_decision_names_its_versions() {
     const TOKEN: &str = "fade-test-admin-token-0123456789abcdef";
-    let dir = tempfile::tempdir().expect("tempdir");
-    let repo = small_repository(dir.path());
-    let pdir = dir.path().join("profiles");
-    write_profile(&pdir, "walker", 1, serde_json::json!({}));
-    let mut cfg = exogate_testkit::config(&repo);
-    cfg.admin = exogate::auth::AdminAuth::new(Some(TOKEN.into()), false).expect("token");
-    cfg.controller = ControllerSetup {
-        phase_model: Some(phase_model()),
-        profiles: Some(pdir.clone()),
-        config: Default::default(),
-    };
-    let server = std::sync::Arc::new(start(cfg).await);
+    let b = std::sync::Arc::new(
+        serve_with(
+            30.0,
+            &[("walker", 1, serde_json::json!({}))],
+            phase_model(),
+            Some(TOKEN),
+        )
+        .await,
+    );
+    let (server, pdir) = (&b.server, b.profiles.clone());
     let data = &walking().data;
     // Six followers and one stream pinned to v1, at twice real time (7 s each).
     let mut runs = Vec::new();
     for i in 0..7 {
-        let server = server.clone();
+        let b = b.clone();
         let profile = if i == 6 { "walker@1" } else { "walker" };
         let first = open(&format!("exo-fade-{i}"), "ensemble-gait-phase", profile);
         runs.push(tokio::spawn(async move {
-            paced(&server, first, data, 2.0).await
+            paced(&b.server, first, data, 2.0).await
         }));
     }
     tokio::time::sleep(Duration::from_secs(3)).await;
@@ -801,18 +814,14 @@ async fn the_dashboard_draws_each_devices_torque_in_headless_chromium() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn profiles_are_listed_and_published_over_grpc_too() {
     const TOKEN: &str = "grpc-profiles-admin-token-0123456789abcdef";
-    let dir = tempfile::tempdir().expect("tempdir");
-    let repo = small_repository(dir.path());
-    let pdir = dir.path().join("profiles");
-    write_profile(&pdir, "walker", 1, serde_json::json!({}));
-    let mut cfg = exogate_testkit::config(&repo);
-    cfg.admin = exogate::auth::AdminAuth::new(Some(TOKEN.into()), false).expect("token");
-    cfg.controller = ControllerSetup {
-        phase_model: Some(phase_model()),
-        profiles: Some(pdir.clone()),
-        config: Default::default(),
-    };
-    let server = start(cfg).await;
+    let b = serve_with(
+        30.0,
+        &[("walker", 1, serde_json::json!({}))],
+        phase_model(),
+        Some(TOKEN),
+    )
+    .await;
+    let (server, pdir) = (&b.server, &b.profiles);
     let mut admin =
         pb::models_client::ModelsClient::connect(format!("http://{}", server.grpc_addr))
             .await
