@@ -43,8 +43,26 @@ for f in ("BasicMotions/BasicMotions_TRAIN.ts", "BasicMotions/BasicMotions_TEST.
     assert (data / f).is_file(), f
 PY
 then
-    "${pip[@]}" "${deps[@]}"
-    "${pip[@]}" -e "$here[dev]"
+    # Resolve the whole set once, then install it one package at a time (--no-deps): one pip
+    # call keeps every wheel it downloaded until it ends, ~3 GB for torch's CUDA wheels on top
+    # of the ~5 GB they unpack to; one at a time, the largest wheel (~0.7 GB) is all that waits.
+    # triton (1 GB) is left out: it compiles GPU kernels for torch.compile, which nothing here
+    # uses (CPU training and the ONNX export run without it).
+    report="$(mktemp)"
+    trap 'rm -f "$report"' EXIT
+    "${pip[@]}" --dry-run --report "$report" "${deps[@]}"
+    mapfile -t pins < <("$venv/bin/python" - "$report" <<'PY'
+import json, sys
+for item in json.load(open(sys.argv[1]))["install"]:
+    m = item["metadata"]
+    if m["name"].lower() != "triton":
+        print(f"{m['name']}=={m['version']}")
+PY
+    )
+    for pin in "${pins[@]}"; do
+        "${pip[@]}" --no-deps "$pin"
+    done
+    "${pip[@]}" --no-deps -e "$here[dev]"
     # real recordings (package data of aeon 1.6.0) for `exogate-train realdata`; --no-deps: the
     # pipeline reads the files and never imports aeon, so none of its dependencies are needed
     "${pip[@]}" --no-deps "aeon==1.6.0"

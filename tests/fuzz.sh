@@ -15,7 +15,9 @@
 # Environment: EXOGATE_FUZZ_TARGET_DIR (default <repo>/target/fuzz), EXOGATE_FUZZ_SANITIZER
 # (default none; address needs a nightly toolchain), EXOGATE_FUZZ_NICE (default 10),
 # EXOGATE_FUZZ_UNIT=0 (skip the harness tests: saves their debug build, a few minutes on a cold
-# cache).
+# cache), EXOGATE_FUZZ_CLEAN=1 (remove the harness tests' debug build once they pass, and the whole
+# fuzz target directory at the end: ~2 GB of disk back, at the price of a cold build next time;
+# tests/run.sh sets it).
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 fuzz_dir="$repo/server/gate/fuzz"
@@ -42,9 +44,20 @@ cd "$fuzz_dir"
 say "the lock file is current"
 cargo fetch --locked >/dev/null
 
+clean="${EXOGATE_FUZZ_CLEAN:-0}"
+if [[ "$clean" == 1 && "$CARGO_TARGET_DIR" != "$repo/target/fuzz" ]]; then
+    # Only the fuzz build's own directory is ever removed, never one given from outside.
+    echo "fuzz.sh: EXOGATE_FUZZ_CLEAN ignored: the target directory $CARGO_TARGET_DIR is not $repo/target/fuzz" >&2
+    clean=0
+fi
+if [[ "$clean" == 1 ]]; then
+    trap 'rm -rf "$CARGO_TARGET_DIR"' EXIT
+fi
+
 if [[ "${EXOGATE_FUZZ_UNIT:-1}" != 0 ]]; then
     say "harness tests (cargo test --lib)"
     run cargo test --locked --lib -q
+    [[ "$clean" != 1 ]] || rm -rf "$CARGO_TARGET_DIR/debug"
 fi
 
 say "build (sanitizer: $sanitizer)"

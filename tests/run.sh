@@ -33,17 +33,22 @@ bash models/setup-venv.sh
 step "cargo fmt --check"
 cargo fmt --all --check
 
+# Disk: the fuzz build (its own target directory, sanitizer flags) runs before the workspace's
+# and is removed once its runs are done (EXOGATE_FUZZ_CLEAN=1), so the two never sit on the disk
+# together beside the ~5 GB venv.
+step "fuzz targets (tests/fuzz.sh: harness tests, regressions, 30 s of libFuzzer per target)"
+EXOGATE_FUZZ_CLEAN="${EXOGATE_FUZZ_CLEAN:-1}" bash tests/fuzz.sh
+
 step "cargo clippy -D warnings"
 cargo clippy --workspace --all-targets --locked -- -D warnings
 
+# Every cargo command from here on selects the whole workspace: `-p exogate` alone unifies
+# other features, which rebuilt zenoh, tonic and the server a second (and third) time, ~1 GB.
 step "cargo test"
 cargo test --workspace --locked
 
 step "timing tests, each alone (the ignored ones: they measure deadlines on the two shared cores)"
-cargo test -p exogate --test it --locked -- --ignored
-
-step "fuzz targets (tests/fuzz.sh: harness tests, regressions, 30 s of libFuzzer per target)"
-bash tests/fuzz.sh
+cargo test --workspace --test it --locked -- --ignored
 
 step "pytest (training pipeline)"
 .venv/bin/python -m pytest -q models/tests
@@ -59,7 +64,7 @@ step "deployment files (systemd-analyze, promtool, strace, manifests; tests/test
 # The unit's seccomp and system-call rules are tried on the server that cargo test built.
 target_dir="$(cargo metadata --format-version 1 --no-deps --locked |
     .venv/bin/python -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')"
-cargo build -q --locked -p exogate --bin exogate
+cargo build -q --locked --workspace --bin exogate
 EXOGATE_BIN="$target_dir/debug/exogate" .venv/bin/python -m pytest -q -rs tests/test_deploy.py
 
 step "cross-language: exogate eval (Rust) and exogate-train evaluate (Python) agree"
