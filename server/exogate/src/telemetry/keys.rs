@@ -10,17 +10,24 @@ use exogate_gate::Reason;
 use exogate_proto::v1 as pb;
 use serde_json::{Value, json};
 
-/// Replaces the characters a key-expression chunk cannot hold.
+/// One key-expression chunk naming `s` (a device id, a server id), injectively: two names never
+/// share a chunk. Letters, digits and `-_.~:+,=!` stand for themselves; every other byte (`/`,
+/// the wildcards `*`, `$`, `?`, `#`, `@` (a verbatim chunk in Zenoh when it leads), `%`
+/// itself, spaces and each byte of a non-ASCII character) is `%XX`, its hex, as in a URL. The
+/// empty name is `%`, which no other name gives.
 pub fn key_chunk(s: &str) -> String {
-    let out: String = s
-        .chars()
-        .map(|c| match c {
-            '/' | '*' | '$' | '?' | '#' => '_',
-            c if c.is_whitespace() => '_',
-            c => c,
-        })
-        .collect();
-    if out.is_empty() { "_".into() } else { out }
+    if s.is_empty() {
+        return "%".into();
+    }
+    let mut out = String::with_capacity(s.len());
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || b"-_.~:+,=!".contains(&b) {
+            out.push(char::from(b));
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
 }
 
 /// The key expressions of one server.
@@ -242,15 +249,49 @@ mod tests {
     #[test]
     fn key_chunks_are_valid() {
         assert_eq!(key_chunk("dev-1"), "dev-1");
-        assert_eq!(key_chunk("a/b*c$d?e#f g"), "a_b_c_d_e_f_g");
-        assert_eq!(key_chunk(""), "_");
+        assert_eq!(key_chunk("a/b*c$d?e#f g"), "a%2Fb%2Ac%24d%3Fe%23f%20g");
+        assert_eq!(key_chunk(""), "%");
+        assert_eq!(key_chunk("@exo"), "%40exo");
         let k = Keys::new("lab 3");
         assert_eq!(
             k.decision("left/ankle"),
-            "exogate/lab_3/decision/left_ankle"
+            "exogate/lab%203/decision/left%2Fankle"
         );
         for s in [k.decision("x"), k.stats(), k.event(), k.status()] {
             zenoh::key_expr::KeyExpr::try_from(s.clone()).expect("valid key expression");
+        }
+    }
+
+    #[test]
+    fn key_chunks_are_injective_and_every_device_key_matches_the_documented_expressions() {
+        // Names that the old mapping (`/`, wildcards and spaces to `_`) gave one key, and ids
+        // that begin with `@` (a verbatim chunk, which `**` does not match).
+        let names = [
+            "exo/1",
+            "exo_1",
+            "exo 1",
+            "exo*1",
+            "exo%2F1",
+            "exo%1",
+            "@exo",
+            "%40exo",
+            "",
+            "%",
+            "exo-\u{e9}",
+            "exo-e\u{301}",
+            "exo-\u{430}",
+        ];
+        let chunks: std::collections::HashSet<String> =
+            names.iter().map(|n| key_chunk(n)).collect();
+        assert_eq!(chunks.len(), names.len(), "{chunks:?}");
+        let fleet = zenoh::key_expr::KeyExpr::try_from(FLEET_DECISIONS).expect("valid");
+        let own = zenoh::key_expr::KeyExpr::try_from("exogate/lab/decision/**").expect("valid");
+        for n in names.into_iter().chain(["a", "a b/c", "\u{1F9BF}"]) {
+            let key = Keys::new("lab").decision(n);
+            let k = zenoh::key_expr::KeyExpr::try_from(key.clone())
+                .unwrap_or_else(|e| panic!("{n:?}: {key} is not a key expression: {e}"));
+            assert!(fleet.intersects(&k) && own.intersects(&k), "{n:?}: {key}");
+            assert_eq!(key_server(&key), Some("lab"));
         }
     }
 
@@ -340,7 +381,7 @@ mod tests {
         let v: Value = serde_json::from_str(&text).expect("JSON");
         assert_eq!(decision_from_json(&v), Some(d));
         assert_eq!(decision_from_json(&json!({"kind": "stream_open"})), None);
-        assert_eq!(key_server("exogate/lab_3/decision/x"), Some("lab_3"));
+        assert_eq!(key_server("exogate/lab%203/decision/x"), Some("lab%203"));
         assert_eq!(key_server("other/lab_3/stats"), None);
     }
 }

@@ -284,7 +284,7 @@ async fn zenoh_subscribers_receive_exactly_the_streamed_decisions() {
     let b_json: Vec<Value> = b.iter().map(expected_json).collect();
     assert_eq!(got["exo-left"], a_json);
     // '/' and ' ' cannot sit in a key chunk: they become '_'.
-    assert_eq!(got["exo_right_2"], b_json);
+    assert_eq!(got["exo%2Fright%202"], b_json);
     // The shadow results went out with their decisions, as the client got them.
     let mut shadows = 0;
     for (d, v) in a.iter().zip(&got["exo-left"]) {
@@ -394,7 +394,7 @@ async fn zenoh_subscribers_receive_exactly_the_streamed_decisions() {
         a_json
     );
     assert_eq!(
-        py_got[&format!("exogate/{SERVER_ID}/decision/exo_right_2")],
+        py_got[&format!("exogate/{SERVER_ID}/decision/exo%2Fright%202")],
         b_json
     );
     drop(python);
