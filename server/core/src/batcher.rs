@@ -18,9 +18,9 @@
 //!
 //! A panic in inference (the backend or the score head) costs the batch it happened in, not the
 //! thread: its jobs are answered `model_error` (their reply channels close) and the thread takes
-//! the next batch, which is the restart. Batches that keep panicking mark the batcher unhealthy
-//! ([`Batcher::healthy`]), which turns the server's health NOT_SERVING and `/ready` 503 until a
-//! batch succeeds again.
+//! the next batch, which is the restart. Batches that keep failing, by a panic or by an error of
+//! the backend (every decision `model_error`), mark the batcher unhealthy ([`Batcher::healthy`]),
+//! which turns the server's health NOT_SERVING and `/ready` 503 until a batch succeeds again.
 //!
 //! Two kinds of job:
 //! - a whole standardised window, scored by the [`Backend`] (ONNX Runtime): windows of all
@@ -140,13 +140,15 @@ impl Job {
 pub struct Batcher {
     tx: SyncSender<Job>,
     tcn: Option<Arc<TcnModel>>,
-    /// Batches in a row whose inference panicked (0 after any batch that did not).
-    panics_in_a_row: Arc<AtomicU32>,
+    /// Batches in a row whose inference failed, by a panic or an error (0 after any batch that
+    /// did not).
+    failures_in_a_row: Arc<AtomicU32>,
     metrics: Metrics,
 }
 
-/// Batches in a row that must panic before a batcher counts as unhealthy.
-pub const UNHEALTHY_AFTER_PANICS: u32 = 3;
+/// Batches in a row that must fail (panic, or an error of the backend) before a batcher counts
+/// as unhealthy.
+pub const UNHEALTHY_AFTER_FAILURES: u32 = 3;
 
 impl std::fmt::Debug for Job {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -191,8 +193,8 @@ impl Batcher {
         let name = format!("{role}-{}-v{}", model.manifest.name, model.manifest.version);
         let tcn = model.incremental.model().cloned();
         let thread_tcn = tcn.clone();
-        let panics_in_a_row = Arc::new(AtomicU32::new(0));
-        let thread_panics = panics_in_a_row.clone();
+        let failures_in_a_row = Arc::new(AtomicU32::new(0));
+        let thread_failures = failures_in_a_row.clone();
         let thread_metrics = metrics.clone();
         std::thread::Builder::new().name(name).spawn(move || {
             if background && let Err(e) = crate::niceness::lower_current_thread() {
@@ -205,20 +207,21 @@ impl Batcher {
                 cfg,
                 thread_metrics,
                 rx,
-                thread_panics,
+                thread_failures,
             )
         })?;
         Ok(Self {
             tx,
             tcn,
-            panics_in_a_row,
+            failures_in_a_row,
             metrics,
         })
     }
 
-    /// False once [`UNHEALTHY_AFTER_PANICS`] batches in a row panicked, until one succeeds.
+    /// False once [`UNHEALTHY_AFTER_FAILURES`] batches in a row failed (panicked, or the
+    /// backend returned an error), until one succeeds.
     pub fn healthy(&self) -> bool {
-        self.panics_in_a_row.load(Ordering::Relaxed) < UNHEALTHY_AFTER_PANICS
+        self.failures_in_a_row.load(Ordering::Relaxed) < UNHEALTHY_AFTER_FAILURES
     }
 
     /// A fresh incremental state for a new stream, when the model runs incrementally.
@@ -435,7 +438,7 @@ fn run(
     cfg: BatchConfig,
     metrics: Metrics,
     rx: Receiver<Job>,
-    panics_in_a_row: Arc<AtomicU32>,
+    failures_in_a_row: Arc<AtomicU32>,
 ) {
     let labels = [
         model.manifest.name.clone(),
@@ -611,6 +614,7 @@ fn run(
                 }
             }
             let mut items = 0;
+            let mut failed = false;
             if !windows.is_empty() {
                 let n = windows.len();
                 items += n;
@@ -624,6 +628,7 @@ fn run(
                         }
                     }
                     Err(e) => {
+                        failed = true;
                         let msg = e.to_string();
                         for reply in windows.drain(..) {
                             let _ = reply.send(Err(ScoreFailure::Model(msg.clone())));
@@ -651,7 +656,7 @@ fn run(
                     }
                 }
             }
-            items
+            (items, failed)
         }));
         // A panic may leave jobs behind in the buffers: drop them (closing their replies).
         batch.clear();
@@ -661,13 +666,20 @@ fn run(
             carry.clear();
         }
         let items = match ran {
-            Ok(items) => {
-                panics_in_a_row.store(0, Ordering::Relaxed);
+            Ok((items, failed)) => {
+                if failed {
+                    let n = failures_in_a_row.fetch_add(1, Ordering::Relaxed) + 1;
+                    if n == UNHEALTHY_AFTER_FAILURES {
+                        tracing::error!(model = %labels[0], version = %labels[1], in_a_row = n, "inference keeps failing: the model is unhealthy until a batch succeeds");
+                    }
+                } else {
+                    failures_in_a_row.store(0, Ordering::Relaxed);
+                }
                 items
             }
             Err(panic) => {
                 panics.inc();
-                let n = panics_in_a_row.fetch_add(1, Ordering::Relaxed) + 1;
+                let n = failures_in_a_row.fetch_add(1, Ordering::Relaxed) + 1;
                 let what = panic_text(&*panic);
                 tracing::error!(model = %labels[0], version = %labels[1], panic = %what, in_a_row = n, "inference panicked; its batch is answered model_error");
                 0

@@ -54,7 +54,7 @@ impl ServingState {
         let sick = snapshot.unhealthy();
         if !sick.is_empty() {
             return Err(format!(
-                "inference keeps failing (panics) for {}",
+                "inference keeps failing (panics or backend errors) for {}",
                 sick.join(", ")
             ));
         }

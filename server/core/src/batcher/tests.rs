@@ -359,7 +359,7 @@ fn a_full_queue_answers_overload_at_once() {
 }
 
 #[test]
-fn a_failing_backend_answers_model_error_and_stays_healthy() {
+fn a_failing_backend_answers_model_error_and_failing_batches_in_a_row_mark_it_unhealthy() {
     let r = rig(cfg(64, 64));
     let a = r.submit(0.5);
     r.call();
@@ -377,9 +377,25 @@ fn a_failing_backend_answers_model_error_and_stays_healthy() {
     }
     let d = r.submit(2.0);
     r.call();
-    assert!(r.batcher.healthy(), "errors are not panics");
+    assert!(
+        r.batcher.healthy(),
+        "two failed batches in a row are not yet sustained"
+    );
+    r.act(Act::Fail);
+    assert!(matches!(r.reply(d), Some(Err(ScoreFailure::Model(_)))));
+    let e = r.submit(2.5);
+    r.call();
+    assert!(
+        !r.batcher.healthy(),
+        "{UNHEALTHY_AFTER_FAILURES} failed batches in a row: every decision model_error"
+    );
     r.act(Act::Answer);
-    assert_score(r.score(d), 2.0);
+    assert_score(r.score(e), 2.5);
+    let f = r.submit(3.0);
+    r.call();
+    assert!(r.batcher.healthy(), "a good batch heals it");
+    r.act(Act::Answer);
+    assert_score(r.score(f), 3.0);
 }
 
 #[test]
@@ -431,7 +447,7 @@ fn panics_in_a_row_mark_the_batcher_unhealthy_until_a_batch_succeeds() {
     r.call();
     assert!(
         !r.batcher.healthy(),
-        "{UNHEALTHY_AFTER_PANICS} panics in a row"
+        "{UNHEALTHY_AFTER_FAILURES} panics in a row"
     );
     r.act(Act::Answer);
     assert_score(r.score(rx), 2.0);
