@@ -296,6 +296,20 @@ def test_unit_is_hardened_as_specified():
     assert u["Install"]["WantedBy"] == ["multi-user.target"]
 
 
+def test_the_env_file_is_secure_by_default():
+    """The example env file does not serve plaintext on the network, and protects the reads."""
+    import ipaddress
+
+    env, _ = parse_env_file(ENV_PATH)
+    tls = "EXOGATE_TLS_CERT" in env and "EXOGATE_TLS_KEY" in env
+    for name in ("EXOGATE_GRPC_ADDR", "EXOGATE_HTTP_ADDR"):
+        host = env[name].rsplit(":", 1)[0].strip("[]")
+        assert tls or ipaddress.ip_address(host).is_loopback, (
+            f"{name}={env[name]}: plaintext on a network interface (set the TLS files first)"
+        )
+    assert env.get("EXOGATE_PROTECT_READ") == "true", "the read endpoints must need the admin token"
+
+
 def _systemd_analyze() -> str:
     exe = shutil.which("systemd-analyze")
     need(exe is not None, "systemd-analyze not installed")

@@ -86,6 +86,8 @@ mod tests {
             Code::Internal,
             Code::Cancelled,
             Code::Aborted,
+            // Another stream holds the device id; it is taken over once that one is silent.
+            Code::AlreadyExists,
         ] {
             assert!(!is_permanent(c), "{c:?}");
         }

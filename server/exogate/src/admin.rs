@@ -122,7 +122,7 @@ impl ModelsService {
             .with_label_values(&[op, result])
             .inc();
         if let Err(d) = r {
-            tracing::warn!(op, ?d, "admin call refused");
+            crate::logs::refusal("admin", format_args!("admin call {op} refused: {d:?}"));
         }
         r.map_err(denied_status)
     }

@@ -93,7 +93,10 @@ async fn events(State(s): State<HttpState>) -> Response {
             .limit_refusals
             .with_label_values(&["sse_clients"])
             .inc();
-        tracing::warn!("dashboard event stream refused: too many open");
+        crate::logs::refusal(
+            "sse_clients",
+            format_args!("dashboard event stream refused: too many open"),
+        );
         return (
             axum::http::StatusCode::SERVICE_UNAVAILABLE,
             "too many dashboard event streams are open; close one or retry later\n",

@@ -15,14 +15,18 @@
 //! `INTERNAL`, and the server goes on.
 //!
 //! # One stream per device
-//! A stream opened under a device id that already streams supersedes the older stream: that one
-//! gets a final disengaging decision (reason `draining`) and `ABORTED`. A device that reconnects
-//! before its old connection was reaped gets through at once, and two streams never mix under
-//! one id.
+//! Two streams never mix under one device id (its arm, telemetry key and dashboard line). A
+//! newer stream under an id that already streams supersedes the older one (a final disengaging
+//! decision, reason `draining`, then `ABORTED`) only when it may: with device tokens or mTLS
+//! the id is the stream's proven identity, so the newer stream (the device itself, reconnecting)
+//! takes over at once; without them ids are public (the dashboard feed, the bus), so the newer
+//! stream takes over only once the older one has sent no sample for the supersede grace (a
+//! device whose old connection died gets through within it); before that the newer one is
+//! refused `ALREADY_EXISTS`, counted as `exogate_limit_refusals_total{limit="device_in_use"}`.
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::AtomicU64;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use exogate_core::controllers::Controllers;
@@ -31,6 +35,7 @@ use exogate_core::registry::Registry;
 use exogate_core::session::{self, OpenPlan, SessionConfig};
 use exogate_gate::gate::GateOverrides;
 use exogate_gate::intake::IntakeLimits;
+use exogate_gate::sync::lock;
 use exogate_proto::v1 as pb;
 use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
@@ -97,6 +102,14 @@ pub struct StreamConfig {
     /// Open gate streams at once, over all connections; past it a new stream is refused with
     /// RESOURCE_EXHAUSTED.
     pub max_streams: usize,
+    /// Without device tokens or mTLS, how long a device id's stream must have sent no sample
+    /// before a newer stream under the id may supersede it.
+    pub supersede_grace: Duration,
+    /// A stream that sends less than a tenth of its sample rate's worth for this long is ended
+    /// (a disengaging last word, then DEADLINE_EXCEEDED), freeing its slot; `None`: never.
+    pub idle_timeout: Option<Duration>,
+    /// The most sample periods a default deadline (no `deadline`) may be, whatever the hop.
+    pub deadline_ceiling_samples: usize,
     pub score: ScoreLimits,
     /// Test seam: the stream task panics on a frame starting at this sequence number.
     #[cfg(test)]
@@ -112,6 +125,8 @@ impl StreamConfig {
             intake: self.intake,
             incremental: self.incremental,
             shadow_budget: self.shadow_budget,
+            deadline_ceiling_samples: self.deadline_ceiling_samples,
+            idle_timeout: self.idle_timeout,
         }
     }
 }
@@ -127,11 +142,45 @@ impl Default for StreamConfig {
             shadow_budget: None,
             open_timeout: Duration::from_secs(5),
             max_streams: 2048,
+            supersede_grace: SUPERSEDE_GRACE,
+            idle_timeout: Some(session::IDLE_TIMEOUT),
+            deadline_ceiling_samples: session::DEADLINE_CEILING_SAMPLES,
             score: ScoreLimits::default(),
             #[cfg(test)]
             panic_at_seq: None,
         }
     }
+}
+
+/// Default of [`StreamConfig::supersede_grace`]: shorter than a client's first retry after its
+/// connection died, longer than any gap of a device that streams.
+pub const SUPERSEDE_GRACE: Duration = Duration::from_secs(1);
+
+/// How long a new stream waits for the stream that holds its device id to end, before it is
+/// refused: a device that closes its stream and opens the next at once is not refused while the
+/// old one's end is on its way.
+pub const RELEASE_WAIT: Duration = Duration::from_millis(250);
+
+/// A stream's `last_input_ms` once its device closed its side: silent for good.
+pub(crate) const INPUT_CLOSED: u64 = u64::MAX;
+
+/// A device id's live stream.
+#[derive(Debug)]
+struct LiveStream {
+    id: u64,
+    /// Cancelled when a newer stream supersedes it.
+    superseded: CancellationToken,
+    /// When it last sent samples (or opened), in milliseconds since the service's epoch;
+    /// [`INPUT_CLOSED`] once its device closed its side.
+    last_input_ms: Arc<AtomicU64>,
+}
+
+/// A stream's hold on its device id ([`GateService::claim_device`]).
+#[derive(Debug)]
+pub(crate) struct DeviceClaim {
+    pub id: u64,
+    pub superseded: CancellationToken,
+    pub last_input_ms: Arc<AtomicU64>,
 }
 
 #[derive(Debug, Clone)]
@@ -151,9 +200,11 @@ pub struct GateService {
     pub admin: AdminAuth,
     streams: Arc<Semaphore>,
     score_calls: Arc<Semaphore>,
-    /// The live stream of each device id: a newer stream under the same id supersedes it.
-    live: Arc<std::sync::Mutex<std::collections::HashMap<String, (u64, CancellationToken)>>>,
+    /// The live stream of each device id (see the module docs: one stream per device).
+    live: Arc<std::sync::Mutex<std::collections::HashMap<String, LiveStream>>>,
     next_stream: Arc<AtomicU64>,
+    /// The origin of the streams' `last_input_ms`.
+    epoch: std::time::Instant,
     /// The base controller: the phase model and the torque profiles.
     pub controllers: Arc<Controllers>,
 }
@@ -175,6 +226,7 @@ impl GateService {
             score_calls: Arc::new(Semaphore::new(config.score.concurrency)),
             live: Arc::default(),
             next_stream: Arc::default(),
+            epoch: std::time::Instant::now(),
             registry,
             metrics,
             config,
@@ -191,6 +243,94 @@ impl GateService {
     pub fn with_controllers(mut self, controllers: Arc<Controllers>) -> Self {
         self.controllers = controllers;
         self
+    }
+
+    /// Milliseconds since the service's epoch.
+    pub(crate) fn now_ms(&self) -> u64 {
+        u64::try_from(self.epoch.elapsed().as_millis()).unwrap_or(u64::MAX)
+    }
+
+    /// Takes `device_id` for a new stream (see the module docs: one stream per device): at once
+    /// when no stream holds it, when the id is proven (device tokens, mTLS), or when its stream
+    /// has been silent for the supersede grace (that stream is then superseded); otherwise the
+    /// new stream is refused `ALREADY_EXISTS`. A device that closed its stream and opened the
+    /// next one at once is not refused: the old stream's end is on its way, and the claim waits
+    /// up to [`RELEASE_WAIT`] for it.
+    pub(crate) async fn claim_device(
+        &self,
+        device_id: &str,
+        peer: &str,
+    ) -> Result<DeviceClaim, Status> {
+        let waited = std::time::Instant::now();
+        loop {
+            let silent_ms = match self.try_claim(device_id) {
+                Ok(claim) => return Ok(claim),
+                Err(silent_ms) => silent_ms,
+            };
+            if waited.elapsed() < RELEASE_WAIT {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+                continue;
+            }
+            let grace_ms =
+                u64::try_from(self.config.supersede_grace.as_millis()).unwrap_or(u64::MAX);
+            crate::logs::refusal(
+                "device_in_use",
+                format_args!(
+                    "stream refused: device id {device_id:?} streams on another stream (peer {peer})"
+                ),
+            );
+            return Err(self.refuse(
+                "device_in_use",
+                Status::already_exists(format!(
+                    "device id {device_id:?} is streaming (its last sample {silent_ms} ms \
+                     ago): a newer stream takes it over only once it has been silent for \
+                     {grace_ms} ms (retry then), or at once with the device's token or \
+                     client certificate"
+                )),
+            ));
+        }
+    }
+
+    /// The claim of [`GateService::claim_device`] as things stand, or how long the stream that
+    /// holds the id has been silent (ms).
+    fn try_claim(&self, device_id: &str) -> Result<DeviceClaim, u64> {
+        let proven = self.require_device_identity || self.device_tokens.is_some();
+        let now = self.now_ms();
+        let mut live = lock(&self.live);
+        if let Some(older) = live.get(device_id) {
+            let silent_ms = match older.last_input_ms.load(Ordering::Relaxed) {
+                INPUT_CLOSED => u64::MAX,
+                last => now.saturating_sub(last),
+            };
+            let grace_ms =
+                u64::try_from(self.config.supersede_grace.as_millis()).unwrap_or(u64::MAX);
+            if !proven && silent_ms < grace_ms {
+                return Err(silent_ms);
+            }
+            older.superseded.cancel();
+        }
+        let claim = DeviceClaim {
+            id: self.next_stream.fetch_add(1, Ordering::Relaxed),
+            superseded: CancellationToken::new(),
+            last_input_ms: Arc::new(AtomicU64::new(now)),
+        };
+        live.insert(
+            device_id.to_owned(),
+            LiveStream {
+                id: claim.id,
+                superseded: claim.superseded.clone(),
+                last_input_ms: claim.last_input_ms.clone(),
+            },
+        );
+        Ok(claim)
+    }
+
+    /// A stream's end lets go of its device id, unless a newer stream holds it now.
+    pub(crate) fn release_device(&self, device_id: &str, id: u64) {
+        let mut live = lock(&self.live);
+        if live.get(device_id).is_some_and(|l| l.id == id) {
+            live.remove(device_id);
+        }
     }
 
     fn refuse(&self, limit: &str, status: Status) -> Status {
@@ -217,7 +357,13 @@ impl pb::gate_server::Gate for GateService {
             .remote_addr()
             .map_or_else(|| "unknown".to_string(), |a| a.to_string());
         let Ok(permit) = self.streams.clone().try_acquire_owned() else {
-            tracing::warn!(%peer, limit = self.config.max_streams, "stream refused: the server holds its maximum of open streams");
+            crate::logs::refusal(
+                "streams",
+                format_args!(
+                    "stream refused: the server holds its maximum of {} open streams (peer {peer})",
+                    self.config.max_streams
+                ),
+            );
             return Err(self.refuse(
                 "streams",
                 Status::resource_exhausted(format!(
@@ -238,7 +384,13 @@ impl pb::gate_server::Gate for GateService {
         )
         .await
         .unwrap_or_else(|_| {
-            tracing::warn!(%peer, timeout = ?self.config.open_timeout, "stream refused: no open message in time");
+            crate::logs::refusal(
+                "open_timeout",
+                format_args!(
+                    "stream refused: no open message within {:?} (peer {peer})",
+                    self.config.open_timeout
+                ),
+            );
             Err(self.refuse(
                 "open_timeout",
                 Status::deadline_exceeded(format!(
@@ -247,7 +399,14 @@ impl pb::gate_server::Gate for GateService {
                 )),
             ))
         });
-        let plan = match opened {
+        let claimed = match opened {
+            Ok(plan) => match self.claim_device(&plan.device_id, &peer).await {
+                Ok(claim) => Ok((plan, claim)),
+                Err(status) => Err(status),
+            },
+            Err(status) => Err(status),
+        };
+        let (plan, claim) = match claimed {
             Ok(x) => x,
             Err(status) => {
                 self.metrics
@@ -257,7 +416,9 @@ impl pb::gate_server::Gate for GateService {
                 return Err(status);
             }
         };
-        Ok(Response::new(self.drive(plan, inbound, peer, permit)))
+        Ok(Response::new(
+            self.drive(plan, claim, inbound, peer, permit),
+        ))
     }
 
     async fn score(
@@ -348,7 +509,10 @@ impl GateService {
                 )),
             )),
             Err(TokenDenied::Wrong) => {
-                tracing::warn!(device = %device_id, "stream refused: wrong device token");
+                crate::logs::refusal(
+                    "device_token",
+                    format_args!("stream refused: wrong device token for device {device_id:?}"),
+                );
                 Err(self.refuse(
                     "device_token",
                     Status::permission_denied(format!(

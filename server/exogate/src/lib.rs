@@ -32,6 +32,7 @@
 //! | [`telemetry`] | decisions, stats and events on Zenoh, and the dashboard's feed (and, with `--dashboard-fleet`, the other boxes') | `wire` |
 //! | [`http_state`] | what every HTTP handler shares | `auth`, `telemetry` |
 //! | [`auth`] | the admin bearer token (leaf) | |
+//! | [`logs`] | refusal log lines, at most one a second of each kind (leaf) | |
 //! | [`wire`] | conversions between core types and `exogate.v1` (leaf) | |
 //! | [`tls`], [`device_tokens`] | TLS/mTLS identities; per-device tokens | |
 //!
@@ -53,6 +54,7 @@ pub mod drive;
 pub mod grpc;
 pub mod http;
 pub mod http_state;
+pub mod logs;
 pub mod profiles;
 pub mod server;
 pub mod telemetry;

@@ -67,9 +67,25 @@ struct ServeArgs {
     /// ONNX Runtime intra-op threads per model.
     #[arg(long, env = "EXOGATE_INTRA_THREADS", default_value_t = 1)]
     intra_threads: usize,
-    /// Decision deadline in milliseconds (default: one control period, hop / sample rate).
+    /// Decision deadline in milliseconds (default: one control period, hop / sample rate, at
+    /// most --deadline-ceiling-samples sample periods).
     #[arg(long, env = "EXOGATE_DEADLINE_MS")]
     deadline_ms: Option<f64>,
+    /// Without --deadline-ms, the most sample periods a stream's deadline may be, whatever its
+    /// hop: a stream at a hop of a whole window still gets results no older than this.
+    #[arg(long, env = "EXOGATE_DEADLINE_CEILING_SAMPLES", default_value_t = exogate_core::session::DEADLINE_CEILING_SAMPLES)]
+    deadline_ceiling_samples: usize,
+    /// Seconds a stream may send less than a tenth of its sample rate's worth before it is
+    /// ended (a disengaging last word, then DEADLINE_EXCEEDED), freeing its slot and its device
+    /// id (0: never).
+    #[arg(long, env = "EXOGATE_IDLE_TIMEOUT_S", default_value_t = exogate_core::session::IDLE_TIMEOUT.as_secs_f64())]
+    idle_timeout_s: f64,
+    /// Without device tokens or mTLS, milliseconds a device id's stream must have sent no
+    /// sample before a newer stream under the same id may take it over (until then the newer
+    /// one is refused ALREADY_EXISTS). With tokens or mTLS the device's own newer stream takes
+    /// over at once.
+    #[arg(long, env = "EXOGATE_SUPERSEDE_GRACE_MS", default_value_t = exogate::grpc::SUPERSEDE_GRACE.as_millis() as u64)]
+    supersede_grace_ms: u64,
     /// Seconds the score must stay in distribution before the gate re-engages, for every model
     /// (default: each bundle's `decision.hold_s`, else 0.5).
     #[arg(long, env = "EXOGATE_HOLD_S", value_parser = parse_seconds)]
@@ -267,10 +283,27 @@ fn main() -> anyhow::Result<()> {
 /// A positive, finite number of seconds from a flag.
 fn seconds(flag: &str, v: f64) -> anyhow::Result<Duration> {
     anyhow::ensure!(
-        v.is_finite() && v > 0.0,
+        v.is_finite() && v > 0.0 && v < 1e9,
         "{flag} must be a positive number of seconds, not {v}"
     );
     Ok(Duration::from_secs_f64(v))
+}
+
+/// A positive, finite number of milliseconds from a flag.
+fn millis(flag: &str, v: f64) -> anyhow::Result<Duration> {
+    anyhow::ensure!(
+        v.is_finite() && v > 0.0 && v < 1e12,
+        "{flag} must be a positive number of milliseconds, not {v}"
+    );
+    Ok(Duration::from_secs_f64(v / 1000.0))
+}
+
+/// Seconds from a flag where 0 turns the feature off.
+fn seconds_or_off(flag: &str, v: f64) -> anyhow::Result<Option<Duration>> {
+    if v == 0.0 {
+        return Ok(None);
+    }
+    seconds(flag, v).map(Some)
 }
 
 fn serve(a: ServeArgs) -> anyhow::Result<()> {
@@ -278,6 +311,11 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         a.burst_s >= 0.0,
         "--burst-s must be >= 0 (inf: no real-time check)"
     );
+    anyhow::ensure!(
+        a.deadline_ceiling_samples >= 1,
+        "--deadline-ceiling-samples must be at least 1"
+    );
+    anyhow::ensure!(a.max_streams >= 1, "--max-streams must be at least 1");
     let telemetry = telemetry_config(&a)?;
     let routing = match &a.routing {
         Some(p) => exogate_core::routing::RoutingConfig::from_file(p)?,
@@ -303,12 +341,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         }),
         _ => None,
     };
-    anyhow::ensure!(
-        a.watch_interval_s.is_finite() && a.watch_interval_s >= 0.0,
-        "--watch-interval-s must be >= 0"
-    );
-    let watch_interval =
-        (a.watch_interval_s > 0.0).then(|| Duration::from_secs_f64(a.watch_interval_s));
+    let watch_interval = seconds_or_off("--watch-interval-s", a.watch_interval_s)?;
     let controller = controller_setup(&a)?;
     let cfg = ServerConfig {
         repository: a.repository,
@@ -332,7 +365,13 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 hold_s: a.hold_s,
                 ramp_s: a.ramp_s,
             },
-            deadline: a.deadline_ms.map(|ms| Duration::from_secs_f64(ms / 1000.0)),
+            deadline: a
+                .deadline_ms
+                .map(|ms| millis("--deadline-ms", ms))
+                .transpose()?,
+            deadline_ceiling_samples: a.deadline_ceiling_samples,
+            idle_timeout: seconds_or_off("--idle-timeout-s", a.idle_timeout_s)?,
+            supersede_grace: Duration::from_millis(a.supersede_grace_ms),
             intake: exogate_gate::intake::IntakeLimits {
                 max_frame_samples: a.max_frame_samples,
                 burst_s: a.burst_s.is_finite().then_some(a.burst_s),
@@ -348,10 +387,11 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
             incremental: !a.full_window,
             shadow_budget: a
                 .shadow_budget_ms
-                .map(|ms| Duration::from_secs_f64(ms / 1000.0)),
+                .map(|ms| millis("--shadow-budget-ms", ms))
+                .transpose()?,
         },
         max_message_bytes: a.max_message_bytes,
-        drain: Duration::from_secs_f64(a.drain_s),
+        drain: seconds("--drain-s", a.drain_s)?,
         telemetry,
         routing,
         routing_file: a.routing.clone(),

@@ -187,6 +187,7 @@ pub fn end_status(end: &End) -> tonic::Status {
         EndKind::Unloaded => tonic::Status::failed_precondition(detail),
         EndKind::MoveFailed => tonic::Status::internal(detail),
         EndKind::Superseded => tonic::Status::aborted(detail),
+        EndKind::Idle => tonic::Status::deadline_exceeded(detail),
     }
 }
 

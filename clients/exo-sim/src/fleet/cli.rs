@@ -19,8 +19,8 @@ pub struct FleetArgs {
     #[arg(long, default_value_t = 4)]
     pub devices: usize,
     /// Number of the fleet's first device: its ids are exo-NNN from it. Simulators run side by
-    /// side against the same servers need ids of their own (a stream opened under a device id
-    /// supersedes the one open under it).
+    /// side against the same servers need ids of their own (a second stream under a streaming device id
+    /// is refused until the first is silent).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub first_device: u32,
     /// Seconds to run (wall clock).

@@ -86,8 +86,8 @@ pub struct FleetConfig {
     pub devices: usize,
     /// How many device numbers come before this fleet's first: its devices are
     /// `device_id(first_device)`, ... (0: `exo-001`, ...). Simulators run side by side against
-    /// the same servers need ids of their own (a stream opened under a device id supersedes the
-    /// one open under it).
+    /// the same servers need ids of their own (a second stream under a streaming device id is
+    /// refused until the first has been silent for the server's supersede grace).
     pub first_device: usize,
     /// Wall-clock length of the run.
     pub duration: Duration,

@@ -32,6 +32,7 @@
 //! ([`End`], [`EndKind::Unloaded`]). Windows in flight finish on the version they began on.
 
 mod control;
+mod liveness;
 mod open;
 mod output;
 mod shadow;
@@ -72,7 +73,19 @@ pub struct SessionConfig {
     pub incremental: bool,
     /// Time a shadow window may take before it is skipped; `None` = the shadow's own period.
     pub shadow_budget: Option<Duration>,
+    /// The most sample periods the default deadline (no `deadline`) may be, whatever the
+    /// stream's hop: a client's hop of a whole window must not let a result a window old assist.
+    pub deadline_ceiling_samples: usize,
+    /// A stream that sends less than a tenth of its sample rate's worth for longer than this
+    /// is ended ([`Session::check_idle`]); `None`: never.
+    pub idle_timeout: Option<Duration>,
 }
+
+/// Default of [`SessionConfig::deadline_ceiling_samples`]: 8 periods, 46 ms at 175 Hz.
+pub const DEADLINE_CEILING_SAMPLES: usize = 8;
+
+/// Default of [`SessionConfig::idle_timeout`].
+pub const IDLE_TIMEOUT: Duration = Duration::from_secs(10);
 
 impl Default for SessionConfig {
     fn default() -> Self {
@@ -82,6 +95,8 @@ impl Default for SessionConfig {
             intake: IntakeLimits::default(),
             incremental: true,
             shadow_budget: None,
+            deadline_ceiling_samples: DEADLINE_CEILING_SAMPLES,
+            idle_timeout: Some(IDLE_TIMEOUT),
         }
     }
 }
@@ -99,7 +114,18 @@ impl SessionConfig {
             },
             incremental: false,
             shadow_budget: None,
+            deadline_ceiling_samples: DEADLINE_CEILING_SAMPLES,
+            idle_timeout: None,
         }
+    }
+
+    /// The deadline of a stream at `hop` of a model at `sample_rate_hz`: the operator's, or
+    /// one control period capped at [`SessionConfig::deadline_ceiling_samples`] periods.
+    pub fn deadline_for(&self, hop: usize, sample_rate_hz: f64) -> Duration {
+        self.deadline.unwrap_or_else(|| {
+            let samples = hop.clamp(1, self.deadline_ceiling_samples.max(1));
+            Duration::from_secs_f64(samples as f64 / sample_rate_hz)
+        })
     }
 }
 
@@ -212,9 +238,7 @@ impl<V: Version> Primary<V> {
     /// What follows from the version: deadline, incremental state, counters.
     fn bind(&mut self, hop: usize, cfg: &SessionConfig, metrics: Option<&Metrics>) {
         let m = &self.version.model().manifest;
-        self.deadline = cfg
-            .deadline
-            .unwrap_or_else(|| Duration::from_secs_f64(hop as f64 / m.sample_rate_hz));
+        self.deadline = cfg.deadline_for(hop, m.sample_rate_hz);
         self.state = if self.gate.is_incremental() {
             self.version.new_state()
         } else {
@@ -263,6 +287,9 @@ pub struct Session<V: Version> {
     /// For log lines: who is at the other end.
     peer: String,
     overload_logged: Option<Instant>,
+    /// Samples recently received, for the idle timeout.
+    liveness: Option<liveness::Liveness>,
+    channels: usize,
 }
 
 /// What a new session is given.
@@ -317,6 +344,10 @@ impl<V: Version> Session<V> {
             model: m.name.clone(),
             version: m.version,
         };
+        let liveness = cfg
+            .idle_timeout
+            .map(|t| liveness::Liveness::new(t, m.sample_rate_hz, opened));
+        let channels = m.channels.len().max(1);
         let primary_key = format!("{}@{}", ctx.model, ctx.version);
         let lanes = shadows
             .into_iter()
@@ -352,6 +383,8 @@ impl<V: Version> Session<V> {
             out: Vec::new(),
             peer,
             overload_logged: None,
+            liveness,
+            channels,
         };
         s.emit_event(EventKind::Opened);
         s
@@ -391,6 +424,16 @@ impl<V: Version> Session<V> {
     /// pushed through the gates; its steps go to their models.
     pub fn on_message(&mut self, msg: Message<'_>, received: Instant) {
         self.steps.clear();
+        if let Some(l) = &mut self.liveness {
+            // What the message brings, admitted or not: a refused frame came too fast, not
+            // too slowly. A window brings a hop of new samples.
+            let n = match msg {
+                Message::Frames { samples, .. } => (samples.len() / self.channels) as u64,
+                Message::Window { .. } => self.hop as u64,
+                Message::Open | Message::Empty => 0,
+            };
+            l.saw(n, received);
+        }
         let now_s = received
             .saturating_duration_since(self.opened)
             .as_secs_f64();
@@ -577,6 +620,29 @@ impl<V: Version> Session<V> {
             shadows: std::mem::take(&mut self.ready_shadows),
             command: self.control.as_ref().map(|c| c.last_word(seq)),
         }
+    }
+
+    /// How often the transport should call [`Session::check_idle`] (`None`: no idle timeout).
+    pub fn idle_check_every(&self) -> Option<Duration> {
+        self.liveness.as_ref().map(|l| l.check_every())
+    }
+
+    /// Ends the session if, at `now`, it has sent less than a tenth of its sample rate's worth
+    /// for longer than the idle timeout: its last word disengages and its slot is freed.
+    pub fn check_idle(&mut self, now: Instant) -> Option<End> {
+        let l = self.liveness.as_mut()?;
+        let seen = l.idle(now)?;
+        let detail = format!(
+            "idle: {seen} samples in the last {:.1} s, under the {} (a tenth of the sample \
+             rate) that keep a stream open; the stream ends and frees its slot",
+            l.timeout().as_secs_f64(),
+            l.floor()
+        );
+        tracing::warn!(device = %self.ctx.device_id, peer = %self.peer, samples = seen, "stream ended: idle");
+        self.emit_event(EventKind::Ended {
+            reason: detail.clone(),
+        });
+        Some(self.end(EndKind::Idle, Reason::SensorFault, detail))
     }
 
     /// The session ends because a newer one opened under its device id.

@@ -48,6 +48,12 @@ pub enum OpenError {
     LongDeviceId(usize),
     #[error("open.device_id holds the non-printable character {0:?}; use printable characters")]
     NonPrintable(char),
+    #[error(
+        "open.device_id holds {0:?} (U+{cp:04X}): device ids are printable ASCII, so that no id can \
+         pass for another (look-alike letters, bidirectional and zero-width characters)",
+        cp = u32::from(*.0)
+    )]
+    NonAscii(char),
     #[error("open.device_id has leading or trailing spaces")]
     Untrimmed,
     #[error("open.sample_rate_hz must be a finite positive number, not {0}")]
@@ -111,6 +117,7 @@ impl OpenError {
             Self::EmptyDeviceId
             | Self::LongDeviceId(_)
             | Self::NonPrintable(_)
+            | Self::NonAscii(_)
             | Self::Untrimmed
             | Self::SampleRateValue(_)
             | Self::Hop { .. }
@@ -128,8 +135,10 @@ impl OpenError {
     }
 }
 
-/// Checks an `Open.device_id`: at most [`MAX_DEVICE_ID_BYTES`] printable bytes, no leading or
-/// trailing space (it names the device in logs, Zenoh keys and the dashboard).
+/// Checks an `Open.device_id`: at most [`MAX_DEVICE_ID_BYTES`] printable ASCII bytes, no leading
+/// or trailing space (it names the device in logs, Zenoh keys, the dashboard and the profiles it
+/// may open). ASCII only: a Cyrillic `а`, a right-to-left override or a zero-width space would
+/// let one id pass for another on the dashboard and in the logs.
 pub fn check_device_id(id: &str) -> Result<(), OpenError> {
     if id.trim().is_empty() {
         return Err(OpenError::EmptyDeviceId);
@@ -142,6 +151,9 @@ pub fn check_device_id(id: &str) -> Result<(), OpenError> {
         .find(|c| c.is_control() || c.is_whitespace() && *c != ' ')
     {
         return Err(OpenError::NonPrintable(c));
+    }
+    if let Some(c) = id.chars().find(|c| !c.is_ascii()) {
+        return Err(OpenError::NonAscii(c));
     }
     if id.trim() != id {
         return Err(OpenError::Untrimmed);
@@ -330,6 +342,13 @@ mod tests {
             ("exo\u{7}", "non-printable"),
             (" exo", "leading or trailing"),
             ("exo ", "leading or trailing"),
+            // Look-alikes: a Cyrillic a, a right-to-left override, a zero-width space, a BOM,
+            // a combining accent.
+            ("ex\u{430}-1", "U+0430"),
+            ("exo-\u{202E}1", "U+202E"),
+            ("exo\u{200B}-1", "U+200B"),
+            ("\u{FEFF}exo", "U+FEFF"),
+            ("exe\u{301}", "printable ASCII"),
         ] {
             let e = check_device_id(bad).expect_err(bad);
             assert_eq!(e.kind(), OpenErrorKind::Invalid, "{bad:?}");

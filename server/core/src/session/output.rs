@@ -114,6 +114,8 @@ pub enum EndKind {
     MoveFailed,
     /// A newer stream opened under its device id.
     Superseded,
+    /// It sent too little for too long ([`super::Session::check_idle`]).
+    Idle,
 }
 
 /// A session's end: its last decision (always disengaging), and why.

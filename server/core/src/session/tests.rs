@@ -199,9 +199,10 @@ fn a_result_past_its_deadline_is_a_deadline_decision() {
     let mut s = session(&v, t0);
     frames(&mut s, 0, 175, t0);
     v.answer(Ok(0.0));
-    // The default deadline is one control period: 25 / 175 s.
+    // The default deadline is one control period (25 / 175 s), at most 8 sample periods:
+    // 8 / 175 s = 45.7 ms.
     assert_eq!(
-        poll(&mut s, t0 + Duration::from_millis(143)),
+        poll(&mut s, t0 + Duration::from_millis(46)),
         Poll::Ready(true)
     );
     let d = decisions(&mut s);
@@ -210,10 +211,26 @@ fn a_result_past_its_deadline_is_a_deadline_decision() {
     frames(&mut s, 175, 25, t0 + Duration::from_millis(150));
     v.answer(Ok(0.0));
     assert_eq!(
-        poll(&mut s, t0 + Duration::from_millis(290)),
+        poll(&mut s, t0 + Duration::from_millis(195)),
         Poll::Ready(true)
     );
     assert_eq!(decisions(&mut s)[0].gate.reason, Reason::WarmUp, "in time");
+}
+
+#[test]
+fn the_default_deadline_is_a_hop_at_most_the_ceiling_and_an_operators_deadline_stands() {
+    let cfg = SessionConfig::default();
+    let period = |n: f64| Duration::from_secs_f64(n / 175.0);
+    assert_eq!(cfg.deadline_for(1, 175.0), period(1.0));
+    assert_eq!(cfg.deadline_for(4, 175.0), period(4.0));
+    assert_eq!(cfg.deadline_for(25, 175.0), period(8.0));
+    // A hop of a whole window: no result older than the ceiling assists.
+    assert_eq!(cfg.deadline_for(175, 175.0), period(8.0));
+    let fixed = SessionConfig {
+        deadline: Some(Duration::from_secs(1)),
+        ..cfg
+    };
+    assert_eq!(fixed.deadline_for(175, 175.0), Duration::from_secs(1));
 }
 
 #[test]

@@ -27,7 +27,12 @@ impl GateService {
                 .get("authorization")
                 .and_then(|v| v.to_str().ok());
             if self.admin.check(header, false).is_err() {
-                tracing::warn!(%peer, "score refused: reads are protected and the call has no valid admin token");
+                crate::logs::refusal(
+                    "score_auth",
+                    format_args!(
+                        "score refused: reads are protected and the call has no valid admin token (peer {peer})"
+                    ),
+                );
                 return Err(self.refuse(
                     "score_auth",
                     Status::unauthenticated(
@@ -39,7 +44,14 @@ impl GateService {
         let req = request.into_inner();
         let limits = self.config.score;
         if req.windows.len() > limits.max_windows {
-            tracing::warn!(%peer, windows = req.windows.len(), limit = limits.max_windows, "score refused: too many windows in one call");
+            crate::logs::refusal(
+                "score_windows",
+                format_args!(
+                    "score refused: {} windows in one call, the limit is {} (peer {peer})",
+                    req.windows.len(),
+                    limits.max_windows
+                ),
+            );
             return Err(self.refuse(
                 "score_windows",
                 Status::resource_exhausted(format!(
@@ -50,7 +62,13 @@ impl GateService {
             ));
         }
         let Ok(_slot) = self.score_calls.clone().try_acquire_owned() else {
-            tracing::warn!(%peer, concurrency = limits.concurrency, "score refused: too many calls at once");
+            crate::logs::refusal(
+                "score_concurrency",
+                format_args!(
+                    "score refused: {} calls at once already (peer {peer})",
+                    limits.concurrency
+                ),
+            );
             return Err(self.refuse(
                 "score_concurrency",
                 Status::resource_exhausted(format!(

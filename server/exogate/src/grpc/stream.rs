@@ -12,9 +12,7 @@ use exogate_core::session::{
     self, Decision, EventKind, OpenPlan, Output, Session, SessionSpec, StreamCtx,
 };
 use exogate_gate::gate::Reason;
-#[cfg(test)]
 use exogate_gate::intake::Message;
-use exogate_gate::sync::lock;
 use exogate_proto::v1 as pb;
 use futures::StreamExt;
 use serde_json::json;
@@ -22,7 +20,7 @@ use tokio::sync::OwnedSemaphorePermit;
 use tokio_util::sync::CancellationToken;
 use tonic::{Status, Streaming};
 
-use super::{DecisionStream, GateService};
+use super::{DecisionStream, DeviceClaim, GateService, INPUT_CLOSED};
 use crate::drive::{Driven, Outbox};
 use crate::wire::{decision_to_pb, end_status, message_from_pb};
 
@@ -46,6 +44,7 @@ impl GateService {
     pub(super) fn drive(
         &self,
         plan: OpenPlan,
+        claim: DeviceClaim,
         inbound: Streaming<pb::StreamRequest>,
         peer: String,
         permit: OwnedSemaphorePermit,
@@ -65,16 +64,12 @@ impl GateService {
             version = ctx.version, hop = plan.hop, shadows = plan.shadows.len(),
             "stream opened"
         );
-        // One live stream per device id: a newer one (a device that reconnects before its old
-        // connection was reaped, or another client under its id) ends the older one, so that
-        // two streams never mix under one id (its arm, telemetry key and dashboard line).
-        let id = self.next_stream.fetch_add(1, Ordering::Relaxed);
-        let superseded = CancellationToken::new();
-        if let Some((_, older)) =
-            lock(&self.live).insert(ctx.device_id.clone(), (id, superseded.clone()))
-        {
-            older.cancel();
-        }
+        // The device id is this stream's (`claim_device`) until it ends or is superseded.
+        let DeviceClaim {
+            id,
+            superseded,
+            last_input_ms,
+        } = claim;
         let end = StreamEnd {
             svc: self.clone(),
             ctx: ctx.clone(),
@@ -109,6 +104,7 @@ impl GateService {
             out: outbox.clone(),
             progress: progress.clone(),
             superseded,
+            last_input_ms,
             peer: peer.clone(),
             outputs: Vec::new(),
         };
@@ -156,12 +152,7 @@ struct StreamEnd {
 impl Drop for StreamEnd {
     fn drop(&mut self) {
         let device = &self.ctx.device_id;
-        {
-            let mut live = lock(&self.svc.live);
-            if live.get(device).is_some_and(|(i, _)| *i == self.id) {
-                live.remove(device);
-            }
-        }
+        self.svc.release_device(device, self.id);
         let version = self.progress.version.load(Ordering::Relaxed);
         self.svc
             .telemetry
@@ -179,6 +170,8 @@ struct StreamTask {
     progress: Arc<Progress>,
     /// Cancelled when a newer stream opens under the same device id.
     superseded: CancellationToken,
+    /// When the stream last sent samples (`GateService::claim_device` reads it).
+    last_input_ms: Arc<AtomicU64>,
     peer: String,
     /// What the session put out, on its way to the device (kept for its capacity).
     outputs: Vec<Output>,
@@ -190,6 +183,7 @@ enum Wake {
     Superseded,
     Result,
     Registry,
+    IdleCheck,
     Message(Option<Result<pb::StreamRequest, Status>>),
 }
 
@@ -207,6 +201,12 @@ impl StreamTask {
         .fuse();
         let shutdown = self.svc.shutdown.child_token().cancelled_owned();
         let superseded = self.superseded.clone().cancelled_owned();
+        // The idle check, every quarter of the idle timeout (`Session::check_idle`).
+        let mut idle_check = self.session.idle_check_every().map(|every| {
+            let mut t = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
+            t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            t
+        });
         tokio::pin!(changes, shutdown, superseded);
         self.flush().await;
         loop {
@@ -217,8 +217,9 @@ impl StreamTask {
             let reading = inbound_open && self.session.reading(self.svc.config.max_in_flight);
             let session = &mut self.session;
             let out = &self.out;
-            // Biased, in this order: the drain, a newer stream, results, registry changes,
-            // then input.
+            let idle_check = &mut idle_check;
+            // Biased, in this order: the drain, a newer stream, results, registry changes, the
+            // idle check, then input.
             let wake = futures::future::poll_fn(|cx| {
                 if shutdown.as_mut().poll(cx).is_ready() {
                     return Poll::Ready(Wake::Shutdown);
@@ -231,6 +232,11 @@ impl StreamTask {
                 }
                 if let Poll::Ready(Some(())) = changes.poll_next_unpin(cx) {
                     return Poll::Ready(Wake::Registry);
+                }
+                if let Some(t) = idle_check.as_mut()
+                    && t.poll_tick(cx).is_ready()
+                {
+                    return Poll::Ready(Wake::IdleCheck);
                 }
                 if reading {
                     let polled =
@@ -252,12 +258,27 @@ impl StreamTask {
                     return self.end(end).await;
                 }
                 Wake::Result | Wake::Registry => {}
+                Wake::IdleCheck => {
+                    if let Some(end) = self.session.check_idle(Instant::now()) {
+                        self.svc
+                            .metrics
+                            .limit_refusals
+                            .with_label_values(&["idle"])
+                            .inc();
+                        return self.end(end).await;
+                    }
+                }
                 // From the wake that brought the message in, not from when this loop got to
                 // it: time it waited, held by a client that stopped reading or by a busy
                 // worker, counts against its deadline (`drive`: the first wake since the
                 // input last ran empty).
                 Wake::Message(Some(Ok(req))) => self.on_message(&req, self.out.arrival()),
-                Wake::Message(None) => inbound_open = false,
+                Wake::Message(None) => {
+                    // The device has said all it will: nothing holds its id any longer, and
+                    // its next stream takes over at once.
+                    inbound_open = false;
+                    self.last_input_ms.store(INPUT_CLOSED, Ordering::Relaxed);
+                }
                 Wake::Message(Some(Err(status))) => {
                     // A transport or decoding failure (e.g. a message over the size limit):
                     // the stream cannot continue; tell the client why.
@@ -309,6 +330,16 @@ impl StreamTask {
             && self.svc.config.panic_at_seq == Some(seq)
         {
             panic!("injected panic in the stream task at seq {seq}");
+        }
+        // Samples, not messages: an empty frame keeps no claim on the device id alive.
+        let brings_samples = match msg {
+            Message::Frames { samples, .. } => !samples.is_empty(),
+            Message::Window { .. } => true,
+            Message::Open | Message::Empty => false,
+        };
+        if brings_samples {
+            self.last_input_ms
+                .store(self.svc.now_ms(), Ordering::Relaxed);
         }
         self.session.follow_profiles(&self.svc.controllers);
         self.session.on_message(msg, received);

@@ -82,11 +82,14 @@ async fn streamed_frames_and_windows_decide_like_offline_eval() {
     }
     assert_same(&online, &expected);
 
-    // As whole windows, hop samples apart.
+    // As whole windows, hop samples apart (a second device: the first stream is still open,
+    // and one device id streams once).
     let mut c2 = client(&server).await;
-    let mut s = open(&mut c2, open_msg(MODEL, channels(), 175.0, HOP as u32))
-        .await
-        .unwrap();
+    let mut open2 = open_msg(MODEL, channels(), 175.0, HOP as u32);
+    if let Some(pb::stream_request::Msg::Open(o)) = &mut open2.msg {
+        o.device_id = "dev-2".into();
+    }
+    let mut s = open(&mut c2, open2).await.unwrap();
     let sender = s.tx.clone();
     let window_data = samples.clone();
     tokio::spawn(async move {

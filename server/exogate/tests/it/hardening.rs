@@ -39,16 +39,16 @@ fn walking_data() -> &'static Vec<f32> {
 }
 
 /// Samples `t..t + n` of the walking stream (`t + n` at most 40 s).
-fn walk(t: u64, n: u64) -> Vec<f32> {
+pub(crate) fn walk(t: u64, n: u64) -> Vec<f32> {
     walking_data()[t as usize * 16..(t + n) as usize * 16].to_vec()
 }
 const AE: &str = "ae-lof";
 
-fn reason(d: &pb::Decision) -> pb::Reason {
+pub(crate) fn reason(d: &pb::Decision) -> pb::Reason {
     pb::Reason::try_from(d.reason).unwrap()
 }
 
-fn open_as(model: &str, device: &str, version: u32, hop: u32) -> pb::StreamRequest {
+pub(crate) fn open_as(model: &str, device: &str, version: u32, hop: u32) -> pb::StreamRequest {
     let mut m = open_msg(model, channels(), 175.0, hop);
     if let Some(pb::stream_request::Msg::Open(o)) = &mut m.msg {
         o.device_id = device.into();
@@ -75,7 +75,7 @@ async fn models_client(
 }
 
 /// The value of an unlabelled-or-labelled sample line `name{labels} v` in a Prometheus text.
-fn metric(text: &str, name_and_labels: &str) -> f64 {
+pub(crate) fn metric(text: &str, name_and_labels: &str) -> f64 {
     text.lines()
         .find(|l| l.starts_with(name_and_labels) && !l.starts_with('#'))
         .and_then(|l| l.rsplit(' ').next())
@@ -85,10 +85,10 @@ fn metric(text: &str, name_and_labels: &str) -> f64 {
 
 /// Tests that measure time take this for writing; the others for reading, so that nothing
 /// runs beside a timing test in this binary.
-static TIMING: tokio::sync::RwLock<()> = tokio::sync::RwLock::const_new(());
+pub(crate) static TIMING: tokio::sync::RwLock<()> = tokio::sync::RwLock::const_new(());
 
 /// Polls `f` until it holds, for at most `within`.
-async fn eventually(within: Duration, what: &str, mut f: impl AsyncFnMut() -> bool) {
+pub(crate) async fn eventually(within: Duration, what: &str, mut f: impl AsyncFnMut() -> bool) {
     let t0 = Instant::now();
     while t0.elapsed() < within {
         if f().await {
@@ -136,6 +136,12 @@ async fn open_fields_are_checked_before_anything_else() {
         ("exo\n1".into(), 175.0, Code::InvalidArgument),
         ("exo\u{0}1".into(), 175.0, Code::InvalidArgument),
         (" exo-1".into(), 175.0, Code::InvalidArgument),
+        // Look-alikes of "exo-1": Cyrillic letters, bidirectional overrides, zero-width marks.
+        ("ex\u{43e}-1".into(), 175.0, Code::InvalidArgument),
+        ("exo-\u{202E}1".into(), 175.0, Code::InvalidArgument),
+        ("exo\u{2066}-1\u{2069}".into(), 175.0, Code::InvalidArgument),
+        ("exo\u{200B}-1".into(), 175.0, Code::InvalidArgument),
+        ("exo-1\u{FE0F}".into(), 175.0, Code::InvalidArgument),
         ("exo-1".into(), f64::NAN, Code::InvalidArgument),
         ("exo-1".into(), f64::INFINITY, Code::InvalidArgument),
         ("exo-1".into(), -175.0, Code::InvalidArgument),
@@ -176,7 +182,7 @@ async fn open_fields_are_checked_before_anything_else() {
     }
     let text = http_get(server.http_addr, "/metrics").await.1;
     assert!(
-        metric(&text, "exogate_limit_refusals_total{limit=\"device_id\"}") >= 4.0,
+        metric(&text, "exogate_limit_refusals_total{limit=\"device_id\"}") >= 9.0,
         "{text}"
     );
     server.stop().await.unwrap();
@@ -404,7 +410,7 @@ impl BackendFactory for Faulty {
     }
 }
 
-fn faulty(wrap: fn(Box<dyn Backend>) -> Box<dyn Backend>) -> Arc<dyn BackendFactory> {
+pub(crate) fn faulty(wrap: fn(Box<dyn Backend>) -> Box<dyn Backend>) -> Arc<dyn BackendFactory> {
     Arc::new(Faulty(wrap))
 }
 
@@ -437,12 +443,17 @@ impl Backend for Slow {
     }
 }
 
-/// Fails every call.
+/// Fails every call while `FAIL` is set.
+static FAIL: AtomicBool = AtomicBool::new(true);
+
 struct Failing(Box<dyn Backend>);
 
 impl Backend for Failing {
-    fn run(&mut self, _: &[f32], _: usize) -> Result<Vec<Tensor>, InferError> {
-        Err(InferError::Run("injected failure".into()))
+    fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<Tensor>, InferError> {
+        if FAIL.load(Ordering::SeqCst) {
+            return Err(InferError::Run("injected failure".into()));
+        }
+        self.0.run(input, batch)
     }
     fn io(&self) -> &IoSpec {
         self.0.io()
@@ -494,16 +505,26 @@ async fn a_slow_backend_gives_deadline_decisions_not_stale_ones() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_failing_backend_gives_model_errors_and_the_server_serves_on() {
+async fn a_failing_backend_gives_model_errors_and_turns_readiness_off_until_it_recovers() {
     let _timing = TIMING.read().await;
     let mut cfg = config(&repository());
     cfg.stream.incremental = false;
     cfg.load.backends = faulty(|b| Box::new(Failing(b)));
+    FAIL.store(true, Ordering::SeqCst);
     let server = start(cfg).await;
+    assert_eq!(http_get(server.http_addr, "/ready").await.0, 200);
     let mut c = client(&server).await;
     let mut s = open(&mut c, open_as(MODEL, "f", 0, 25)).await.unwrap();
-    s.tx.send(frames(0, synthetic(0, 250))).await.unwrap();
-    let ds = decisions_until(&mut s, 249).await.unwrap();
+    // Windows one at a time: a batch each, and each fails.
+    let mut ds = Vec::new();
+    s.tx.send(frames(0, synthetic(0, 175))).await.unwrap();
+    ds.push(s.next().await);
+    let mut t = 175;
+    for _ in 0..3 {
+        s.tx.send(frames(t, synthetic(t, 25))).await.unwrap();
+        t += 25;
+        ds.push(s.next().await);
+    }
     assert!(
         ds.iter()
             .all(|d| reason(d) == pb::Reason::ModelError && !d.assist),
@@ -514,11 +535,21 @@ async fn a_failing_backend_gives_model_errors_and_the_server_serves_on() {
         "{}",
         ds[0].detail
     );
-    assert_eq!(
-        http_get(server.http_addr, "/ready").await.0,
-        200,
-        "errors are answered, the thread is fine"
-    );
+    // Every decision model_error is not a box to route devices to: not ready, until it recovers.
+    eventually(Duration::from_secs(5), "/ready 503", async || {
+        http_get(server.http_addr, "/ready").await.0 == 503
+    })
+    .await;
+    let body = http_get(server.http_addr, "/ready").await.1;
+    assert!(body.contains("ensemble-gait-phase"), "{body}");
+    FAIL.store(false, Ordering::SeqCst);
+    s.tx.send(frames(t, synthetic(t, 25))).await.unwrap();
+    let d = s.next().await;
+    assert!(d.score.is_some(), "scored again: {d:?}");
+    eventually(Duration::from_secs(5), "/ready 200 again", async || {
+        http_get(server.http_addr, "/ready").await.0 == 200
+    })
+    .await;
     server.stop().await.unwrap();
 }
 
@@ -1618,13 +1649,18 @@ async fn a_routing_reload_that_fails_changes_nothing_at_all() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_newer_stream_under_the_same_device_id_supersedes_the_older() {
+async fn a_newer_stream_under_a_silent_device_id_supersedes_the_older() {
     let _timing = TIMING.read().await;
-    let server = start(config(&repository())).await;
+    let mut cfg = config(&repository());
+    let grace = Duration::from_millis(300);
+    cfg.stream.supersede_grace = grace;
+    let server = start(cfg).await;
     let mut c = client(&server).await;
     let mut old = open(&mut c, open_as(MODEL, "exo-7", 0, 25)).await.unwrap();
     old.tx.send(frames(0, walk(0, 175))).await.unwrap();
     old.next().await;
+    // The older stream has gone silent (its connection died, say) for the grace.
+    tokio::time::sleep(grace + Duration::from_millis(100)).await;
     let mut new = open(&mut c, open_as(MODEL, "exo-7", 0, 25)).await.unwrap();
     let last = old.next().await;
     assert_eq!(
@@ -1636,7 +1672,9 @@ async fn a_newer_stream_under_the_same_device_id_supersedes_the_older() {
     assert_eq!(old.rx.message().await.unwrap_err().code(), Code::Aborted);
     new.tx.send(frames(0, walk(0, 175))).await.unwrap();
     assert_eq!(new.next().await.seq, 174);
-    // The older stream's end does not unregister the newer one: a third supersedes the second.
+    // The older stream's end does not unregister the newer one: a third supersedes the second
+    // once that one is silent.
+    tokio::time::sleep(grace + Duration::from_millis(100)).await;
     let mut third = open(&mut c, open_as(MODEL, "exo-7", 0, 25)).await.unwrap();
     assert_eq!(reason(&new.next().await), pb::Reason::Draining);
     third.tx.send(frames(0, walk(0, 175))).await.unwrap();

@@ -9,6 +9,7 @@ mod controller;
 mod equivalence;
 mod fleet_view;
 mod hardening;
+mod hostile;
 mod incremental;
 mod lifecycle;
 mod multibox;

@@ -132,6 +132,10 @@ impl Driver {
             intake: cfg.limits,
             incremental: cfg.incremental,
             shadow_budget: None,
+            deadline_ceiling_samples: exogate_core::session::DEADLINE_CEILING_SAMPLES,
+            // The harness's clock is the fuzzer's: no idle end (tested in the session's own
+            // tests and against the server).
+            idle_timeout: None,
         };
         let spec = SessionSpec {
             device_id: "fuzz".into(),
