@@ -271,6 +271,8 @@ fn main() -> anyhow::Result<()> {
             EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(filter)),
         )
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: a log file or the journal gets plain text.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let lib = exogate_ort::init_default(cli.ort_dylib.as_deref())?;
     tracing::info!(path = %lib.display(), "ONNX Runtime loaded");

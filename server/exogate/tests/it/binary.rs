@@ -17,6 +17,8 @@ struct Serve {
     child: Child,
     grpc: String,
     http: String,
+    /// What the server logged (stderr), when asked for.
+    log: Option<std::sync::Arc<std::sync::Mutex<Vec<String>>>>,
 }
 
 impl Drop for Serve {
@@ -27,6 +29,11 @@ impl Drop for Serve {
 }
 
 fn serve() -> Serve {
+    serve_with(&[], false)
+}
+
+/// The server with `extra` flags; with `log`, its stderr is kept.
+fn serve_with(extra: &[&str], log: bool) -> Serve {
     let mut child = Command::new(BIN)
         .args([
             "serve",
@@ -34,13 +41,26 @@ fn serve() -> Serve {
             "127.0.0.1:0",
             "--http-addr",
             "127.0.0.1:0",
+            "--no-zenoh",
             "--repository",
         ])
         .arg(repository())
+        .args(extra)
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(if log { Stdio::piped() } else { Stdio::null() })
         .spawn()
         .unwrap();
+    let log = log.then(|| {
+        let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let into = lines.clone();
+        let stderr = BufReader::new(child.stderr.take().unwrap());
+        std::thread::spawn(move || {
+            for l in stderr.lines().map_while(Result::ok) {
+                into.lock().unwrap().push(l);
+            }
+        });
+        lines
+    });
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     let (mut grpc, mut http) = (String::new(), String::new());
     while grpc.is_empty() || http.is_empty() {
@@ -57,7 +77,12 @@ fn serve() -> Serve {
     }
     // Keep draining stdout so the child never blocks on a full pipe.
     std::thread::spawn(move || for _ in lines {});
-    Serve { child, grpc, http }
+    Serve {
+        child,
+        grpc,
+        http,
+        log,
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -102,6 +127,98 @@ async fn sigterm_drains_streams_and_exits_cleanly() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+#[test]
+fn bad_numbers_on_the_command_line_are_one_clear_error_not_a_panic() {
+    for (flag, value) in [
+        ("--deadline-ms", "-5"),
+        ("--deadline-ms", "inf"),
+        ("--shadow-budget-ms", "nan"),
+        ("--drain-s", "-1"),
+        ("--drain-s", "inf"),
+        ("--watch-interval-s", "1e300"),
+        ("--idle-timeout-s", "-1"),
+        ("--deadline-ceiling-samples", "0"),
+        ("--max-streams", "0"),
+    ] {
+        let out = Command::new(BIN)
+            .args([
+                "serve",
+                "--grpc-addr",
+                "127.0.0.1:0",
+                "--http-addr",
+                "127.0.0.1:0",
+                "--no-zenoh",
+                &format!("{flag}={value}"),
+            ])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{flag} {value}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{flag} {value}: {stderr}");
+        let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("Error:")).collect();
+        assert_eq!(errors.len(), 1, "{flag} {value}: {stderr}");
+        assert!(errors[0].contains(flag), "{flag} {value}: {stderr}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refusals_are_logged_at_most_once_a_second_and_all_counted() {
+    let server = serve_with(&["--max-streams", "1"], true);
+    let mut c = pb::gate_client::GateClient::connect(format!("http://{}", server.grpc))
+        .await
+        .unwrap();
+    let mut held = open(&mut c, open_msg(MODEL, channels(), 175.0, 25))
+        .await
+        .unwrap();
+    held.tx.send(frames(0, synthetic(0, 175))).await.unwrap();
+    held.next().await;
+    let t0 = Instant::now();
+    let mut refused = 0u32;
+    while refused < 300 && t0.elapsed() < Duration::from_secs(20) {
+        let st = open(&mut c, open_msg(MODEL, channels(), 175.0, 25))
+            .await
+            .unwrap_err();
+        assert_eq!(st.code(), tonic::Code::ResourceExhausted, "{st:?}");
+        refused += 1;
+    }
+    let took = t0.elapsed();
+    let counted = http_get(server.http.parse().unwrap(), "/metrics").await.1;
+    let counted: f64 = counted
+        .lines()
+        .find(|l| l.starts_with("exogate_limit_refusals_total{limit=\"streams\"}"))
+        .and_then(|l| l.rsplit(' ').next()?.parse().ok())
+        .unwrap_or(0.0);
+    assert_eq!(counted, f64::from(refused), "every refusal is counted");
+    std::thread::sleep(Duration::from_millis(200));
+    let log = server.log.as_ref().unwrap().lock().unwrap().clone();
+    let lines = log.iter().filter(|l| l.contains("stream refused")).count();
+    eprintln!("figure: {refused} refusals in {took:?}: {lines} log lines");
+    let most = took.as_secs() as usize + 2;
+    assert!(
+        (1..=most).contains(&lines),
+        "{lines} log lines for {refused} refusals in {took:?}: {log:#?}"
+    );
+    // A second later, the next refusal's line says how many were held back since the last.
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    let st = open(&mut c, open_msg(MODEL, channels(), 175.0, 25))
+        .await
+        .unwrap_err();
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted);
+    let held_back = format!("held_back={}", refused as usize - lines);
+    let mut found = false;
+    for _ in 0..50 {
+        let log = server.log.as_ref().unwrap().lock().unwrap().clone();
+        found = log
+            .iter()
+            .any(|l| l.contains("stream refused") && l.contains(&held_back));
+        if found {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(found, "no line with {held_back}");
 }
 
 #[test]

@@ -110,6 +110,10 @@ async fn a_streaming_device_id_is_not_taken_over_and_a_silent_one_is() {
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
+    eprintln!(
+        "figure: a silent device id taken over {:?} after the last try (grace {grace:?})",
+        t0.elapsed()
+    );
     let last = s.next().await;
     assert_eq!((reason(&last), last.assist), (pb::Reason::Draining, false));
     assert!(last.detail.contains("superseded"), "{}", last.detail);
@@ -208,6 +212,7 @@ async fn streams_that_open_and_send_nothing_are_closed_and_free_their_slots() {
         assert_eq!(end.code(), Code::DeadlineExceeded, "{end:?}");
     }
     let waited = t0.elapsed();
+    eprintln!("figure: 6 silent squatters ended after {waited:?} (idle timeout {idle:?})");
     assert!(waited < idle * 3, "squatters held their slots {waited:?}");
     // Their slots are free once their ends are done (just after their last status).
     let mut s = loop {
@@ -261,6 +266,9 @@ async fn a_squatter_trickling_samples_locks_the_device_out_no_longer_than_the_id
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
     let locked_out = t0.elapsed();
+    eprintln!(
+        "figure: a trickling squatter locked the device out {locked_out:?} (idle timeout {idle:?})"
+    );
     assert!(
         locked_out >= Duration::from_millis(500) && locked_out < idle * 5 / 2,
         "locked out {locked_out:?}"
