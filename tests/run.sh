@@ -64,7 +64,7 @@ step "deployment files (systemd-analyze, promtool, strace, manifests; tests/test
 # The unit's seccomp and system-call rules are tried on the server that cargo test built.
 target_dir="$(cargo metadata --format-version 1 --no-deps --locked |
     .venv/bin/python -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')"
-cargo build -q --locked --workspace --bin exogate
+cargo build -q --locked --workspace --tests --bin exogate
 EXOGATE_BIN="$target_dir/debug/exogate" .venv/bin/python -m pytest -q -rs tests/test_deploy.py
 
 step "cross-language: exogate eval (Rust) and exogate-train evaluate (Python) agree"

@@ -20,7 +20,11 @@ METRICS = ("accuracy", "precision", "recall", "f1", "j", "auroc", "ece", "brier"
 
 
 def cargo_bin(name: str, package: str) -> pathlib.Path:
-    subprocess.run(["cargo", "build", "-q", "-p", package], cwd=ROOT, check=True)
+    # The whole workspace with its tests, as `cargo test --workspace` builds it: the binary comes
+    # from that build (nothing is compiled again after `make test`'s cargo test). `-p package`
+    # alone unified other features and built zenoh, tonic and the server once more (~1 GB).
+    del package
+    subprocess.run(["cargo", "build", "-q", "--workspace", "--tests", "--bin", name], cwd=ROOT, check=True)
     # The target directory may be elsewhere (CARGO_TARGET_DIR, a shared build cache): ask cargo.
     meta = subprocess.run(["cargo", "metadata", "--format-version", "1", "--no-deps"], cwd=ROOT, check=True,
                           capture_output=True, text=True)

@@ -185,7 +185,7 @@ impl pb::gate_server::Gate for Floor {
 
 /// Serves the floor on `addr` with exogate's transport settings (its own code:
 /// [`ConnectionLimits::grpc_server`](exogate::server::ConnectionLimits::grpc_server) and
-/// `grpc_incoming`: TCP_NODELAY, keepalives, per-connection stream limit) until the process ends; prints `grpc listening on ADDR` once
+/// `grpc_incoming`: TCP_NODELAY, keepalives, per-connection stream limit, connection limits) until the process ends; prints `grpc listening on ADDR` once
 /// bound, as `exogate serve` does, so the bench starts it the same way.
 pub async fn serve(addr: SocketAddr, shape: Shape) -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(addr)

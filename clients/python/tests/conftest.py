@@ -36,8 +36,10 @@ def synthetic_sample(t: int) -> list:
 
 @pytest.fixture(scope="session")
 def exogate_bin() -> pathlib.Path:
-    """``cargo build -p exogate`` once per session."""
-    subprocess.run(["cargo", "build", "-q", "-p", "exogate"], cwd=REPO, check=True, timeout=3600)
+    """The server binary, built once per session as ``cargo test --workspace`` builds it (so that
+    after it nothing is compiled again; ``-p exogate`` unified other features: a second build)."""
+    subprocess.run(["cargo", "build", "-q", "--workspace", "--tests", "--bin", "exogate"], cwd=REPO, check=True,
+                   timeout=3600)
     target = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
     return target / "debug" / "exogate"
 

@@ -49,6 +49,7 @@ use crate::wire::{open_error_status, open_from_pb};
 
 pub use exogate_core::session::MAX_DEVICE_ID_BYTES;
 
+pub mod limit;
 mod score;
 mod stream;
 
@@ -175,6 +176,32 @@ struct LiveStream {
     last_input_ms: Arc<AtomicU64>,
 }
 
+/// A stream's place among its peer address's open streams, given back when it ends.
+#[derive(Debug)]
+pub(crate) struct PeerSlot {
+    open: Arc<std::sync::Mutex<std::collections::HashMap<std::net::IpAddr, usize>>>,
+    ip: std::net::IpAddr,
+}
+
+impl Drop for PeerSlot {
+    fn drop(&mut self) {
+        let mut open = lock(&self.open);
+        if let Some(n) = open.get_mut(&self.ip) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                open.remove(&self.ip);
+            }
+        }
+    }
+}
+
+/// What an open stream holds until it ends: its place among all streams and its peer's.
+#[derive(Debug)]
+pub(crate) struct StreamSlot {
+    _all: tokio::sync::OwnedSemaphorePermit,
+    _peer: Option<PeerSlot>,
+}
+
 /// A stream's hold on its device id ([`GateService::claim_device`]).
 #[derive(Debug)]
 pub(crate) struct DeviceClaim {
@@ -205,6 +232,9 @@ pub struct GateService {
     next_stream: Arc<AtomicU64>,
     /// The origin of the streams' `last_input_ms`.
     epoch: std::time::Instant,
+    /// Open streams by peer address, and how many one address may have.
+    peer_streams: Arc<std::sync::Mutex<std::collections::HashMap<std::net::IpAddr, usize>>>,
+    max_streams_per_peer: usize,
     /// The base controller: the phase model and the torque profiles.
     pub controllers: Arc<Controllers>,
 }
@@ -227,6 +257,8 @@ impl GateService {
             live: Arc::default(),
             next_stream: Arc::default(),
             epoch: std::time::Instant::now(),
+            peer_streams: Arc::default(),
+            max_streams_per_peer: usize::MAX,
             registry,
             metrics,
             config,
@@ -243,6 +275,41 @@ impl GateService {
     pub fn with_controllers(mut self, controllers: Arc<Controllers>) -> Self {
         self.controllers = controllers;
         self
+    }
+
+    /// At most `n` open streams from one peer address.
+    pub fn with_peer_limit(mut self, n: usize) -> Self {
+        self.max_streams_per_peer = n.max(1);
+        self
+    }
+
+    /// A place among the streams of `peer` (none to hold when its address is unknown), or the
+    /// refusal.
+    fn peer_slot(&self, peer: Option<std::net::SocketAddr>) -> Result<Option<PeerSlot>, Status> {
+        let Some(ip) = peer.map(|a| a.ip()) else {
+            return Ok(None);
+        };
+        let mut open = lock(&self.peer_streams);
+        let n = open.entry(ip).or_insert(0);
+        if *n >= self.max_streams_per_peer {
+            let max = self.max_streams_per_peer;
+            drop(open);
+            crate::logs::refusal(
+                "peer_streams",
+                format_args!("stream refused: {ip} holds its maximum of {max} open streams"),
+            );
+            return Err(self.refuse(
+                "peer_streams",
+                Status::resource_exhausted(format!(
+                    "this address holds its maximum of {max} open streams; close one or retry later"
+                )),
+            ));
+        }
+        *n += 1;
+        Ok(Some(PeerSlot {
+            open: self.peer_streams.clone(),
+            ip,
+        }))
     }
 
     /// Milliseconds since the service's epoch.
@@ -372,6 +439,10 @@ impl pb::gate_server::Gate for GateService {
                 )),
             ));
         };
+        let slot = StreamSlot {
+            _peer: self.peer_slot(request.remote_addr())?,
+            _all: permit,
+        };
         let identity = PeerIdentity::of(&request);
         let token = request
             .metadata()
@@ -416,9 +487,7 @@ impl pb::gate_server::Gate for GateService {
                 return Err(status);
             }
         };
-        Ok(Response::new(
-            self.drive(plan, claim, inbound, peer, permit),
-        ))
+        Ok(Response::new(self.drive(plan, claim, inbound, peer, slot)))
     }
 
     async fn score(

@@ -33,6 +33,7 @@
 //! | [`http_state`] | what every HTTP handler shares | `auth`, `telemetry` |
 //! | [`auth`] | the admin bearer token (leaf) | |
 //! | [`logs`] | refusal log lines, at most one a second of each kind (leaf) | |
+//! | [`incoming`] | the listeners' accept loop: connections per peer and in all, accept backoff | `logs` |
 //! | [`wire`] | conversions between core types and `exogate.v1` (leaf) | |
 //! | [`tls`], [`device_tokens`] | TLS/mTLS identities; per-device tokens | |
 //!
@@ -54,6 +55,7 @@ pub mod drive;
 pub mod grpc;
 pub mod http;
 pub mod http_state;
+pub mod incoming;
 pub mod logs;
 pub mod profiles;
 pub mod server;

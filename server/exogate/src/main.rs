@@ -136,6 +136,46 @@ struct ServeArgs {
     /// Dashboard event streams (/v1/events) open at once.
     #[arg(long, env = "EXOGATE_MAX_SSE_CLIENTS", default_value_t = 32)]
     max_sse_clients: usize,
+    /// Connections open at once on each port, over all peers (past it a connection is closed at
+    /// once).
+    #[arg(long, env = "EXOGATE_MAX_CONNECTIONS", default_value_t = 4096)]
+    max_connections: usize,
+    /// Connections open at once on each port from one peer address (a fleet behind one gateway
+    /// shares its address: size this to the fleet).
+    #[arg(long, env = "EXOGATE_MAX_CONNECTIONS_PER_PEER", default_value_t = 512)]
+    max_connections_per_peer: usize,
+    /// Gate streams open at once from one peer address (RESOURCE_EXHAUSTED past it).
+    #[arg(long, env = "EXOGATE_MAX_STREAMS_PER_PEER", default_value_t = 1024)]
+    max_streams_per_peer: usize,
+    /// Largest Gate/Stream message in bytes (OUT_OF_RANGE past it, after a disengaging last
+    /// word). 0: the most samples the intake takes at once (a window and the burst, at most
+    /// --max-frame-samples) of the largest loaded model. --max-message-bytes stays the limit
+    /// of every other call (Gate/Score's windows).
+    #[arg(long, env = "EXOGATE_MAX_STREAM_MESSAGE_BYTES", default_value_t = 0)]
+    max_stream_message_bytes: usize,
+    /// HTTP/2 flow-control window of one stream, in bytes: what a client may send that the
+    /// server has not read yet.
+    #[arg(long, env = "EXOGATE_HTTP2_STREAM_WINDOW", default_value_t = 256 << 10)]
+    http2_stream_window: u32,
+    /// HTTP/2 flow-control window of one connection, in bytes (a peer's unread bytes are at
+    /// most its connections times this).
+    #[arg(long, env = "EXOGATE_HTTP2_CONNECTION_WINDOW", default_value_t = 1 << 20)]
+    http2_connection_window: u32,
+    /// HTTP/2 streams a client may reset before the server accepts them, pending at once,
+    /// before its connection is closed (the rapid-reset attack).
+    #[arg(long, env = "EXOGATE_HTTP2_MAX_PENDING_RESETS", default_value_t = 20)]
+    http2_max_pending_resets: usize,
+    /// HTTP/2 streams the server may reset for a client's protocol errors before it closes the
+    /// connection.
+    #[arg(long, env = "EXOGATE_HTTP2_MAX_LOCAL_RESETS", default_value_t = 1024)]
+    http2_max_local_resets: usize,
+    /// Seconds a TLS handshake may take, on both ports (and, in plaintext, the time from a
+    /// connection's accept to its first byte).
+    #[arg(long, env = "EXOGATE_TLS_HANDSHAKE_TIMEOUT_S", default_value_t = 5.0)]
+    tls_handshake_timeout_s: f64,
+    /// Seconds an HTTP/1 request's headers may take on the HTTP port.
+    #[arg(long, env = "EXOGATE_HTTP_HEADER_TIMEOUT_S", default_value_t = 10.0)]
+    http_header_timeout_s: f64,
     /// Gate/Score calls served at once (RESOURCE_EXHAUSTED past it).
     #[arg(long, env = "EXOGATE_SCORE_CONCURRENCY", default_value_t = 2)]
     score_concurrency: usize,
@@ -300,6 +340,12 @@ fn millis(flag: &str, v: f64) -> anyhow::Result<Duration> {
     Ok(Duration::from_secs_f64(v / 1000.0))
 }
 
+/// A count from a flag that must be at least 1.
+fn at_least_one(flag: &str, n: usize) -> anyhow::Result<usize> {
+    anyhow::ensure!(n >= 1, "{flag} must be at least 1");
+    Ok(n)
+}
+
 /// Seconds from a flag where 0 turns the feature off.
 fn seconds_or_off(flag: &str, v: f64) -> anyhow::Result<Option<Duration>> {
     if v == 0.0 {
@@ -317,7 +363,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         a.deadline_ceiling_samples >= 1,
         "--deadline-ceiling-samples must be at least 1"
     );
-    anyhow::ensure!(a.max_streams >= 1, "--max-streams must be at least 1");
+    at_least_one("--max-streams", a.max_streams)?;
     let telemetry = telemetry_config(&a)?;
     let routing = match &a.routing {
         Some(p) => exogate_core::routing::RoutingConfig::from_file(p)?,
@@ -410,6 +456,20 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
             )?,
             tcp_keepalive: seconds("--tcp-keepalive-s", a.tcp_keepalive_s)?,
             max_sse_clients: a.max_sse_clients,
+            max_connections: at_least_one("--max-connections", a.max_connections)?,
+            max_connections_per_peer: at_least_one(
+                "--max-connections-per-peer",
+                a.max_connections_per_peer,
+            )?,
+            max_streams_per_peer: at_least_one("--max-streams-per-peer", a.max_streams_per_peer)?,
+            http2_stream_window: a.http2_stream_window.max(65_535),
+            http2_connection_window: a.http2_connection_window.max(65_535),
+            http2_max_pending_reset_streams: a.http2_max_pending_resets,
+            http2_max_local_reset_streams: a.http2_max_local_resets,
+            tls_handshake_timeout: seconds("--tls-handshake-timeout-s", a.tls_handshake_timeout_s)?,
+            http_header_timeout: seconds("--http-header-timeout-s", a.http_header_timeout_s)?,
+            max_stream_message_bytes: (a.max_stream_message_bytes > 0)
+                .then_some(a.max_stream_message_bytes),
         },
         controller,
     };

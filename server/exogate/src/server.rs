@@ -18,6 +18,7 @@ use crate::device_tokens::DeviceTokens;
 use crate::grpc::{GateService, StreamConfig};
 use crate::http::router;
 use crate::http_state::{HttpState, ServingState};
+use crate::incoming::{AcceptLimits, Connections, incoming};
 use crate::telemetry::{ServerFacts, TelemetryConfig};
 use crate::tls::TlsFiles;
 use exogate_core::controllers::Controllers;
@@ -125,6 +126,31 @@ pub struct ConnectionLimits {
     pub tcp_keepalive: Duration,
     /// Dashboard event streams (`/v1/events`) at once.
     pub max_sse_clients: usize,
+    /// Connections open at once on each port, over all peers.
+    pub max_connections: usize,
+    /// Connections open at once on each port from one peer address (a fleet behind one
+    /// gateway address shares it).
+    pub max_connections_per_peer: usize,
+    /// Gate streams open at once from one peer address.
+    pub max_streams_per_peer: usize,
+    /// HTTP/2 flow-control windows: what one stream, and one connection, may have sent that the
+    /// server has not read (so a peer's unread bytes are at most its connections times the
+    /// connection window).
+    pub http2_stream_window: u32,
+    pub http2_connection_window: u32,
+    /// HTTP/2 streams a client may reset before the server accepts them, pending at once
+    /// (the rapid-reset attack, CVE-2023-44487), and streams the server may reset for a
+    /// client's errors, before the connection is closed with GOAWAY.
+    pub http2_max_pending_reset_streams: usize,
+    pub http2_max_local_reset_streams: usize,
+    /// Time a TLS handshake may take, on both ports; also the time from accept to a plaintext
+    /// connection's first byte.
+    pub tls_handshake_timeout: Duration,
+    /// Time an HTTP/1 request's headers may take on the HTTP port (slow-header clients).
+    pub http_header_timeout: Duration,
+    /// Largest `Gate/Stream` message in bytes; `None`: a burst of samples of the largest loaded
+    /// model (see [`stream_message_limit`]).
+    pub max_stream_message_bytes: Option<usize>,
 }
 
 impl Default for ConnectionLimits {
@@ -135,27 +161,99 @@ impl Default for ConnectionLimits {
             http2_keepalive_timeout: Duration::from_secs(10),
             tcp_keepalive: Duration::from_secs(30),
             max_sse_clients: 32,
+            max_connections: 4096,
+            max_connections_per_peer: 512,
+            max_streams_per_peer: 1024,
+            http2_stream_window: 256 << 10,
+            http2_connection_window: 1 << 20,
+            http2_max_pending_reset_streams: 20,
+            http2_max_local_reset_streams: 1024,
+            tls_handshake_timeout: Duration::from_secs(5),
+            http_header_timeout: Duration::from_secs(10),
+            max_stream_message_bytes: None,
         }
     }
 }
 
 impl ConnectionLimits {
-    /// The gRPC server with these limits: HTTP/2 streams per connection and keepalives.
+    /// The gRPC server with these limits: HTTP/2 streams per connection, flow-control windows,
+    /// the reset-stream caps (tonic passes `None` for them unless set, which turns hyper's
+    /// off) and keepalives.
     pub fn grpc_server(&self) -> tonic::transport::Server {
         tonic::transport::Server::builder()
             .max_concurrent_streams(Some(self.max_streams_per_connection))
+            .initial_stream_window_size(Some(self.http2_stream_window))
+            .initial_connection_window_size(Some(self.http2_connection_window))
+            .http2_max_pending_accept_reset_streams(Some(self.http2_max_pending_reset_streams))
+            .http2_max_local_error_reset_streams(Some(self.http2_max_local_reset_streams))
             .http2_keepalive_interval(Some(self.http2_keepalive_interval))
             .http2_keepalive_timeout(Some(self.http2_keepalive_timeout))
     }
 
-    /// The gRPC listener's connections: TCP_NODELAY (a decision is a small write that must
-    /// leave at once; with Nagle it waits for the device's next frame to carry the ACK, one
-    /// period) and TCP keepalive.
-    pub fn grpc_incoming(&self, listener: TcpListener) -> tonic::transport::server::TcpIncoming {
-        tonic::transport::server::TcpIncoming::from(listener)
-            .with_nodelay(Some(true))
-            .with_keepalive(Some(self.tcp_keepalive))
+    /// A gRPC listener's connections under these limits ([`crate::incoming`]), for a server
+    /// that keeps no metrics of its own (the bench's transport floor): its refusals are
+    /// counted in a counter nobody scrapes.
+    pub fn grpc_incoming(
+        &self,
+        listener: TcpListener,
+    ) -> impl futures::Stream<Item = std::io::Result<crate::incoming::Counted>> + Send + 'static
+    {
+        let refusals = prometheus::IntCounterVec::new(
+            prometheus::Opts::new("exogate_limit_refusals_total", "Refusals by limit."),
+            &["limit"],
+        )
+        .expect("valid metric");
+        incoming(listener, self.accept(), Connections::default(), refusals)
     }
+
+    /// What the accept loops let in ([`crate::incoming`]).
+    pub fn accept(&self) -> AcceptLimits {
+        AcceptLimits {
+            max_connections: self.max_connections,
+            max_per_peer: self.max_connections_per_peer,
+            tcp_keepalive: Some(self.tcp_keepalive),
+            first_byte_timeout: Some(self.tls_handshake_timeout),
+        }
+    }
+}
+
+/// Slack over a stream message's samples: its tags, sequence number and length varints.
+const STREAM_MESSAGE_SLACK: usize = 1024;
+
+/// The largest `Gate/Stream` message the loaded models need: the most samples the intake could
+/// take at once (a window and the burst budget, at most `--max-frame-samples`; with no budget,
+/// `--max-frame-samples`) of the model with the most channels, as f32, plus framing slack.
+pub fn stream_message_limit(
+    registry: &Registry,
+    intake: exogate_gate::intake::IntakeLimits,
+) -> usize {
+    let snapshot = registry.snapshot();
+    let most = snapshot
+        .infos()
+        .iter()
+        .filter_map(|i| snapshot.resolve(&i.name, i.version).ok())
+        .map(|l| {
+            let m = &l.model.manifest;
+            let samples = match intake.burst_s {
+                Some(b) => {
+                    let burst = (b.max(0.0) * m.sample_rate_hz).ceil();
+                    let burst = if burst.is_finite() {
+                        burst as usize
+                    } else {
+                        usize::MAX
+                    };
+                    m.window.saturating_add(burst).min(intake.max_frame_samples)
+                }
+                None => intake.max_frame_samples,
+            };
+            samples
+                .max(m.window)
+                .saturating_mul(m.channels.len())
+                .saturating_mul(4)
+        })
+        .max()
+        .unwrap_or(0);
+    most.saturating_add(STREAM_MESSAGE_SLACK)
 }
 
 impl ServerConfig {
@@ -289,11 +387,23 @@ impl RunningServer {
             device_tokens,
             cfg.admin.clone(),
         )
-        .with_controllers(controllers.clone());
+        .with_controllers(controllers.clone())
+        .with_peer_limit(cfg.limits.max_streams_per_peer);
         let serving = Arc::new(ServingState::default());
         let gate = pb::gate_server::GateServer::new(gate)
             .max_decoding_message_size(cfg.max_message_bytes)
             .max_encoding_message_size(cfg.max_message_bytes);
+        // `Gate/Stream` alone gets the limit of a stream's message (`Score` keeps the above).
+        let stream_limit: crate::grpc::limit::LimitFn = match cfg.limits.max_stream_message_bytes {
+            Some(n) => Arc::new(move || n),
+            None => {
+                let registry = registry.clone();
+                let intake = cfg.stream.intake;
+                Arc::new(move || stream_message_limit(&registry, intake))
+            }
+        };
+        tracing::info!(bytes = stream_limit(), "Gate/Stream message limit");
+        let gate = crate::grpc::limit::StreamMessageLimit::new(gate, stream_limit);
         let models = pb::models_server::ModelsServer::new(ModelsService {
             registry: registry.clone(),
             auth: cfg.admin.clone(),
@@ -304,9 +414,10 @@ impl RunningServer {
         let mut builder = limits.grpc_server();
         if let Some(tls) = &cfg.tls {
             builder = builder
-                .tls_config(tls.grpc()?)
+                .tls_config(tls.grpc()?.timeout(limits.tls_handshake_timeout))
                 .context("the gRPC TLS configuration")?;
         }
+        let refusals = metrics.limit_refusals.clone();
         let http_tls = cfg.tls.as_ref().map(TlsFiles::http).transpose()?;
         tracing::info!(
             tls = cfg.tls.is_some(),
@@ -338,13 +449,22 @@ impl RunningServer {
                 .await;
             streams_drain.cancel();
         };
+        let grpc_refusals = refusals.clone();
         let grpc = tokio::spawn(async move {
             builder
                 .add_service(health_service)
                 .add_service(reflection)
                 .add_service(gate)
                 .add_service(models)
-                .serve_with_incoming_shutdown(limits.grpc_incoming(grpc_listener), stopped)
+                .serve_with_incoming_shutdown(
+                    incoming(
+                        grpc_listener,
+                        limits.accept(),
+                        Connections::default(),
+                        grpc_refusals,
+                    ),
+                    stopped,
+                )
                 .await
                 .context("gRPC server failed")
         });
@@ -360,12 +480,17 @@ impl RunningServer {
         });
         let drain = cfg.drain;
         let http = match http_tls {
-            None => tokio::spawn(async move {
-                axum::serve(http_listener, app)
-                    .with_graceful_shutdown(token.cancelled_owned())
-                    .await
-                    .context("HTTP server failed")
-            }),
+            None => tokio::spawn(serve_http(
+                incoming(
+                    http_listener,
+                    limits.accept(),
+                    Connections::default(),
+                    refusals,
+                ),
+                app,
+                limits.http_header_timeout,
+                token,
+            )),
             Some(tls) => {
                 let handle = axum_server::Handle::new();
                 let h2 = handle.clone();
@@ -374,10 +499,16 @@ impl RunningServer {
                     h2.graceful_shutdown(Some(drain));
                 });
                 let std_listener = http_listener.into_std()?;
-                let server = axum_server::from_tcp_rustls(
-                    std_listener,
+                let acceptor = axum_server::tls_rustls::RustlsAcceptor::new(
                     axum_server::tls_rustls::RustlsConfig::from_config(tls),
-                );
+                )
+                .handshake_timeout(limits.tls_handshake_timeout);
+                let mut server = axum_server::from_tcp(std_listener).acceptor(acceptor);
+                server
+                    .http_builder()
+                    .http1()
+                    .timer(hyper_util::rt::TokioTimer::new())
+                    .header_read_timeout(limits.http_header_timeout);
                 tokio::spawn(async move {
                     server
                         .handle(handle)
@@ -436,6 +567,49 @@ impl RunningServer {
         self.shutdown.cancel();
         self.wait().await
     }
+}
+
+/// The plain HTTP port: each connection served by hyper with an HTTP/1 header timeout (a client
+/// that sends its headers a byte at a time is closed after `header_timeout`; `axum::serve` sets
+/// no timer, so it had none), until `shutdown`, when every connection is asked to close.
+async fn serve_http(
+    connections: impl futures::Stream<Item = std::io::Result<crate::incoming::Counted>> + Send,
+    app: axum::Router,
+    header_timeout: Duration,
+    shutdown: CancellationToken,
+) -> anyhow::Result<()> {
+    use futures::StreamExt;
+    let connections = connections.take_until(shutdown.clone().cancelled_owned());
+    tokio::pin!(connections);
+    while let Some(io) = connections.next().await {
+        let Ok(io) = io else { continue };
+        let service = hyper_util::service::TowerToHyperService::new(app.clone());
+        let shutdown = shutdown.clone();
+        tokio::spawn(async move {
+            let mut builder =
+                hyper_util::server::conn::auto::Builder::new(hyper_util::rt::TokioExecutor::new());
+            builder
+                .http1()
+                .timer(hyper_util::rt::TokioTimer::new())
+                .header_read_timeout(header_timeout);
+            builder.http2().timer(hyper_util::rt::TokioTimer::new());
+            let conn =
+                builder.serve_connection_with_upgrades(hyper_util::rt::TokioIo::new(io), service);
+            tokio::pin!(conn);
+            tokio::select! {
+                r = conn.as_mut() => {
+                    if let Err(e) = r {
+                        tracing::debug!(%e, "HTTP connection ended");
+                    }
+                }
+                () = shutdown.cancelled() => {
+                    conn.as_mut().graceful_shutdown();
+                    let _ = conn.await;
+                }
+            }
+        });
+    }
+    Ok(())
 }
 
 /// Keeps the gRPC health service in step with [`ServingState::check`], and samples the runtime's

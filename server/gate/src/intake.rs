@@ -121,7 +121,10 @@ impl SampleBudget {
 #[derive(Debug, Clone)]
 pub struct Intake {
     channels: usize,
-    hop: u64,
+    /// What a `Window` message costs the budget, in samples: its hop where every decision is a
+    /// whole window's inference anyway (full-window mode), the whole window where the stream's
+    /// frames are stepped a sample at a time ([`Intake::charge_windows_whole`]).
+    window_cost: u64,
     max_frame_samples: usize,
     budget: Option<SampleBudget>,
     /// Highest sequence number seen, for problems that carry none of their own.
@@ -145,7 +148,7 @@ impl Intake {
         });
         Self {
             channels: channels.max(1),
-            hop: hop.max(1) as u64,
+            window_cost: hop.max(1) as u64,
             max_frame_samples: limits.max_frame_samples,
             budget,
             last_seq: 0,
@@ -155,6 +158,16 @@ impl Intake {
     /// The highest sequence number the stream has sent.
     pub fn last_seq(&self) -> u64 {
         self.last_seq
+    }
+
+    /// Charges every `Window` message the whole window, `window` samples, not its hop: on a
+    /// stream whose frames are stepped incrementally (one sample's step a sample), a window is
+    /// a whole window's inference. Sent at hop 1, windows cost the model 175 times what the
+    /// same stream's frames would; charged their hop, 12 such streams took a paced device's
+    /// deadlines. Charged their cost, they get a window's worth of budget per window of real
+    /// time, and the rest is refused (overload) for that stream alone.
+    pub fn charge_windows_whole(&mut self, window: usize) {
+        self.window_cost = self.window_cost.max(window.max(1) as u64);
     }
 
     /// The real-time budget, if checked.
@@ -220,8 +233,8 @@ impl Intake {
             }
             Message::Window { seq, data } => {
                 self.last_seq = self.last_seq.max(seq);
-                if !self.pay(self.hop, now_s) {
-                    let detail = self.over_budget(self.hop, "window");
+                if !self.pay(self.window_cost, now_s) {
+                    let detail = self.over_budget(self.window_cost, "window");
                     return self.refused(seq, Reason::Overload, detail, None);
                 }
                 Admitted::Window { seq, data }
@@ -328,6 +341,39 @@ mod tests {
             Admitted::Frames { .. }
         ));
         assert_eq!(i.last_seq(), 20);
+    }
+
+    #[test]
+    fn windows_charged_whole_get_a_windows_worth_of_budget_per_window_of_time() {
+        // 100 Hz, window 10, hop 2, burst 0.05 s: capacity 15 samples.
+        let w = vec![0.5; 2 * 10];
+        let window = |i: &mut Intake, seq: u64, t: f64| {
+            matches!(
+                i.admit(Message::Window { seq, data: &w }, t),
+                Admitted::Window { .. }
+            )
+        };
+        // Charged the hop: a window every 2 samples of time is real time.
+        let mut by_hop = intake(Some(0.05));
+        assert!((0..100u64).all(|k| window(&mut by_hop, 9 + 2 * k, k as f64 * 0.02)));
+        // Charged whole: the same windows are 5x over; about one in five is taken, the rest
+        // refused as overload, and the budget never goes below empty.
+        let mut whole = intake(Some(0.05));
+        whole.charge_windows_whole(10);
+        let taken = (0..100u64)
+            .filter(|&k| window(&mut whole, 9 + 2 * k, k as f64 * 0.02))
+            .count();
+        assert!((20..=22).contains(&taken), "{taken} of 100 taken");
+        match whole.admit(Message::Window { seq: 500, data: &w }, 2.0) {
+            Admitted::Refused {
+                problem: Step::Problem { reason, detail, .. },
+                ..
+            } => {
+                assert_eq!(reason, Reason::Overload);
+                assert!(detail.contains("a window of 10 samples"), "{detail}");
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

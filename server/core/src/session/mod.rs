@@ -354,6 +354,10 @@ impl<V: Version> Session<V> {
             .map(|(v, hop)| ShadowLane::new(v, hop, &cfg, metrics, &primary_key))
             .collect();
         let p = Primary::new(primary, hop, &cfg, metrics);
+        let mut intake = intake;
+        if p.gate.is_incremental() {
+            intake.charge_windows_whole(p.gate.model().manifest.window);
+        }
         let counters = metrics.map(|m| StreamCounters {
             rate_refusals: m.overload.with_label_values(&["rate"]),
             late: m.overload.with_label_values(&["late"]),

@@ -16,11 +16,10 @@ use exogate_gate::intake::Message;
 use exogate_proto::v1 as pb;
 use futures::StreamExt;
 use serde_json::json;
-use tokio::sync::OwnedSemaphorePermit;
 use tokio_util::sync::CancellationToken;
 use tonic::{Status, Streaming};
 
-use super::{DecisionStream, DeviceClaim, GateService, INPUT_CLOSED};
+use super::{DecisionStream, DeviceClaim, GateService, INPUT_CLOSED, StreamSlot};
 use crate::drive::{Driven, Outbox};
 use crate::wire::{decision_to_pb, end_status, message_from_pb};
 
@@ -47,7 +46,7 @@ impl GateService {
         claim: DeviceClaim,
         inbound: Streaming<pb::StreamRequest>,
         peer: String,
-        permit: OwnedSemaphorePermit,
+        slot: StreamSlot,
     ) -> DecisionStream {
         let m = &plan.primary.model.manifest;
         let ctx = StreamCtx {
@@ -75,7 +74,7 @@ impl GateService {
             ctx: ctx.clone(),
             id,
             progress: progress.clone(),
-            _permit: permit,
+            _slot: slot,
         };
         let outbox = Outbox::new(OUTBOX);
         let session = Session::new(
@@ -146,7 +145,7 @@ struct StreamEnd {
     ctx: StreamCtx,
     id: u64,
     progress: Arc<Progress>,
-    _permit: OwnedSemaphorePermit,
+    _slot: StreamSlot,
 }
 
 impl Drop for StreamEnd {

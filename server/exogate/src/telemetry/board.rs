@@ -9,6 +9,12 @@
 //! what comes from past the caps is counted (`untracked`), not kept. A remote device without a
 //! decision for 5 s counts as closed, and like a closed local device it is forgotten 30 s later; a
 //! box goes when it has no device left and has been silent for 30 s.
+//!
+//! This box's own devices are bounded too: at most [`LOCAL_DEVICES`] (past it a new device is
+//! counted, `untracked_local`, not kept), and a device with an open stream that has had no
+//! decision and no event for [`LOCAL_QUIET`] counts as closed: its `stream_closed` was lost (the
+//! telemetry queue drops when full), since a stream that sends nothing is ended by the server's
+//! idle timeout long before.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -34,6 +40,10 @@ const RECENT_EVENTS: usize = 50;
 /// How long a device whose streams all closed stays on the dashboard (and a silent box with no
 /// device left, in the fleet view).
 const CLOSED_LINGER: Duration = Duration::from_secs(30);
+/// Silence after which a local device with an open stream counts as closed.
+const LOCAL_QUIET: Duration = Duration::from_secs(30);
+/// Most local devices on the board.
+pub const LOCAL_DEVICES: usize = 8192;
 /// Other boxes the fleet view tracks at most.
 pub const FLEET_BOXES: usize = 64;
 /// Devices of other boxes the fleet view tracks at most, over all boxes.
@@ -63,6 +73,8 @@ pub(super) struct DeviceState {
     pub(super) version: u32,
     pub(super) open: i64,
     closed_at: Option<Instant>,
+    /// Its latest decision or event.
+    last_seen: Instant,
     pub(super) decisions: u64,
     /// The latest decision (JSON is made only when the dashboard is sent it).
     last: Option<pb::Decision>,
@@ -75,10 +87,18 @@ impl DeviceState {
     /// Whether the device stays on the board at `now`: streaming, or closed less than
     /// [`CLOSED_LINGER`] ago.
     fn lingers(&self, now: Instant) -> bool {
-        self.open > 0
-            || self
-                .closed_at
-                .is_none_or(|t| now.saturating_duration_since(t) < CLOSED_LINGER)
+        let quiet = now.saturating_duration_since(self.last_seen);
+        if self.open > 0 && quiet < LOCAL_QUIET {
+            return true;
+        }
+        // Closed; or open but silent so long that its close was lost (closed then); or only
+        // ever seen in decisions (its open was lost: closed at its latest).
+        let closed_for = match (self.open > 0, self.closed_at) {
+            (true, _) => quiet - LOCAL_QUIET,
+            (false, Some(t)) => now.saturating_duration_since(t),
+            (false, None) => quiet,
+        };
+        closed_for < CLOSED_LINGER
     }
 
     fn new(model: &str, version: u32) -> Self {
@@ -87,6 +107,7 @@ impl DeviceState {
             version,
             open: 0,
             closed_at: None,
+            last_seen: Instant::now(),
             decisions: 0,
             last: None,
             trace: VecDeque::with_capacity(TRACE_POINTS),
@@ -98,6 +119,7 @@ impl DeviceState {
     /// Adds `d` to the trace and to the points of the next push; it becomes the latest.
     fn record(&mut self, d: pb::Decision) {
         self.decisions += 1;
+        self.last_seen = Instant::now();
         self.dirty = true;
         let p = TracePoint {
             seq: d.seq,
@@ -277,6 +299,8 @@ pub struct Board {
     events: VecDeque<Value>,
     /// The other boxes, with the fleet view on.
     fleet: Option<Fleet>,
+    /// Local devices past [`LOCAL_DEVICES`] (not kept).
+    untracked_local: u64,
 }
 
 impl Board {
@@ -297,6 +321,7 @@ impl Board {
                 .collect(),
             pairs: BTreeMap::new(),
             events: VecDeque::new(),
+            untracked_local: 0,
         }
     }
 
@@ -343,6 +368,16 @@ impl Board {
     /// The device's state, added (on `model` v`version`) if new.
     fn device_mut(&mut self, device: &str, model: &str, version: u32) -> Option<&mut DeviceState> {
         if !self.devices.contains_key(device) {
+            if self.devices.len() >= LOCAL_DEVICES {
+                self.untracked_local += 1;
+                crate::logs::refusal(
+                    "board_devices",
+                    format_args!(
+                        "dashboard board full ({LOCAL_DEVICES} devices): device {device:?} is not shown"
+                    ),
+                );
+                return None;
+            }
             self.devices
                 .insert(device.to_string(), DeviceState::new(model, version));
         }
@@ -358,6 +393,7 @@ impl Board {
         dev.version = version;
         dev.open += 1;
         dev.closed_at = None;
+        dev.last_seen = Instant::now();
         dev.dirty = true;
     }
 
@@ -456,7 +492,8 @@ impl Board {
         Some(json!({
             "boxes": boxes,
             "untracked": f.untracked,
-            "limits": {"boxes": FLEET_BOXES, "devices": FLEET_DEVICES},
+            "untracked_local": self.untracked_local,
+            "limits": {"boxes": FLEET_BOXES, "devices": FLEET_DEVICES, "local_devices": LOCAL_DEVICES},
         }))
     }
 
@@ -734,6 +771,36 @@ mod tests {
     }
 
     #[test]
+    fn a_local_device_whose_close_was_lost_goes_and_the_local_view_is_bounded() {
+        let t0 = Instant::now();
+        let mut b = Board::new("box-a", [], false);
+        b.stream_opened("exo-lost", "m", 1);
+        b.record(decision("exo-lost", 1));
+        b.stream_opened("exo-live", "m", 1);
+        // exo-lost's stream_closed never comes; exo-live keeps deciding.
+        b.expire(t0 + LOCAL_QUIET - Duration::from_secs(1));
+        assert_eq!(
+            shown(&b, t0).len(),
+            2,
+            "silent less than the quiet period: still shown"
+        );
+        b.devices.get_mut("exo-live").expect("shown").last_seen = t0 + LOCAL_QUIET + CLOSED_LINGER;
+        b.expire(t0 + LOCAL_QUIET + CLOSED_LINGER + Duration::from_secs(1));
+        let left: Vec<String> = shown(&b, t0).into_iter().map(|(_, d, _)| d).collect();
+        assert_eq!(
+            left,
+            ["exo-live"],
+            "the phantom is forgotten like a closed device"
+        );
+        // The local view is bounded.
+        for k in 0..LOCAL_DEVICES + 10 {
+            b.stream_opened(&format!("d-{k}"), "m", 1);
+        }
+        assert_eq!(b.devices.len(), LOCAL_DEVICES);
+        assert_eq!(b.untracked_local, 11);
+    }
+
+    #[test]
     fn the_fleet_view_shows_every_boxs_devices_and_expires_silent_ones() {
         let t0 = Instant::now();
         let mut b = Board::new("box-a", [], true);
@@ -796,6 +863,8 @@ mod tests {
             shown(&b, t2),
             [s("box-a", "exo-1", true), s("box-b", "exo-2", false)]
         );
+        // This box's exo-1 keeps deciding all along (as of the clock of the test).
+        b.devices.get_mut("exo-1").expect("local").last_seen = t2 + CLOSED_LINGER;
         b.expire(t2 + CLOSED_LINGER);
         assert_eq!(shown(&b, t2 + CLOSED_LINGER), [s("box-a", "exo-1", true)]);
         // The box itself goes once it has no device and has been silent.

@@ -34,7 +34,20 @@ fn serve() -> Serve {
 
 /// The server with `extra` flags; with `log`, its stderr is kept.
 fn serve_with(extra: &[&str], log: bool) -> Serve {
-    let mut child = Command::new(BIN)
+    serve_under(&[], extra, log)
+}
+
+/// [`serve_with`] run by `wrap` (a command that execs the server, as `prlimit ... --`).
+fn serve_under(wrap: &[&str], extra: &[&str], log: bool) -> Serve {
+    let mut cmd = match wrap.split_first() {
+        Some((first, rest)) => {
+            let mut c = Command::new(first);
+            c.args(rest).arg(BIN);
+            c
+        }
+        None => Command::new(BIN),
+    };
+    let mut child = cmd
         .args([
             "serve",
             "--grpc-addr",
@@ -219,6 +232,69 @@ async fn refusals_are_logged_at_most_once_a_second_and_all_counted() {
         std::thread::sleep(Duration::from_millis(20));
     }
     assert!(found, "no line with {held_back}");
+}
+
+/// CPU seconds `pid` has used (user + system).
+fn cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // Fields after the command's closing parenthesis: state is field 3; utime, stime 14, 15.
+    let after = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
+    ticks / 100.0
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn accepting_with_no_descriptors_left_backs_off_and_recovers() {
+    // Descriptors for what the server opens at start (its models, runtime, sockets) and 16 more.
+    let probe = serve_with(&[], false);
+    let used = std::fs::read_dir(format!("/proc/{}/fd", probe.child.id()))
+        .unwrap()
+        .count();
+    drop(probe);
+    let limit = format!("--nofile={0}:{0}", used + 16);
+    let server = serve_under(&["prlimit", &limit, "--"], &[], true);
+    let pid = server.child.id();
+    // More connections than descriptors: the server's accept fails (EMFILE) while they stay.
+    let mut held = Vec::new();
+    for _ in 0..64 {
+        if let Ok(c) = std::net::TcpStream::connect(&server.grpc) {
+            held.push(c);
+        }
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let cpu0 = cpu_s(pid);
+    std::thread::sleep(Duration::from_secs(2));
+    let spent = cpu_s(pid) - cpu0;
+    eprintln!("figure: out of descriptors, the server used {spent:.2} s of CPU in 2 s");
+    assert!(
+        spent < 0.5,
+        "the accept loop spins: {spent:.2} s of CPU in 2 s"
+    );
+    let log = server.log.as_ref().unwrap().lock().unwrap().clone();
+    assert!(
+        log.iter()
+            .any(|l| l.contains("accepting a connection failed")),
+        "the descriptors never ran out: {log:#?}"
+    );
+    // Once descriptors are free again, devices get in.
+    drop(held);
+    let t0 = Instant::now();
+    loop {
+        if let Ok(mut c) =
+            pb::gate_client::GateClient::connect(format!("http://{}", server.grpc)).await
+            && let Ok(mut s) = open(&mut c, open_msg(MODEL, channels(), 175.0, 25)).await
+        {
+            s.tx.send(frames(0, synthetic(0, 175))).await.unwrap();
+            assert_eq!(s.next().await.seq, 174);
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the server did not recover"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 }
 
 #[test]

@@ -749,7 +749,7 @@ async fn http_get_auth(addr: std::net::SocketAddr, path: &str) -> String {
 /// `background`: at background priority, for load whose own work would run elsewhere (a flood,
 /// a storm): the timing tests measure what the server lets it do to the others, not the load
 /// generator sharing the two cores.
-fn load_runtime(background: bool) -> tokio::runtime::Runtime {
+pub(crate) fn load_runtime(background: bool) -> tokio::runtime::Runtime {
     let mut b = tokio::runtime::Builder::new_multi_thread();
     b.worker_threads(2).enable_all();
     if background {
@@ -763,7 +763,7 @@ fn load_runtime(background: bool) -> tokio::runtime::Runtime {
 /// A device at 175 Hz, hop 5 (a decision every 28.6 ms, its deadline), opening `after` the
 /// start, then sending its first window and a hop's frame every period for `run_for`: every
 /// decision it got.
-async fn paced_device(
+pub(crate) async fn paced_device(
     addr: std::net::SocketAddr,
     device: String,
     after: Duration,
@@ -802,7 +802,7 @@ async fn paced_device(
 }
 
 /// The `deadline` decisions of `all`, each printed.
-fn late_ones(all: &[pb::Decision]) -> Vec<&pb::Decision> {
+pub(crate) fn late_ones(all: &[pb::Decision]) -> Vec<&pb::Decision> {
     let late: Vec<_> = all
         .iter()
         .filter(|d| reason(d) == pb::Reason::Deadline)

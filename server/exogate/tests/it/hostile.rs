@@ -5,6 +5,7 @@
 
 #![allow(clippy::unwrap_used)]
 
+use std::error::Error as _;
 use std::time::{Duration, Instant};
 
 use exogate_gate::infer::{Backend, InferError, IoSpec, Tensor};
@@ -331,4 +332,365 @@ async fn a_hop_of_a_whole_window_does_not_let_stale_results_assist() {
         }
         server.stop().await.unwrap();
     }
+}
+
+/// A client of the gate from the loopback address `from` (127.0.0.x: another peer).
+async fn client_from(
+    server: &exogate::RunningServer,
+    from: [u8; 4],
+) -> Result<pb::gate_client::GateClient<tonic::transport::Channel>, tonic::transport::Error> {
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))?
+        .local_address(Some(std::net::IpAddr::from(from)))
+        .connect()
+        .await?;
+    Ok(pb::gate_client::GateClient::new(channel))
+}
+
+/// A call on a connection the server closed at once: a transport error, not an answer.
+fn assert_closed(st: &tonic::Status) {
+    // No status from the server: the client's own word for a dead connection.
+    let transport = st
+        .source()
+        .is_some_and(|e| e.downcast_ref::<tonic::transport::Error>().is_some());
+    assert!(
+        matches!(
+            st.code(),
+            Code::Unavailable | Code::Unknown | Code::Cancelled
+        ) && transport,
+        "{st:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_and_streams_are_bounded_per_peer_address_and_in_all() {
+    let _timing = TIMING.read().await;
+    let mut cfg = config(&repository());
+    cfg.limits.max_connections_per_peer = 2;
+    cfg.limits.max_connections = 3;
+    cfg.limits.max_streams_per_peer = 2;
+    let server = start(cfg).await;
+    // Two connections from 127.0.0.2; a third from there is closed at once.
+    let mut a1 = client_from(&server, [127, 0, 0, 2]).await.unwrap();
+    let _a2 = client_from(&server, [127, 0, 0, 2]).await.unwrap();
+    let mut a3 = client_from(&server, [127, 0, 0, 2]).await.unwrap();
+    let st = open(&mut a3, open_as(MODEL, "exo-a3", 0, 25))
+        .await
+        .unwrap_err();
+    assert_closed(&st);
+    // Another peer gets in, until the total is reached.
+    let mut b1 = client_from(&server, [127, 0, 0, 3]).await.unwrap();
+    let mut s = open(&mut b1, open_as(MODEL, "exo-b1", 0, 25))
+        .await
+        .unwrap();
+    s.tx.send(frames(0, walk(0, 175))).await.unwrap();
+    assert_eq!(s.next().await.seq, 174);
+    let mut c1 = client_from(&server, [127, 0, 0, 4]).await.unwrap();
+    let st = open(&mut c1, open_as(MODEL, "exo-c1", 0, 25))
+        .await
+        .unwrap_err();
+    assert_closed(&st);
+    // Streams per peer: two from 127.0.0.2 (over one connection), a third refused.
+    let _s1 = open(&mut a1, open_as(MODEL, "exo-a-1", 0, 25))
+        .await
+        .unwrap();
+    let _s2 = open(&mut a1, open_as(MODEL, "exo-a-2", 0, 25))
+        .await
+        .unwrap();
+    let st = open(&mut a1, open_as(MODEL, "exo-a-3", 0, 25))
+        .await
+        .unwrap_err();
+    assert_eq!(st.code(), Code::ResourceExhausted, "{st:?}");
+    assert!(st.message().contains("this address"), "{}", st.message());
+    let text = http_get(server.http_addr, "/metrics").await.1;
+    for (limit, at_least) in [
+        ("peer_connections", 1.0),
+        ("connections", 1.0),
+        ("peer_streams", 1.0),
+    ] {
+        let v = metric(
+            &text,
+            &format!("exogate_limit_refusals_total{{limit=\"{limit}\"}}"),
+        );
+        assert!(v >= at_least, "{limit}: {v}\n{text}");
+    }
+    server.stop().await.unwrap();
+}
+
+/// This process's resident memory, in MB.
+fn rss_mb() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    kb / 1024.0
+}
+
+/// One gRPC message: its 5-byte prefix and its bytes.
+fn grpc_message(m: &impl prost::Message) -> bytes::Bytes {
+    let body = m.encode_to_vec();
+    let mut out = vec![0u8];
+    out.extend_from_slice(&(body.len() as u32).to_be_bytes());
+    out.extend_from_slice(&body);
+    out.into()
+}
+
+/// Sends `n` bytes on `send` as flow control lets it, until they are all sent or the stream is
+/// closed.
+async fn send_as_allowed(send: &mut h2::SendStream<bytes::Bytes>, mut n: usize) {
+    while n > 0 {
+        send.reserve_capacity(n.min(64 << 10));
+        match futures::future::poll_fn(|cx| send.poll_capacity(cx)).await {
+            Some(Ok(k)) if k > 0 => {
+                let k = k.min(n);
+                if send
+                    .send_data(bytes::Bytes::from(vec![0u8; k]), false)
+                    .is_err()
+                {
+                    return;
+                }
+                n -= k;
+            }
+            Some(Ok(_)) => {}
+            _ => return,
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn partial_giant_stream_messages_are_refused_at_their_prefix() {
+    // Alone in this binary: the process's RSS (server and clients) is the measure.
+    let _timing = TIMING.write().await;
+    let server = start(config(&repository())).await;
+    let rss_before = rss_mb();
+    let addr = server.grpc_addr;
+    let mut streams = Vec::new();
+    for c in 0..4 {
+        let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let (h2, conn) = h2::client::handshake(tcp).await.unwrap();
+        tokio::spawn(conn);
+        let mut h2 = h2;
+        for k in 0..64 {
+            h2 = h2.ready().await.unwrap();
+            let req = http::Request::post(format!("http://{addr}/exogate.v1.Gate/Stream"))
+                .header("content-type", "application/grpc")
+                .header("te", "trailers")
+                .body(())
+                .unwrap();
+            let (resp, mut send) = h2.send_request(req, false).unwrap();
+            let open = open_as(MODEL, &format!("giant-{c}-{k}"), 0, 25);
+            send.send_data(grpc_message(&open), false).unwrap();
+            // A message that declares 4 MiB, and all of it but its last byte.
+            let mut prefix = vec![0u8];
+            prefix.extend_from_slice(&(4u32 << 20).to_be_bytes());
+            send.send_data(prefix.into(), false).unwrap();
+            let sender = tokio::spawn(async move {
+                send_as_allowed(&mut send, (4 << 20) - 1).await;
+                send
+            });
+            streams.push((resp, sender));
+        }
+    }
+    for (resp, _sender) in streams {
+        let resp = tokio::time::timeout(Duration::from_secs(30), resp)
+            .await
+            .expect("an answer while the message is still coming")
+            .unwrap();
+        let mut body = resp.into_body();
+        let mut data = Vec::new();
+        while let Some(chunk) = body.data().await {
+            let chunk = chunk.unwrap();
+            let _ = body.flow_control().release_capacity(chunk.len());
+            data.extend_from_slice(&chunk);
+        }
+        let trailers = body.trailers().await.unwrap().expect("trailers");
+        assert_eq!(trailers["grpc-status"], "11", "OUT_OF_RANGE: {trailers:?}");
+        // The stream's last word, before the status: disengaging.
+        let d = <pb::Decision as prost::Message>::decode(&data[5..]).unwrap();
+        assert!(!d.assist, "{d:?}");
+        assert!(d.detail.contains("at most"), "{}", d.detail);
+    }
+    let grown = rss_mb() - rss_before;
+    eprintln!("figure: 256 partial 4 MiB messages: RSS {rss_before:.0} MB, grown {grown:.1} MB");
+    assert!(grown < 100.0, "RSS grew {grown:.0} MB");
+    let text = http_get(server.http_addr, "/metrics").await.1;
+    assert!(
+        metric(&text, "exogate_stream_errors_total{code=\"OutOfRange\"}") >= 256.0,
+        "{text}"
+    );
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rapid_reset_flood_closes_its_connection() {
+    let _timing = TIMING.read().await;
+    let server = start(config(&repository())).await;
+    let addr = server.grpc_addr;
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (mut h2, conn) = h2::client::handshake(tcp).await.unwrap();
+    let conn = tokio::spawn(conn);
+    // Open a stream and reset it at once, again and again (CVE-2023-44487).
+    let mut sent = 0;
+    for _ in 0..10_000 {
+        let Ok(ready) = h2.ready().await else { break };
+        h2 = ready;
+        let req = http::Request::post(format!("http://{addr}/exogate.v1.Gate/Stream"))
+            .header("content-type", "application/grpc")
+            .header("te", "trailers")
+            .body(())
+            .unwrap();
+        let Ok((_resp, mut send)) = h2.send_request(req, false) else {
+            break;
+        };
+        send.send_reset(h2::Reason::CANCEL);
+        sent += 1;
+    }
+    let end = tokio::time::timeout(Duration::from_secs(10), conn)
+        .await
+        .expect("the server closes the connection")
+        .unwrap();
+    assert!(sent < 10_000, "all {sent} resets taken");
+    let e = end.expect_err("GOAWAY");
+    assert!(e.is_go_away() || e.is_io(), "{e:?}");
+    // The server serves on.
+    let mut c = client(&server).await;
+    let mut s = open(&mut c, open_as(MODEL, "exo-after", 0, 25))
+        .await
+        .unwrap();
+    s.tx.send(frames(0, walk(0, 175))).await.unwrap();
+    assert_eq!(s.next().await.seq, 174);
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_sends_its_http_headers_slowly_is_closed() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let _timing = TIMING.read().await;
+    let mut cfg = config(&repository());
+    cfg.limits.http_header_timeout = Duration::from_secs(1);
+    cfg.limits.tls_handshake_timeout = Duration::from_secs(1);
+    let server = start(cfg).await;
+    // Headers begun and never finished (slowloris): the connection is closed.
+    let mut tcp = tokio::net::TcpStream::connect(server.http_addr)
+        .await
+        .unwrap();
+    tcp.write_all(b"GET /live HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .unwrap();
+    let t0 = Instant::now();
+    let mut buf = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(8), tcp.read_to_end(&mut buf)).await;
+    assert!(read.is_ok(), "still open after 8 s");
+    let took = t0.elapsed();
+    assert!(took >= Duration::from_millis(900), "closed after {took:?}");
+    // A connection that sends nothing at all, on either port, is closed too.
+    for addr in [server.http_addr, server.grpc_addr] {
+        let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let t0 = Instant::now();
+        let read = tokio::time::timeout(Duration::from_secs(8), tcp.read_to_end(&mut buf)).await;
+        assert!(read.is_ok(), "{addr}: still open after 8 s");
+        assert!(
+            t0.elapsed() >= Duration::from_millis(900),
+            "{addr}: {:?}",
+            t0.elapsed()
+        );
+    }
+    // A whole request is answered.
+    let (code, body) = http_get(server.http_addr, "/live").await;
+    assert_eq!(code, 200, "{body}");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_whole_windows_is_charged_their_cost_and_paced_devices_keep_their_deadlines() {
+    use crate::hardening::{late_ones, load_runtime, paced_device};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let _timing = TIMING.write().await;
+    let mut cfg = config(&repository());
+    cfg.stream.deadline = None; // the real deadline
+    cfg.stream.intake.burst_s = Some(0.5); // the default budget
+    let server = start(cfg).await;
+    let addr = server.grpc_addr;
+    let clients = load_runtime(false);
+    let flood_rt = load_runtime(true);
+    let stop = Arc::new(AtomicBool::new(false));
+    let (taken, refused) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let run_for = Duration::from_secs(8);
+    // 12 streams at hop 1 sending a whole window per sample, at 175 Hz: each window is a
+    // whole window's inference (the model runs incrementally for frames).
+    let mut floods = Vec::new();
+    for k in 0..12 {
+        let (stop, taken, refused) = (stop.clone(), taken.clone(), refused.clone());
+        floods.push(flood_rt.spawn(async move {
+            let mut c = pb::gate_client::GateClient::connect(format!("http://{addr}"))
+                .await
+                .unwrap();
+            let mut s = open(&mut c, open_as(MODEL, &format!("windows-{k}"), 0, 1))
+                .await
+                .unwrap();
+            let drain = tokio::spawn(async move {
+                while let Ok(Some(d)) = s.rx.message().await {
+                    if reason(&d) == pb::Reason::Overload {
+                        refused.fetch_add(1, Ordering::Relaxed);
+                    } else {
+                        taken.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+            });
+            let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / 175.0));
+            let mut seq = 174u64;
+            let t0 = Instant::now();
+            while !stop.load(Ordering::Relaxed) && t0.elapsed() < Duration::from_secs(20) {
+                tick.tick().await;
+                let from = (seq - 174) % (30 * 175);
+                if s.tx.send(window(seq, walk(from, 175))).await.is_err() {
+                    break;
+                }
+                seq += 1;
+            }
+            drop(s.tx);
+            let _ = drain.await;
+        }));
+    }
+    let paced: Vec<_> = (0..2u64)
+        .map(|dev| {
+            clients.spawn(paced_device(
+                addr,
+                format!("paced-{dev}"),
+                Duration::from_millis(300 + 150 * dev),
+                run_for,
+            ))
+        })
+        .collect();
+    let mut all = Vec::new();
+    for p in paced {
+        all.extend(p.await.unwrap().into_iter().filter(|d| d.seq >= 2 * 175));
+    }
+    stop.store(true, Ordering::Relaxed);
+    for f in floods {
+        let _ = tokio::time::timeout(Duration::from_secs(30), f).await;
+    }
+    let late = late_ones(&all).len();
+    let (taken, refused) = (
+        taken.load(Ordering::Relaxed),
+        refused.load(Ordering::Relaxed),
+    );
+    eprintln!(
+        "figure: window flood: paced decisions {}, deadline {late}; flooders' windows taken {taken}, refused {refused}",
+        all.len()
+    );
+    assert!(all.len() > 300, "{} paced decisions", all.len());
+    assert!(
+        (late as f64) < 0.01 * all.len() as f64,
+        "{late} of {} paced decisions late",
+        all.len()
+    );
+    // The flooders were refused what their budget could not pay: a window's worth of samples
+    // per window of real time, about one window a second each.
+    assert!(refused > 10 * taken, "taken {taken}, refused {refused}");
+    clients.shutdown_background();
+    flood_rt.shutdown_background();
+    server.stop().await.unwrap();
 }

@@ -215,9 +215,9 @@ async fn bad_messages_disengage_and_the_stream_stays_open() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn oversized_message_is_refused_with_the_configured_limit() {
+async fn oversized_stream_message_is_refused_with_the_configured_limit() {
     let mut cfg = config(&repository());
-    cfg.max_message_bytes = 64 * 1024;
+    cfg.limits.max_stream_message_bytes = Some(64 * 1024);
     let server = start(cfg).await;
     let mut s = open_default(&server, 1).await;
     // 20,000 samples x 16 floats = 1.28 MB > 64 KiB.
@@ -231,6 +231,7 @@ async fn oversized_message_is_refused_with_the_configured_limit() {
     assert!(!last.assist, "{last:?}");
     assert_eq!(reason(&last), pb::Reason::InvalidInput);
     assert!(last.detail.contains("too large"), "{}", last.detail);
+    assert!(last.detail.contains("at most 65536"), "{}", last.detail);
     let err = tokio::time::timeout(Duration::from_secs(30), s.rx.message())
         .await
         .unwrap()

@@ -201,3 +201,49 @@ async fn with_mtls_each_device_proves_its_id_and_a_mismatch_is_refused() {
     assert!(refused, "a certificate from an unknown CA must not stream");
     server.stop().await.unwrap();
 }
+
+/// Seconds until `addr` closes a connection that sent `sent` and then nothing (`None`: still
+/// open after `within`).
+async fn closed_after(
+    addr: std::net::SocketAddr,
+    sent: &[u8],
+    within: std::time::Duration,
+) -> Option<f64> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    tcp.write_all(sent).await.unwrap();
+    let t0 = std::time::Instant::now();
+    let mut buf = [0u8; 4096];
+    loop {
+        match tokio::time::timeout(within.saturating_sub(t0.elapsed()), tcp.read(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => return Some(t0.elapsed().as_secs_f64()),
+            Ok(Ok(_)) => {}
+            Err(_) => return None,
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tls_handshake_that_never_finishes_is_closed_on_both_ports() {
+    let pki = Pki::new();
+    let mut cfg = tls_config(&repository(), &pki, true);
+    cfg.limits.tls_handshake_timeout = std::time::Duration::from_secs(1);
+    let server = start(cfg).await;
+    // A client that connects and sends nothing, or the first bytes of a ClientHello only.
+    for addr in [server.grpc_addr, server.http_addr] {
+        for sent in [&b""[..], &[0x16, 0x03, 0x01, 0x02, 0x00][..]] {
+            let t = closed_after(addr, sent, std::time::Duration::from_secs(8)).await;
+            assert!(
+                t.is_some_and(|t| (0.9..4.0).contains(&t)),
+                "{addr} after {sent:?}: closed after {t:?} s"
+            );
+        }
+    }
+    // A real client still gets through.
+    let (_, _, cert, key) = pki.issue(&["exo-tls"], "exo-tls");
+    let channel = tls_channel(&server, &pki, Some((&cert, &key)))
+        .await
+        .unwrap();
+    first_decision(channel, "exo-tls").await.unwrap();
+    server.stop().await.unwrap();
+}
