@@ -49,6 +49,7 @@ use crate::wire::{open_error_status, open_from_pb};
 
 pub use exogate_core::session::MAX_DEVICE_ID_BYTES;
 
+pub mod lenient;
 pub mod limit;
 mod score;
 mod stream;
@@ -412,14 +413,41 @@ impl GateService {
 pub(crate) type DecisionStream =
     Pin<Box<dyn futures::Stream<Item = Result<pb::Decision, Status>> + Send>>;
 
+/// A stream's requests as they come in: decoded, or framed bytes that are not a request
+/// ([`lenient`]).
+pub(crate) type Inbound =
+    Pin<Box<dyn futures::Stream<Item = Result<lenient::Incoming, Status>> + Send>>;
+
 #[tonic::async_trait]
 impl pb::gate_server::Gate for GateService {
     type StreamStream = DecisionStream;
 
+    /// The generated route (the server serves `Stream` through [`limit::GateRoutes`], whose
+    /// codec also hands over undecodable messages; this one fails the stream on them).
     async fn stream(
         &self,
         request: Request<Streaming<pb::StreamRequest>>,
     ) -> Result<Response<Self::StreamStream>, Status> {
+        use futures::StreamExt;
+        let request =
+            request.map(|s| Box::pin(s.map(|r| r.map(lenient::Incoming::Message))) as Inbound);
+        self.open_and_drive(request).await
+    }
+
+    async fn score(
+        &self,
+        request: Request<pb::ScoreRequest>,
+    ) -> Result<Response<pb::ScoreResponse>, Status> {
+        self.score_call(request).await
+    }
+}
+
+impl GateService {
+    /// A new stream: its limits, its `Open`, its device id; then its loop.
+    pub(crate) async fn open_and_drive(
+        &self,
+        request: Request<Inbound>,
+    ) -> Result<Response<DecisionStream>, Status> {
         let peer = request
             .remote_addr()
             .map_or_else(|| "unknown".to_string(), |a| a.to_string());
@@ -490,26 +518,30 @@ impl pb::gate_server::Gate for GateService {
         Ok(Response::new(self.drive(plan, claim, inbound, peer, slot)))
     }
 
-    async fn score(
-        &self,
-        request: Request<pb::ScoreRequest>,
-    ) -> Result<Response<pb::ScoreResponse>, Status> {
-        self.score_call(request).await
-    }
-}
-
-impl GateService {
     /// Reads the stream's `Open`, checks who may open it, and resolves it.
     async fn open_stream(
         &self,
-        inbound: &mut Streaming<pb::StreamRequest>,
+        inbound: &mut Inbound,
         identity: Option<&PeerIdentity>,
         token: Option<&[u8]>,
     ) -> Result<OpenPlan, Status> {
-        let first = inbound
-            .message()
-            .await?
-            .ok_or_else(|| Status::invalid_argument("the stream ended before its open message"))?;
+        use futures::StreamExt;
+        let first = match inbound.next().await.transpose()? {
+            Some(lenient::Incoming::Message(m)) => m,
+            Some(lenient::Incoming::Undecodable(why)) => {
+                return Err(self.refuse(
+                    "open",
+                    Status::invalid_argument(format!(
+                        "the first message of a stream must be open: {why}"
+                    )),
+                ));
+            }
+            None => {
+                return Err(Status::invalid_argument(
+                    "the stream ended before its open message",
+                ));
+            }
+        };
         let Some(pb::stream_request::Msg::Open(open)) = first.msg else {
             return Err(self.refuse(
                 "open",

@@ -340,6 +340,11 @@ fn millis(flag: &str, v: f64) -> anyhow::Result<Duration> {
     Ok(Duration::from_secs_f64(v / 1000.0))
 }
 
+/// An optional flag of milliseconds ([`millis`] when given).
+fn optional_millis(flag: &str, v: Option<f64>) -> anyhow::Result<Option<Duration>> {
+    v.map(|ms| millis(flag, ms)).transpose()
+}
+
 /// A count from a flag that must be at least 1.
 fn at_least_one(flag: &str, n: usize) -> anyhow::Result<usize> {
     anyhow::ensure!(n >= 1, "{flag} must be at least 1");
@@ -413,10 +418,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 hold_s: a.hold_s,
                 ramp_s: a.ramp_s,
             },
-            deadline: a
-                .deadline_ms
-                .map(|ms| millis("--deadline-ms", ms))
-                .transpose()?,
+            deadline: optional_millis("--deadline-ms", a.deadline_ms)?,
             deadline_ceiling_samples: a.deadline_ceiling_samples,
             idle_timeout: seconds_or_off("--idle-timeout-s", a.idle_timeout_s)?,
             supersede_grace: Duration::from_millis(a.supersede_grace_ms),
@@ -433,10 +435,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 ..Default::default()
             },
             incremental: !a.full_window,
-            shadow_budget: a
-                .shadow_budget_ms
-                .map(|ms| millis("--shadow-budget-ms", ms))
-                .transpose()?,
+            shadow_budget: optional_millis("--shadow-budget-ms", a.shadow_budget_ms)?,
         },
         max_message_bytes: a.max_message_bytes,
         drain: seconds("--drain-s", a.drain_s)?,

@@ -390,10 +390,8 @@ impl RunningServer {
         .with_controllers(controllers.clone())
         .with_peer_limit(cfg.limits.max_streams_per_peer);
         let serving = Arc::new(ServingState::default());
-        let gate = pb::gate_server::GateServer::new(gate)
-            .max_decoding_message_size(cfg.max_message_bytes)
-            .max_encoding_message_size(cfg.max_message_bytes);
-        // `Gate/Stream` alone gets the limit of a stream's message (`Score` keeps the above).
+        // `Gate/Stream` alone gets the limit of a stream's message and a codec that answers an
+        // undecodable message instead of failing the stream; `Score` keeps --max-message-bytes.
         let stream_limit: crate::grpc::limit::LimitFn = match cfg.limits.max_stream_message_bytes {
             Some(n) => Arc::new(move || n),
             None => {
@@ -403,7 +401,7 @@ impl RunningServer {
             }
         };
         tracing::info!(bytes = stream_limit(), "Gate/Stream message limit");
-        let gate = crate::grpc::limit::StreamMessageLimit::new(gate, stream_limit);
+        let gate = crate::grpc::limit::GateRoutes::new(gate, cfg.max_message_bytes, stream_limit);
         let models = pb::models_server::ModelsServer::new(ModelsService {
             registry: registry.clone(),
             auth: cfg.admin.clone(),

@@ -499,6 +499,21 @@ impl<V: Version> Session<V> {
         }
     }
 
+    /// A message whose bytes arrived whole but are not a message (`why`, at `received`):
+    /// answered in stream order with a disengaging decision that says why; the stream goes on.
+    pub fn on_undecodable(&mut self, why: &str, received: Instant) {
+        let step = Step::Problem {
+            seq: self.intake.last_seq(),
+            reason: Reason::InvalidInput,
+            detail: format!("undecodable message: {why}"),
+        };
+        let reply = self
+            .p
+            .version
+            .submit(self.p.state.as_ref(), step, received + self.p.deadline);
+        self.pending.push(reply, received);
+    }
+
     /// A log line naming the client, at most once a second per stream.
     fn log_overload(&mut self, detail: &str, now: Instant) {
         if self

@@ -1,3 +1,6 @@
+//! `Gate/Stream`'s own route: its message size limit and its lenient codec
+//! ([`super::lenient`]); every other `Gate` method goes to the generated server.
+//!
 //! A message size limit for `Gate/Stream` alone. tonic sets one decoding limit per service, and
 //! `Gate/Score` carries thousands of windows in a message; a stream's message needs at most a
 //! burst of samples. Under one limit, every stream could declare a 4 MiB message and send all but
@@ -13,9 +16,14 @@ use std::sync::Arc;
 use std::task::{Context, Poll};
 
 use bytes::{Buf, Bytes};
+use exogate_proto::v1 as pb;
 use http_body::{Body, Frame, SizeHint};
 use tonic::body::Body as TonicBody;
+use tonic::codegen::BoxFuture;
 use tonic::server::NamedService;
+
+use super::lenient::{Incoming, LenientCodec};
+use super::{DecisionStream, GateService, Inbound};
 
 /// The path of the stream method.
 pub const STREAM_PATH: &str = "/exogate.v1.Gate/Stream";
@@ -23,50 +31,82 @@ pub const STREAM_PATH: &str = "/exogate.v1.Gate/Stream";
 /// The limit a new stream gets, in bytes (read when the stream starts: the loaded models decide).
 pub type LimitFn = Arc<dyn Fn() -> usize + Send + Sync>;
 
-/// `S` (the Gate service) with the stream message limit on `Stream` requests.
+/// The `Gate` service: `Stream` with its message limit and lenient codec, the rest generated.
 #[derive(Clone)]
-pub struct StreamMessageLimit<S> {
-    inner: S,
+pub struct GateRoutes {
+    inner: pb::gate_server::GateServer<GateService>,
+    gate: GateService,
     limit: LimitFn,
+    max_encoding: usize,
 }
 
-impl<S> std::fmt::Debug for StreamMessageLimit<S> {
+impl std::fmt::Debug for GateRoutes {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("StreamMessageLimit")
-            .field("limit", &(self.limit)())
+        f.debug_struct("GateRoutes")
+            .field("stream_limit", &(self.limit)())
             .finish_non_exhaustive()
     }
 }
 
-impl<S> StreamMessageLimit<S> {
-    pub fn new(inner: S, limit: LimitFn) -> Self {
-        Self { inner, limit }
+impl GateRoutes {
+    /// `gate`'s routes; the generated server takes `max_message_bytes` (`Score`), a stream
+    /// `limit()` per message.
+    pub fn new(gate: GateService, max_message_bytes: usize, limit: LimitFn) -> Self {
+        let inner = pb::gate_server::GateServer::new(gate.clone())
+            .max_decoding_message_size(max_message_bytes)
+            .max_encoding_message_size(max_message_bytes);
+        Self {
+            inner,
+            gate,
+            limit,
+            max_encoding: max_message_bytes,
+        }
     }
 }
 
-impl<S: NamedService> NamedService for StreamMessageLimit<S> {
-    const NAME: &'static str = S::NAME;
+impl NamedService for GateRoutes {
+    const NAME: &'static str = <pb::gate_server::GateServer<GateService> as NamedService>::NAME;
 }
 
-impl<S> tower_service::Service<http::Request<TonicBody>> for StreamMessageLimit<S>
-where
-    S: tower_service::Service<http::Request<TonicBody>, Error = Infallible>,
-{
-    type Response = S::Response;
+impl tower_service::Service<http::Request<TonicBody>> for GateRoutes {
+    type Response = http::Response<TonicBody>;
     type Error = Infallible;
-    type Future = S::Future;
+    type Future = BoxFuture<Self::Response, Infallible>;
 
     fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
-        self.inner.poll_ready(cx)
+        tower_service::Service::<http::Request<TonicBody>>::poll_ready(&mut self.inner, cx)
     }
 
     fn call(&mut self, req: http::Request<TonicBody>) -> Self::Future {
-        if req.uri().path() == STREAM_PATH {
-            let limit = (self.limit)();
-            let req = req.map(|b| TonicBody::new(Limited::new(b, limit)));
-            return self.inner.call(req);
+        if req.uri().path() != STREAM_PATH {
+            return tower_service::Service::<http::Request<TonicBody>>::call(&mut self.inner, req);
         }
-        self.inner.call(req)
+        let limit = (self.limit)();
+        let req = req.map(|b| TonicBody::new(Limited::new(b, limit)));
+        let gate = self.gate.clone();
+        let max_encoding = self.max_encoding;
+        Box::pin(async move {
+            let mut grpc = tonic::server::Grpc::new(LenientCodec)
+                .apply_max_message_size_config(Some(limit), Some(max_encoding));
+            Ok(grpc.streaming(LenientStream(gate), req).await)
+        })
+    }
+}
+
+/// `Gate/Stream` over [`LenientCodec`].
+struct LenientStream(GateService);
+
+impl tonic::server::StreamingService<Incoming> for LenientStream {
+    type Response = pb::Decision;
+    type ResponseStream = DecisionStream;
+    type Future = BoxFuture<tonic::Response<DecisionStream>, tonic::Status>;
+
+    fn call(&mut self, request: tonic::Request<tonic::Streaming<Incoming>>) -> Self::Future {
+        let gate = self.0.clone();
+        Box::pin(async move {
+            let request = request.map(|s| Box::pin(s) as Inbound);
+            gate.open_and_drive(request).await
+        })
     }
 }
 

@@ -1,7 +1,6 @@
 //! A gate stream's loop: its session, driven in hyper's task for the stream through its response
 //! body ([`crate::drive`]), and its end.
 
-use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::task::Poll;
@@ -17,9 +16,10 @@ use exogate_proto::v1 as pb;
 use futures::StreamExt;
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
-use tonic::{Status, Streaming};
+use tonic::Status;
 
-use super::{DecisionStream, DeviceClaim, GateService, INPUT_CLOSED, StreamSlot};
+use super::lenient::Incoming;
+use super::{DecisionStream, DeviceClaim, GateService, INPUT_CLOSED, Inbound, StreamSlot};
 use crate::drive::{Driven, Outbox};
 use crate::wire::{decision_to_pb, end_status, message_from_pb};
 
@@ -44,7 +44,7 @@ impl GateService {
         &self,
         plan: OpenPlan,
         claim: DeviceClaim,
-        inbound: Streaming<pb::StreamRequest>,
+        inbound: Inbound,
         peer: String,
         slot: StreamSlot,
     ) -> DecisionStream {
@@ -183,11 +183,11 @@ enum Wake {
     Result,
     Registry,
     IdleCheck,
-    Message(Option<Result<pb::StreamRequest, Status>>),
+    Message(Option<Result<Incoming, Status>>),
 }
 
 impl StreamTask {
-    async fn run(mut self, mut inbound: Streaming<pb::StreamRequest>) {
+    async fn run(mut self, mut inbound: Inbound) {
         let mut inbound_open = true;
         // Every wait lives across the loop: one made per message registers with, and leaves, a
         // waiter list that every stream shares (the registry's watch channel), and a poll of the
@@ -239,7 +239,7 @@ impl StreamTask {
                 }
                 if reading {
                     let polled =
-                        out.poll_input(|| futures::Stream::poll_next(Pin::new(&mut inbound), cx));
+                        out.poll_input(|| futures::Stream::poll_next(inbound.as_mut(), cx));
                     if let Poll::Ready(msg) = polled {
                         return Poll::Ready(Wake::Message(msg));
                     }
@@ -271,7 +271,18 @@ impl StreamTask {
                 // it: time it waited, held by a client that stopped reading or by a busy
                 // worker, counts against its deadline (`drive`: the first wake since the
                 // input last ran empty).
-                Wake::Message(Some(Ok(req))) => self.on_message(&req, self.out.arrival()),
+                Wake::Message(Some(Ok(Incoming::Message(req)))) => {
+                    self.on_message(&req, self.out.arrival())
+                }
+                // Framed bytes that are not a request: answered, and the stream goes on.
+                Wake::Message(Some(Ok(Incoming::Undecodable(why)))) => {
+                    self.svc
+                        .metrics
+                        .limit_refusals
+                        .with_label_values(&["undecodable"])
+                        .inc();
+                    self.session.on_undecodable(&why, self.out.arrival());
+                }
                 Wake::Message(None) => {
                     // The device has said all it will: nothing holds its id any longer, and
                     // its next stream takes over at once.

@@ -13,6 +13,15 @@ use exogate_testkit::*;
 
 const BIN: &str = env!("CARGO_BIN_EXE_exogate");
 
+/// `serve` on loopback, any free ports.
+const SERVE: [&str; 5] = [
+    "serve",
+    "--grpc-addr",
+    "127.0.0.1:0",
+    "--http-addr",
+    "127.0.0.1:0",
+];
+
 struct Serve {
     child: Child,
     grpc: String,
@@ -48,15 +57,8 @@ fn serve_under(wrap: &[&str], extra: &[&str], log: bool) -> Serve {
         None => Command::new(BIN),
     };
     let mut child = cmd
-        .args([
-            "serve",
-            "--grpc-addr",
-            "127.0.0.1:0",
-            "--http-addr",
-            "127.0.0.1:0",
-            "--no-zenoh",
-            "--repository",
-        ])
+        .args(SERVE)
+        .args(["--no-zenoh", "--repository"])
         .arg(repository())
         .args(extra)
         .stdout(Stdio::piped())
@@ -156,15 +158,8 @@ fn bad_numbers_on_the_command_line_are_one_clear_error_not_a_panic() {
         ("--max-streams", "0"),
     ] {
         let out = Command::new(BIN)
-            .args([
-                "serve",
-                "--grpc-addr",
-                "127.0.0.1:0",
-                "--http-addr",
-                "127.0.0.1:0",
-                "--no-zenoh",
-                &format!("{flag}={value}"),
-            ])
+            .args(SERVE)
+            .args(["--no-zenoh", &format!("{flag}={value}")])
             .output()
             .unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
@@ -300,13 +295,7 @@ async fn accepting_with_no_descriptors_left_backs_off_and_recovers() {
 #[test]
 fn missing_onnx_runtime_is_one_clear_error() {
     let out = Command::new(BIN)
-        .args([
-            "serve",
-            "--grpc-addr",
-            "127.0.0.1:0",
-            "--http-addr",
-            "127.0.0.1:0",
-        ])
+        .args(SERVE)
         .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so.1.31.1")
         .output()
         .unwrap();

@@ -801,6 +801,41 @@ pub(crate) async fn paced_device(
     ds
 }
 
+/// `n` paced devices ([`paced_device`], on `clients`) opening 150 ms apart from `first_after`,
+/// for `run_for`; then `stop` is set and the `floods` are waited for. Every paced decision
+/// from each stream's first second on: its first window (a whole window through the
+/// incremental state at once) and the filter's warm-up are disengaged whatever their timing;
+/// from then on every decision could assist, and those are the ones a flood must not delay.
+pub(crate) async fn paced_beside(
+    addr: std::net::SocketAddr,
+    clients: &tokio::runtime::Runtime,
+    n: u64,
+    first_after: Duration,
+    run_for: Duration,
+    stop: &AtomicBool,
+    floods: Vec<tokio::task::JoinHandle<()>>,
+) -> Vec<pb::Decision> {
+    let paced: Vec<_> = (0..n)
+        .map(|dev| {
+            clients.spawn(paced_device(
+                addr,
+                format!("paced-{dev}"),
+                first_after + Duration::from_millis(150 * dev),
+                run_for,
+            ))
+        })
+        .collect();
+    let mut all = Vec::new();
+    for p in paced {
+        all.extend(p.await.unwrap().into_iter().filter(|d| d.seq >= 2 * 175));
+    }
+    stop.store(true, Ordering::Relaxed);
+    for f in floods {
+        let _ = tokio::time::timeout(Duration::from_secs(30), f).await;
+    }
+    all
+}
+
 /// The `deadline` decisions of `all`, each printed.
 pub(crate) fn late_ones(all: &[pb::Decision]) -> Vec<&pb::Decision> {
     let late: Vec<_> = all
@@ -884,27 +919,7 @@ async fn flooders_do_not_push_paced_devices_past_their_deadlines() {
         }));
     }
     // Four paced devices at 175 Hz, hop 5; they do not all open at the same instant.
-    let paced: Vec<_> = (0..4u64)
-        .map(|dev| {
-            clients.spawn(paced_device(
-                addr,
-                format!("paced-{dev}"),
-                Duration::from_millis(150 * dev),
-                run_for,
-            ))
-        })
-        .collect();
-    // Counted from each stream's first second on: its first window (a whole window through the
-    // incremental state at once) and the filter's warm-up are disengaged whatever their timing;
-    // from then on every decision could assist, and those are the ones a flooder must not delay.
-    let mut all = Vec::new();
-    for p in paced {
-        all.extend(p.await.unwrap().into_iter().filter(|d| d.seq >= 2 * 175));
-    }
-    stop.store(true, Ordering::Relaxed);
-    for f in floods {
-        let _ = tokio::time::timeout(Duration::from_secs(30), f).await;
-    }
+    let all = paced_beside(addr, &clients, 4, Duration::ZERO, run_for, &stop, floods).await;
     let late = late_ones(&all).len();
     let refused = all
         .iter()

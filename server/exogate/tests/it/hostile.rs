@@ -416,6 +416,23 @@ async fn connections_and_streams_are_bounded_per_peer_address_and_in_all() {
     server.stop().await.unwrap();
 }
 
+/// A raw HTTP/2 connection to the server's gRPC port.
+async fn h2_connect(addr: std::net::SocketAddr) -> h2::client::SendRequest<bytes::Bytes> {
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (h2, conn) = h2::client::handshake(tcp).await.unwrap();
+    tokio::spawn(conn);
+    h2
+}
+
+/// The headers of a `Gate/Stream` call.
+fn stream_call(addr: std::net::SocketAddr) -> http::Request<()> {
+    http::Request::post(format!("http://{addr}/exogate.v1.Gate/Stream"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap()
+}
+
 /// This process's resident memory, in MB.
 fn rss_mb() -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap();
@@ -467,17 +484,10 @@ async fn partial_giant_stream_messages_are_refused_at_their_prefix() {
     let addr = server.grpc_addr;
     let mut streams = Vec::new();
     for c in 0..4 {
-        let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
-        let (h2, conn) = h2::client::handshake(tcp).await.unwrap();
-        tokio::spawn(conn);
-        let mut h2 = h2;
+        let mut h2 = h2_connect(addr).await;
         for k in 0..64 {
             h2 = h2.ready().await.unwrap();
-            let req = http::Request::post(format!("http://{addr}/exogate.v1.Gate/Stream"))
-                .header("content-type", "application/grpc")
-                .header("te", "trailers")
-                .body(())
-                .unwrap();
+            let req = stream_call(addr);
             let (resp, mut send) = h2.send_request(req, false).unwrap();
             let open = open_as(MODEL, &format!("giant-{c}-{k}"), 0, 25);
             send.send_data(grpc_message(&open), false).unwrap();
@@ -535,11 +545,7 @@ async fn a_rapid_reset_flood_closes_its_connection() {
     for _ in 0..10_000 {
         let Ok(ready) = h2.ready().await else { break };
         h2 = ready;
-        let req = http::Request::post(format!("http://{addr}/exogate.v1.Gate/Stream"))
-            .header("content-type", "application/grpc")
-            .header("te", "trailers")
-            .body(())
-            .unwrap();
+        let req = stream_call(addr);
         let Ok((_resp, mut send)) = h2.send_request(req, false) else {
             break;
         };
@@ -604,7 +610,7 @@ async fn a_client_that_sends_its_http_headers_slowly_is_closed() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flood_of_whole_windows_is_charged_their_cost_and_paced_devices_keep_their_deadlines() {
-    use crate::hardening::{late_ones, load_runtime, paced_device};
+    use crate::hardening::{late_ones, load_runtime, paced_beside};
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let _timing = TIMING.write().await;
@@ -654,24 +660,8 @@ async fn a_flood_of_whole_windows_is_charged_their_cost_and_paced_devices_keep_t
             let _ = drain.await;
         }));
     }
-    let paced: Vec<_> = (0..2u64)
-        .map(|dev| {
-            clients.spawn(paced_device(
-                addr,
-                format!("paced-{dev}"),
-                Duration::from_millis(300 + 150 * dev),
-                run_for,
-            ))
-        })
-        .collect();
-    let mut all = Vec::new();
-    for p in paced {
-        all.extend(p.await.unwrap().into_iter().filter(|d| d.seq >= 2 * 175));
-    }
-    stop.store(true, Ordering::Relaxed);
-    for f in floods {
-        let _ = tokio::time::timeout(Duration::from_secs(30), f).await;
-    }
+    let first_after = Duration::from_millis(300);
+    let all = paced_beside(addr, &clients, 2, first_after, run_for, &stop, floods).await;
     let late = late_ones(&all).len();
     let (taken, refused) = (
         taken.load(Ordering::Relaxed),
@@ -692,5 +682,74 @@ async fn a_flood_of_whole_windows_is_charged_their_cost_and_paced_devices_keep_t
     assert!(refused > 10 * taken, "taken {taken}, refused {refused}");
     clients.shutdown_background();
     flood_rt.shutdown_background();
+    server.stop().await.unwrap();
+}
+
+/// Reads one gRPC message from `body` into `buf` (what is left over stays in `buf`); `None` at
+/// the end of the data.
+async fn next_message(body: &mut h2::RecvStream, buf: &mut Vec<u8>) -> Option<Vec<u8>> {
+    loop {
+        if buf.len() >= 5 {
+            let n = u32::from_be_bytes([buf[1], buf[2], buf[3], buf[4]]) as usize;
+            if buf.len() >= 5 + n {
+                let m = buf[5..5 + n].to_vec();
+                buf.drain(..5 + n);
+                return Some(m);
+            }
+        }
+        let chunk = body.data().await?.unwrap();
+        let _ = body.flow_control().release_capacity(chunk.len());
+        buf.extend_from_slice(&chunk);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_undecodable_message_inside_an_assisting_stream_is_answered_and_the_stream_goes_on() {
+    let _timing = TIMING.read().await;
+    let server = start(config(&repository())).await;
+    let addr = server.grpc_addr;
+    let mut h2 = h2_connect(addr).await.ready().await.unwrap();
+    let req = stream_call(addr);
+    let (resp, mut send) = h2.send_request(req, false).unwrap();
+    send.send_data(grpc_message(&open_as(MODEL, "exo-bad-bytes", 0, 25)), false)
+        .unwrap();
+    let mut body = resp.await.unwrap().into_body();
+    let mut buf = Vec::new();
+    let decision = |m: Vec<u8>| <pb::Decision as prost::Message>::decode(&m[..]).unwrap();
+    // Walking until the gate assists.
+    send.send_data(grpc_message(&frames(0, walk(0, 175))), false)
+        .unwrap();
+    let mut d = decision(next_message(&mut body, &mut buf).await.unwrap());
+    let mut t = 175u64;
+    while !d.assist && t < 30 * 175 {
+        send.send_data(grpc_message(&frames(t, walk(t, 25))), false)
+            .unwrap();
+        t += 25;
+        d = decision(next_message(&mut body, &mut buf).await.unwrap());
+    }
+    assert!(d.assist, "the gate assists on walking: {d:?}");
+    // A framed message whose bytes are no StreamRequest (a length-delimited field that
+    // promises 64 bytes and holds 1).
+    let mut garbage = vec![0u8, 0, 0, 0, 3];
+    garbage.extend_from_slice(&[0x12, 0x40, 0x01]);
+    send.send_data(garbage.into(), false).unwrap();
+    let d = decision(next_message(&mut body, &mut buf).await.unwrap());
+    assert_eq!(
+        (reason(&d), d.assist, d.torque_scale),
+        (pb::Reason::InvalidInput, false, 0.0),
+        "{d:?}"
+    );
+    assert!(d.detail.contains("undecodable"), "{}", d.detail);
+    // The stream goes on: the next frames are decided.
+    send.send_data(grpc_message(&frames(t, walk(t, 25))), false)
+        .unwrap();
+    let d = decision(next_message(&mut body, &mut buf).await.unwrap());
+    assert_eq!(d.seq, t + 24, "{d:?}");
+    assert!(d.score.is_some(), "scored again: {d:?}");
+    let text = http_get(server.http_addr, "/metrics").await.1;
+    assert_eq!(
+        metric(&text, "exogate_limit_refusals_total{limit=\"undecodable\"}"),
+        1.0
+    );
     server.stop().await.unwrap();
 }
