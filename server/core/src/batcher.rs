@@ -22,6 +22,16 @@
 //! the backend (every decision `model_error`), mark the batcher unhealthy ([`Batcher::healthy`]),
 //! which turns the server's health NOT_SERVING and `/ready` 503 until a batch succeeds again.
 //!
+//! Streams share a batch fairly. A whole window belongs to its stream's lane (its session's
+//! [`Lane`] id): a batch takes at most one window of each lane, round by round, and a lane's
+//! further windows wait, in order, for the next batches (ahead of what queued after them). A
+//! stream that queues many windows (up to its in-flight share) therefore gets one window a
+//! batch, like every other stream, instead of filling a batch of 64 while the others wait
+//! behind it; and what waits past its deadline is dropped before it costs anything. Incremental
+//! advances have the same rule by their state: one stream's steps go round by round with every
+//! other stream's ([`EXTRA_STEPS`]). Windows without a lane (a `Gate/Score` call's, on its own
+//! batcher) batch as they come.
+//!
 //! Two kinds of job:
 //! - a whole standardised window, scored by the [`Backend`] (ONNX Runtime): windows of all
 //!   streams in the batch go into one call; a window already past its deadline is answered with
@@ -84,6 +94,8 @@ enum Job {
         input: Vec<f32>,
         deadline: Instant,
         reply: oneshot::Sender<ScoreReply>,
+        /// The stream's lane: one window of it per batch.
+        lane: Option<Lane>,
     },
     Advance {
         state: SharedState,
@@ -115,7 +127,7 @@ impl Job {
     /// [`BatchConfig::max_batch`] bounds is the windows of a call and the streams of a step, not
     /// how many of a stream's samples queued (a connection storm's riders kept the next
     /// streams' jobs waiting behind them, a batch of 64 jobs at a time).
-    fn adds_item(&self, batch: &[Job], carry: &[Lane]) -> bool {
+    fn adds_item(&self, batch: &[Job], carry: &[StreamLane]) -> bool {
         let Some(state) = self.state() else {
             return true;
         };
@@ -125,6 +137,14 @@ impl Job {
                 .any(|j| j.state().is_some_and(|s| Arc::ptr_eq(s, state)))
     }
 
+    /// The lane of a whole window.
+    fn lane(&self) -> Option<Lane> {
+        match self {
+            Self::Window { lane, .. } => *lane,
+            Self::Advance { .. } | Self::Feed { .. } => None,
+        }
+    }
+
     /// When the job's answer is due; `None` for a feed.
     fn deadline(&self) -> Option<Instant> {
         match self {
@@ -132,6 +152,15 @@ impl Job {
             Self::Feed { .. } => None,
         }
     }
+}
+
+/// A stream's lane id among a batcher's windows ([`Batcher::submit_in_lane`]).
+pub type Lane = u64;
+
+/// A new lane id, unique in the process.
+pub fn new_lane() -> Lane {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, Ordering::Relaxed)
 }
 
 /// Handle to a model version's inference thread. Cloning is cheap; the thread ends when every
@@ -262,12 +291,33 @@ impl Batcher {
 
     /// Queues a standardised window (`[channels, window]`); the receiver yields its raw score.
     pub fn submit(&self, input: Vec<f32>, deadline: Instant) -> oneshot::Receiver<ScoreReply> {
+        self.submit_window(input, deadline, None)
+    }
+
+    /// [`Batcher::submit`] for a stream's window: at most one of `lane`'s windows goes in a
+    /// batch (see the module docs).
+    pub fn submit_in_lane(
+        &self,
+        input: Vec<f32>,
+        deadline: Instant,
+        lane: Lane,
+    ) -> oneshot::Receiver<ScoreReply> {
+        self.submit_window(input, deadline, Some(lane))
+    }
+
+    fn submit_window(
+        &self,
+        input: Vec<f32>,
+        deadline: Instant,
+        lane: Option<Lane>,
+    ) -> oneshot::Receiver<ScoreReply> {
         let (reply, rx) = oneshot::channel();
         self.send(
             Job::Window {
                 input,
                 deadline,
                 reply,
+                lane,
             },
             reply_of,
         );
@@ -345,14 +395,14 @@ type AdvanceJob = (bool, Vec<f32>, bool, Option<oneshot::Sender<ScoreReply>>);
 /// One stream's advances in a batch, oldest first. A stream almost always has one per batch: it
 /// is held inline, and only a stream with several queued behind it uses the deque (an empty
 /// `VecDeque` does not allocate).
-struct Lane {
+struct StreamLane {
     state: SharedState,
     head: Option<AdvanceJob>,
     rest: VecDeque<AdvanceJob>,
     pos: usize,
 }
 
-impl Lane {
+impl StreamLane {
     fn new(state: SharedState) -> Self {
         Self {
             state,
@@ -457,10 +507,13 @@ fn run(
     let mut step_out: Vec<f32> = Vec::new();
     // A batch's whole windows' replies and its incremental lanes, reused from batch to batch.
     let mut windows: Vec<oneshot::Sender<ScoreReply>> = Vec::with_capacity(max_batch);
-    let mut lanes: Vec<Lane> = Vec::with_capacity(max_batch);
+    let mut lanes: Vec<StreamLane> = Vec::with_capacity(max_batch);
     // Lanes whose advances the last batch left unfinished (see [`MAX_ROUNDS`]): the next batch
     // starts with them, so a stream's jobs still run in order.
-    let mut carry: Vec<Lane> = Vec::new();
+    let mut carry: Vec<StreamLane> = Vec::new();
+    // Windows of lanes that already had one in their batch, oldest first: the next batches
+    // start with them.
+    let mut deferred: VecDeque<Job> = VecDeque::new();
     let mut disconnected = false;
     let step_channels = tcn.as_ref().map(|t| t.spec.channels);
     // Recent cost of one batch, to leave room before the earliest deadline.
@@ -469,7 +522,7 @@ fn run(
     loop {
         // With work carried over the thread does not block: a batch runs at once with it and
         // whatever queued meanwhile.
-        let first = if carry.is_empty() {
+        let first = if carry.is_empty() && deferred.is_empty() {
             match rx.recv() {
                 Ok(j) => Some(j),
                 Err(_) => break,
@@ -494,13 +547,28 @@ fn run(
         let opened_by_job = first.is_some();
         // Windows and streams in the batch (see `Job::adds_item`).
         let mut gathered = 0usize;
-        if let Some(first) = first {
-            if first.adds_item(&batch, &carry) {
-                gathered += 1;
+        // The deferred windows first (they are older), one per lane.
+        for _ in 0..deferred.len() {
+            let Some(j) = deferred.pop_front() else { break };
+            if gathered >= max_batch || lane_taken(&batch, j.lane()) {
+                deferred.push_back(j);
+                continue;
             }
+            earliest = min_deadline(earliest, j.deadline());
+            gathered += 1;
+            batch.push(j);
+        }
+        if let Some(first) = first {
             arrivals.batch_opened(opened);
-            earliest = first.deadline();
-            batch.push(first);
+            if lane_taken(&batch, first.lane()) {
+                deferred.push_back(first);
+            } else {
+                if first.adds_item(&batch, &carry) {
+                    gathered += 1;
+                }
+                earliest = min_deadline(earliest, first.deadline());
+                batch.push(first);
+            }
         }
         // Gather more jobs until the batch is full or its window closes. The thread sleeps
         // through the window and drains the queue when it wakes, instead of blocking on the
@@ -511,11 +579,9 @@ fn run(
         loop {
             while gathered < max_batch {
                 match rx.try_recv() {
+                    Ok(j) if lane_taken(&batch, j.lane()) => deferred.push_back(j),
                     Ok(j) => {
-                        earliest = match (earliest, j.deadline()) {
-                            (Some(a), Some(b)) => Some(a.min(b)),
-                            (a, b) => a.or(b),
-                        };
+                        earliest = min_deadline(earliest, j.deadline());
                         if j.adds_item(&batch, &carry) {
                             gathered += 1;
                         }
@@ -524,7 +590,7 @@ fn run(
                     Err(_) => break,
                 }
             }
-            if gathered >= max_batch || !carry.is_empty() {
+            if gathered >= max_batch || !carry.is_empty() || !deferred.is_empty() {
                 break;
             }
             let wait = if batch.iter().any(|j| matches!(j, Job::Advance { .. })) {
@@ -565,6 +631,7 @@ fn run(
                         input: w,
                         deadline,
                         reply,
+                        ..
                     } => {
                         if deadline <= now {
                             expired_windows.inc();
@@ -607,7 +674,7 @@ fn run(
                 match lanes.iter_mut().find(|l| Arc::ptr_eq(&l.state, &state)) {
                     Some(lane) => lane.push(job),
                     None => {
-                        let mut lane = Lane::new(state);
+                        let mut lane = StreamLane::new(state);
                         lane.push(job);
                         lanes.push(lane);
                     }
@@ -695,6 +762,19 @@ fn run(
     }
 }
 
+/// Whether `batch` already holds a window of `lane` (never, for a window without a lane).
+fn lane_taken(batch: &[Job], lane: Option<Lane>) -> bool {
+    lane.is_some_and(|l| batch.iter().any(|j| j.lane() == Some(l)))
+}
+
+/// The earlier of two deadlines, either possibly absent.
+fn min_deadline(a: Option<Instant>, b: Option<Instant>) -> Option<Instant> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    }
+}
+
 /// The message of a caught panic.
 pub fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
     p.downcast_ref::<&str>()
@@ -709,7 +789,7 @@ pub fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
 /// lanes with samples left then keep their place (`pos`) for the next batch.
 fn advance_lanes(
     tcn: &TcnModel,
-    lanes: &mut [Lane],
+    lanes: &mut [StreamLane],
     scratch: &mut TcnScratch,
     step_in: &mut Vec<f32>,
     step_out: &mut Vec<f32>,

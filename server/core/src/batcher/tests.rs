@@ -285,6 +285,65 @@ fn what_queues_during_a_call_is_the_next_batch() {
 }
 
 #[test]
+fn a_batch_takes_one_window_per_stream_lane_round_by_round() {
+    let r = rig(cfg(64, 64));
+    let first = r.submit(0.25);
+    assert_eq!(r.call().batch, 1);
+    // While the thread is inside a call, one stream queues four windows and two others one
+    // each, after it.
+    let (flood, a, b) = (new_lane(), new_lane(), new_lane());
+    let window = |x: f32, lane| {
+        let mut w = vec![0.0; r.model.window_len()];
+        w[0] = x;
+        r.batcher.submit_in_lane(w, Instant::now() + LIMIT, lane)
+    };
+    let flooded: Vec<_> = [1.0, 2.0, 3.0, 4.0].map(|x| window(x, flood)).into();
+    let others = [window(10.0, a), window(20.0, b)];
+    r.act(Act::Answer);
+    assert_score(r.score(first), 0.25);
+    // Each batch: one window of every lane that has one, oldest first.
+    for want in [&[1.0, 10.0, 20.0][..], &[2.0], &[3.0], &[4.0]] {
+        let c = r.call();
+        assert_eq!(c.firsts, want, "{c:?}");
+        r.act(Act::Answer);
+    }
+    for (rx, x) in flooded.into_iter().zip([1.0, 2.0, 3.0, 4.0]) {
+        assert_score(r.score(rx), x);
+    }
+    for (rx, x) in others.into_iter().zip([10.0, 20.0]) {
+        assert_score(r.score(rx), x);
+    }
+}
+
+#[test]
+fn a_laned_window_that_waits_past_its_deadline_is_dropped_uncomputed() {
+    let r = rig(cfg(64, 64));
+    let first = r.submit(0.25);
+    assert_eq!(r.call().batch, 1);
+    let lane = new_lane();
+    let mut w = vec![0.0; r.model.window_len()];
+    w[0] = 1.0;
+    let soon = r
+        .batcher
+        .submit_in_lane(w.clone(), Instant::now() + LIMIT, lane);
+    w[0] = 2.0;
+    let late = r
+        .batcher
+        .submit_in_lane(w, Instant::now() + Duration::from_millis(50), lane);
+    std::thread::sleep(Duration::from_millis(100));
+    r.act(Act::Answer);
+    assert_score(r.score(first), 0.25);
+    assert_eq!(r.call().firsts, [1.0]);
+    r.act(Act::Answer);
+    assert_score(r.score(soon), 1.0);
+    assert!(matches!(
+        r.reply(late),
+        Some(Err(ScoreFailure::Deadline(_)))
+    ));
+    assert_eq!(r.overload("expired"), 1);
+}
+
+#[test]
 fn a_batch_never_exceeds_the_max_batch() {
     let r = rig(cfg(2, 64));
     let first = r.submit(0.25);

@@ -290,6 +290,8 @@ pub struct Session<V: Version> {
     /// Samples recently received, for the idle timeout.
     liveness: Option<liveness::Liveness>,
     channels: usize,
+    /// The stream's lane among the model's batches of whole windows.
+    lane: crate::batcher::Lane,
 }
 
 /// What a new session is given.
@@ -389,6 +391,7 @@ impl<V: Version> Session<V> {
             overload_logged: None,
             liveness,
             channels,
+            lane: crate::batcher::new_lane(),
         };
         s.emit_event(EventKind::Opened);
         s
@@ -485,7 +488,10 @@ impl<V: Version> Session<V> {
         }
         let deadline = received + self.p.deadline;
         for step in self.steps.drain(..) {
-            let reply = self.p.version.submit(self.p.state.as_ref(), step, deadline);
+            let reply =
+                self.p
+                    .version
+                    .submit_in_lane(self.lane, self.p.state.as_ref(), step, deadline);
             self.pending.push(reply, received);
         }
         // A window still coming in reaches the model state as it arrives, after this frame's
@@ -507,10 +513,12 @@ impl<V: Version> Session<V> {
             reason: Reason::InvalidInput,
             detail: format!("undecodable message: {why}"),
         };
-        let reply = self
-            .p
-            .version
-            .submit(self.p.state.as_ref(), step, received + self.p.deadline);
+        let reply = self.p.version.submit_in_lane(
+            self.lane,
+            self.p.state.as_ref(),
+            step,
+            received + self.p.deadline,
+        );
         self.pending.push(reply, received);
     }
 

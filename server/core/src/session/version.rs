@@ -35,6 +35,20 @@ pub trait Version: Clone + Unpin + std::fmt::Debug {
     /// A problem step is its own outcome ([`problem_reply`]).
     fn submit(&self, state: Option<&Self::State>, step: Step, deadline: Instant) -> Reply;
 
+    /// [`Version::submit`] for the stream of `lane`: a model that batches whole windows of many
+    /// streams takes at most one of each lane per batch ([`crate::batcher`]). By default the
+    /// lane is not used.
+    fn submit_in_lane(
+        &self,
+        lane: crate::batcher::Lane,
+        state: Option<&Self::State>,
+        step: Step,
+        deadline: Instant,
+    ) -> Reply {
+        let _ = lane;
+        self.submit(state, step, deadline)
+    }
+
     /// Steps the state by samples of a window still coming in, whose score nobody waits for;
     /// a refusal hands them back for the stream's next step to carry.
     fn feed(
@@ -96,6 +110,22 @@ impl Version for Arc<LoadedModel> {
                     .submit_advance(state.clone(), reset, samples, deadline),
             },
             (other, _) => problem_reply(other),
+        }
+    }
+
+    fn submit_in_lane(
+        &self,
+        lane: crate::batcher::Lane,
+        state: Option<&SharedState>,
+        step: Step,
+        deadline: Instant,
+    ) -> Reply {
+        match step {
+            Step::Score { seq, input } => Reply::Waiting {
+                seq,
+                rx: self.batcher.submit_in_lane(input, deadline, lane),
+            },
+            other => self.submit(state, other, deadline),
         }
     }
 
