@@ -155,7 +155,7 @@ impl Driver {
             cfg.incremental && cfg.model.incremental
         );
         let m = &model.manifest;
-        let intake = Intake::new(
+        let mut intake = Intake::new(
             m.channels.len(),
             m.sample_rate_hz,
             m.window,
@@ -163,6 +163,10 @@ impl Driver {
             cfg.limits,
             0.0,
         );
+        // As the session's: on a stream stepped incrementally a whole window costs a window.
+        if gate.is_incremental() {
+            intake.charge_windows_whole(m.window);
+        }
         let targets: Vec<(Scripted, bool)> = cfg
             .rebind_targets()
             .into_iter()
