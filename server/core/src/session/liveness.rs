@@ -4,9 +4,11 @@
 //!
 //! Samples are counted in quarters of the timeout, in a ring of five: the quarter under way and
 //! the four before it. The stream is idle once four whole quarters have passed since it opened
-//! and the ring holds fewer samples than the floor, so an idle stream is found between one and
-//! one and a quarter timeouts after its last sample (its transport checks every quarter). The
-//! ring is a fixed size: what a stream sends cannot grow it.
+//! and the ring holds fewer samples than a tenth of the rate over the time it spans (between one
+//! and one and a quarter timeouts), so a stream that stops is found within one and a quarter
+//! timeouts of its last sample (its transport checks every quarter), and one that sends less
+//! than a tenth of its rate is found however its samples fall. The ring is a fixed size: what a
+//! stream sends cannot grow it.
 
 use std::time::{Duration, Instant};
 
@@ -20,6 +22,8 @@ pub(super) struct Liveness {
     quarter: Duration,
     /// Samples within a timeout below which the stream is idle.
     floor: u64,
+    /// A tenth of the sample rate (samples per second).
+    tenth_hz: f64,
     /// Start of the quarter under way.
     start: Instant,
     counts: [u64; SLOTS],
@@ -42,6 +46,11 @@ impl Liveness {
                 floor as u64
             } else {
                 1
+            },
+            tenth_hz: if sample_rate_hz.is_finite() {
+                sample_rate_hz.max(0.0) / 10.0
+            } else {
+                0.0
             },
             start: opened,
             counts: [0; SLOTS],
@@ -72,8 +81,14 @@ impl Liveness {
     /// The samples within the ring if the stream is idle at `now`.
     pub(super) fn idle(&mut self, now: Instant) -> Option<u64> {
         self.roll(now);
+        if self.completed < SLOTS - 1 {
+            return None;
+        }
         let seen: u64 = self.counts.iter().fold(0, |a, &c| a.saturating_add(c));
-        (self.completed >= SLOTS - 1 && seen < self.floor).then_some(seen)
+        // The ring spans its four whole quarters and what has passed of the one under way.
+        let span = self.quarter * 4 + now.saturating_duration_since(self.start);
+        let floor = (self.tenth_hz * span.as_secs_f64()).ceil().max(1.0);
+        ((seen as f64) < floor).then_some(seen)
     }
 
     /// Moves the ring on to the quarter that holds `now` (a clock that runs backwards moves
@@ -125,8 +140,9 @@ mod tests {
     }
 
     #[test]
-    fn a_stream_at_its_rate_or_at_a_tenth_of_it_is_never_idle() {
-        for (every_ms, per) in [(10, 1), (100, 1), (1_000, 10)] {
+    fn a_stream_at_its_rate_or_above_a_tenth_of_it_is_never_idle() {
+        // 100 Hz: its rate, 12 a second one at a time, 12 a second in bursts.
+        for (every_ms, per) in [(10, 1), (83, 1), (1_000, 12)] {
             let t0 = Instant::now();
             let mut l = Liveness::new(T, 100.0, t0);
             for k in 0..200u64 {
@@ -141,12 +157,12 @@ mod tests {
     fn less_than_a_tenth_of_the_rate_is_idle_and_a_stop_is_found_within_the_bound() {
         let t0 = Instant::now();
         let mut l = Liveness::new(T, 100.0, t0);
-        // 7 samples a second: under the 10/s floor even over the ring's longest span (5 s).
+        // 8 samples a second, in one burst: under the 10/s floor.
         let mut idle_at = None;
         for k in 0..100u64 {
             let t = ms(t0, k * 1_000);
-            l.saw(7, t);
-            if l.idle(t).is_some() {
+            l.saw(8, t);
+            if l.idle(t + Duration::from_millis(500)).is_some() {
                 idle_at = Some(k);
                 break;
             }

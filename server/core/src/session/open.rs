@@ -56,6 +56,8 @@ pub enum OpenError {
     NonAscii(char),
     #[error("open.device_id has leading or trailing spaces")]
     Untrimmed,
+    #[error("open.{field} is {len} bytes, at most {MAX_NAME_BYTES} are allowed")]
+    LongName { field: &'static str, len: usize },
     #[error("open.sample_rate_hz must be a finite positive number, not {0}")]
     SampleRateValue(f64),
     #[error("model {model} v{version} takes {want} channels {names:?}, the stream declares {got}")]
@@ -119,6 +121,7 @@ impl OpenError {
             | Self::NonPrintable(_)
             | Self::NonAscii(_)
             | Self::Untrimmed
+            | Self::LongName { .. }
             | Self::SampleRateValue(_)
             | Self::Hop { .. }
             | Self::GroupVersion(_)
@@ -134,6 +137,9 @@ impl OpenError {
         }
     }
 }
+
+/// The most bytes of `Open.model`, `Open.profile` and each of `Open.channels`.
+pub const MAX_NAME_BYTES: usize = 128;
 
 /// Checks an `Open.device_id`: at most [`MAX_DEVICE_ID_BYTES`] printable ASCII bytes, no leading
 /// or trailing space (it names the device in logs, Zenoh keys, the dashboard and the profiles it
@@ -164,6 +170,21 @@ pub fn check_device_id(id: &str) -> Result<(), OpenError> {
 /// Checks the parts of an `Open` that need no model: the device id and every float.
 pub fn check_open_fields(open: &OpenRequest<'_>) -> Result<(), OpenError> {
     check_device_id(open.device_id)?;
+    // Names are echoed in errors, logs and decisions: bounded before anything reads them.
+    for (field, v) in [("model", open.model), ("profile", open.profile)] {
+        if v.len() > MAX_NAME_BYTES {
+            return Err(OpenError::LongName {
+                field,
+                len: v.len(),
+            });
+        }
+    }
+    if let Some(long) = open.channels.iter().find(|c| c.len() > MAX_NAME_BYTES) {
+        return Err(OpenError::LongName {
+            field: "channels",
+            len: long.len(),
+        });
+    }
     if !open.sample_rate_hz.is_finite() || open.sample_rate_hz <= 0.0 {
         return Err(OpenError::SampleRateValue(open.sample_rate_hz));
     }
@@ -368,6 +389,17 @@ mod tests {
             profile: "",
         };
         assert!(check_open_fields(&open(175.0)).is_ok());
+        let long = "m".repeat(MAX_NAME_BYTES + 1);
+        let e = check_open_fields(&OpenRequest {
+            model: &long,
+            ..open(175.0)
+        })
+        .expect_err("a long model name");
+        assert_eq!(e.kind(), OpenErrorKind::Invalid);
+        assert_eq!(
+            e.to_string(),
+            "open.model is 129 bytes, at most 128 are allowed"
+        );
         for rate in [0.0, -175.0, f64::NAN, f64::INFINITY] {
             let e = check_open_fields(&open(rate)).expect_err("refused");
             assert_eq!(e.kind(), OpenErrorKind::Invalid);

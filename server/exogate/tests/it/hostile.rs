@@ -243,7 +243,7 @@ async fn a_squatter_trickling_samples_locks_the_device_out_no_longer_than_the_id
     cfg.stream.supersede_grace = Duration::from_millis(500);
     let server = start(cfg).await;
     // The squatter opens first under the device's id and keeps the grace from running out: a
-    // sample every 100 ms (10 Hz, under a tenth of 175 Hz).
+    // sample every 66 ms (15 Hz, just under a tenth of 175 Hz).
     let mut c = other_connection(&server).await;
     let squat = open(&mut c, open_as(MODEL, "exo-victim", 0, 25))
         .await
@@ -253,7 +253,7 @@ async fn a_squatter_trickling_samples_locks_the_device_out_no_longer_than_the_id
             if squat.tx.send(frames(t, walk(t, 1))).await.is_err() {
                 break;
             }
-            tokio::time::sleep(Duration::from_millis(100)).await;
+            tokio::time::sleep(Duration::from_millis(66)).await;
         }
         squat
     });
@@ -271,7 +271,8 @@ async fn a_squatter_trickling_samples_locks_the_device_out_no_longer_than_the_id
         "figure: a trickling squatter locked the device out {locked_out:?} (idle timeout {idle:?})"
     );
     assert!(
-        locked_out >= Duration::from_millis(500) && locked_out < idle * 5 / 2,
+        locked_out >= Duration::from_millis(500)
+            && locked_out < idle * 5 / 4 + Duration::from_millis(500),
         "locked out {locked_out:?}"
     );
     s.tx.send(frames(0, walk(0, 175))).await.unwrap();
@@ -751,5 +752,31 @@ async fn an_undecodable_message_inside_an_assisting_stream_is_answered_and_the_s
         metric(&text, "exogate_limit_refusals_total{limit=\"undecodable\"}"),
         1.0
     );
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_long_model_name_is_refused_without_being_echoed() {
+    let _timing = TIMING.read().await;
+    let server = start(config(&repository())).await;
+    let mut c = client(&server).await;
+    for field in ["model", "profile", "channel"] {
+        let mut m = open_as(MODEL, "exo-long", 0, 25);
+        if let Some(pb::stream_request::Msg::Open(o)) = &mut m.msg {
+            let long = "m".repeat(8_000);
+            match field {
+                "model" => o.model = long,
+                "profile" => o.profile = long,
+                _ => o.channels[0] = long,
+            }
+        }
+        let st = open(&mut c, m).await.unwrap_err();
+        assert_eq!(st.code(), Code::InvalidArgument, "{field}: {st:?}");
+        assert!(
+            st.message().len() < 200 && st.message().contains("at most 128"),
+            "{field}: {}",
+            st.message()
+        );
+    }
     server.stop().await.unwrap();
 }
