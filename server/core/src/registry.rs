@@ -222,6 +222,11 @@ impl Snapshot {
             .unwrap_or_default()
     }
 
+    /// Every loaded version.
+    pub fn loaded(&self) -> impl Iterator<Item = &Arc<LoadedModel>> {
+        self.models.values().flat_map(|mv| mv.versions.values())
+    }
+
     pub fn infos(&self) -> Vec<ModelInfo> {
         self.models
             .iter()

@@ -43,6 +43,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::auth::AdminAuth;
 use crate::device_tokens::{self, DeviceTokens, TokenDenied};
+use crate::incoming::PeerCounts;
 use crate::telemetry::Telemetry;
 use crate::tls::PeerIdentity;
 use crate::wire::{open_error_status, open_from_pb};
@@ -177,30 +178,11 @@ struct LiveStream {
     last_input_ms: Arc<AtomicU64>,
 }
 
-/// A stream's place among its peer address's open streams, given back when it ends.
-#[derive(Debug)]
-pub(crate) struct PeerSlot {
-    open: Arc<std::sync::Mutex<std::collections::HashMap<std::net::IpAddr, usize>>>,
-    ip: std::net::IpAddr,
-}
-
-impl Drop for PeerSlot {
-    fn drop(&mut self) {
-        let mut open = lock(&self.open);
-        if let Some(n) = open.get_mut(&self.ip) {
-            *n = n.saturating_sub(1);
-            if *n == 0 {
-                open.remove(&self.ip);
-            }
-        }
-    }
-}
-
 /// What an open stream holds until it ends: its place among all streams and its peer's.
 #[derive(Debug)]
 pub(crate) struct StreamSlot {
     _all: tokio::sync::OwnedSemaphorePermit,
-    _peer: Option<PeerSlot>,
+    _peer: Option<crate::incoming::PeerSlot>,
 }
 
 /// A stream's hold on its device id ([`GateService::claim_device`]).
@@ -233,8 +215,9 @@ pub struct GateService {
     next_stream: Arc<AtomicU64>,
     /// The origin of the streams' `last_input_ms`.
     epoch: std::time::Instant,
-    /// Open streams by peer address, and how many one address may have.
-    peer_streams: Arc<std::sync::Mutex<std::collections::HashMap<std::net::IpAddr, usize>>>,
+    /// Open streams by peer address (their total is `streams`), and how many one address may
+    /// have.
+    peer_streams: PeerCounts,
     max_streams_per_peer: usize,
     /// The base controller: the phase model and the torque profiles.
     pub controllers: Arc<Controllers>,
@@ -258,7 +241,7 @@ impl GateService {
             live: Arc::default(),
             next_stream: Arc::default(),
             epoch: std::time::Instant::now(),
-            peer_streams: Arc::default(),
+            peer_streams: PeerCounts::default(),
             max_streams_per_peer: usize::MAX,
             registry,
             metrics,
@@ -286,31 +269,28 @@ impl GateService {
 
     /// A place among the streams of `peer` (none to hold when its address is unknown), or the
     /// refusal.
-    fn peer_slot(&self, peer: Option<std::net::SocketAddr>) -> Result<Option<PeerSlot>, Status> {
+    fn peer_slot(
+        &self,
+        peer: Option<std::net::SocketAddr>,
+    ) -> Result<Option<crate::incoming::PeerSlot>, Status> {
         let Some(ip) = peer.map(|a| a.ip()) else {
             return Ok(None);
         };
-        let mut open = lock(&self.peer_streams);
-        let n = open.entry(ip).or_insert(0);
-        if *n >= self.max_streams_per_peer {
-            let max = self.max_streams_per_peer;
-            drop(open);
-            crate::logs::refusal(
-                "peer_streams",
-                format_args!("stream refused: {ip} holds its maximum of {max} open streams"),
-            );
-            return Err(self.refuse(
-                "peer_streams",
-                Status::resource_exhausted(format!(
-                    "this address holds its maximum of {max} open streams; close one or retry later"
-                )),
-            ));
+        let max = self.max_streams_per_peer;
+        // The total is the `streams` semaphore's.
+        if let Ok(slot) = self.peer_streams.admit(ip, usize::MAX, max) {
+            return Ok(Some(slot));
         }
-        *n += 1;
-        Ok(Some(PeerSlot {
-            open: self.peer_streams.clone(),
-            ip,
-        }))
+        crate::logs::refusal(
+            "peer_streams",
+            format_args!("stream refused: {ip} holds its maximum of {max} open streams"),
+        );
+        Err(self.refuse(
+            "peer_streams",
+            Status::resource_exhausted(format!(
+                "this address holds its maximum of {max} open streams; close one or retry later"
+            )),
+        ))
     }
 
     /// Milliseconds since the service's epoch.
@@ -339,8 +319,7 @@ impl GateService {
                 tokio::time::sleep(Duration::from_millis(5)).await;
                 continue;
             }
-            let grace_ms =
-                u64::try_from(self.config.supersede_grace.as_millis()).unwrap_or(u64::MAX);
+            let grace_ms = self.grace_ms();
             crate::logs::refusal(
                 "device_in_use",
                 format_args!(
@@ -359,6 +338,11 @@ impl GateService {
         }
     }
 
+    /// The supersede grace in milliseconds.
+    fn grace_ms(&self) -> u64 {
+        u64::try_from(self.config.supersede_grace.as_millis()).unwrap_or(u64::MAX)
+    }
+
     /// The claim of [`GateService::claim_device`] as things stand, or how long the stream that
     /// holds the id has been silent (ms).
     fn try_claim(&self, device_id: &str) -> Result<DeviceClaim, u64> {
@@ -370,9 +354,7 @@ impl GateService {
                 INPUT_CLOSED => u64::MAX,
                 last => now.saturating_sub(last),
             };
-            let grace_ms =
-                u64::try_from(self.config.supersede_grace.as_millis()).unwrap_or(u64::MAX);
-            if !proven && silent_ms < grace_ms {
+            if !proven && silent_ms < self.grace_ms() {
                 return Err(silent_ms);
             }
             older.superseded.cancel();
@@ -499,10 +481,10 @@ impl GateService {
             ))
         });
         let claimed = match opened {
-            Ok(plan) => match self.claim_device(&plan.device_id, &peer).await {
-                Ok(claim) => Ok((plan, claim)),
-                Err(status) => Err(status),
-            },
+            Ok(plan) => self
+                .claim_device(&plan.device_id, &peer)
+                .await
+                .map(|claim| (plan, claim)),
             Err(status) => Err(status),
         };
         let (plan, claim) = match claimed {

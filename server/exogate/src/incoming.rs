@@ -46,44 +46,57 @@ struct Counts {
     per_peer: HashMap<IpAddr, usize>,
 }
 
-/// The open connections, by peer address.
+/// What is open (connections on a port, gate streams), in all and by peer address.
 #[derive(Debug, Clone, Default)]
-pub struct Connections(Arc<Mutex<Counts>>);
+pub struct PeerCounts(Arc<Mutex<Counts>>);
 
-impl Connections {
-    /// Connections open now, in all and from `peer`.
+/// The limit an [`PeerCounts::admit`] is past.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Past {
+    Total,
+    Peer,
+}
+
+impl PeerCounts {
+    /// Open now, in all and from `peer`.
     pub fn open(&self, peer: IpAddr) -> (usize, usize) {
         let c = lock(&self.0);
         (c.total, c.per_peer.get(&peer).copied().unwrap_or(0))
     }
 
-    /// A slot for a connection from `peer`, or the limit it is past.
-    fn admit(&self, peer: IpAddr, limits: &AcceptLimits) -> Result<Slot, &'static str> {
+    /// A place for one more from `peer` within `max_total` and `max_per_peer`, or the limit
+    /// it is past.
+    pub fn admit(
+        &self,
+        peer: IpAddr,
+        max_total: usize,
+        max_per_peer: usize,
+    ) -> Result<PeerSlot, Past> {
         let mut c = lock(&self.0);
-        if c.total >= limits.max_connections {
-            return Err("connections");
+        if c.total >= max_total {
+            return Err(Past::Total);
         }
         let n = c.per_peer.entry(peer).or_insert(0);
-        if *n >= limits.max_per_peer {
-            return Err("peer_connections");
+        if *n >= max_per_peer {
+            return Err(Past::Peer);
         }
         *n += 1;
         c.total += 1;
-        Ok(Slot {
+        Ok(PeerSlot {
             counts: self.clone(),
             peer,
         })
     }
 }
 
-/// A connection's place in the counts, given back when the connection closes.
+/// A place in the counts, given back when it is dropped.
 #[derive(Debug)]
-struct Slot {
-    counts: Connections,
+pub struct PeerSlot {
+    counts: PeerCounts,
     peer: IpAddr,
 }
 
-impl Drop for Slot {
+impl Drop for PeerSlot {
     fn drop(&mut self) {
         let mut c = lock(&self.counts.0);
         c.total = c.total.saturating_sub(1);
@@ -100,7 +113,7 @@ impl Drop for Slot {
 #[derive(Debug)]
 pub struct Counted {
     io: TcpStream,
-    _slot: Slot,
+    _slot: PeerSlot,
     /// Until the first byte arrives: when the connection is closed if none has.
     first_byte: Option<Pin<Box<tokio::time::Sleep>>>,
 }
@@ -180,7 +193,7 @@ impl tonic::transport::server::Connected for Counted {
 pub fn incoming(
     listener: TcpListener,
     limits: AcceptLimits,
-    connections: Connections,
+    connections: PeerCounts,
     refusals: IntCounterVec,
 ) -> impl Stream<Item = io::Result<Counted>> + Send + 'static {
     futures::stream::unfold(
@@ -207,7 +220,9 @@ pub fn incoming(
                         }
                     };
                     backoff = Duration::ZERO;
-                    match connections.admit(addr.ip(), &limits) {
+                    let admitted =
+                        connections.admit(addr.ip(), limits.max_connections, limits.max_per_peer);
+                    match admitted {
                         Ok(slot) => {
                             configure(&io, &limits);
                             let first_byte = limits
@@ -220,7 +235,11 @@ pub fn incoming(
                             };
                             return Some((Ok(io), (listener, backoff)));
                         }
-                        Err(limit) => {
+                        Err(past) => {
+                            let limit = match past {
+                                Past::Total => "connections",
+                                Past::Peer => "peer_connections",
+                            };
                             refusals.with_label_values(&[limit]).inc();
                             crate::logs::refusal(
                                 limit,
@@ -259,28 +278,20 @@ mod tests {
 
     #[test]
     fn slots_count_per_peer_and_in_all_and_come_back_when_dropped() {
-        let c = Connections::default();
-        let limits = AcceptLimits {
-            max_connections: 3,
-            max_per_peer: 2,
-            tcp_keepalive: None,
-            first_byte_timeout: None,
-        };
+        let c = PeerCounts::default();
+        let admit = |c: &PeerCounts, peer| c.admit(peer, 3, 2);
         let a = IpAddr::from([127, 0, 0, 2]);
         let b: IpAddr = IpAddr::from([127, 0, 0, 3]);
-        let a1 = c.admit(a, &limits).ok();
-        let a2 = c.admit(a, &limits).ok();
+        let a1 = admit(&c, a).ok();
+        let a2 = admit(&c, a).ok();
         assert!(a1.is_some() && a2.is_some());
-        assert_eq!(c.admit(a, &limits).err(), Some("peer_connections"));
-        let b1 = c.admit(b, &limits).ok();
+        assert_eq!(admit(&c, a).err(), Some(Past::Peer));
+        let b1 = admit(&c, b).ok();
         assert!(b1.is_some());
-        assert_eq!(c.admit(b, &limits).err(), Some("connections"));
+        assert_eq!(admit(&c, b).err(), Some(Past::Total));
         drop(a1);
         assert_eq!(c.open(a), (2, 1));
-        assert!(
-            c.admit(b, &limits).is_ok(),
-            "a closed connection frees its slot"
-        );
+        assert!(admit(&c, b).is_ok(), "a closed connection frees its slot");
         drop((a2, b1));
         assert_eq!(c.open(b), (0, 0));
     }

@@ -18,7 +18,7 @@ use crate::device_tokens::DeviceTokens;
 use crate::grpc::{GateService, StreamConfig};
 use crate::http::router;
 use crate::http_state::{HttpState, ServingState};
-use crate::incoming::{AcceptLimits, Connections, incoming};
+use crate::incoming::{AcceptLimits, PeerCounts, incoming};
 use crate::telemetry::{ServerFacts, TelemetryConfig};
 use crate::tls::TlsFiles;
 use exogate_core::controllers::Controllers;
@@ -203,7 +203,7 @@ impl ConnectionLimits {
             &["limit"],
         )
         .expect("valid metric");
-        incoming(listener, self.accept(), Connections::default(), refusals)
+        incoming(listener, self.accept(), PeerCounts::default(), refusals)
     }
 
     /// What the accept loops let in ([`crate::incoming`]).
@@ -227,11 +227,9 @@ pub fn stream_message_limit(
     registry: &Registry,
     intake: exogate_gate::intake::IntakeLimits,
 ) -> usize {
-    let snapshot = registry.snapshot();
-    let most = snapshot
-        .infos()
-        .iter()
-        .filter_map(|i| snapshot.resolve(&i.name, i.version).ok())
+    let most = registry
+        .snapshot()
+        .loaded()
         .map(|l| {
             let m = &l.model.manifest;
             let samples = match intake.burst_s {
@@ -458,7 +456,7 @@ impl RunningServer {
                     incoming(
                         grpc_listener,
                         limits.accept(),
-                        Connections::default(),
+                        PeerCounts::default(),
                         grpc_refusals,
                     ),
                     stopped,
@@ -482,7 +480,7 @@ impl RunningServer {
                 incoming(
                     http_listener,
                     limits.accept(),
-                    Connections::default(),
+                    PeerCounts::default(),
                     refusals,
                 ),
                 app,

@@ -289,7 +289,6 @@ pub struct Session<V: Version> {
     overload_logged: Option<Instant>,
     /// Samples recently received, for the idle timeout.
     liveness: Option<liveness::Liveness>,
-    channels: usize,
     /// The stream's lane among the model's batches of whole windows.
     lane: crate::batcher::Lane,
 }
@@ -332,7 +331,7 @@ impl<V: Version> Session<V> {
             control,
         } = spec;
         let m = &primary.model().manifest;
-        let intake = Intake::new(
+        let mut intake = Intake::new(
             m.channels.len(),
             m.sample_rate_hz,
             m.window,
@@ -349,14 +348,12 @@ impl<V: Version> Session<V> {
         let liveness = cfg
             .idle_timeout
             .map(|t| liveness::Liveness::new(t, m.sample_rate_hz, opened));
-        let channels = m.channels.len().max(1);
         let primary_key = format!("{}@{}", ctx.model, ctx.version);
         let lanes = shadows
             .into_iter()
             .map(|(v, hop)| ShadowLane::new(v, hop, &cfg, metrics, &primary_key))
             .collect();
         let p = Primary::new(primary, hop, &cfg, metrics);
-        let mut intake = intake;
         if p.gate.is_incremental() {
             intake.charge_windows_whole(p.gate.model().manifest.window);
         }
@@ -390,7 +387,6 @@ impl<V: Version> Session<V> {
             peer,
             overload_logged: None,
             liveness,
-            channels,
             lane: crate::batcher::new_lane(),
         };
         s.emit_event(EventKind::Opened);
@@ -431,15 +427,11 @@ impl<V: Version> Session<V> {
     /// pushed through the gates; its steps go to their models.
     pub fn on_message(&mut self, msg: Message<'_>, received: Instant) {
         self.steps.clear();
+        // What the message brings, admitted or not: a refused frame came too fast, not too
+        // slowly.
+        let brought = self.samples_in(msg);
         if let Some(l) = &mut self.liveness {
-            // What the message brings, admitted or not: a refused frame came too fast, not
-            // too slowly. A window brings a hop of new samples.
-            let n = match msg {
-                Message::Frames { samples, .. } => (samples.len() / self.channels) as u64,
-                Message::Window { .. } => self.hop as u64,
-                Message::Open | Message::Empty => 0,
-            };
-            l.saw(n, received);
+            l.saw(brought, received);
         }
         let now_s = received
             .saturating_duration_since(self.opened)
@@ -486,14 +478,11 @@ impl<V: Version> Session<V> {
                 self.steps.push(problem);
             }
         }
-        let deadline = received + self.p.deadline;
-        for step in self.steps.drain(..) {
-            let reply =
-                self.p
-                    .version
-                    .submit_in_lane(self.lane, self.p.state.as_ref(), step, deadline);
-            self.pending.push(reply, received);
+        let mut steps = std::mem::take(&mut self.steps);
+        for step in steps.drain(..) {
+            self.submit(step, received);
         }
+        self.steps = steps;
         // A window still coming in reaches the model state as it arrives, after this frame's
         // steps: no advance of a whole window at its end (the batcher spreads such advances
         // too, but they cost the stream that carries them its deadline).
@@ -513,13 +502,29 @@ impl<V: Version> Session<V> {
             reason: Reason::InvalidInput,
             detail: format!("undecodable message: {why}"),
         };
-        let reply = self.p.version.submit_in_lane(
-            self.lane,
-            self.p.state.as_ref(),
-            step,
-            received + self.p.deadline,
-        );
+        self.submit(step, received);
+    }
+
+    /// One primary step of a message that came at `received`, to its model in the stream's
+    /// lane, due a deadline later; its reply joins the steps in flight.
+    fn submit(&mut self, step: Step, received: Instant) {
+        let deadline = received + self.p.deadline;
+        let reply = self
+            .p
+            .version
+            .submit_in_lane(self.lane, self.p.state.as_ref(), step, deadline);
         self.pending.push(reply, received);
+    }
+
+    /// The new samples `msg` brings: a frame's, a window's hop (0 for anything else, a ragged
+    /// frame's incomplete sample included).
+    pub fn samples_in(&self, msg: Message<'_>) -> u64 {
+        let channels = self.p.gate.model().manifest.channels.len().max(1);
+        match msg {
+            Message::Frames { samples, .. } => (samples.len() / channels) as u64,
+            Message::Window { .. } => self.hop as u64,
+            Message::Open | Message::Empty => 0,
+        }
     }
 
     /// A log line naming the client, at most once a second per stream.

@@ -11,6 +11,7 @@ use exogate_core::session::{
     self, Decision, EventKind, OpenPlan, Output, Session, SessionSpec, StreamCtx,
 };
 use exogate_gate::gate::Reason;
+#[cfg(test)]
 use exogate_gate::intake::Message;
 use exogate_proto::v1 as pb;
 use futures::StreamExt;
@@ -342,12 +343,7 @@ impl StreamTask {
             panic!("injected panic in the stream task at seq {seq}");
         }
         // Samples, not messages: an empty frame keeps no claim on the device id alive.
-        let brings_samples = match msg {
-            Message::Frames { samples, .. } => !samples.is_empty(),
-            Message::Window { .. } => true,
-            Message::Open | Message::Empty => false,
-        };
-        if brings_samples {
+        if self.session.samples_in(msg) > 0 {
             self.last_input_ms
                 .store(self.svc.now_ms(), Ordering::Relaxed);
         }
