@@ -8,7 +8,8 @@
 //! a gigabyte. This layer reads the gRPC length prefix of every message of a `Stream` request as
 //! its bytes arrive and fails the request body the moment a prefix declares more than the limit:
 //! the stream's loop then sends its disengaging last word and `OUT_OF_RANGE`, and nothing of the
-//! message is buffered.
+//! message is buffered. The route's own tonic decoder is given the same limit and would refuse
+//! the same prefix; this layer comes first, and its refusal says what the limit is for.
 
 use std::convert::Infallible;
 use std::pin::Pin;
